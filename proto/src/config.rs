@@ -1,0 +1,718 @@
+//! Topology configuration (TOML): what to run, how many processes, where to pin them, and the
+//! algorithm's hyperparameters. Every field has a documented default; unknown fields and
+//! out-of-range values are refused with the field's path, the value and what was expected.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read topology {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("topology {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("field `{field}`: value {value}, expected {expected}")]
+    Invalid {
+        field: String,
+        value: String,
+        expected: String,
+    },
+    #[error("--set {assignment}: {message}")]
+    Override { assignment: String, message: String },
+}
+
+fn invalid(field: &str, value: impl std::fmt::Display, expected: &str) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_string(),
+        value: value.to_string(),
+        expected: expected.to_string(),
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Topology {
+    pub run: RunConfig,
+    pub env: EnvSection,
+    pub algorithm: AlgorithmConfig,
+    #[serde(default)]
+    pub actors: ActorsConfig,
+    #[serde(default)]
+    pub replay: ReplayConfig,
+    #[serde(default)]
+    pub learner: LearnerConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Name used in run ids (`<name>-<seed>-<time>`).
+    pub name: String,
+    /// Root seed; every random stream derives from it, the process role and its index.
+    #[serde(default = "defaults::seed")]
+    pub seed: u64,
+    /// Stop once the learner has done this many updates (0 = no limit).
+    #[serde(default)]
+    pub learner_updates: u64,
+    /// Stop once the actors have stepped this many transitions in total (0 = no limit).
+    #[serde(default)]
+    pub env_steps: u64,
+    /// Stop training after this many seconds (0 = no limit).
+    #[serde(default)]
+    pub max_train_seconds: u64,
+    /// Episodes of the final evaluation of the best checkpoint (seeds disjoint from training).
+    #[serde(default = "defaults::final_eval_episodes")]
+    pub final_eval_episodes: u32,
+}
+
+/// The env's id plus its own parameters, which the env crate parses (and validates).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EnvSection {
+    pub id: String,
+    #[serde(flatten)]
+    pub params: toml::Table,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "name", rename_all = "kebab-case")]
+pub enum AlgorithmConfig {
+    Ddpg(DdpgConfig),
+    Td3(Td3Config),
+}
+
+impl AlgorithmConfig {
+    pub fn name(&self) -> &'static str {
+        match self {
+            AlgorithmConfig::Ddpg(_) => "ddpg",
+            AlgorithmConfig::Td3(_) => "td3",
+        }
+    }
+    pub fn actor_hidden(&self) -> &[usize] {
+        match self {
+            AlgorithmConfig::Ddpg(c) => &c.actor_hidden,
+            AlgorithmConfig::Td3(c) => &c.actor_hidden,
+        }
+    }
+}
+
+/// Critic shape: one MLP over `[obs, action]`, or the notebook's separate state and action
+/// towers whose outputs are concatenated and fed to a head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum CriticShape {
+    Concat {
+        hidden: Vec<usize>,
+    },
+    TwoTower {
+        state_tower: Vec<usize>,
+        action_tower: Vec<usize>,
+        head: Vec<usize>,
+    },
+}
+
+impl Default for CriticShape {
+    fn default() -> Self {
+        CriticShape::Concat {
+            hidden: vec![256, 256],
+        }
+    }
+}
+
+/// DDPG (Lillicrap et al. 2015) with Gymnasium's terminated/truncated split.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DdpgConfig {
+    /// Hidden sizes of the actor (ReLU), followed by a tanh head.
+    #[serde(default = "defaults::hidden")]
+    pub actor_hidden: Vec<usize>,
+    #[serde(default)]
+    pub critic: CriticShape,
+    #[serde(default = "defaults::lr")]
+    pub actor_lr: f64,
+    #[serde(default = "defaults::lr")]
+    pub critic_lr: f64,
+    #[serde(default = "defaults::gamma")]
+    pub gamma: f64,
+    /// Polyak factor of the target networks after every update (ignored when hard copies are set).
+    #[serde(default = "defaults::tau")]
+    pub tau: f64,
+    /// Copy the online networks into the targets every N updates instead of Polyak (0 = Polyak).
+    #[serde(default)]
+    pub hard_update_every: u64,
+    /// The actor's last layer is drawn from U(±init): keeps first actions near zero (DDPG paper).
+    #[serde(default = "defaults::output_init")]
+    pub actor_output_init: f64,
+}
+
+/// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
+/// delayed actor and target updates.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Td3Config {
+    #[serde(default = "defaults::hidden")]
+    pub actor_hidden: Vec<usize>,
+    #[serde(default)]
+    pub critic: CriticShape,
+    #[serde(default = "defaults::lr")]
+    pub actor_lr: f64,
+    #[serde(default = "defaults::lr")]
+    pub critic_lr: f64,
+    #[serde(default = "defaults::gamma")]
+    pub gamma: f64,
+    #[serde(default = "defaults::tau")]
+    pub tau: f64,
+    #[serde(default)]
+    pub hard_update_every: u64,
+    #[serde(default = "defaults::output_init")]
+    pub actor_output_init: f64,
+    /// Actor and target updates happen every `policy_delay` critic updates.
+    #[serde(default = "defaults::policy_delay")]
+    pub policy_delay: u64,
+    /// σ of the smoothing noise added to the target action (action units, [-1, 1] scale).
+    #[serde(default = "defaults::target_noise")]
+    pub target_noise: f64,
+    #[serde(default = "defaults::target_noise_clip")]
+    pub target_noise_clip: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExplorationConfig {
+    /// σ of the Gaussian action noise at the start (action units, [-1, 1] scale).
+    #[serde(default = "defaults::sigma_start")]
+    pub sigma_start: f64,
+    /// σ is multiplied by this after every episode of an env.
+    #[serde(default = "defaults::one")]
+    pub sigma_decay: f64,
+    #[serde(default = "defaults::sigma_floor")]
+    pub sigma_floor: f64,
+}
+
+impl Default for ExplorationConfig {
+    fn default() -> Self {
+        ExplorationConfig {
+            sigma_start: defaults::sigma_start(),
+            sigma_decay: 1.0,
+            sigma_floor: defaults::sigma_floor(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorsConfig {
+    /// Actor processes.
+    #[serde(default = "defaults::actor_count")]
+    pub count: usize,
+    /// Envs stepped together (one batched policy call) in each actor process.
+    #[serde(default = "defaults::envs_per_actor")]
+    pub envs_per_actor: usize,
+    /// Transitions per published chunk.
+    #[serde(default = "defaults::chunk_size")]
+    pub chunk_size: usize,
+    /// Uniformly random actions for this many env steps per actor before using the policy.
+    #[serde(default = "defaults::random_steps")]
+    pub random_steps: u64,
+    #[serde(default)]
+    pub exploration: ExplorationConfig,
+    /// An actor pauses when the fleet is this many env steps ahead of what the learner's
+    /// `updates_per_insert` would consume (keeps the data fresh; 0 = never pause).
+    #[serde(default = "defaults::max_steps_ahead")]
+    pub max_steps_ahead: u64,
+    /// CPU of actor i is `cpus[i % len]` (empty = no pinning).
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+}
+
+impl Default for ActorsConfig {
+    fn default() -> Self {
+        toml::from_str("").expect("defaults parse")
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayConfig {
+    #[serde(default = "defaults::capacity")]
+    pub capacity: usize,
+    /// "uniform" (prioritized replay comes later behind the same interface).
+    #[serde(default = "defaults::sampler")]
+    pub sampler: String,
+    #[serde(default)]
+    pub cpu: Option<usize>,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        toml::from_str("").expect("defaults parse")
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearnerConfig {
+    #[serde(default = "defaults::batch_size")]
+    pub batch_size: usize,
+    /// No update before the buffer holds this many transitions.
+    #[serde(default = "defaults::learning_starts")]
+    pub learning_starts: u64,
+    /// Samples-per-insert limit expressed as updates per inserted transition: the learner
+    /// waits rather than over-sample a young buffer.
+    #[serde(default = "defaults::one")]
+    pub updates_per_insert: f64,
+    /// Broadcast the policy weights every N updates.
+    #[serde(default = "defaults::broadcast_every")]
+    pub broadcast_every: u64,
+    /// Evaluate the greedy policy every N updates on fixed seeds; keep the best checkpoint.
+    #[serde(default = "defaults::eval_every")]
+    pub eval_every: u64,
+    #[serde(default = "defaults::eval_episodes")]
+    pub eval_episodes: u32,
+    /// Save the last checkpoint every N updates (and always at the end).
+    #[serde(default = "defaults::checkpoint_every")]
+    pub checkpoint_every: u64,
+    /// libtorch intra-op threads (1 on a shared 2-core machine; see DESIGN.md pitfalls).
+    #[serde(default = "defaults::threads")]
+    pub threads: usize,
+    /// "cpu", "cuda" or "cuda:N".
+    #[serde(default = "defaults::device")]
+    pub device: String,
+    /// Sample requests kept in flight so the learner never waits for a round trip.
+    #[serde(default = "defaults::requests_in_flight")]
+    pub requests_in_flight: usize,
+    #[serde(default)]
+    pub cpu: Option<usize>,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        toml::from_str("").expect("defaults parse")
+    }
+}
+
+mod defaults {
+    pub fn seed() -> u64 {
+        1
+    }
+    pub fn final_eval_episodes() -> u32 {
+        100
+    }
+    pub fn hidden() -> Vec<usize> {
+        vec![256, 256]
+    }
+    pub fn lr() -> f64 {
+        1e-3
+    }
+    pub fn gamma() -> f64 {
+        0.99
+    }
+    pub fn tau() -> f64 {
+        0.005
+    }
+    pub fn output_init() -> f64 {
+        3e-3
+    }
+    pub fn policy_delay() -> u64 {
+        2
+    }
+    pub fn target_noise() -> f64 {
+        0.2
+    }
+    pub fn target_noise_clip() -> f64 {
+        0.5
+    }
+    pub fn sigma_start() -> f64 {
+        0.1
+    }
+    pub fn sigma_floor() -> f64 {
+        0.01
+    }
+    pub fn one() -> f64 {
+        1.0
+    }
+    pub fn actor_count() -> usize {
+        2
+    }
+    pub fn envs_per_actor() -> usize {
+        4
+    }
+    pub fn chunk_size() -> usize {
+        64
+    }
+    pub fn random_steps() -> u64 {
+        2_500
+    }
+    pub fn max_steps_ahead() -> u64 {
+        5_000
+    }
+    pub fn capacity() -> usize {
+        100_000
+    }
+    pub fn sampler() -> String {
+        "uniform".into()
+    }
+    pub fn batch_size() -> usize {
+        256
+    }
+    pub fn learning_starts() -> u64 {
+        5_000
+    }
+    pub fn broadcast_every() -> u64 {
+        50
+    }
+    pub fn eval_every() -> u64 {
+        5_000
+    }
+    pub fn eval_episodes() -> u32 {
+        20
+    }
+    pub fn checkpoint_every() -> u64 {
+        10_000
+    }
+    pub fn threads() -> usize {
+        1
+    }
+    pub fn device() -> String {
+        "cpu".into()
+    }
+    pub fn requests_in_flight() -> usize {
+        2
+    }
+}
+
+impl Topology {
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Topology, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Topology::parse(&text, &path.display().to_string(), overrides)
+    }
+
+    /// Parses TOML text, applies `key=value` overrides (dotted paths; `seed` means `run.seed`),
+    /// and validates every range.
+    pub fn parse(text: &str, origin: &str, overrides: &[String]) -> Result<Topology, ConfigError> {
+        let mut value: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        for assignment in overrides {
+            apply_override(&mut value, assignment)?;
+        }
+        let topology: Topology =
+            Topology::deserialize(toml::Value::Table(value)).map_err(|e| ConfigError::Parse {
+                path: origin.to_string(),
+                message: e.to_string(),
+            })?;
+        topology.validate()?;
+        Ok(topology)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let run = &self.run;
+        if run.name.is_empty()
+            || !run
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(invalid(
+                "run.name",
+                format!("{:?}", run.name),
+                "a non-empty name of ASCII letters, digits, '-' or '_'",
+            ));
+        }
+        if run.learner_updates == 0 && run.env_steps == 0 && run.max_train_seconds == 0 {
+            return Err(invalid(
+                "run.learner_updates",
+                0,
+                "a budget: one of run.learner_updates, run.env_steps, run.max_train_seconds > 0",
+            ));
+        }
+        let a = &self.actors;
+        if a.count == 0 || a.count > crate::wire::MAX_ACTORS {
+            return Err(invalid(
+                "actors.count",
+                a.count,
+                &format!("1..={}", crate::wire::MAX_ACTORS),
+            ));
+        }
+        if a.envs_per_actor == 0 || a.envs_per_actor > 4096 {
+            return Err(invalid("actors.envs_per_actor", a.envs_per_actor, "1..=4096"));
+        }
+        if a.chunk_size == 0 || a.chunk_size > 65_536 {
+            return Err(invalid("actors.chunk_size", a.chunk_size, "1..=65536"));
+        }
+        let e = &a.exploration;
+        if !(e.sigma_start >= 0.0 && e.sigma_start.is_finite()) {
+            return Err(invalid(
+                "actors.exploration.sigma_start",
+                e.sigma_start,
+                "a finite σ ≥ 0",
+            ));
+        }
+        if !(e.sigma_decay > 0.0 && e.sigma_decay <= 1.0) {
+            return Err(invalid(
+                "actors.exploration.sigma_decay",
+                e.sigma_decay,
+                "a factor in (0, 1]",
+            ));
+        }
+        if !(e.sigma_floor >= 0.0 && e.sigma_floor.is_finite()) {
+            return Err(invalid(
+                "actors.exploration.sigma_floor",
+                e.sigma_floor,
+                "a finite σ ≥ 0",
+            ));
+        }
+        if self.replay.capacity < 1 {
+            return Err(invalid("replay.capacity", self.replay.capacity, "≥ 1"));
+        }
+        if self.replay.sampler != "uniform" {
+            return Err(invalid(
+                "replay.sampler",
+                format!("{:?}", self.replay.sampler),
+                "\"uniform\"",
+            ));
+        }
+        let l = &self.learner;
+        if l.batch_size == 0 || l.batch_size > 65_536 {
+            return Err(invalid("learner.batch_size", l.batch_size, "1..=65536"));
+        }
+        if (l.learning_starts as usize) < l.batch_size {
+            return Err(invalid(
+                "learner.learning_starts",
+                l.learning_starts,
+                &format!("≥ learner.batch_size ({})", l.batch_size),
+            ));
+        }
+        if l.learning_starts as usize > self.replay.capacity {
+            return Err(invalid(
+                "learner.learning_starts",
+                l.learning_starts,
+                &format!("≤ replay.capacity ({})", self.replay.capacity),
+            ));
+        }
+        if !(l.updates_per_insert > 0.0 && l.updates_per_insert.is_finite()) {
+            return Err(invalid(
+                "learner.updates_per_insert",
+                l.updates_per_insert,
+                "a finite ratio > 0",
+            ));
+        }
+        for (field, v) in [
+            ("learner.broadcast_every", l.broadcast_every),
+            ("learner.eval_every", l.eval_every),
+            ("learner.checkpoint_every", l.checkpoint_every),
+        ] {
+            if v == 0 {
+                return Err(invalid(field, v, "≥ 1"));
+            }
+        }
+        if l.eval_episodes == 0 {
+            return Err(invalid("learner.eval_episodes", 0, "≥ 1"));
+        }
+        if l.threads == 0 || l.threads > 256 {
+            return Err(invalid("learner.threads", l.threads, "1..=256"));
+        }
+        if !(l.device == "cpu" || l.device == "cuda" || l.device.starts_with("cuda:")) {
+            return Err(invalid(
+                "learner.device",
+                format!("{:?}", l.device),
+                "\"cpu\", \"cuda\" or \"cuda:N\"",
+            ));
+        }
+        if l.requests_in_flight == 0 || l.requests_in_flight > 16 {
+            return Err(invalid(
+                "learner.requests_in_flight",
+                l.requests_in_flight,
+                "1..=16",
+            ));
+        }
+        self.validate_algorithm()
+    }
+
+    fn validate_algorithm(&self) -> Result<(), ConfigError> {
+        let (actor_hidden, critic, actor_lr, critic_lr, gamma, tau) = match &self.algorithm {
+            AlgorithmConfig::Ddpg(c) => (
+                &c.actor_hidden,
+                &c.critic,
+                c.actor_lr,
+                c.critic_lr,
+                c.gamma,
+                c.tau,
+            ),
+            AlgorithmConfig::Td3(c) => {
+                if c.policy_delay == 0 {
+                    return Err(invalid("algorithm.policy_delay", 0, "≥ 1"));
+                }
+                if !(c.target_noise >= 0.0 && c.target_noise.is_finite()) {
+                    return Err(invalid("algorithm.target_noise", c.target_noise, "σ ≥ 0"));
+                }
+                if !(c.target_noise_clip >= 0.0 && c.target_noise_clip.is_finite()) {
+                    return Err(invalid(
+                        "algorithm.target_noise_clip",
+                        c.target_noise_clip,
+                        "a bound ≥ 0",
+                    ));
+                }
+                (
+                    &c.actor_hidden,
+                    &c.critic,
+                    c.actor_lr,
+                    c.critic_lr,
+                    c.gamma,
+                    c.tau,
+                )
+            }
+        };
+        check_layers("algorithm.actor_hidden", actor_hidden, false)?;
+        match critic {
+            CriticShape::Concat { hidden } => check_layers("algorithm.critic.hidden", hidden, false)?,
+            CriticShape::TwoTower {
+                state_tower,
+                action_tower,
+                head,
+            } => {
+                check_layers("algorithm.critic.state_tower", state_tower, true)?;
+                check_layers("algorithm.critic.action_tower", action_tower, true)?;
+                check_layers("algorithm.critic.head", head, false)?;
+            }
+        }
+        for (field, lr) in [("algorithm.actor_lr", actor_lr), ("algorithm.critic_lr", critic_lr)] {
+            if !(lr > 0.0 && lr < 1.0) {
+                return Err(invalid(field, lr, "a learning rate in (0, 1)"));
+            }
+        }
+        if !(0.0..=1.0).contains(&gamma) {
+            return Err(invalid("algorithm.gamma", gamma, "a discount in [0, 1]"));
+        }
+        if !(tau > 0.0 && tau <= 1.0) {
+            return Err(invalid("algorithm.tau", tau, "a Polyak factor in (0, 1]"));
+        }
+        Ok(())
+    }
+
+    /// The spec every process of this run must share.
+    pub fn run_spec(&self, obs_dim: usize, action_dim: usize) -> crate::RunSpec {
+        crate::RunSpec {
+            env_id: self.env.id.clone(),
+            obs_dim,
+            action_dim,
+            algorithm: self.algorithm.name().to_string(),
+            policy_hidden: self.algorithm.actor_hidden().to_vec(),
+        }
+    }
+}
+
+fn check_layers(field: &str, layers: &[usize], nonempty: bool) -> Result<(), ConfigError> {
+    if nonempty && layers.is_empty() {
+        return Err(invalid(field, "[]", "at least one layer"));
+    }
+    if let Some(&bad) = layers.iter().find(|&&n| n == 0 || n > 65_536) {
+        return Err(invalid(field, format!("{layers:?} (layer {bad})"), "layer sizes in 1..=65536"));
+    }
+    Ok(())
+}
+
+/// `a.b.c=value`: the value is read as TOML (number, bool, array, quoted string) and falls back
+/// to a bare string.
+pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
+    let err = |message: String| ConfigError::Override {
+        assignment: assignment.to_string(),
+        message,
+    };
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| err("expected key=value".into()))?;
+    let key = key.trim();
+    let key = if key == "seed" { "run.seed" } else { key };
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(err(format!("key {key:?} has an empty part")));
+    }
+    let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let mut current = table;
+    for part in &parts[..parts.len() - 1] {
+        current = current
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| err(format!("{part:?} is not a table")))?;
+    }
+    current.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+        [run]
+        name = "t"
+        learner_updates = 10
+        [env]
+        id = "quadrotor"
+        [algorithm]
+        name = "td3"
+    "#;
+
+    #[test]
+    fn minimal_topology_takes_defaults() {
+        let t = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!(t.actors.count, 2);
+        assert_eq!(t.learner.batch_size, 256);
+        assert_eq!(t.algorithm.name(), "td3");
+        assert!(t.env.params.is_empty());
+    }
+
+    #[test]
+    fn overrides_reach_nested_fields_and_seed_shortcut() {
+        let t = Topology::parse(
+            MINIMAL,
+            "test",
+            &["seed=7".into(), "algorithm.tau=0.01".into(), "env.reward=\"notebook\"".into()],
+        )
+        .unwrap();
+        assert_eq!(t.run.seed, 7);
+        match t.algorithm {
+            AlgorithmConfig::Td3(c) => assert_eq!(c.tau, 0.01),
+            _ => panic!("td3 expected"),
+        }
+        assert_eq!(t.env.params["reward"].as_str(), Some("notebook"));
+    }
+
+    #[test]
+    fn unknown_field_is_named() {
+        let text = format!("{MINIMAL}\n[actors]\ncuont = 3\n");
+        let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
+        assert!(err.contains("cuont"), "{err}");
+    }
+
+    #[test]
+    fn out_of_range_names_field_value_and_expectation() {
+        let err = Topology::parse(MINIMAL, "test", &["actors.count=0".into()])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(err, "field `actors.count`: value 0, expected 1..=32");
+        let err = Topology::parse(MINIMAL, "test", &["algorithm.gamma=1.5".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("algorithm.gamma") && err.contains("1.5"), "{err}");
+    }
+
+    #[test]
+    fn unknown_algorithm_is_refused() {
+        let err = Topology::parse(MINIMAL, "test", &["algorithm.name=\"sac\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sac"), "{err}");
+    }
+}

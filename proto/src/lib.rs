@@ -1,0 +1,10 @@
+//! Wire types, channel names, the run spec and the topology configuration shared by every
+//! shmrl process. Nothing here links libtorch or an environment, so any process can use it.
+
+pub mod channels;
+pub mod config;
+pub mod spec;
+pub mod wire;
+
+pub use config::{AlgorithmConfig, ConfigError, Topology};
+pub use spec::RunSpec;

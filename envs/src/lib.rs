@@ -1,1 +1,213 @@
+//! Environments for shmrl, with Gymnasium semantics: seeded resets, `terminated` kept apart from
+//! `truncated`, and observation/action spaces. Observations go into caller-owned buffers so that a
+//! step does not allocate an observation.
+//!
+//! Env ids: see [`env_ids`]; build one with [`make`].
 
+pub mod quadrotor;
+
+/// An observation or action space.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Space {
+    /// A box of `f32`s, one `[low, high]` interval per element (bounds may be infinite).
+    Box { low: Vec<f32>, high: Vec<f32> },
+    /// One integer in `0..n`.
+    Discrete(usize),
+}
+
+impl Space {
+    /// Number of `f32`s a value of this space occupies: a box's length; 1 for a discrete space.
+    pub fn dim(&self) -> usize {
+        match self {
+            Space::Box { low, .. } => low.len(),
+            Space::Discrete(_) => 1,
+        }
+    }
+}
+
+/// What an env reports besides the reward.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Info {
+    /// Reached the goal (quadrotor: entered the target box).
+    pub success: bool,
+    /// A failure termination (quadrotor: any failure condition).
+    pub crashed: bool,
+    /// Env-specific named scalars, e.g. `("distance_m", ..)`.
+    pub values: Vec<(&'static str, f64)>,
+}
+
+/// The outcome of one [`Env::step`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub reward: f64,
+    /// The episode ended in a terminal state of the MDP (success or failure).
+    pub terminated: bool,
+    /// The episode was cut by the step limit; the state is not terminal (bootstrap from it).
+    pub truncated: bool,
+    pub info: Info,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown env id {0:?}; expected one of {1}")]
+    UnknownEnv(String, String),
+    #[error("env config field `{field}`: value {value}, expected {expected}")]
+    Config {
+        field: String,
+        value: String,
+        expected: String,
+    },
+    #[error("action: {0}")]
+    Action(String),
+    #[error("state: {0}")]
+    State(String),
+}
+
+/// Gymnasium semantics. Observations are written into caller-owned buffers (no allocation per step).
+///
+/// `obs` buffers must have length `observation_space().dim()`; a wrong length is a programming
+/// error and panics.
+pub trait Env: Send {
+    fn id(&self) -> &'static str;
+    fn observation_space(&self) -> Space;
+    fn action_space(&self) -> Space;
+    /// Some(seed) re-seeds the env's RNG (reproducible: same seed → same start); None continues the stream.
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) -> Info;
+    /// Refuses a wrong-length or non-finite action with EnvError::Action and leaves the state unchanged.
+    /// Finite actions outside the Box bounds are clipped to the bounds.
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<Step, EnvError>;
+    /// The full simulator state as f64s (quadrotor: the 9-vector `[y,z,φ,ẏ,ż,φ̇,y_t,z_t,φ_t]`).
+    fn state(&self) -> Vec<f64>;
+    /// Sets the full simulator state (used by `env trace`); also resets the step counter to 0
+    /// and writes the resulting obs.
+    fn set_state(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
+    /// Episode step limit (truncation), for statistics.
+    fn max_episode_steps(&self) -> u32;
+}
+
+const ENV_IDS: &[&str] = &[quadrotor::QUADROTOR_ID, quadrotor::QUADROTOR_LQR_ID];
+
+/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr"]`.
+pub fn env_ids() -> &'static [&'static str] {
+    ENV_IDS
+}
+
+/// Builds an env from its id and its config table (the `[env]` section of a topology TOML minus `id`).
+/// Unknown keys and out-of-range values → [`EnvError::Config`] naming the field, the value and
+/// the expectation. The env comes back already reset with seed 0.
+pub fn make(id: &str, params: &toml::Table) -> Result<Box<dyn Env>, EnvError> {
+    match id {
+        quadrotor::QUADROTOR_ID => {
+            let config = quadrotor::QuadrotorConfig::from_table(params)?;
+            Ok(Box::new(quadrotor::Quadrotor::new(config)?))
+        }
+        quadrotor::QUADROTOR_LQR_ID => {
+            let config = quadrotor::QuadrotorConfig::lqr_from_table(params)?;
+            Ok(Box::new(quadrotor::QuadrotorLqr::new(config)?))
+        }
+        _ => Err(EnvError::UnknownEnv(
+            id.to_string(),
+            ENV_IDS
+                .iter()
+                .map(|s| format!("{s:?}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+        )),
+    }
+}
+
+/// Refuses an action whose elements are not all finite, naming the first offending element.
+pub(crate) fn check_finite(action: &[f32]) -> Result<(), EnvError> {
+    match action.iter().position(|a| !a.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(EnvError::Action(format!(
+            "element {i} is {}, expected a finite number",
+            action[i]
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(text: &str) -> toml::Table {
+        text.parse().unwrap()
+    }
+
+    #[test]
+    fn make_builds_every_id() {
+        for id in env_ids() {
+            let env = make(id, &toml::Table::new()).unwrap();
+            assert_eq!(env.id(), *id);
+            assert_eq!(env.observation_space().dim(), 9);
+            assert_eq!(env.max_episode_steps(), 500);
+        }
+    }
+
+    #[test]
+    fn make_unknown_key_names_it() {
+        let err = make("quadrotor", &table("mass = 20")).err().unwrap();
+        assert!(matches!(err, EnvError::Config { .. }));
+        let text = err.to_string();
+        assert!(text.contains("`mass`"), "{text}");
+    }
+
+    #[test]
+    fn make_out_of_range_names_field_and_value() {
+        for id in env_ids() {
+            let text = make(id, &table("mass_kg = -1")).err().unwrap().to_string();
+            assert!(text.contains("mass_kg") && text.contains("-1"), "{text}");
+        }
+        let text = make("quadrotor", &table("dt_s = 0.0"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(text.contains("dt_s") && text.contains('0'), "{text}");
+        let text = make("quadrotor", &table("max_steps = 0"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(text.contains("max_steps"), "{text}");
+    }
+
+    #[test]
+    fn make_wrong_type_is_a_config_error() {
+        let err = make("quadrotor", &table("mass_kg = \"heavy\""))
+            .err()
+            .unwrap();
+        assert!(matches!(err, EnvError::Config { .. }), "{err}");
+        assert!(err.to_string().contains("`mass_kg`"), "{err}");
+        let err = make("quadrotor", &table("dt_s = 0.01\nreward = \"sparse\""))
+            .err()
+            .unwrap();
+        let text = err.to_string();
+        assert!(
+            text.contains("`reward`") && text.contains("sparse"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn make_unknown_id_lists_known_ids() {
+        let text = make("cartpole", &toml::Table::new())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(text.contains("cartpole"), "{text}");
+        assert!(
+            text.contains("\"quadrotor\"") && text.contains("\"quadrotor-lqr\""),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn space_dims() {
+        let b = Space::Box {
+            low: vec![0.0; 3],
+            high: vec![1.0; 3],
+        };
+        assert_eq!(b.dim(), 3);
+        assert_eq!(Space::Discrete(5).dim(), 1);
+    }
+}

@@ -96,7 +96,7 @@ pub struct ActorCounts {
 
 /// Replay-server statistics, published periodically; actors read their counts from it to
 /// know everything they sent has been ingested before they exit.
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 pub struct ReplayStats {
     pub spec_hash: u64,
@@ -106,6 +106,23 @@ pub struct ReplayStats {
     pub batches_served: u64,
     pub refused_wrong_spec: u64,
     pub actors: [ActorCounts; MAX_ACTORS],
+    /// The replay server's run spec, so a mismatching process can name both specs.
+    pub spec_text: [u8; crate::spec::SPEC_TEXT_LEN],
+}
+
+impl Default for ReplayStats {
+    fn default() -> Self {
+        ReplayStats {
+            spec_hash: 0,
+            buffer_len: 0,
+            capacity: 0,
+            total_inserted: 0,
+            batches_served: 0,
+            refused_wrong_spec: 0,
+            actors: [ActorCounts::default(); MAX_ACTORS],
+            spec_text: [0; crate::spec::SPEC_TEXT_LEN],
+        }
+    }
 }
 
 /// Learner progress, published after every few updates for the launcher's progress line.

@@ -1,0 +1,229 @@
+//! Policies the actors run: a batch of observations in, a batch of actions out. The MLP runs on
+//! nalgebra so actor processes never load libtorch; a learner test holds it equal to tch.
+
+use nalgebra::{DMatrix, DVector};
+use std::path::Path;
+
+pub trait Policy {
+    /// `obs` holds `batch` rows of the observation, `actions` receives `batch` rows of actions.
+    fn act(&mut self, obs: &[f32], batch: usize, actions: &mut [f32]);
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("policy weights: {len} values, expected {expected} for layer sizes {sizes:?}")]
+    Length {
+        len: usize,
+        expected: usize,
+        sizes: Vec<usize>,
+    },
+    #[error("policy layer sizes {0:?}: expected at least an input and an output size, none zero")]
+    Layout(Vec<usize>),
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+}
+
+/// Linear layers with ReLU between them and tanh after the last (actions in [-1, 1]).
+#[derive(Debug, Clone)]
+pub struct MlpPolicy {
+    layers: Vec<(DMatrix<f32>, DVector<f32>)>,
+    layer_sizes: Vec<usize>,
+    tanh_output: bool,
+    scratch: Vec<DMatrix<f32>>,
+}
+
+/// Number of parameters of an MLP with these layer sizes (weights plus biases).
+pub fn parameter_count(layer_sizes: &[usize]) -> usize {
+    layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+}
+
+impl MlpPolicy {
+    /// `flat` is laid out layer by layer: weight row-major `[out][in]` (torch's Linear), then bias.
+    pub fn from_flat(
+        layer_sizes: &[usize],
+        flat: &[f32],
+        tanh_output: bool,
+    ) -> Result<MlpPolicy, PolicyError> {
+        if layer_sizes.len() < 2 || layer_sizes.contains(&0) {
+            return Err(PolicyError::Layout(layer_sizes.to_vec()));
+        }
+        let expected = parameter_count(layer_sizes);
+        if flat.len() != expected {
+            return Err(PolicyError::Length {
+                len: flat.len(),
+                expected,
+                sizes: layer_sizes.to_vec(),
+            });
+        }
+        let mut layers = Vec::with_capacity(layer_sizes.len() - 1);
+        let mut offset = 0;
+        for w in layer_sizes.windows(2) {
+            let (n_in, n_out) = (w[0], w[1]);
+            let weight = DMatrix::from_row_slice(n_out, n_in, &flat[offset..offset + n_in * n_out]);
+            offset += n_in * n_out;
+            let bias = DVector::from_column_slice(&flat[offset..offset + n_out]);
+            offset += n_out;
+            layers.push((weight, bias));
+        }
+        Ok(MlpPolicy {
+            layers,
+            layer_sizes: layer_sizes.to_vec(),
+            tanh_output,
+            scratch: Vec::new(),
+        })
+    }
+
+    /// Reads the actor of a checkpoint written by the learner (`<stem>.safetensors`, tensors
+    /// `actor.l{i}.weight` / `actor.l{i}.bias`), without libtorch.
+    pub fn from_checkpoint(stem: &Path) -> Result<MlpPolicy, PolicyError> {
+        let path = stem.with_extension("safetensors");
+        let err = |message: String| PolicyError::Checkpoint {
+            path: path.display().to_string(),
+            message,
+        };
+        let bytes = std::fs::read(&path).map_err(|e| err(e.to_string()))?;
+        let tensors =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(e.to_string()))?;
+        let mut flat = Vec::new();
+        let mut sizes = Vec::new();
+        for i in 0.. {
+            let Ok(weight) = tensors.tensor(&format!("actor.l{i}.weight")) else {
+                break;
+            };
+            let bias = tensors
+                .tensor(&format!("actor.l{i}.bias"))
+                .map_err(|e| err(format!("actor.l{i}.bias: {e}")))?;
+            let shape = weight.shape();
+            if shape.len() != 2 || weight.dtype() != safetensors::Dtype::F32 {
+                return Err(err(format!(
+                    "actor.l{i}.weight: shape {shape:?} {:?}, expected a 2-D f32 matrix",
+                    weight.dtype()
+                )));
+            }
+            if sizes.is_empty() {
+                sizes.push(shape[1]);
+            } else if sizes.last() != Some(&shape[1]) {
+                return Err(err(format!(
+                    "actor.l{i}.weight: input size {}, expected {}",
+                    shape[1],
+                    sizes.last().unwrap()
+                )));
+            }
+            sizes.push(shape[0]);
+            flat.extend(f32s(weight.data()));
+            flat.extend(f32s(bias.data()));
+        }
+        if sizes.is_empty() {
+            return Err(err("no tensor actor.l0.weight".into()));
+        }
+        MlpPolicy::from_flat(&sizes, &flat, true)
+    }
+
+    pub fn layer_sizes(&self) -> &[usize] {
+        &self.layer_sizes
+    }
+
+    pub fn input_dim(&self) -> usize {
+        self.layer_sizes[0]
+    }
+
+    pub fn output_dim(&self) -> usize {
+        *self.layer_sizes.last().unwrap()
+    }
+}
+
+fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+impl Policy for MlpPolicy {
+    fn act(&mut self, obs: &[f32], batch: usize, actions: &mut [f32]) {
+        assert_eq!(obs.len(), batch * self.input_dim(), "observation batch size");
+        assert_eq!(actions.len(), batch * self.output_dim(), "action batch size");
+        // Column-major [in × batch]: each observation row becomes one column, no copy of layout.
+        let input = DMatrix::from_column_slice(self.input_dim(), batch, obs);
+        if self.scratch.len() != self.layers.len() || self.scratch[0].ncols() != batch {
+            self.scratch = self
+                .layers
+                .iter()
+                .map(|(w, _)| DMatrix::zeros(w.nrows(), batch))
+                .collect();
+        }
+        let last = self.layers.len() - 1;
+        for (i, (weight, bias)) in self.layers.iter().enumerate() {
+            let (before, rest) = self.scratch.split_at_mut(i);
+            let out = &mut rest[0];
+            let x = if i == 0 { &input } else { &before[i - 1] };
+            weight.mul_to(x, out);
+            for mut column in out.column_iter_mut() {
+                column += bias;
+                if i < last {
+                    column.apply(|v| *v = v.max(0.0));
+                } else if self.tanh_output {
+                    column.apply(|v| *v = v.tanh());
+                }
+            }
+        }
+        actions.copy_from_slice(self.scratch[last].as_slice());
+    }
+}
+
+/// Uniform actions within the action bounds.
+pub struct RandomPolicy {
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+    pub rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Policy for RandomPolicy {
+    fn act(&mut self, _obs: &[f32], batch: usize, actions: &mut [f32]) {
+        use rand::Rng;
+        let dim = self.low.len();
+        for row in 0..batch {
+            for j in 0..dim {
+                actions[row * dim + j] = self.rng.gen_range(self.low[j]..=self.high[j]);
+            }
+        }
+    }
+}
+
+/// The same action every step (a baseline: zero action = hover thrust, no torque).
+pub struct ConstantPolicy(pub Vec<f32>);
+
+impl Policy for ConstantPolicy {
+    fn act(&mut self, _obs: &[f32], batch: usize, actions: &mut [f32]) {
+        for row in actions.chunks_exact_mut(self.0.len()).take(batch) {
+            row.copy_from_slice(&self.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn forward_matches_hand_computation() {
+        // 2 → 2 → 1: W0 = [[1, -1], [0.5, 2]], b0 = [0, -1], W1 = [[1, 1]], b1 = [0.1]
+        let flat = [1.0, -1.0, 0.5, 2.0, 0.0, -1.0, 1.0, 1.0, 0.1];
+        let mut p = MlpPolicy::from_flat(&[2, 2, 1], &flat, true).unwrap();
+        let obs = [1.0, 2.0, 3.0, -1.0];
+        let mut out = [0.0; 2];
+        p.act(&obs, 2, &mut out);
+        // row 0: h = relu([1-2, 0.5+4-1]) = [0, 3.5]; y = tanh(3.6)
+        // row 1: h = relu([3+1, 1.5-2-1]) = [4, 0]; y = tanh(4.1)
+        assert!((out[0] - 3.6f32.tanh()).abs() < 1e-6);
+        assert!((out[1] - 4.1f32.tanh()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn wrong_length_is_refused_with_sizes() {
+        let err = MlpPolicy::from_flat(&[2, 2, 1], &[0.0; 8], true).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "policy weights: 8 values, expected 9 for layer sizes [2, 2, 1]"
+        );
+    }
+}

@@ -1,0 +1,340 @@
+//! The actor process: step K envs, publish transition chunks, follow the newest weights.
+
+use crate::exploration::GaussianSchedule;
+use crate::policy::{MlpPolicy, Policy, RandomPolicy};
+use anyhow::{bail, Context, Result};
+use iceoryx2::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use shmrl_envs::{Env, Space};
+use shmrl_proto::channels::{latest, RunNode};
+use shmrl_proto::spec::{derive_seed, layout_hash, spec_text_str};
+use shmrl_proto::wire::{
+    transition_row_len, EpisodeRecord, TransitionHeader, WeightsHeader, MAX_ACTORS,
+};
+use shmrl_proto::Topology;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+pub struct ActorArgs {
+    pub run_id: String,
+    pub topology: Topology,
+    pub index: usize,
+    /// Where `actor-<index>.json` goes at exit.
+    pub run_dir: Option<PathBuf>,
+    /// Fault injection for tests: every Nth chunk carries a NaN reward.
+    pub inject_nan_every: u64,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct ActorReport {
+    pub id: usize,
+    pub published_chunks: u64,
+    pub published: u64,
+    pub nan_chunks_injected: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub weight_version: u64,
+    pub weight_updates: u64,
+    /// Whether the replay server confirmed every chunk before the actor exited.
+    pub acknowledged: bool,
+}
+
+struct EnvSlot {
+    env: Box<dyn Env>,
+    obs: Vec<f32>,
+    episode_return: f64,
+    episode_length: u32,
+    noise: GaussianSchedule,
+}
+
+pub fn run(args: ActorArgs) -> Result<ActorReport> {
+    let topo = &args.topology;
+    let index = args.index;
+    if index >= topo.actors.count.min(MAX_ACTORS) {
+        bail!(
+            "actor index {index}: expected 0..{} (actors.count)",
+            topo.actors.count
+        );
+    }
+    let k = topo.actors.envs_per_actor;
+    let mut slots = Vec::with_capacity(k);
+    for e in 0..k {
+        let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
+            .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
+        slots.push(EnvSlot {
+            obs: vec![0.0; env.observation_space().dim()],
+            env,
+            episode_return: 0.0,
+            episode_length: 0,
+            noise: GaussianSchedule::new(&topo.actors.exploration),
+        });
+        let seed = derive_seed(topo.run.seed, "actor-env", (index * 4096 + e) as u64);
+        let slot = slots.last_mut().unwrap();
+        slot.env.reset(Some(seed), &mut slot.obs);
+    }
+    let obs_dim = slots[0].env.observation_space().dim();
+    let action_space = slots[0].env.action_space();
+    let act_dim = action_space.dim();
+    let (low, high) = match &action_space {
+        Space::Box { low, high } => (low.clone(), high.clone()),
+        Space::Discrete(_) => bail!("env {}: discrete actions need a Q-learning actor", topo.env.id),
+    };
+    let spec = topo.run_spec(obs_dim, act_dim);
+    let spec_hash = spec.hash();
+    let row_len = transition_row_len(obs_dim, act_dim);
+    let mut layer_sizes = vec![obs_dim];
+    layer_sizes.extend_from_slice(&spec.policy_hidden);
+    layer_sizes.push(act_dim);
+    let expected_layout = layout_hash(&layer_sizes);
+
+    let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;
+    let transitions = node.transitions()?;
+    let publisher = transitions
+        .publisher_builder()
+        .initial_max_slice_len(topo.actors.chunk_size * row_len)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(|e| anyhow::anyhow!("transition publisher: {e:?}"))?;
+    let episodes = node
+        .episodes()?
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("episode publisher: {e:?}"))?;
+    let weights = node
+        .weights()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("weights subscriber: {e:?}"))?;
+    let replay_stats = node
+        .replay_stats()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("replay stats subscriber: {e:?}"))?;
+    let learner_status = node
+        .learner_status()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("learner status subscriber: {e:?}"))?;
+
+    // A chunk sent before the replay server subscribes is lost silently, so wait for it and
+    // compare run specs before the first step.
+    let mut stats = None;
+    let waited = Instant::now();
+    while stats.is_none() {
+        if !node.wait(Duration::from_millis(2)) {
+            return Ok(ActorReport {
+                id: index,
+                ..Default::default()
+            });
+        }
+        stats = latest(&replay_stats);
+        if waited.elapsed() > Duration::from_secs(60) {
+            bail!("no replay server answered on run {:?} within 60 s", args.run_id);
+        }
+    }
+    let stats = stats.unwrap();
+    if stats.spec_hash != spec_hash {
+        bail!(
+            "run spec mismatch: this actor has {}; the replay server has {}",
+            spec.describe(),
+            spec_text_str(&stats.spec_text)
+        );
+    }
+    while transitions.dynamic_config().number_of_subscribers() == 0 {
+        if !node.wait(Duration::from_millis(1)) {
+            break;
+        }
+    }
+
+    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor", index as u64));
+    let mut random = RandomPolicy {
+        low: low.clone(),
+        high: high.clone(),
+        rng: ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor-random", index as u64)),
+    };
+    let mut policy: Option<MlpPolicy> = None;
+    let mut report = ActorReport {
+        id: index,
+        ..Default::default()
+    };
+    let mut chunk: Vec<f32> = Vec::with_capacity(topo.actors.chunk_size * row_len);
+    let mut batch_obs = vec![0.0f32; k * obs_dim];
+    let mut actions = vec![0.0f32; k * act_dim];
+    let mut next_obs = vec![0.0f32; obs_dim];
+    let mut learner_updates = 0u64;
+    let mut fleet_inserted = stats.total_inserted;
+    let mut warned_weights = false;
+    let ratio = topo.learner.updates_per_insert;
+    let allowed_ahead = topo.actors.max_steps_ahead;
+    let mut iteration = 0u64;
+
+    let send_chunk = |chunk: &mut Vec<f32>, report: &mut ActorReport| -> Result<()> {
+        if chunk.is_empty() {
+            return Ok(());
+        }
+        let count = chunk.len() / row_len;
+        if args.inject_nan_every > 0 && (report.published_chunks + 1) % args.inject_nan_every == 0
+        {
+            chunk[obs_dim + act_dim] = f32::NAN;
+            report.nan_chunks_injected += 1;
+        }
+        let mut sample = publisher
+            .loan_slice_uninit(chunk.len())
+            .map_err(|e| anyhow::anyhow!("loaning a transition chunk: {e:?}"))?;
+        *sample.user_header_mut() = TransitionHeader {
+            spec_hash,
+            actor_id: index as u32,
+            count: count as u32,
+            sequence: report.published_chunks,
+            obs_dim: obs_dim as u32,
+            action_dim: act_dim as u32,
+        };
+        sample
+            .write_from_slice(chunk)
+            .send()
+            .map_err(|e| anyhow::anyhow!("sending a transition chunk: {e:?}"))?;
+        report.published_chunks += 1;
+        report.published += count as u64;
+        chunk.clear();
+        Ok(())
+    };
+
+    loop {
+        iteration += 1;
+        if iteration % 16 == 0 && !node.keep_running() {
+            break;
+        }
+        // Newest policy, if the learner broadcast one.
+        if let Ok(Some(sample)) = weights.receive() {
+            let header: WeightsHeader = *sample.user_header();
+            if header.spec_hash != spec_hash || header.layout_hash != expected_layout {
+                if !warned_weights {
+                    tracing::error!(
+                        "ignoring weights version {}: spec hash {:#x} / layout {:#x}, expected {:#x} / {:#x}",
+                        header.version, header.spec_hash, header.layout_hash, spec_hash, expected_layout
+                    );
+                    warned_weights = true;
+                }
+            } else if header.version > report.weight_version {
+                match MlpPolicy::from_flat(&layer_sizes, sample.payload(), true) {
+                    Ok(p) => {
+                        policy = Some(p);
+                        report.weight_version = header.version;
+                        report.weight_updates += 1;
+                    }
+                    Err(e) => tracing::error!("weights version {}: {e}", header.version),
+                }
+            }
+        }
+        if let Some(s) = latest(&learner_status) {
+            learner_updates = s.updates;
+        }
+        if let Some(s) = latest(&replay_stats) {
+            fleet_inserted = s.total_inserted;
+        }
+        // Keep the fleet from running far ahead of what the learner consumes.
+        if allowed_ahead > 0 {
+            let allowed = topo.learner.learning_starts as f64
+                + learner_updates as f64 / ratio
+                + allowed_ahead as f64;
+            if fleet_inserted as f64 > allowed {
+                send_chunk(&mut chunk, &mut report)?;
+                if !node.wait(Duration::from_micros(500)) {
+                    break;
+                }
+                continue;
+            }
+        }
+
+        // Act: random until the policy exists and the warm-up is over, then policy + noise.
+        for (e, slot) in slots.iter().enumerate() {
+            batch_obs[e * obs_dim..(e + 1) * obs_dim].copy_from_slice(&slot.obs);
+        }
+        match policy.as_mut() {
+            Some(p) if report.env_steps >= topo.actors.random_steps => {
+                p.act(&batch_obs, k, &mut actions);
+                for (e, slot) in slots.iter().enumerate() {
+                    slot.noise.perturb(
+                        &mut rng,
+                        &mut actions[e * act_dim..(e + 1) * act_dim],
+                        &low,
+                        &high,
+                    );
+                }
+            }
+            _ => random.act(&batch_obs, k, &mut actions),
+        }
+
+        // Step and store.
+        for (e, slot) in slots.iter_mut().enumerate() {
+            let action = &actions[e * act_dim..(e + 1) * act_dim];
+            let step = slot.env.step(action, &mut next_obs)?;
+            report.env_steps += 1;
+            slot.episode_return += step.reward;
+            slot.episode_length += 1;
+            chunk.extend_from_slice(&slot.obs);
+            chunk.extend_from_slice(action);
+            chunk.push(step.reward as f32);
+            chunk.extend_from_slice(&next_obs);
+            chunk.push(step.terminated as u8 as f32);
+            chunk.push(step.truncated as u8 as f32);
+            if step.terminated || step.truncated {
+                let record = EpisodeRecord {
+                    spec_hash,
+                    actor_id: index as u32,
+                    env_index: e as u32,
+                    episode_return: slot.episode_return,
+                    length: slot.episode_length,
+                    success: step.info.success as u8,
+                    crashed: step.info.crashed as u8,
+                    terminated: step.terminated as u8,
+                    truncated: step.truncated as u8,
+                    actor_env_steps: report.env_steps,
+                    weight_version: report.weight_version,
+                    exploration_sigma: slot.noise.sigma as f32,
+                    _pad: 0,
+                };
+                let _ = episodes.send_copy(record);
+                report.episodes += 1;
+                slot.noise.on_episode_end();
+                slot.episode_return = 0.0;
+                slot.episode_length = 0;
+                slot.env.reset(None, &mut slot.obs);
+            } else {
+                slot.obs.copy_from_slice(&next_obs);
+            }
+            if chunk.len() >= topo.actors.chunk_size * row_len {
+                send_chunk(&mut chunk, &mut report)?;
+            }
+        }
+    }
+
+    send_chunk(&mut chunk, &mut report)?;
+    // A publisher that goes away discards what its subscriber has not taken yet: stay until the
+    // replay server has counted every chunk.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if let Some(s) = latest(&replay_stats) {
+            let c = &s.actors[index];
+            if c.chunks + c.refused_chunks >= report.published_chunks {
+                report.acknowledged = true;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if !report.acknowledged {
+        tracing::warn!(
+            "actor {index}: the replay server did not confirm all {} chunks within 10 s",
+            report.published_chunks
+        );
+    }
+    if let Some(dir) = &args.run_dir {
+        let path = dir.join(format!("actor-{index}.json"));
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(report)
+}

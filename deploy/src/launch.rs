@@ -1,0 +1,358 @@
+//! Starting, supervising and stopping the processes of one run.
+//!
+//! Children get their own process group, so a Ctrl-C in the terminal reaches only the
+//! launcher, which then stops them in the order that loses nothing: the learner first (it
+//! saves its last checkpoint), then the actors (each waits until the replay server has counted
+//! every chunk it sent), then the replay server.
+
+use crate::progress::Progress;
+use crate::summary;
+use anyhow::{anyhow, bail, Context, Result};
+use shmrl_proto::channels::{latest, RunNode};
+use shmrl_proto::Topology;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+pub struct LaunchOptions {
+    pub topology_path: PathBuf,
+    pub overrides: Vec<String>,
+    pub runs_dir: PathBuf,
+    pub run_id: Option<String>,
+    /// Folder holding the `actor`, `replay-server` and `learner` binaries.
+    pub bin_dir: PathBuf,
+    /// Extra arguments per actor index (fault injection in tests).
+    pub actor_extra_args: Vec<(usize, Vec<String>)>,
+    pub show_progress: bool,
+    /// Make the plots through the project's Python (skipped when it is missing).
+    pub plots: bool,
+}
+
+pub struct RunOutcome {
+    pub run_dir: PathBuf,
+    pub summary: serde_json::Value,
+}
+
+struct Proc {
+    role: String,
+    args: Vec<String>,
+    binary: PathBuf,
+    cpu: Option<usize>,
+    log: PathBuf,
+    child: Child,
+    restarts: u32,
+    status: Option<ExitStatus>,
+}
+
+const MAX_ACTOR_RESTARTS: u32 = 3;
+
+impl Proc {
+    fn spawn(role: &str, binary: &Path, args: Vec<String>, cpu: Option<usize>, log: PathBuf) -> Result<Proc> {
+        let child = spawn_child(binary, &args, cpu, &log)?;
+        Ok(Proc {
+            role: role.to_string(),
+            args,
+            binary: binary.to_path_buf(),
+            cpu,
+            log,
+            child,
+            restarts: 0,
+            status: None,
+        })
+    }
+
+    fn poll(&mut self) -> Option<ExitStatus> {
+        if self.status.is_none() {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                self.status = Some(status);
+            }
+        }
+        self.status
+    }
+
+    fn signal(&self, signal: i32) {
+        if self.status.is_none() {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(self.child.id() as i32, signal);
+            }
+        }
+    }
+
+    /// SIGINT, then wait; SIGKILL after `grace`.
+    fn stop(&mut self, grace: Duration) -> ExitStatus {
+        if let Some(s) = self.poll() {
+            return s;
+        }
+        self.signal(libc::SIGINT);
+        let deadline = Instant::now() + grace;
+        while Instant::now() < deadline {
+            if let Some(s) = self.poll() {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        tracing::warn!("{} did not stop within {:?}; killing it", self.role, grace);
+        let _ = self.child.kill();
+        let s = self.child.wait().expect("wait on killed child");
+        self.status = Some(s);
+        s
+    }
+
+    fn restart(&mut self) -> Result<()> {
+        self.restarts += 1;
+        self.child = spawn_child(&self.binary, &self.args, self.cpu, &self.log)?;
+        self.status = None;
+        Ok(())
+    }
+
+    fn log_tail(&self) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(8)..].join("\n")
+    }
+}
+
+fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -> Result<Child> {
+    if !binary.exists() {
+        bail!("{} not found: build it with `cargo build --release` (deploy/run does)", binary.display());
+    }
+    let out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("opening {}", log.display()))?;
+    let mut cmd = Command::new(binary);
+    cmd.args(args)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out)
+        .process_group(0);
+    if let Some(cpu) = cpu {
+        // SAFETY: only async-signal-safe libc calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(cpu, &mut set);
+                if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+    cmd.spawn()
+        .with_context(|| format!("starting {} (pinned to cpu {cpu:?})", binary.display()))
+}
+
+/// Seconds since the epoch as `YYYYMMDD-HHMMSS` (UTC).
+pub fn timestamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + (m <= 2) as i64;
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, (rem / 60) % 60, rem % 60)
+}
+
+/// Loads and validates a topology, including its env section (which only the env crate knows).
+pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, usize, usize)> {
+    let topology = Topology::load(path, overrides)?;
+    let env = shmrl_envs::make(&topology.env.id, &topology.env.params)
+        .map_err(|e| anyhow!("topology {}: [env] {e}", path.display()))?;
+    let dims = (env.observation_space().dim(), env.action_space().dim());
+    Ok((topology, dims.0, dims.1))
+}
+
+pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
+    let started = Instant::now();
+    let (topology, obs_dim, act_dim) = load_topology(&opts.topology_path, &opts.overrides)?;
+    let run_id = opts
+        .run_id
+        .clone()
+        .unwrap_or_else(|| format!("{}-s{}-{}", topology.run.name, topology.run.seed, timestamp()));
+    let run_dir = opts.runs_dir.join(&run_id);
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let resolved = run_dir.join("topology.toml");
+    std::fs::write(&resolved, toml::to_string(&topology)?)
+        .with_context(|| format!("writing {}", resolved.display()))?;
+    let spec = topology.run_spec(obs_dim, act_dim);
+    tracing::info!("run {run_id}: {}", spec.describe());
+
+    let node = RunNode::create(&run_id, "launcher")?;
+    let replay_stats = node
+        .replay_stats()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+    let learner_status = node
+        .learner_status()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("learner status subscriber: {e:?}"))?;
+    let episodes = node
+        .episodes()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("episode subscriber: {e:?}"))?;
+
+    let common = |extra: &[String]| -> Vec<String> {
+        let mut a = vec![
+            "--run-id".to_string(),
+            run_id.clone(),
+            "--topology".to_string(),
+            resolved.display().to_string(),
+            "--run-dir".to_string(),
+            run_dir.display().to_string(),
+        ];
+        a.extend_from_slice(extra);
+        a
+    };
+    let bin = |name: &str| opts.bin_dir.join(name);
+
+    let mut replay = Proc::spawn(
+        "replay-server",
+        &bin("replay-server"),
+        common(&[]),
+        topology.replay.cpu,
+        logs.join("replay-server.log"),
+    )?;
+    // The replay server publishes its statistics once it is subscribed and ready.
+    let waited = Instant::now();
+    loop {
+        if latest(&replay_stats).is_some() {
+            break;
+        }
+        if let Some(status) = replay.poll() {
+            bail!("replay-server exited during start-up ({status}):\n{}", replay.log_tail());
+        }
+        if waited.elapsed() > Duration::from_secs(60) || !node.wait(Duration::from_millis(5)) {
+            replay.stop(Duration::from_secs(5));
+            bail!("replay-server not ready within 60 s:\n{}", replay.log_tail());
+        }
+    }
+    let mut learner = Proc::spawn(
+        "learner",
+        &bin("learner"),
+        common(&[]),
+        topology.learner.cpu,
+        logs.join("learner.log"),
+    )?;
+    let mut actors = Vec::new();
+    for i in 0..topology.actors.count {
+        let mut extra = vec!["--index".to_string(), i.to_string()];
+        for (idx, args) in &opts.actor_extra_args {
+            if *idx == i {
+                extra.extend(args.iter().cloned());
+            }
+        }
+        let cpus = &topology.actors.cpus;
+        let cpu = (!cpus.is_empty()).then(|| cpus[i % cpus.len()]);
+        actors.push(Proc::spawn(
+            &format!("actor-{i}"),
+            &bin("actor"),
+            common(&extra),
+            cpu,
+            logs.join(format!("actor-{i}.log")),
+        )?);
+    }
+
+    let mut progress = Progress::new(&topology, opts.show_progress);
+    let mut failure: Option<String> = None;
+    let mut interrupted = false;
+    loop {
+        if !node.wait(Duration::from_millis(50)) {
+            interrupted = true;
+            progress.note("Ctrl-C: stopping the run cleanly (learner, actors, replay server)");
+            break;
+        }
+        while let Ok(Some(ep)) = episodes.receive() {
+            progress.episode(ep.payload());
+        }
+        if let Some(s) = latest(&replay_stats) {
+            progress.replay(&s);
+        }
+        if let Some(s) = latest(&learner_status) {
+            progress.learner(&s);
+        }
+        progress.tick();
+        if let Some(status) = learner.poll() {
+            if !status.success() {
+                failure = Some(format!("learner failed ({status}):\n{}", learner.log_tail()));
+            }
+            break;
+        }
+        if let Some(status) = replay.poll() {
+            failure = Some(format!("replay-server failed ({status}):\n{}", replay.log_tail()));
+            break;
+        }
+        for actor in actors.iter_mut() {
+            if let Some(status) = actor.poll() {
+                if actor.restarts < MAX_ACTOR_RESTARTS {
+                    progress.note(&format!(
+                        "{} exited ({status}); restarting it ({} of {MAX_ACTOR_RESTARTS})",
+                        actor.role,
+                        actor.restarts + 1
+                    ));
+                    actor.restart()?;
+                } else if failure.is_none() {
+                    failure = Some(format!(
+                        "{} failed {} times; last ({status}):\n{}",
+                        actor.role,
+                        actor.restarts + 1,
+                        actor.log_tail()
+                    ));
+                }
+            }
+        }
+        if failure.is_some() {
+            break;
+        }
+    }
+    progress.finish();
+
+    let learner_status = learner.stop(Duration::from_secs(120));
+    for actor in actors.iter_mut() {
+        actor.signal(libc::SIGINT);
+    }
+    for actor in actors.iter_mut() {
+        actor.stop(Duration::from_secs(20));
+    }
+    let replay_status = replay.stop(Duration::from_secs(20));
+    let train_end = Instant::now();
+    if failure.is_none() && !learner_status.success() {
+        failure = Some(format!("learner failed ({learner_status}):\n{}", learner.log_tail()));
+    }
+    if !replay_status.success() && failure.is_none() {
+        failure = Some(format!("replay-server failed ({replay_status}):\n{}", replay.log_tail()));
+    }
+
+    let restarts: Vec<u32> = actors.iter().map(|a| a.restarts).collect();
+    let summary = summary::write(&summary::SummaryInput {
+        run_id: &run_id,
+        run_dir: &run_dir,
+        topology: &topology,
+        restarts: &restarts,
+        interrupted,
+        failure: failure.as_deref(),
+        train_seconds: train_end.duration_since(started).as_secs_f64(),
+        started,
+        plots: opts.plots,
+    })?;
+    if let Some(f) = failure {
+        bail!("run {run_id} failed: {f}\n(summary: {})", run_dir.join("summary.json").display());
+    }
+    Ok(RunOutcome { run_dir, summary })
+}

@@ -1,0 +1,158 @@
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use shmrl_deploy::{envtools, launch};
+use std::path::PathBuf;
+
+/// shmrl: actor–learner reinforcement learning over shared memory.
+#[derive(Parser)]
+#[command(version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Launch a topology: replay server, learner and actors; live progress; runs/<run-id>/.
+    Run {
+        /// Topology TOML.
+        #[arg(default_value = "deploy/topologies/local-2core.toml")]
+        topology: PathBuf,
+        /// key=value overrides (dotted paths; `seed` is `run.seed`).
+        #[arg(long = "set")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Folder of the process binaries (default: beside this one).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+        /// No live progress line.
+        #[arg(long)]
+        quiet: bool,
+        /// Skip learning_curve.png and trajectories.png.
+        #[arg(long)]
+        no_plots: bool,
+        /// Extra arguments for one actor: INDEX:ARG,ARG… (fault injection).
+        #[arg(long = "actor-args", hide = true)]
+        actor_args: Vec<String>,
+    },
+    /// Deterministic evaluation of a run's best checkpoint (or a checkpoint), as JSON.
+    Eval {
+        target: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+    /// Env tools.
+    Env {
+        #[command(subcommand)]
+        command: EnvCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum EnvCmd {
+    /// Replay actions from a given state; one JSON record per step on stdout.
+    Trace {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        init: PathBuf,
+        #[arg(long)]
+        actions: PathBuf,
+        /// Env parameters, key=value.
+        #[arg(long = "set")]
+        params: Vec<String>,
+    },
+    /// Baseline policies (random, zero, constant:a,b, a checkpoint): JSON statistics.
+    Rollout {
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value = "random")]
+        policy: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long = "set")]
+        params: Vec<String>,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .init();
+    match Cli::parse().command {
+        Cmd::Run {
+            topology,
+            overrides,
+            runs_dir,
+            run_id,
+            bin_dir,
+            quiet,
+            no_plots,
+            actor_args,
+        } => {
+            let bin_dir = match bin_dir {
+                Some(d) => d,
+                None => std::env::current_exe()?
+                    .parent()
+                    .map(PathBuf::from)
+                    .unwrap_or_else(|| PathBuf::from(".")),
+            };
+            let mut actor_extra_args = Vec::new();
+            for a in actor_args {
+                let (idx, args) = a
+                    .split_once(':')
+                    .ok_or_else(|| anyhow::anyhow!("--actor-args {a:?}: expected INDEX:ARG,ARG…"))?;
+                actor_extra_args.push((idx.parse()?, args.split(',').map(String::from).collect()));
+            }
+            let outcome = launch::launch(launch::LaunchOptions {
+                topology_path: topology,
+                overrides,
+                runs_dir,
+                run_id,
+                bin_dir,
+                actor_extra_args,
+                show_progress: !quiet,
+                plots: !no_plots,
+            })?;
+            println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
+            eprintln!("run folder: {}", outcome.run_dir.display());
+        }
+        Cmd::Eval {
+            target,
+            episodes,
+            seed,
+        } => println!("{}", serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?),
+        Cmd::Env { command } => match command {
+            EnvCmd::Trace {
+                env,
+                init,
+                actions,
+                params,
+            } => {
+                let out = envtools::trace(&env, &envtools::env_params(&params)?, &init, &actions)?;
+                println!("{}", serde_json::to_string(&out)?);
+            }
+            EnvCmd::Rollout {
+                env,
+                policy,
+                episodes,
+                seed,
+                params,
+            } => {
+                let out = envtools::rollout(&env, &envtools::env_params(&params)?, &policy, episodes, seed)?;
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        },
+    }
+    Ok(())
+}

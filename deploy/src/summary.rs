@@ -1,0 +1,149 @@
+//! The end of a run: reconcile what every actor published with what the replay server received
+//! or refused, evaluate the best checkpoint on seeds never used in training, write
+//! `summary.json` and `trajectories.json`, and draw the plots.
+
+use anyhow::{Context, Result};
+use serde_json::{json, Value};
+use shmrl_actor::eval::{eval_seeds, evaluate};
+use shmrl_actor::MlpPolicy;
+use shmrl_proto::Topology;
+use std::path::Path;
+use std::time::Instant;
+
+pub struct SummaryInput<'a> {
+    pub run_id: &'a str,
+    pub run_dir: &'a Path,
+    pub topology: &'a Topology,
+    pub restarts: &'a [u32],
+    pub interrupted: bool,
+    pub failure: Option<&'a str>,
+    pub train_seconds: f64,
+    pub started: Instant,
+    pub plots: bool,
+}
+
+fn read_json(path: &Path) -> Option<Value> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+fn u(v: &Value, key: &str) -> u64 {
+    v.get(key).and_then(Value::as_u64).unwrap_or(0)
+}
+
+pub fn write(input: &SummaryInput) -> Result<Value> {
+    let dir = input.run_dir;
+    let topo = input.topology;
+    let learner = read_json(&dir.join("learner.json")).unwrap_or(Value::Null);
+    let replay = read_json(&dir.join("replay.json")).unwrap_or(Value::Null);
+    let empty = Vec::new();
+    let replay_actors = replay.get("actors").and_then(Value::as_array).unwrap_or(&empty);
+
+    let mut actors = Vec::new();
+    let mut env_steps = 0u64;
+    for i in 0..topo.actors.count {
+        let report = read_json(&dir.join(format!("actor-{i}.json"))).unwrap_or(Value::Null);
+        let ingest = replay_actors
+            .iter()
+            .find(|a| u(a, "id") == i as u64)
+            .cloned()
+            .unwrap_or(Value::Null);
+        let published = u(&report, "published");
+        let received = u(&ingest, "received");
+        let refused = u(&ingest, "refused");
+        env_steps += u(&report, "env_steps");
+        actors.push(json!({
+            "id": i,
+            "published": published,
+            "received": received,
+            "refused": refused,
+            "lost": published as i64 - received as i64 - refused as i64,
+            "restarts": input.restarts.get(i).copied().unwrap_or(0),
+            "published_chunks": u(&report, "published_chunks"),
+            "gap_chunks": u(&ingest, "gap_chunks"),
+            "episodes": u(&report, "episodes"),
+            "weight_version": u(&report, "weight_version"),
+            "weight_updates": u(&report, "weight_updates"),
+            "acknowledged": report.get("acknowledged").cloned().unwrap_or(Value::Bool(false)),
+        }));
+    }
+
+    let best = dir.join("checkpoints").join("best");
+    let eval = if best.with_extension("safetensors").exists() {
+        let mut policy = MlpPolicy::from_checkpoint(&best)?;
+        let seeds = eval_seeds(topo.run.seed, "final-eval", topo.run.final_eval_episodes as usize);
+        let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
+        let stats = evaluate(&make_env, &mut policy, &seeds, 5)?;
+        let trajectories = json!({
+            "env": topo.env.id,
+            "checkpoint": best.display().to_string(),
+            "seeds": &seeds[..seeds.len().min(5)],
+            "episodes": stats.trajectories,
+        });
+        std::fs::write(dir.join("trajectories.json"), serde_json::to_string(&trajectories)?)?;
+        json!({
+            "episodes": stats.episodes,
+            "mean_return": stats.mean_return,
+            "std_return": stats.std_return,
+            "success_rate": stats.success_rate,
+            "mean_length": stats.mean_length,
+            "crash_rate": stats.crash_rate,
+            "timeout_rate": stats.timeout_rate,
+            "checkpoint": "checkpoints/best",
+            "checkpoint_updates": read_json(&best.with_extension("json")).map_or(0, |m| u(&m, "updates")),
+        })
+    } else {
+        Value::Null
+    };
+
+    let stop_reason = match (input.failure, input.interrupted) {
+        (Some(f), _) => format!("failed: {}", f.lines().next().unwrap_or(f)),
+        (None, true) => "interrupted (Ctrl-C)".to_string(),
+        (None, false) => learner
+            .get("stop_reason")
+            .and_then(Value::as_str)
+            .unwrap_or("unknown")
+            .to_string(),
+    };
+    let summary = json!({
+        "run_id": input.run_id,
+        "env": topo.env.id,
+        "algorithm": topo.algorithm.name(),
+        "seed": topo.run.seed,
+        "env_steps": env_steps,
+        "learner_updates": u(&learner, "updates"),
+        "wall_seconds": input.started.elapsed().as_secs_f64(),
+        "train_seconds": input.train_seconds,
+        "stop_reason": stop_reason,
+        "actors": actors,
+        "replay": {
+            "total_inserted": u(&replay, "total_inserted"),
+            "buffer_len": u(&replay, "buffer_len"),
+            "batches_served": u(&replay, "batches_served"),
+            "refused_wrong_spec": u(&replay, "refused_wrong_spec"),
+        },
+        "eval": eval,
+        "best_training_eval": learner.get("best").cloned().unwrap_or(Value::Null),
+    });
+    let path = dir.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    if input.plots {
+        plot(dir);
+    }
+    Ok(summary)
+}
+
+/// learning_curve.png and trajectories.png through the project's Python (matplotlib).
+fn plot(dir: &Path) {
+    let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/plot_run.py");
+    match std::process::Command::new(&python).arg(script).arg(dir).output() {
+        Ok(out) if out.status.success() => {}
+        Ok(out) => eprintln!(
+            "plots skipped: {python} {script} failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        ),
+        Err(e) => eprintln!("plots skipped: cannot run {python}: {e} (deploy/setup installs it)"),
+    }
+}

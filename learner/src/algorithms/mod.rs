@@ -1,0 +1,152 @@
+//! The algorithm seam. Adding an algorithm = one file here implementing [`Algorithm`] plus one
+//! line in [`build`].
+
+pub mod ddpg;
+pub mod td3;
+
+use crate::batch::Batch;
+use shmrl_proto::config::AlgorithmConfig;
+use tch::nn;
+use tch::{Device, Tensor};
+
+/// What one update reports.
+#[derive(Debug, Default, Clone)]
+pub struct UpdateOut {
+    /// CleanRL metric names: "losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss"
+    /// (only on updates where the actor stepped), "losses/qf1_values", ...
+    pub metrics: Vec<(&'static str, f64)>,
+    /// |TD error| per batch row, in batch order (for prioritized replay).
+    pub td_errors: Option<Vec<f32>>,
+}
+
+impl UpdateOut {
+    /// The value of metric `name`, if reported.
+    pub fn metric(&self, name: &str) -> Option<f64> {
+        self.metrics.iter().find(|(n, _)| *n == name).map(|&(_, v)| v)
+    }
+}
+
+/// An off-policy actor–critic learner.
+pub trait Algorithm: Send {
+    fn name(&self) -> &'static str;
+    /// One gradient update on `batch` (tensors on the algorithm's device).
+    fn update(&mut self, batch: &Batch) -> UpdateOut;
+    /// Updates done so far.
+    fn updates(&self) -> u64;
+    /// Greedy actions in [−1, 1] for `obs` `[B, obs_dim]` (no noise, no grad), on the
+    /// algorithm's device.
+    fn act(&self, obs: &Tensor) -> Tensor;
+    /// [`crate::nets::export_flat`] of the online actor.
+    fn policy_flat(&self) -> Vec<f32>;
+    /// `[obs_dim, hidden..., action_dim]` of the online actor.
+    fn policy_layer_sizes(&self) -> Vec<usize>;
+    /// Every VarStore to save (online and target nets; no optimiser state), each with the
+    /// name prefix of its tensors in a checkpoint ("actor", "actor_target", "critic", ...).
+    fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
+    fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)>;
+    /// Restores the update counter (after loading a checkpoint); it drives the delayed and
+    /// periodic schedules.
+    fn set_updates(&mut self, n: u64);
+}
+
+/// Builds the configured algorithm. Seeds libtorch's global RNG with `seed` first, so the
+/// initial weights (and TD3's target noise stream) are reproducible.
+pub fn build(config: &AlgorithmConfig, obs_dim: usize, action_dim: usize, device: Device, seed: u64) -> Box<dyn Algorithm> {
+    tch::manual_seed(seed as i64);
+    match config {
+        AlgorithmConfig::Ddpg(c) => Box::new(ddpg::Ddpg::new(c, obs_dim, action_dim, device)),
+        AlgorithmConfig::Td3(c) => Box::new(td3::Td3::new(c, obs_dim, action_dim, device)),
+    }
+}
+
+/// Target-network schedule shared by DDPG and TD3: Polyak τ on every eligible update, or an
+/// exact copy every `hard_every` updates when that is > 0.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum TargetUpdate {
+    Polyak(f64),
+    HardEvery(u64),
+}
+
+impl TargetUpdate {
+    pub(crate) fn new(tau: f64, hard_update_every: u64) -> TargetUpdate {
+        if hard_update_every > 0 {
+            TargetUpdate::HardEvery(hard_update_every)
+        } else {
+            TargetUpdate::Polyak(tau)
+        }
+    }
+}
+
+/// Mean of a scalar-producing tensor as f64 (one host sync).
+pub(crate) fn scalar(t: &Tensor) -> f64 {
+    t.double_value(&[])
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    //! Helpers for hand-checked tests: set parameters to known values, make tiny batches.
+    use crate::batch::Batch;
+    use crate::nets::Mlp;
+    use tch::{Device, Tensor};
+
+    /// Sets layer `i` of `mlp` to `weight` (row-major `[out][in]`) and `bias`.
+    pub fn set_layer(mlp: &Mlp, i: usize, weight: &[f32], bias: &[f32]) {
+        let layer = &mlp.layers()[i];
+        tch::no_grad(|| {
+            let mut w = layer.ws.shallow_clone();
+            let shape = w.size();
+            w.copy_(&Tensor::from_slice(weight).view(shape.as_slice()));
+            let mut b = layer.bs.as_ref().unwrap().shallow_clone();
+            b.copy_(&Tensor::from_slice(bias));
+        });
+    }
+
+    /// A batch from rows `(obs, action, reward, next_obs, terminated, truncated)`, weights 1.
+    pub fn batch(rows: &[(&[f32], &[f32], f32, &[f32], f32, f32)]) -> Batch {
+        let obs_dim = rows[0].0.len();
+        let action_dim = rows[0].1.len();
+        let mut flat = Vec::new();
+        for (o, a, r, o2, term, trunc) in rows {
+            flat.extend_from_slice(o);
+            flat.extend_from_slice(a);
+            flat.push(*r);
+            flat.extend_from_slice(o2);
+            flat.push(*term);
+            flat.push(*trunc);
+        }
+        flat.extend(std::iter::repeat(1.0).take(rows.len()));
+        Batch::from_flat(&flat, rows.len(), obs_dim, action_dim, Device::Cpu)
+    }
+
+    /// Random-transition batch for a shape check: obs/next_obs ~ N(0,1), actions ~ U(−1,1).
+    pub fn random_batch(b: usize, obs_dim: usize, action_dim: usize) -> Batch {
+        let opts = (tch::Kind::Float, Device::Cpu);
+        let b64 = b as i64;
+        Batch {
+            obs: Tensor::randn([b64, obs_dim as i64], opts),
+            actions: Tensor::rand([b64, action_dim as i64], opts) * 2.0 - 1.0,
+            rewards: Tensor::randn([b64], opts),
+            next_obs: Tensor::randn([b64, obs_dim as i64], opts),
+            terminated: Tensor::zeros([b64], opts),
+            truncated: Tensor::zeros([b64], opts),
+            weights: Tensor::ones([b64], opts),
+        }
+    }
+
+    pub fn relu(x: f64) -> f64 {
+        x.max(0.0)
+    }
+
+    /// y = w1 · relu(w0 · x + b0) + b1 for a 2-input → 2-hidden → 1-output net, f64.
+    pub fn tiny_net(x: &[f64], w0: &[f32], b0: &[f32], w1: &[f32], b1: f32) -> f64 {
+        let mut y = b1 as f64;
+        for j in 0..2 {
+            let mut h = b0[j] as f64;
+            for (i, xi) in x.iter().enumerate() {
+                h += w0[j * x.len() + i] as f64 * xi;
+            }
+            y += w1[j] as f64 * relu(h);
+        }
+        y
+    }
+}

@@ -1,0 +1,412 @@
+//! TD3 — Twin Delayed DDPG (Fujimoto, van Hoof & Meger 2018, "Addressing Function
+//! Approximation Error in Actor-Critic Methods", arXiv:1802.09477), in the CleanRL style: one
+//! file, read top to bottom.
+//!
+//! DDPG plus three fixes against Q overestimation:
+//! * twin critics Q1, Q2 with targets Q1', Q2', and the clipped double-Q target
+//!   y = r + γ·(1 − terminated)·min(Q1'(s', a'), Q2'(s', a'))  — truncated transitions
+//!   bootstrap (Gymnasium: a time limit is not the end of the MDP);
+//! * target policy smoothing a' = clamp(μ'(s') + clamp(ε, −c, c), −1, 1), ε ~ N(0, σ²);
+//! * delayed updates: the actor (loss −mean Q1(s, μ(s))) and all targets step once every
+//!   `policy_delay` critic updates.
+//!
+//! Both critics regress to y with an IS-weighted MSE. Targets use Polyak τ on delayed updates,
+//! or, when `hard_update_every` = N > 0, an exact copy on every update number divisible by N
+//! (independent of the delay).
+
+pub use shmrl_proto::config::Td3Config as Config;
+
+use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
+use crate::batch::Batch;
+use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Tensor};
+
+pub struct Td3 {
+    gamma: f64,
+    policy_delay: u64,
+    target_noise: f64,
+    target_noise_clip: f64,
+    target_update: TargetUpdate,
+    device: Device,
+    updates: u64,
+
+    actor_vs: nn::VarStore,
+    actor: Mlp,
+    actor_target_vs: nn::VarStore,
+    actor_target: Mlp,
+    critic1_vs: nn::VarStore,
+    critic1: Critic,
+    critic2_vs: nn::VarStore,
+    critic2: Critic,
+    critic1_target_vs: nn::VarStore,
+    critic1_target: Critic,
+    critic2_target_vs: nn::VarStore,
+    critic2_target: Critic,
+
+    actor_opt: nn::Optimizer,
+    // One Adam per critic: Adam is per-element, so this equals CleanRL's single optimiser over
+    // both critics' parameters.
+    critic1_opt: nn::Optimizer,
+    critic2_opt: nn::Optimizer,
+}
+
+fn critic_pair(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
+    let online_vs = nn::VarStore::new(device);
+    let online = Critic::new(online_vs.root(), obs_dim, action_dim, &config.critic);
+    let mut target_vs = nn::VarStore::new(device);
+    let target = Critic::new(target_vs.root(), obs_dim, action_dim, &config.critic);
+    hard_update(&mut target_vs, &online_vs);
+    target_vs.freeze();
+    (online_vs, online, target_vs, target)
+}
+
+impl Td3 {
+    /// Builds the six nets (targets start as exact copies) and the Adam optimisers.
+    /// Seed libtorch first (see [`super::build`]) for reproducible weights.
+    pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Td3 {
+        assert!(config.policy_delay >= 1, "policy_delay must be ≥ 1");
+        let actor_sizes = [&[obs_dim][..], &config.actor_hidden, &[action_dim]].concat();
+        let init = Some(config.actor_output_init);
+
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Mlp::new(actor_vs.root(), &actor_sizes, true, init);
+        let mut actor_target_vs = nn::VarStore::new(device);
+        let actor_target = Mlp::new(actor_target_vs.root(), &actor_sizes, true, init);
+        hard_update(&mut actor_target_vs, &actor_vs);
+        actor_target_vs.freeze();
+
+        let (critic1_vs, critic1, critic1_target_vs, critic1_target) = critic_pair(config, obs_dim, action_dim, device);
+        let (critic2_vs, critic2, critic2_target_vs, critic2_target) = critic_pair(config, obs_dim, action_dim, device);
+
+        let adam = nn::Adam::default();
+        let actor_opt = adam.build(&actor_vs, config.actor_lr).expect("actor Adam");
+        let critic1_opt = adam.build(&critic1_vs, config.critic_lr).expect("critic1 Adam");
+        let critic2_opt = adam.build(&critic2_vs, config.critic_lr).expect("critic2 Adam");
+
+        Td3 {
+            gamma: config.gamma,
+            policy_delay: config.policy_delay,
+            target_noise: config.target_noise,
+            target_noise_clip: config.target_noise_clip,
+            target_update: TargetUpdate::new(config.tau, config.hard_update_every),
+            device,
+            updates: 0,
+            actor_vs,
+            actor,
+            actor_target_vs,
+            actor_target,
+            critic1_vs,
+            critic1,
+            critic2_vs,
+            critic2,
+            critic1_target_vs,
+            critic1_target,
+            critic2_target_vs,
+            critic2_target,
+            actor_opt,
+            critic1_opt,
+            critic2_opt,
+        }
+    }
+
+    /// Smoothed target action a' = clamp(μ'(s') + clamp(N(0, σ²), ±c), −1, 1), without grad.
+    /// With σ = 0 it is exactly μ'(s') (no random numbers drawn).
+    pub fn target_action(&self, next_obs: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let mu = self.actor_target.forward(next_obs);
+            if self.target_noise == 0.0 {
+                return mu;
+            }
+            let c = self.target_noise_clip;
+            let mut a = mu.randn_like();
+            a *= self.target_noise;
+            let _ = a.clamp_(-c, c);
+            a += &mu;
+            let _ = a.clamp_(-1.0, 1.0);
+            a
+        })
+    }
+
+    /// y = r + γ·(1 − terminated)·min(Q1', Q2')(s', a'), `[B]`, without grad. `truncated` is
+    /// ignored on purpose: a time-limit cut still bootstraps.
+    pub fn td_target(&self, batch: &Batch) -> Tensor {
+        tch::no_grad(|| {
+            let next_actions = self.target_action(&batch.next_obs);
+            let q1 = self.critic1_target.forward(&batch.next_obs, &next_actions);
+            let q2 = self.critic2_target.forward(&batch.next_obs, &next_actions);
+            let mut y = q1.minimum(&q2);
+            let not_done = 1.0 - &batch.terminated;
+            y *= &not_done;
+            y *= self.gamma;
+            y += &batch.rewards;
+            y
+        })
+    }
+
+    fn update_targets(&mut self, n: u64, delayed_step: bool) {
+        let pairs = [
+            (&mut self.actor_target_vs, &self.actor_vs),
+            (&mut self.critic1_target_vs, &self.critic1_vs),
+            (&mut self.critic2_target_vs, &self.critic2_vs),
+        ];
+        match self.target_update {
+            TargetUpdate::Polyak(tau) if delayed_step => {
+                for (target, online) in pairs {
+                    polyak_update(target, online, tau);
+                }
+            }
+            TargetUpdate::HardEvery(every) if n % every == 0 => {
+                for (target, online) in pairs {
+                    hard_update(target, online);
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+impl Algorithm for Td3 {
+    fn name(&self) -> &'static str {
+        "td3"
+    }
+
+    fn update(&mut self, batch: &Batch) -> UpdateOut {
+        self.updates += 1;
+        let n = self.updates;
+
+        // 1. Compute targets: smoothed target action, clipped double-Q (no grad).
+        let y = self.td_target(batch);
+
+        // 2. Update both critics towards the same y (weighted MSE each, summed).
+        let q1 = self.critic1.forward(&batch.obs, &batch.actions);
+        let q2 = self.critic2.forward(&batch.obs, &batch.actions);
+        let td1 = &q1 - &y;
+        let td2 = &q2 - &y;
+        let qf1_loss = (td1.square() * &batch.weights).mean(None);
+        let qf2_loss = (td2.square() * &batch.weights).mean(None);
+        self.critic1_opt.zero_grad();
+        self.critic2_opt.zero_grad();
+        (&qf1_loss + &qf2_loss).backward();
+        self.critic1_opt.step();
+        self.critic2_opt.step();
+
+        // 3. Delayed actor update: maximise Q1(s, μ(s)) every `policy_delay` updates, with Q1
+        //    frozen so that no (unused) critic gradients are computed.
+        let delayed_step = n % self.policy_delay == 0;
+        let actor_loss = delayed_step.then(|| {
+            self.critic1_vs.freeze();
+            let loss = -self
+                .critic1
+                .forward(&batch.obs, &self.actor.forward(&batch.obs))
+                .mean(None);
+            self.actor_opt.backward_step(&loss);
+            self.critic1_vs.unfreeze();
+            loss
+        });
+
+        // 4. Update the targets (Polyak on delayed steps, or hard copies every N updates).
+        self.update_targets(n, delayed_step);
+
+        // 5. Metrics.
+        let (q1_mean, q2_mean, td_errors) = tch::no_grad(|| {
+            let td_abs = td1.abs();
+            (
+                scalar(&q1.mean(None)),
+                scalar(&q2.mean(None)),
+                Vec::<f32>::try_from(&td_abs).expect("td errors"),
+            )
+        });
+        let (l1, l2) = (scalar(&qf1_loss), scalar(&qf2_loss));
+        let mut metrics = vec![
+            ("losses/qf1_loss", l1),
+            ("losses/qf2_loss", l2),
+            ("losses/qf_loss", (l1 + l2) / 2.0),
+            ("losses/qf1_values", q1_mean),
+            ("losses/qf2_values", q2_mean),
+        ];
+        if let Some(loss) = actor_loss {
+            metrics.push(("losses/actor_loss", scalar(&loss)));
+        }
+        UpdateOut {
+            metrics,
+            td_errors: Some(td_errors),
+        }
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn act(&self, obs: &Tensor) -> Tensor {
+        tch::no_grad(|| self.actor.forward(&obs.to_device(self.device)))
+    }
+
+    fn policy_flat(&self) -> Vec<f32> {
+        export_flat(&self.actor)
+    }
+
+    fn policy_layer_sizes(&self) -> Vec<usize> {
+        self.actor.layer_sizes()
+    }
+
+    fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        vec![
+            ("actor", &self.actor_vs),
+            ("actor_target", &self.actor_target_vs),
+            ("critic1", &self.critic1_vs),
+            ("critic2", &self.critic2_vs),
+            ("critic1_target", &self.critic1_target_vs),
+            ("critic2_target", &self.critic2_target_vs),
+        ]
+    }
+
+    fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
+        vec![
+            ("actor", &mut self.actor_vs),
+            ("actor_target", &mut self.actor_target_vs),
+            ("critic1", &mut self.critic1_vs),
+            ("critic2", &mut self.critic2_vs),
+            ("critic1_target", &mut self.critic1_target_vs),
+            ("critic2_target", &mut self.critic2_target_vs),
+        ]
+    }
+
+    fn set_updates(&mut self, n: u64) {
+        self.updates = n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use shmrl_proto::config::CriticShape;
+
+    fn config(actor_hidden: Vec<usize>, critic_hidden: Vec<usize>) -> Config {
+        Config {
+            actor_hidden,
+            critic: CriticShape::Concat {
+                hidden: critic_hidden,
+            },
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            gamma: 0.9,
+            tau: 0.005,
+            hard_update_every: 0,
+            actor_output_init: 3e-3,
+            policy_delay: 2,
+            target_noise: 0.0,
+            target_noise_clip: 0.5,
+        }
+    }
+
+    fn concat(c: &Critic) -> &Mlp {
+        match c {
+            Critic::Concat(m) => m,
+            _ => panic!("concat critic"),
+        }
+    }
+
+    #[test]
+    fn td_target_by_hand_uses_min_of_twin_targets() {
+        let td3 = Td3::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
+        let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
+        let c1 = ([1.0, -0.5, 2.0, -1.5, 0.75, 0.5], [0.2, 0.3], [1.25, -0.4], 0.1);
+        let c2 = ([-0.5, 1.0, 0.5, 1.0, -0.25, 1.5], [0.0, 0.4], [0.9, 0.7], -0.2);
+        set_layer(&td3.actor_target, 0, &aw0, &ab0);
+        set_layer(&td3.actor_target, 1, &aw1, &[ab1]);
+        for (net, (w0, b0, w1, b1)) in [(&td3.critic1_target, c1), (&td3.critic2_target, c2)] {
+            set_layer(concat(net), 0, &w0, &b0);
+            set_layer(concat(net), 1, &w1, &[b1]);
+        }
+
+        // Rows: terminated; truncated (must bootstrap); neither.
+        let b = batch(&[
+            (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
+            (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
+            (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
+        ]);
+        let next = [[1.0, 2.0], [-0.5, 0.8], [0.6, -1.2]];
+        let rewards = [1.5, -0.5, 2.0];
+        let terminated = [1.0, 0.0, 0.0];
+        let y = Vec::<f32>::try_from(&td3.td_target(&b)).unwrap();
+        let mut min_was_q2 = false;
+        for i in 0..3 {
+            let a = tiny_net(&next[i], &aw0, &ab0, &aw1, ab1).tanh();
+            let x = [next[i][0], next[i][1], a];
+            let q1 = tiny_net(&x, &c1.0, &c1.1, &c1.2, c1.3);
+            let q2 = tiny_net(&x, &c2.0, &c2.1, &c2.2, c2.3);
+            min_was_q2 |= i > 0 && q2 < q1;
+            let expected = rewards[i] + 0.9 * (1.0 - terminated[i]) * q1.min(q2);
+            assert!((y[i] as f64 - expected).abs() < 1e-5, "row {i}: {} vs {expected}", y[i]);
+            if i > 0 {
+                assert!((y[i] as f64 - rewards[i]).abs() > 1e-3, "row {i} must bootstrap");
+            }
+        }
+        assert!(min_was_q2, "the hand values should exercise the min (Q2 < Q1 on some row)");
+        assert_eq!(y[0], 1.5, "terminated row: y = r exactly");
+    }
+
+    #[test]
+    fn target_smoothing_stays_within_clip_and_bounds() {
+        let mut c = config(vec![16], vec![16]);
+        c.target_noise = 0.6;
+        c.target_noise_clip = 0.3;
+        c.actor_output_init = 2.0; // large outputs so that the [−1, 1] clamp matters
+        let td3 = Td3::new(&c, 3, 4, Device::Cpu);
+        let next_obs = Tensor::randn([512, 3], (tch::Kind::Float, Device::Cpu)) * 3.0;
+        let mu = tch::no_grad(|| td3.actor_target.forward(&next_obs));
+        let a = td3.target_action(&next_obs);
+        let dev = f64::try_from((&a - &mu).abs().max()).unwrap();
+        assert!(dev <= 0.3 + 1e-6, "deviation {dev} beyond clip");
+        assert!(dev > 0.1, "noise is applied ({dev})");
+        assert!(f64::try_from(a.abs().max()).unwrap() <= 1.0);
+        assert!(f64::try_from(mu.abs().max()).unwrap() > 0.9, "test exercises the bound");
+        // Without noise the target action is μ'(s') exactly.
+        let td3 = Td3::new(&config(vec![16], vec![16]), 3, 4, Device::Cpu);
+        let mu = tch::no_grad(|| td3.actor_target.forward(&next_obs));
+        assert!(td3.target_action(&next_obs).equal(&mu));
+    }
+
+    #[test]
+    fn actor_and_targets_wait_for_policy_delay() {
+        let mut td3 = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
+        let actor0 = td3.policy_flat();
+        let target0 = export_flat(&td3.actor_target);
+        let critic0 = Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
+
+        let out1 = td3.update(&random_batch(16, 3, 2));
+        assert_eq!(td3.policy_flat(), actor0, "actor unchanged after update 1");
+        assert_eq!(export_flat(&td3.actor_target), target0, "targets unchanged after update 1");
+        let critic1 = Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
+        assert_ne!(critic1, critic0, "critics step every update");
+        assert!(out1.metric("losses/actor_loss").is_none());
+        assert!(out1.metric("losses/qf2_loss").is_some());
+
+        let out2 = td3.update(&random_batch(16, 3, 2));
+        assert_ne!(td3.policy_flat(), actor0, "actor changed after update 2");
+        assert_ne!(export_flat(&td3.actor_target), target0, "targets moved on update 2");
+        assert!(out2.metric("losses/actor_loss").unwrap().is_finite());
+        assert_eq!(out2.td_errors.unwrap().len(), 16);
+    }
+
+    #[test]
+    fn notebook_shapes_build_and_update() {
+        let c = Config {
+            actor_hidden: vec![128, 128, 256, 256, 512, 512, 512],
+            critic: CriticShape::TwoTower {
+                state_tower: vec![128, 256, 512, 512, 512],
+                action_tower: vec![512],
+                head: vec![256, 256, 256, 256, 64],
+            },
+            policy_delay: 1,
+            target_noise: 0.2,
+            ..config(vec![], vec![])
+        };
+        let mut td3 = Td3::new(&c, 12, 4, Device::Cpu);
+        let out = td3.update(&random_batch(8, 12, 4));
+        assert!(out.metric("losses/actor_loss").unwrap().is_finite());
+        assert_eq!(td3.var_stores().len(), 6);
+    }
+}

@@ -1,0 +1,127 @@
+//! A training batch, built from the flat rows the replay server sends.
+
+use tch::{Device, Tensor};
+
+/// One minibatch of transitions, every tensor f32 on the algorithm's device.
+#[derive(Debug)]
+pub struct Batch {
+    /// `[B, obs_dim]`
+    pub obs: Tensor,
+    /// `[B, action_dim]`, in [−1, 1].
+    pub actions: Tensor,
+    /// `[B]`
+    pub rewards: Tensor,
+    /// `[B, obs_dim]`
+    pub next_obs: Tensor,
+    /// `[B]`, 1.0 where the episode ended inside the MDP (no bootstrap), else 0.0.
+    pub terminated: Tensor,
+    /// `[B]`, 1.0 where the episode was cut by a time limit. Such transitions still bootstrap;
+    /// the column is carried for logging and must not enter the TD target.
+    pub truncated: Tensor,
+    /// `[B]` importance-sampling weights (all 1 for uniform replay).
+    pub weights: Tensor,
+}
+
+impl Batch {
+    /// Floats per row: obs, action, reward, next_obs, terminated, truncated.
+    pub fn row_len(obs_dim: usize, action_dim: usize) -> usize {
+        2 * obs_dim + action_dim + 3
+    }
+
+    /// `flat` holds `count` rows of `[obs(obs_dim), action(action_dim), reward,
+    /// next_obs(obs_dim), terminated, truncated]`, then `count` IS weights.
+    ///
+    /// Panics if `flat.len()` is not `count · row_len + count`.
+    pub fn from_flat(flat: &[f32], count: usize, obs_dim: usize, action_dim: usize, device: Device) -> Batch {
+        let row = Batch::row_len(obs_dim, action_dim);
+        assert_eq!(
+            flat.len(),
+            count * row + count,
+            "batch of {count} rows (obs {obs_dim}, action {action_dim}) needs {} floats",
+            count * row + count
+        );
+        let (rows, weights) = flat.split_at(count * row);
+        // De-interleave once into contiguous columns (one pass, one copy into each tensor).
+        let mut obs = Vec::with_capacity(count * obs_dim);
+        let mut actions = Vec::with_capacity(count * action_dim);
+        let mut rewards = Vec::with_capacity(count);
+        let mut next_obs = Vec::with_capacity(count * obs_dim);
+        let mut terminated = Vec::with_capacity(count);
+        let mut truncated = Vec::with_capacity(count);
+        for r in rows.chunks_exact(row) {
+            let (o, r) = r.split_at(obs_dim);
+            let (a, r) = r.split_at(action_dim);
+            let (rew, r) = r.split_at(1);
+            let (o2, r) = r.split_at(obs_dim);
+            obs.extend_from_slice(o);
+            actions.extend_from_slice(a);
+            rewards.push(rew[0]);
+            next_obs.extend_from_slice(o2);
+            terminated.push(r[0]);
+            truncated.push(r[1]);
+        }
+        let b = count as i64;
+        let tensor = |v: &[f32], cols: Option<usize>| {
+            let t = Tensor::from_slice(v);
+            let t = match cols {
+                Some(c) => t.view([b, c as i64]),
+                None => t,
+            };
+            if device == Device::Cpu {
+                t
+            } else {
+                t.to_device(device)
+            }
+        };
+        Batch {
+            obs: tensor(&obs, Some(obs_dim)),
+            actions: tensor(&actions, Some(action_dim)),
+            rewards: tensor(&rewards, None),
+            next_obs: tensor(&next_obs, Some(obs_dim)),
+            terminated: tensor(&terminated, None),
+            truncated: tensor(&truncated, None),
+            weights: tensor(weights, None),
+        }
+    }
+
+    /// Rows in the batch.
+    pub fn len(&self) -> usize {
+        self.rewards.size()[0] as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn from_flat_splits_columns() {
+        // obs 2, action 1: row = [o0 o1 a r n0 n1 term trunc]
+        let flat = [
+            1.0, 2.0, 0.5, 10.0, 3.0, 4.0, 1.0, 0.0, //
+            5.0, 6.0, -0.5, 20.0, 7.0, 8.0, 0.0, 1.0, //
+            0.9, 1.1,
+        ];
+        let b = Batch::from_flat(&flat, 2, 2, 1, Device::Cpu);
+        assert_eq!(b.len(), 2);
+        assert_eq!(b.obs.size(), vec![2, 2]);
+        assert_eq!(Vec::<f32>::try_from(b.obs.reshape([-1])).unwrap(), vec![1.0, 2.0, 5.0, 6.0]);
+        assert_eq!(b.actions.size(), vec![2, 1]);
+        assert_eq!(Vec::<f32>::try_from(b.actions.reshape([-1])).unwrap(), vec![0.5, -0.5]);
+        assert_eq!(Vec::<f32>::try_from(&b.rewards).unwrap(), vec![10.0, 20.0]);
+        assert_eq!(Vec::<f32>::try_from(b.next_obs.reshape([-1])).unwrap(), vec![3.0, 4.0, 7.0, 8.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.terminated).unwrap(), vec![1.0, 0.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.truncated).unwrap(), vec![0.0, 1.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.weights).unwrap(), vec![0.9, 1.1]);
+    }
+
+    #[test]
+    #[should_panic(expected = "needs")]
+    fn from_flat_refuses_wrong_length() {
+        Batch::from_flat(&[0.0; 10], 2, 2, 1, Device::Cpu);
+    }
+}

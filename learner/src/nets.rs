@@ -1,0 +1,308 @@
+//! Network pieces shared by every algorithm: the MLP, the critic Q(s, a), target-network
+//! updates (hard copy and Polyak averaging) and the flat parameter export the actors read.
+//!
+//! Variable naming is part of the checkpoint format (see [`crate::checkpoint`]): an [`Mlp`]
+//! built under a path `p` names its layers `p.l0`, `p.l1`, ... in order, each with a
+//! `weight` `[out, in]` and a `bias` `[out]`, exactly torch's `nn.Linear` layout.
+
+use shmrl_proto::config::CriticShape;
+use tch::nn::{self, Init, LinearConfig, Module};
+use tch::Tensor;
+
+/// A stack of `Linear` layers with ReLU between hidden layers and a Tanh or identity output.
+///
+/// Initialisation matches PyTorch's `nn.Linear` default: weight and bias drawn from
+/// U(−1/√fan_in, +1/√fan_in). With `output_init = Some(b)` the last layer's weight and bias are
+/// drawn from U(−b, +b) instead (the DDPG paper's small final layer).
+#[derive(Debug)]
+pub struct Mlp {
+    layers: Vec<nn::Linear>,
+    sizes: Vec<usize>,
+    tanh_output: bool,
+}
+
+impl Mlp {
+    /// `sizes` = `[in, hidden..., out]` (at least two entries). Layer `i` is named `l{i}`
+    /// under `path`.
+    pub fn new(path: nn::Path, sizes: &[usize], tanh_output: bool, output_init: Option<f64>) -> Mlp {
+        assert!(
+            sizes.len() >= 2 && sizes.iter().all(|&n| n > 0),
+            "an Mlp needs [in, hidden..., out] sizes > 0, got {sizes:?}"
+        );
+        let last = sizes.len() - 2;
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, io)| {
+                let (fan_in, fan_out) = (io[0] as i64, io[1] as i64);
+                let bound = match output_init {
+                    Some(b) if i == last => b,
+                    _ => 1.0 / (fan_in as f64).sqrt(),
+                };
+                let init = Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                };
+                let config = LinearConfig {
+                    ws_init: init,
+                    bs_init: Some(init),
+                    bias: true,
+                };
+                nn::linear(&path / format!("l{i}"), fan_in, fan_out, config)
+            })
+            .collect();
+        Mlp {
+            layers,
+            sizes: sizes.to_vec(),
+            tanh_output,
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let last = self.layers.len() - 1;
+        let mut h = self.layers[0].forward(x);
+        for (i, layer) in self.layers.iter().enumerate() {
+            if i > 0 {
+                h = layer.forward(&h);
+            }
+            if i < last {
+                // In place: the Linear backward needs its input, not its output, and ReLU's
+                // backward only needs its own result, so overwriting is safe under autograd.
+                let _ = h.relu_();
+            }
+        }
+        if self.tanh_output {
+            h.tanh()
+        } else {
+            h
+        }
+    }
+
+    /// `[in, hidden..., out]`.
+    pub fn layer_sizes(&self) -> Vec<usize> {
+        self.sizes.clone()
+    }
+
+    /// The Linear layers in order (`l0`, `l1`, ...).
+    pub fn layers(&self) -> &[nn::Linear] {
+        &self.layers
+    }
+}
+
+/// Q(s, a) → `[B]`.
+///
+/// * `Concat { hidden }`: one MLP over `[s, a]` (`l0`, `l1`, ... at the critic's root).
+/// * `TwoTower { state_tower, action_tower, head }`: a state tower (`state.l*`) and an action
+///   tower (`action.l*`), each with ReLU after every layer, concatenated and fed to a head MLP
+///   (`head.l*`, ReLU between layers, identity output of size 1).
+#[derive(Debug)]
+pub enum Critic {
+    Concat(Mlp),
+    TwoTower { state: Mlp, action: Mlp, head: Mlp },
+}
+
+impl Critic {
+    pub fn new(path: nn::Path, obs_dim: usize, action_dim: usize, shape: &CriticShape) -> Critic {
+        match shape {
+            CriticShape::Concat { hidden } => {
+                let sizes = [&[obs_dim + action_dim][..], hidden, &[1]].concat();
+                Critic::Concat(Mlp::new(path, &sizes, false, None))
+            }
+            CriticShape::TwoTower {
+                state_tower,
+                action_tower,
+                head,
+            } => {
+                assert!(
+                    !state_tower.is_empty() && !action_tower.is_empty(),
+                    "two-tower critic needs non-empty towers"
+                );
+                let state_sizes = [&[obs_dim][..], state_tower].concat();
+                let action_sizes = [&[action_dim][..], action_tower].concat();
+                let joined = state_tower[state_tower.len() - 1] + action_tower[action_tower.len() - 1];
+                let head_sizes = [&[joined][..], head, &[1]].concat();
+                Critic::TwoTower {
+                    state: Mlp::new(&path / "state", &state_sizes, false, None),
+                    action: Mlp::new(&path / "action", &action_sizes, false, None),
+                    head: Mlp::new(&path / "head", &head_sizes, false, None),
+                }
+            }
+        }
+    }
+
+    /// `obs` `[B, obs_dim]`, `act` `[B, action_dim]` → `[B]`.
+    pub fn forward(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        let q = match self {
+            Critic::Concat(mlp) => mlp.forward(&Tensor::cat(&[obs, act], 1)),
+            Critic::TwoTower {
+                state,
+                action,
+                head,
+            } => {
+                let mut s = state.forward(obs);
+                let _ = s.relu_();
+                let mut a = action.forward(act);
+                let _ = a.relu_();
+                head.forward(&Tensor::cat(&[s, a], 1))
+            }
+        };
+        q.squeeze_dim(-1)
+    }
+}
+
+/// Runs `f` on every `(target, online)` variable pair, matched by name, under `no_grad`.
+/// Panics if the stores do not hold the same names (a programming error: targets are built
+/// with the same constructor as their online net).
+fn for_each_pair(target: &mut nn::VarStore, online: &nn::VarStore, mut f: impl FnMut(&mut Tensor, &Tensor)) {
+    let mut target_vars = target.variables_.lock().expect("target var store lock");
+    let online_vars = online.variables_.lock().expect("online var store lock");
+    assert_eq!(
+        target_vars.named_variables.len(),
+        online_vars.named_variables.len(),
+        "target and online nets differ in variable count"
+    );
+    tch::no_grad(|| {
+        for (name, t) in target_vars.named_variables.iter_mut() {
+            let o = online_vars
+                .named_variables
+                .get(name)
+                .unwrap_or_else(|| panic!("online net lacks variable {name}"));
+            f(t, o);
+        }
+    });
+}
+
+/// target ← online, exactly (under `no_grad`).
+pub fn hard_update(target: &mut nn::VarStore, online: &nn::VarStore) {
+    for_each_pair(target, online, |t, o| t.copy_(o));
+}
+
+/// target ← τ·online + (1 − τ)·target (under `no_grad`; one `lerp_` per tensor, no temporaries).
+pub fn polyak_update(target: &mut nn::VarStore, online: &nn::VarStore, tau: f64) {
+    for_each_pair(target, online, |t, o| {
+        let _ = t.lerp_(o, tau);
+    });
+}
+
+/// Flat f32 parameters of an [`Mlp`], layer by layer: weight row-major `[out][in]` (torch's
+/// Linear layout), then bias `[out]`. Length = Σ (in·out + out).
+pub fn export_flat(mlp: &Mlp) -> Vec<f32> {
+    let total: usize = mlp.sizes.windows(2).map(|io| io[0] * io[1] + io[1]).sum();
+    let mut out = vec![0f32; total];
+    let mut at = 0;
+    for layer in &mlp.layers {
+        let bias = layer.bs.as_ref().expect("Mlp layers have a bias");
+        for t in [&layer.ws, bias] {
+            let n = t.numel();
+            // copy_data moves to the CPU and makes contiguous when needed.
+            t.copy_data(&mut out[at..at + n], n);
+            at += n;
+        }
+    }
+    debug_assert_eq!(at, total);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    fn set(t: &Tensor, values: &[f32]) {
+        tch::no_grad(|| {
+            let mut t = t.shallow_clone();
+            t.copy_(&Tensor::from_slice(values).view(t.size().as_slice()));
+        });
+    }
+
+    #[test]
+    fn mlp_names_and_sizes() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[3, 4, 5, 2], true, Some(1e-3));
+        let mut names: Vec<_> = vs.variables().into_keys().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            ["l0.bias", "l0.weight", "l1.bias", "l1.weight", "l2.bias", "l2.weight"]
+        );
+        assert_eq!(mlp.layer_sizes(), vec![3, 4, 5, 2]);
+        assert_eq!(mlp.layers()[2].ws.size(), vec![2, 5]);
+        let max = f64::try_from(mlp.layers()[2].ws.abs().max()).unwrap();
+        assert!(max <= 1e-3, "output init bound: {max}");
+        let y = mlp.forward(&Tensor::ones([7, 3], (Kind::Float, Device::Cpu)));
+        assert_eq!(y.size(), vec![7, 2]);
+    }
+
+    #[test]
+    fn mlp_forward_by_hand() {
+        // 1 → 2 → 1: y = w1·relu(w0·x + b0) + b1 (identity output).
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[1, 2, 1], false, None);
+        set(&mlp.layers()[0].ws, &[1.0, -1.0]);
+        set(mlp.layers()[0].bs.as_ref().unwrap(), &[0.5, 0.25]);
+        set(&mlp.layers()[1].ws, &[2.0, 3.0]);
+        set(mlp.layers()[1].bs.as_ref().unwrap(), &[-1.0]);
+        let y = mlp.forward(&Tensor::from_slice(&[2.0f32]).view([1, 1]));
+        // relu(2.5) = 2.5, relu(-1.75) = 0 → 2·2.5 − 1 = 4.
+        assert!((y.double_value(&[0, 0]) - 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn polyak_and_hard_update_by_hand() {
+        let online_vs = nn::VarStore::new(Device::Cpu);
+        let online = Mlp::new(online_vs.root(), &[2, 1], false, None);
+        let mut target_vs = nn::VarStore::new(Device::Cpu);
+        let target = Mlp::new(target_vs.root(), &[2, 1], false, None);
+        set(&online.layers()[0].ws, &[4.0, -8.0]);
+        set(online.layers()[0].bs.as_ref().unwrap(), &[1.0]);
+        set(&target.layers()[0].ws, &[0.0, 8.0]);
+        set(target.layers()[0].bs.as_ref().unwrap(), &[-3.0]);
+
+        polyak_update(&mut target_vs, &online_vs, 0.25);
+        // 0.25·online + 0.75·target
+        let w = export_flat(&target);
+        assert_eq!(w, vec![1.0, 4.0, -2.0]);
+
+        hard_update(&mut target_vs, &online_vs);
+        assert_eq!(export_flat(&target), export_flat(&online));
+        assert_eq!(export_flat(&target), vec![4.0, -8.0, 1.0]);
+    }
+
+    #[test]
+    fn export_flat_layout() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[3, 4, 2], true, None);
+        let flat = export_flat(&mlp);
+        assert_eq!(flat.len(), 3 * 4 + 4 + 4 * 2 + 2);
+        let l0 = &mlp.layers()[0];
+        let l1 = &mlp.layers()[1];
+        // weight [out][in] row-major: element (o, i) at o·in + i.
+        assert_eq!(flat[2 * 3 + 1], l0.ws.double_value(&[2, 1]) as f32);
+        assert_eq!(flat[3 * 4 + 3], l0.bs.as_ref().unwrap().double_value(&[3]) as f32);
+        let off = 3 * 4 + 4;
+        assert_eq!(flat[off + 4 + 2], l1.ws.double_value(&[1, 2]) as f32);
+        assert_eq!(flat[off + 8 + 1], l1.bs.as_ref().unwrap().double_value(&[1]) as f32);
+    }
+
+    #[test]
+    fn two_tower_critic_names_and_shape() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let shape = CriticShape::TwoTower {
+            state_tower: vec![8, 6],
+            action_tower: vec![5],
+            head: vec![4],
+        };
+        let critic = Critic::new(vs.root(), 3, 2, &shape);
+        let mut names: Vec<_> = vs.variables().into_keys().collect();
+        names.sort();
+        assert!(names.contains(&"state.l1.weight".to_string()), "{names:?}");
+        assert!(names.contains(&"action.l0.bias".to_string()), "{names:?}");
+        assert!(names.contains(&"head.l1.weight".to_string()), "{names:?}");
+        assert_eq!(vs.variables()["head.l0.weight"].size(), vec![4, 11]);
+        let q = critic.forward(
+            &Tensor::ones([5, 3], (Kind::Float, Device::Cpu)),
+            &Tensor::ones([5, 2], (Kind::Float, Device::Cpu)),
+        );
+        assert_eq!(q.size(), vec![5]);
+    }
+}

@@ -1,0 +1,204 @@
+//! Ingestion checks: a chunk from another run spec or of the wrong shape is refused whole; a
+//! row holding NaN/Inf or a flag other than 0/1 is refused alone, so the good rows of the same
+//! chunk are kept. Every refusal is counted per actor and logged once per kind.
+
+use shmrl_proto::wire::{transition_row_len, ActorCounts, TransitionHeader, MAX_ACTORS};
+use std::collections::HashSet;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error("actor {actor}: run spec hash {got:#018x}, expected this run's {expected:#018x}")]
+    WrongSpec { actor: u32, got: u64, expected: u64 },
+    #[error("actor id {0}, expected 0..{MAX_ACTORS}")]
+    UnknownActor(u32),
+    #[error("actor {actor}: {field} {got}, expected {expected}")]
+    WrongShape {
+        actor: u32,
+        field: &'static str,
+        got: u64,
+        expected: u64,
+    },
+}
+
+/// What one chunk contributed: rows accepted (in payload order) and rows refused.
+#[derive(Debug, Default, PartialEq)]
+pub struct Accepted {
+    pub rows: Vec<usize>,
+    pub refused_rows: usize,
+}
+
+pub struct Ingest {
+    spec_hash: u64,
+    obs_dim: usize,
+    action_dim: usize,
+    row_len: usize,
+    pub counts: [ActorCounts; MAX_ACTORS],
+    pub refused_wrong_spec: u64,
+    logged: HashSet<&'static str>,
+}
+
+impl Ingest {
+    pub fn new(spec_hash: u64, obs_dim: usize, action_dim: usize) -> Ingest {
+        Ingest {
+            spec_hash,
+            obs_dim,
+            action_dim,
+            row_len: transition_row_len(obs_dim, action_dim),
+            counts: [ActorCounts::default(); MAX_ACTORS],
+            refused_wrong_spec: 0,
+            logged: HashSet::new(),
+        }
+    }
+
+    fn log_once(&mut self, kind: &'static str, message: &str) {
+        if self.logged.insert(kind) {
+            tracing::warn!("refused ({kind}; logged once, counted always): {message}");
+        }
+    }
+
+    /// Checks one chunk. On `Err` nothing of it is stored; on `Ok` the listed rows are.
+    pub fn check(&mut self, header: &TransitionHeader, payload: &[f32]) -> Result<Accepted, Refusal> {
+        let actor = header.actor_id;
+        if actor as usize >= MAX_ACTORS {
+            let r = Refusal::UnknownActor(actor);
+            self.log_once("unknown actor", &r.to_string());
+            return Err(r);
+        }
+        let refusal = if header.spec_hash != self.spec_hash {
+            self.refused_wrong_spec += 1;
+            Some(Refusal::WrongSpec {
+                actor,
+                got: header.spec_hash,
+                expected: self.spec_hash,
+            })
+        } else if header.obs_dim as usize != self.obs_dim {
+            Some(Refusal::WrongShape {
+                actor,
+                field: "obs_dim",
+                got: header.obs_dim as u64,
+                expected: self.obs_dim as u64,
+            })
+        } else if header.action_dim as usize != self.action_dim {
+            Some(Refusal::WrongShape {
+                actor,
+                field: "action_dim",
+                got: header.action_dim as u64,
+                expected: self.action_dim as u64,
+            })
+        } else if payload.len() != header.count as usize * self.row_len {
+            Some(Refusal::WrongShape {
+                actor,
+                field: "payload length",
+                got: payload.len() as u64,
+                expected: header.count as u64 * self.row_len as u64,
+            })
+        } else {
+            None
+        };
+        let counts = &mut self.counts[actor as usize];
+        if header.sequence > counts.next_sequence {
+            counts.gap_chunks += header.sequence - counts.next_sequence;
+        }
+        counts.next_sequence = counts.next_sequence.max(header.sequence + 1);
+        if let Some(r) = refusal {
+            counts.refused_chunks += 1;
+            counts.refused_transitions += header.count as u64;
+            let kind = match r {
+                Refusal::WrongSpec { .. } => "wrong run spec",
+                _ => "wrong shape",
+            };
+            self.log_once(kind, &r.to_string());
+            return Err(r);
+        }
+        let flags = 2 * self.obs_dim + self.action_dim + 1;
+        let mut accepted = Accepted::default();
+        let mut first_bad: Option<String> = None;
+        for (i, row) in payload.chunks_exact(self.row_len).enumerate() {
+            let bad_value = row.iter().position(|v| !v.is_finite());
+            let bad_flag = row[flags..].iter().position(|&f| f != 0.0 && f != 1.0);
+            match (bad_value, bad_flag) {
+                (None, None) => accepted.rows.push(i),
+                (Some(col), _) => {
+                    accepted.refused_rows += 1;
+                    first_bad.get_or_insert_with(|| {
+                        format!("actor {actor}: row {i} column {col} is {}, expected a finite number", row[col])
+                    });
+                }
+                (None, Some(f)) => {
+                    accepted.refused_rows += 1;
+                    first_bad.get_or_insert_with(|| {
+                        let name = if f == 0 { "terminated" } else { "truncated" };
+                        format!("actor {actor}: row {i} {name} flag {}, expected 0 or 1", row[flags + f])
+                    });
+                }
+            }
+        }
+        let counts = &mut self.counts[actor as usize];
+        counts.chunks += 1;
+        counts.transitions += accepted.rows.len() as u64;
+        counts.refused_transitions += accepted.refused_rows as u64;
+        if let Some(message) = first_bad {
+            self.log_once("non-finite or bad flag", &message);
+        }
+        Ok(accepted)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(count: u32, sequence: u64) -> TransitionHeader {
+        TransitionHeader {
+            spec_hash: 7,
+            actor_id: 1,
+            count,
+            sequence,
+            obs_dim: 1,
+            action_dim: 1,
+        }
+    }
+
+    #[test]
+    fn nan_rows_refused_good_rows_kept() {
+        let mut ing = Ingest::new(7, 1, 1);
+        // row: obs, act, rew, next, term, trunc
+        let payload = [0., 0., 1., 0., 0., 0., 0., 0., f32::NAN, 0., 0., 0., 0., 0., 1., 0., 0., 1.];
+        let acc = ing.check(&header(3, 0), &payload).unwrap();
+        assert_eq!(acc.rows, vec![0, 2]);
+        assert_eq!(acc.refused_rows, 1);
+        let c = ing.counts[1];
+        assert_eq!((c.chunks, c.transitions, c.refused_transitions), (1, 2, 1));
+    }
+
+    #[test]
+    fn bad_flag_is_refused() {
+        let mut ing = Ingest::new(7, 1, 1);
+        let acc = ing.check(&header(1, 0), &[0., 0., 1., 0., 0.5, 0.]).unwrap();
+        assert_eq!(acc.refused_rows, 1);
+    }
+
+    #[test]
+    fn wrong_spec_names_both_hashes() {
+        let mut ing = Ingest::new(7, 1, 1);
+        let mut h = header(1, 0);
+        h.spec_hash = 9;
+        let err = ing.check(&h, &[0.; 6]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "actor 1: run spec hash 0x0000000000000009, expected this run's 0x0000000000000007"
+        );
+        assert_eq!(ing.counts[1].refused_chunks, 1);
+        assert_eq!(ing.counts[1].refused_transitions, 1);
+    }
+
+    #[test]
+    fn wrong_length_and_gaps_are_counted() {
+        let mut ing = Ingest::new(7, 1, 1);
+        let err = ing.check(&header(2, 0), &[0.; 6]).unwrap_err();
+        assert!(err.to_string().contains("payload length 6, expected 12"));
+        ing.check(&header(1, 3), &[0.; 6]).unwrap();
+        assert_eq!(ing.counts[1].gap_chunks, 2);
+        assert_eq!(ing.counts[1].next_sequence, 4);
+    }
+}

@@ -1,0 +1,245 @@
+//! The replay-server process loop: ingest chunks, answer sample requests, publish statistics.
+
+use crate::buffer::RingBuffer;
+use crate::ingest::Ingest;
+use crate::sampler::{Sampler, UniformSampler};
+use anyhow::{anyhow, Context, Result};
+use iceoryx2::prelude::*;
+use rand::SeedableRng;
+use serde::Serialize;
+use shmrl_proto::channels::RunNode;
+use shmrl_proto::spec::{derive_seed, spec_text};
+use shmrl_proto::wire::{transition_row_len, BatchHeader, ReplayStats, SampleRequest, MAX_ACTORS};
+use shmrl_proto::Topology;
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+pub struct ServerArgs {
+    pub run_id: String,
+    pub topology: Topology,
+    /// Where `replay.json` goes at exit.
+    pub run_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ActorIngest {
+    pub id: usize,
+    pub received_chunks: u64,
+    pub received: u64,
+    pub refused_chunks: u64,
+    pub refused: u64,
+    pub gap_chunks: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ServerReport {
+    pub buffer_len: usize,
+    pub capacity: usize,
+    pub total_inserted: u64,
+    pub batches_served: u64,
+    pub refused_wrong_spec: u64,
+    pub refused_requests: u64,
+    pub actors: Vec<ActorIngest>,
+}
+
+const STATS_PERIOD: Duration = Duration::from_millis(2);
+const IDLE_WAIT: Duration = Duration::from_micros(200);
+
+pub fn run(args: ServerArgs) -> Result<ServerReport> {
+    let topo = &args.topology;
+    let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
+        .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
+    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
+    drop(env);
+    let spec = topo.run_spec(obs_dim, act_dim);
+    let spec_hash = spec.hash();
+    let row_len = transition_row_len(obs_dim, act_dim);
+    let mut buffer = RingBuffer::new(topo.replay.capacity, row_len);
+    let mut sampler: Box<dyn Sampler> = Box::new(UniformSampler::new(
+        rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "replay", 0)),
+    ));
+    let mut ingest = Ingest::new(spec_hash, obs_dim, act_dim);
+
+    let node = RunNode::create(&args.run_id, "replay-server")?;
+    let transitions = node
+        .transitions()?
+        .subscriber_builder()
+        .buffer_size(shmrl_proto::channels::TRANSITION_QUEUE)
+        .create()
+        .map_err(|e| anyhow!("transition subscriber: {e:?}"))?;
+    let requests = node
+        .sample_requests()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("sample request subscriber: {e:?}"))?;
+    let max_batch = topo.learner.batch_size;
+    let batches = node
+        .batches()?
+        .publisher_builder()
+        .initial_max_slice_len(max_batch * (row_len + 1))
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(|e| anyhow!("batch publisher: {e:?}"))?;
+    let stats_publisher = node
+        .replay_stats()?
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow!("replay stats publisher: {e:?}"))?;
+
+    let mut stats = ReplayStats {
+        spec_hash,
+        capacity: buffer.capacity() as u64,
+        spec_text: spec_text(&spec),
+        ..Default::default()
+    };
+    let publish_stats = |stats: &mut ReplayStats, buffer: &RingBuffer, ingest: &Ingest| {
+        stats.buffer_len = buffer.len() as u64;
+        stats.total_inserted = buffer.total_inserted();
+        stats.refused_wrong_spec = ingest.refused_wrong_spec;
+        stats.actors = ingest.counts;
+        let _ = stats_publisher.send_copy(*stats);
+    };
+    publish_stats(&mut stats, &buffer, &ingest);
+    tracing::info!("replay server ready: {}", spec.describe());
+
+    let mut pending: VecDeque<SampleRequest> = VecDeque::new();
+    let mut slots = Vec::with_capacity(max_batch);
+    let mut weights = Vec::with_capacity(max_batch);
+    let mut refused_requests = 0u64;
+    let mut last_stats = Instant::now();
+    let mut dirty = false;
+    let mut iteration = 0u64;
+
+    let drain = |buffer: &mut RingBuffer, ingest: &mut Ingest, sampler: &mut Box<dyn Sampler>, limit: usize| -> Result<usize> {
+        let mut n = 0;
+        while n < limit {
+            let Some(sample) = transitions
+                .receive()
+                .map_err(|e| anyhow!("receiving transitions: {e:?}"))?
+            else {
+                break;
+            };
+            n += 1;
+            let payload = sample.payload();
+            if let Ok(accepted) = ingest.check(sample.user_header(), payload) {
+                for &r in &accepted.rows {
+                    buffer.insert_rows(&payload[r * row_len..(r + 1) * row_len], |slot| {
+                        sampler.on_insert(slot)
+                    });
+                }
+            }
+        }
+        Ok(n)
+    };
+
+    loop {
+        iteration += 1;
+        if iteration % 64 == 0 && !node.keep_running() {
+            break;
+        }
+        let received = drain(&mut buffer, &mut ingest, &mut sampler, 256)?;
+        dirty |= received > 0;
+
+        while let Some(req) = requests
+            .receive()
+            .map_err(|e| anyhow!("receiving sample requests: {e:?}"))?
+        {
+            let req = *req.payload();
+            if req.spec_hash != spec_hash || req.batch_size == 0 || req.batch_size as usize > max_batch {
+                refused_requests += 1;
+                tracing::warn!(
+                    "refused sample request {}: spec hash {:#x} (expected {:#x}), batch {} (expected 1..={max_batch})",
+                    req.request_id, req.spec_hash, spec_hash, req.batch_size
+                );
+                continue;
+            }
+            pending.push_back(req);
+        }
+        let mut served = 0;
+        while let Some(req) = pending.front().copied() {
+            let count = req.batch_size as usize;
+            if buffer.len() < count {
+                break;
+            }
+            pending.pop_front();
+            sampler.sample(buffer.len(), count, &mut slots, &mut weights);
+            let mut sample = batches
+                .loan_slice_uninit(count * (row_len + 1))
+                .map_err(|e| anyhow!("loaning a batch: {e:?}"))?;
+            *sample.user_header_mut() = BatchHeader {
+                spec_hash,
+                request_id: req.request_id,
+                count: count as u32,
+                obs_dim: obs_dim as u32,
+                action_dim: act_dim as u32,
+                _pad: 0,
+                buffer_len: buffer.len() as u64,
+                total_inserted: buffer.total_inserted(),
+            };
+            let out = sample.payload_mut();
+            for (r, &slot) in slots.iter().enumerate() {
+                for (dst, &v) in out[r * row_len..(r + 1) * row_len].iter_mut().zip(buffer.row(slot)) {
+                    dst.write(v);
+                }
+            }
+            for (dst, &w) in out[count * row_len..].iter_mut().zip(&weights) {
+                dst.write(w);
+            }
+            // SAFETY: every element of the slice was written just above.
+            let sample = unsafe { sample.assume_init() };
+            sample.send().map_err(|e| anyhow!("sending a batch: {e:?}"))?;
+            stats.batches_served += 1;
+            served += 1;
+        }
+        if dirty && last_stats.elapsed() >= STATS_PERIOD {
+            publish_stats(&mut stats, &buffer, &ingest);
+            last_stats = Instant::now();
+            dirty = false;
+        }
+        if received == 0 && served == 0 && !node.wait(IDLE_WAIT) {
+            break;
+        }
+    }
+
+    // Take what is still queued: actors wait for these counts before they exit.
+    let mut quiet_since = Instant::now();
+    while quiet_since.elapsed() < Duration::from_millis(50) {
+        if drain(&mut buffer, &mut ingest, &mut sampler, usize::MAX)? > 0 {
+            quiet_since = Instant::now();
+        }
+        publish_stats(&mut stats, &buffer, &ingest);
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    publish_stats(&mut stats, &buffer, &ingest);
+
+    let report = ServerReport {
+        buffer_len: buffer.len(),
+        capacity: buffer.capacity(),
+        total_inserted: buffer.total_inserted(),
+        batches_served: stats.batches_served,
+        refused_wrong_spec: ingest.refused_wrong_spec,
+        refused_requests,
+        actors: (0..MAX_ACTORS)
+            .filter(|&i| ingest.counts[i].next_sequence > 0 || i < topo.actors.count)
+            .map(|i| {
+                let c = ingest.counts[i];
+                ActorIngest {
+                    id: i,
+                    received_chunks: c.chunks,
+                    received: c.transitions,
+                    refused_chunks: c.refused_chunks,
+                    refused: c.refused_transitions,
+                    gap_chunks: c.gap_chunks,
+                }
+            })
+            .collect(),
+    };
+    if let Some(dir) = &args.run_dir {
+        let path = dir.join("replay.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(report)
+}

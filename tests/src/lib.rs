@@ -1,0 +1,67 @@
+//! Helpers of the cross-process tests: find the release binaries, run the launcher, read JSON.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// A release binary; the tests start real processes, so they need `cargo build --release --bins`
+/// first (deploy/test does it).
+pub fn binary(name: &str) -> PathBuf {
+    let path = root().join("target").join("release").join(name);
+    assert!(
+        path.exists(),
+        "{} missing: run `cargo build --release --bins` (deploy/test does) before the tests",
+        path.display()
+    );
+    path
+}
+
+/// A fresh scratch folder under target/ (kept after the test for inspection).
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = root().join("target").join("test-runs").join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub fn shmrl(args: &[&str]) -> Output {
+    Command::new(binary("shmrl"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("start shmrl")
+}
+
+pub fn read_json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+/// Runs a topology to the end and returns (summary, run folder).
+pub fn run_topology(name: &str, topology: &str, extra: &[&str]) -> (Value, PathBuf) {
+    let dir = scratch(name);
+    let runs = dir.join("runs");
+    let runs_s = runs.display().to_string();
+    let mut args = vec![
+        "run", topology, "--runs-dir", &runs_s, "--run-id", name, "--quiet", "--no-plots",
+    ];
+    args.extend_from_slice(extra);
+    let out = shmrl(&args);
+    let run_dir = runs.join(name);
+    assert!(
+        out.status.success(),
+        "shmrl run failed ({}):\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (read_json(&run_dir.join("summary.json")), run_dir)
+}
+
+pub fn u(v: &Value, key: &str) -> u64 {
+    v[key].as_u64().unwrap_or_else(|| panic!("{key} missing in {v}"))
+}

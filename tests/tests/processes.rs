@@ -1,0 +1,117 @@
+//! Real actor, replay-server and learner processes over real iceoryx2 shared memory.
+
+use shmrl_tests::{binary, read_json, run_topology, scratch, shmrl, u};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const QUICK: &str = "tests/topologies/quick.toml";
+
+#[test]
+fn counts_reconcile_weights_advance_and_nan_is_refused() {
+    // Actor 1 corrupts every 5th chunk with a NaN reward.
+    let (summary, run_dir) = run_topology(
+        "reconcile",
+        QUICK,
+        &["--actor-args", "1:--inject-nan-every,5"],
+    );
+    let actors = summary["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 2);
+    for a in actors {
+        let (published, received, refused) = (u(a, "published"), u(a, "received"), u(a, "refused"));
+        assert!(published > 0, "{a}");
+        assert_eq!(published, received + refused, "actor {a}");
+        assert_eq!(a["lost"].as_i64(), Some(0), "{a}");
+        assert_eq!(a["acknowledged"], true, "{a}");
+        assert_eq!(u(a, "gap_chunks"), 0, "{a}");
+        // Weights were broadcast every 20 updates over 1500 updates: many versions reached it.
+        assert!(u(a, "weight_version") > 10, "weights did not advance: {a}");
+        assert!(u(a, "weight_updates") > 5, "{a}");
+    }
+    // NaN rows are refused one by one; every other row of actor 1 is kept.
+    let report = read_json(&run_dir.join("actor-1.json"));
+    let injected = u(&report, "nan_chunks_injected");
+    assert!(injected > 0);
+    assert_eq!(u(&actors[1], "refused"), injected, "one refused row per corrupted chunk");
+    assert_eq!(u(&actors[0], "refused"), 0);
+    let total: u64 = actors.iter().map(|a| u(a, "received")).sum();
+    assert_eq!(u(&summary["replay"], "total_inserted"), total);
+    assert_eq!(u(&summary, "learner_updates"), 1500);
+    assert_eq!(summary["stop_reason"], "learner_updates 1500 reached");
+    // The run leaves its artefacts.
+    for f in ["metrics.csv", "checkpoints/best.safetensors", "checkpoints/best.json",
+              "checkpoints/last.safetensors", "learner.json", "replay.json", "trajectories.json"] {
+        assert!(run_dir.join(f).exists(), "{f} missing");
+    }
+    assert_eq!(u(&summary["eval"], "episodes"), 20);
+}
+
+#[test]
+fn malformed_topology_names_the_field() {
+    let dir = scratch("malformed");
+    let cases = [
+        ("[actors]\ncount = 0\n", "actors.count", "0"),
+        ("[learner]\nbatch_size = 64\nlearning_starts = 10\n", "learner.learning_starts", "10"),
+        ("[actors]\ncuont = 2\n", "cuont", ""),
+        ("[replay]\ncapacity = \"big\"\n", "capacity", "big"),
+    ];
+    let base = std::fs::read_to_string(shmrl_tests::root().join(QUICK)).unwrap();
+    for (i, (extra, field, value)) in cases.iter().enumerate() {
+        // Replace any section the case redefines, so TOML stays valid.
+        let section = extra.lines().next().unwrap();
+        let mut text = String::new();
+        let mut skip = false;
+        for line in base.lines() {
+            if line.starts_with('[') {
+                skip = line == *section;
+            }
+            if !skip {
+                text.push_str(line);
+                text.push('\n');
+            }
+        }
+        text.push_str(extra);
+        let path = dir.join(format!("bad-{i}.toml"));
+        std::fs::write(&path, text).unwrap();
+        let out = shmrl(&["run", path.to_str().unwrap(), "--quiet", "--runs-dir", dir.to_str().unwrap()]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "case {i} should fail");
+        assert!(stderr.contains(field) && stderr.contains(value), "case {i}: {stderr}");
+    }
+    // An env parameter out of range is named too (the env crate validates its own section).
+    let out = shmrl(&["run", QUICK, "--quiet", "--runs-dir", dir.to_str().unwrap(), "--set", "env.mass_kg=-1"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("mass_kg") && stderr.contains("-1"), "{stderr}");
+}
+
+#[test]
+fn actor_with_another_run_spec_is_refused_naming_both() {
+    let dir = scratch("spec-mismatch");
+    let run_id = format!("spec-mismatch-{}", std::process::id());
+    let topology = shmrl_tests::root().join(QUICK);
+    let mut replay = Command::new(binary("replay-server"))
+        .args(["--run-id", &run_id, "--topology", topology.to_str().unwrap()])
+        .args(["--run-dir", dir.to_str().unwrap()])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let out = Command::new(binary("actor"))
+        .args(["--run-id", &run_id, "--topology", topology.to_str().unwrap(), "--index", "0"])
+        .args(["--set", "algorithm.actor_hidden=[32]"])
+        .output()
+        .unwrap();
+    unsafe { libc::kill(replay.id() as i32, libc::SIGINT) };
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while replay.try_wait().unwrap().is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = replay.kill();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the actor must refuse to run: {stderr}");
+    assert!(stderr.contains("run spec mismatch"), "{stderr}");
+    assert!(stderr.contains("policy_hidden=[32]"), "names the actor's spec: {stderr}");
+    assert!(stderr.contains("policy_hidden=[64, 64]"), "names the replay server's spec: {stderr}");
+    // Nothing reached the buffer.
+    let report = read_json(&dir.join("replay.json"));
+    assert_eq!(u(&report, "total_inserted"), 0);
+}

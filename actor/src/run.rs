@@ -175,7 +175,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             return Ok(());
         }
         let count = chunk.len() / row_len;
-        if args.inject_nan_every > 0 && (report.published_chunks + 1) % args.inject_nan_every == 0
+        if args.inject_nan_every > 0 && (report.published_chunks + 1).is_multiple_of(args.inject_nan_every)
         {
             chunk[obs_dim + act_dim] = f32::NAN;
             report.nan_chunks_injected += 1;
@@ -203,7 +203,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
 
     loop {
         iteration += 1;
-        if iteration % 16 == 0 && !node.keep_running() {
+        if iteration.is_multiple_of(16) && !node.keep_running() {
             break;
         }
         // Newest policy, if the learner broadcast one.
@@ -239,7 +239,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             let allowed = topo.learner.learning_starts as f64
                 + learner_updates as f64 / ratio
                 + allowed_ahead as f64;
-            if fleet_inserted as f64 > allowed {
+            // The replay statistics lag behind; this actor's own count times the fleet size
+            // is exact for its share and reacts at once.
+            let fleet = (fleet_inserted as f64).max((report.published * topo.actors.count as u64) as f64);
+            if fleet > allowed {
                 send_chunk(&mut chunk, &mut report)?;
                 if !node.wait(Duration::from_micros(500)) {
                     break;

@@ -2,6 +2,7 @@
 //! progress, evaluates the best checkpoint and writes the run's summary. Also the env and
 //! evaluation tools (`shmrl env trace|rollout`, `shmrl eval`).
 
+pub mod bench;
 pub mod envtools;
 pub mod launch;
 pub mod progress;

@@ -46,6 +46,11 @@ enum Cmd {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Throughput benchmarks (deploy/bench runs the suite): `shmrl bench --help`.
+    Bench {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Env tools.
     Env {
         #[command(subcommand)]
@@ -132,6 +137,7 @@ fn main() -> Result<()> {
             episodes,
             seed,
         } => println!("{}", serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?),
+        Cmd::Bench { args } => shmrl_deploy::bench::main(args)?,
         Cmd::Env { command } => match command {
             EnvCmd::Trace {
                 env,

@@ -32,7 +32,13 @@ impl Batch {
     /// next_obs(obs_dim), terminated, truncated]`, then `count` IS weights.
     ///
     /// Panics if `flat.len()` is not `count · row_len + count`.
-    pub fn from_flat(flat: &[f32], count: usize, obs_dim: usize, action_dim: usize, device: Device) -> Batch {
+    pub fn from_flat(
+        flat: &[f32],
+        count: usize,
+        obs_dim: usize,
+        action_dim: usize,
+        device: Device,
+    ) -> Batch {
         let row = Batch::row_len(obs_dim, action_dim);
         assert_eq!(
             flat.len(),
@@ -109,11 +115,20 @@ mod tests {
         let b = Batch::from_flat(&flat, 2, 2, 1, Device::Cpu);
         assert_eq!(b.len(), 2);
         assert_eq!(b.obs.size(), vec![2, 2]);
-        assert_eq!(Vec::<f32>::try_from(b.obs.reshape([-1])).unwrap(), vec![1.0, 2.0, 5.0, 6.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(b.obs.reshape([-1])).unwrap(),
+            vec![1.0, 2.0, 5.0, 6.0]
+        );
         assert_eq!(b.actions.size(), vec![2, 1]);
-        assert_eq!(Vec::<f32>::try_from(b.actions.reshape([-1])).unwrap(), vec![0.5, -0.5]);
+        assert_eq!(
+            Vec::<f32>::try_from(b.actions.reshape([-1])).unwrap(),
+            vec![0.5, -0.5]
+        );
         assert_eq!(Vec::<f32>::try_from(&b.rewards).unwrap(), vec![10.0, 20.0]);
-        assert_eq!(Vec::<f32>::try_from(b.next_obs.reshape([-1])).unwrap(), vec![3.0, 4.0, 7.0, 8.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(b.next_obs.reshape([-1])).unwrap(),
+            vec![3.0, 4.0, 7.0, 8.0]
+        );
         assert_eq!(Vec::<f32>::try_from(&b.terminated).unwrap(), vec![1.0, 0.0]);
         assert_eq!(Vec::<f32>::try_from(&b.truncated).unwrap(), vec![0.0, 1.0]);
         assert_eq!(Vec::<f32>::try_from(&b.weights).unwrap(), vec![0.9, 1.1]);

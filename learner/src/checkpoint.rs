@@ -69,17 +69,29 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
     let mut named: Vec<(String, Tensor)> = Vec::new();
     for (prefix, vs) in algorithm.var_stores() {
         for (name, t) in vs.variables() {
-            let t = if t.device() == Device::Cpu { t } else { t.to_device(Device::Cpu) };
+            let t = if t.device() == Device::Cpu {
+                t
+            } else {
+                t.to_device(Device::Cpu)
+            };
             named.push((format!("{prefix}.{name}"), t.detach().contiguous()));
         }
     }
     named.sort_by(|a, b| a.0.cmp(&b.0));
 
-    json.insert("tensors".into(), named.iter().map(|(n, _)| Value::from(n.as_str())).collect());
-    json.insert("policy_layer_sizes".into(), Value::from(algorithm.policy_layer_sizes()));
+    json.insert(
+        "tensors".into(),
+        named.iter().map(|(n, _)| Value::from(n.as_str())).collect(),
+    );
+    json.insert(
+        "policy_layer_sizes".into(),
+        Value::from(algorithm.policy_layer_sizes()),
+    );
     json.insert("policy_prefix".into(), Value::from(POLICY_PREFIX));
-    json.entry("algorithm").or_insert_with(|| Value::from(algorithm.name()));
-    json.entry("updates").or_insert_with(|| Value::from(algorithm.updates()));
+    json.entry("algorithm")
+        .or_insert_with(|| Value::from(algorithm.name()));
+    json.entry("updates")
+        .or_insert_with(|| Value::from(algorithm.updates()));
 
     let tensors_final = tensors_path(path_stem);
     let json_final = metadata_path(path_stem);
@@ -196,11 +208,19 @@ mod tests {
         let stem = temp_stem("roundtrip");
         let config = td3(vec![16, 16]);
         let a = build(&config, 5, 3, Device::Cpu, 1);
-        save(a.as_ref(), &stem, &serde_json::json!({"note": "x", "updates": 7})).unwrap();
+        save(
+            a.as_ref(),
+            &stem,
+            &serde_json::json!({"note": "x", "updates": 7}),
+        )
+        .unwrap();
 
         let mut b = build(&config, 5, 3, Device::Cpu, 2);
         let obs = Tensor::randn([9, 5], (Kind::Float, Device::Cpu));
-        assert!(!a.act(&obs).equal(&b.act(&obs)), "different seeds differ before loading");
+        assert!(
+            !a.act(&obs).equal(&b.act(&obs)),
+            "different seeds differ before loading"
+        );
         let meta = load(b.as_mut(), &stem).unwrap();
         assert!(a.act(&obs).equal(&b.act(&obs)));
         assert_eq!(a.policy_flat(), b.policy_flat());
@@ -208,13 +228,29 @@ mod tests {
         assert_eq!(meta["updates"], 7);
         assert_eq!(meta["algorithm"], "td3");
         assert_eq!(meta["policy_prefix"], "actor");
-        assert_eq!(meta["policy_layer_sizes"], serde_json::json!([5, 16, 16, 3]));
-        let names: Vec<&str> = meta["tensors"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
-        for n in ["actor.l0.weight", "actor.l2.bias", "critic2_target.head.l1.weight", "critic1.state.l0.bias"] {
+        assert_eq!(
+            meta["policy_layer_sizes"],
+            serde_json::json!([5, 16, 16, 3])
+        );
+        let names: Vec<&str> = meta["tensors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        for n in [
+            "actor.l0.weight",
+            "actor.l2.bias",
+            "critic2_target.head.l1.weight",
+            "critic1.state.l0.bias",
+        ] {
             assert!(names.contains(&n), "{n} in {names:?}");
         }
         // The file itself holds the documented names and layout.
-        let raw: HashMap<String, Tensor> = Tensor::read_safetensors(tensors_path(&stem)).unwrap().into_iter().collect();
+        let raw: HashMap<String, Tensor> = Tensor::read_safetensors(tensors_path(&stem))
+            .unwrap()
+            .into_iter()
+            .collect();
         assert_eq!(raw["actor.l0.weight"].size(), vec![16, 5]);
         assert_eq!(raw.len(), names.len());
         assert!(!with_ext(&stem, "safetensors.tmp").exists());
@@ -230,7 +266,10 @@ mod tests {
         let mut b = build(&td3(vec![12]), 5, 3, Device::Cpu, 1);
         let before = b.policy_flat();
         let err = load(b.as_mut(), &stem).unwrap_err().to_string();
-        assert!(err.contains("actor.l0.weight") && err.contains("[16, 5]"), "{err}");
+        assert!(
+            err.contains("actor.l0.weight") && err.contains("[16, 5]"),
+            "{err}"
+        );
         assert_eq!(b.policy_flat(), before, "a failed load changes nothing");
 
         // A DDPG model loading a TD3 file misses its `critic.*` tensors.

@@ -5,4 +5,4 @@ pub mod algorithms;
 pub mod batch;
 pub mod checkpoint;
 pub mod nets;
-// pub mod run;
+pub mod run;

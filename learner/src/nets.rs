@@ -24,7 +24,12 @@ pub struct Mlp {
 impl Mlp {
     /// `sizes` = `[in, hidden..., out]` (at least two entries). Layer `i` is named `l{i}`
     /// under `path`.
-    pub fn new(path: nn::Path, sizes: &[usize], tanh_output: bool, output_init: Option<f64>) -> Mlp {
+    pub fn new(
+        path: nn::Path,
+        sizes: &[usize],
+        tanh_output: bool,
+        output_init: Option<f64>,
+    ) -> Mlp {
         assert!(
             sizes.len() >= 2 && sizes.iter().all(|&n| n > 0),
             "an Mlp needs [in, hidden..., out] sizes > 0, got {sizes:?}"
@@ -119,7 +124,8 @@ impl Critic {
                 );
                 let state_sizes = [&[obs_dim][..], state_tower].concat();
                 let action_sizes = [&[action_dim][..], action_tower].concat();
-                let joined = state_tower[state_tower.len() - 1] + action_tower[action_tower.len() - 1];
+                let joined =
+                    state_tower[state_tower.len() - 1] + action_tower[action_tower.len() - 1];
                 let head_sizes = [&[joined][..], head, &[1]].concat();
                 Critic::TwoTower {
                     state: Mlp::new(&path / "state", &state_sizes, false, None),
@@ -153,7 +159,11 @@ impl Critic {
 /// Runs `f` on every `(target, online)` variable pair, matched by name, under `no_grad`.
 /// Panics if the stores do not hold the same names (a programming error: targets are built
 /// with the same constructor as their online net).
-fn for_each_pair(target: &mut nn::VarStore, online: &nn::VarStore, mut f: impl FnMut(&mut Tensor, &Tensor)) {
+fn for_each_pair(
+    target: &mut nn::VarStore,
+    online: &nn::VarStore,
+    mut f: impl FnMut(&mut Tensor, &Tensor),
+) {
     let mut target_vars = target.variables_.lock().expect("target var store lock");
     let online_vars = online.variables_.lock().expect("online var store lock");
     assert_eq!(
@@ -223,7 +233,14 @@ mod tests {
         names.sort();
         assert_eq!(
             names,
-            ["l0.bias", "l0.weight", "l1.bias", "l1.weight", "l2.bias", "l2.weight"]
+            [
+                "l0.bias",
+                "l0.weight",
+                "l1.bias",
+                "l1.weight",
+                "l2.bias",
+                "l2.weight"
+            ]
         );
         assert_eq!(mlp.layer_sizes(), vec![3, 4, 5, 2]);
         assert_eq!(mlp.layers()[2].ws.size(), vec![2, 5]);
@@ -278,10 +295,16 @@ mod tests {
         let l1 = &mlp.layers()[1];
         // weight [out][in] row-major: element (o, i) at o·in + i.
         assert_eq!(flat[2 * 3 + 1], l0.ws.double_value(&[2, 1]) as f32);
-        assert_eq!(flat[3 * 4 + 3], l0.bs.as_ref().unwrap().double_value(&[3]) as f32);
+        assert_eq!(
+            flat[3 * 4 + 3],
+            l0.bs.as_ref().unwrap().double_value(&[3]) as f32
+        );
         let off = 3 * 4 + 4;
         assert_eq!(flat[off + 4 + 2], l1.ws.double_value(&[1, 2]) as f32);
-        assert_eq!(flat[off + 8 + 1], l1.bs.as_ref().unwrap().double_value(&[1]) as f32);
+        assert_eq!(
+            flat[off + 8 + 1],
+            l1.bs.as_ref().unwrap().double_value(&[1]) as f32
+        );
     }
 
     #[test]

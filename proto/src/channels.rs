@@ -60,7 +60,7 @@ impl RunNode {
                 format!("{run_id:?}: expected ASCII letters, digits, '-', '_' or '.'"),
             ));
         }
-        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Warn);
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
         let name: NodeName = role
             .try_into()
             .map_err(|e| fail(format!("node name {role:?}"), e))?;

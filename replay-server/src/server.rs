@@ -44,6 +44,7 @@ pub struct ServerReport {
 }
 
 const STATS_PERIOD: Duration = Duration::from_millis(2);
+const STATS_IDLE_PERIOD: Duration = Duration::from_millis(20);
 const IDLE_WAIT: Duration = Duration::from_micros(200);
 
 pub fn run(args: ServerArgs) -> Result<ServerReport> {
@@ -136,7 +137,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
 
     loop {
         iteration += 1;
-        if iteration % 64 == 0 && !node.keep_running() {
+        if iteration.is_multiple_of(64) && !node.keep_running() {
             break;
         }
         let received = drain(&mut buffer, &mut ingest, &mut sampler, 256)?;
@@ -193,7 +194,10 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             stats.batches_served += 1;
             served += 1;
         }
-        if dirty && last_stats.elapsed() >= STATS_PERIOD {
+        // Also republished when idle: a subscriber that connects late receives the history
+        // sample only on the next send.
+        let since = last_stats.elapsed();
+        if (dirty && since >= STATS_PERIOD) || since >= STATS_IDLE_PERIOD {
             publish_stats(&mut stats, &buffer, &ingest);
             last_stats = Instant::now();
             dirty = false;

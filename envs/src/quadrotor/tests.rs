@@ -633,13 +633,21 @@ fn lqr_step_speed() {
     let mut o = obs();
     env.reset(Some(0), &mut o);
     let n = 2_000_000;
+    let mut episodes = 0;
     let t = std::time::Instant::now();
     for _ in 0..n {
         let step = env.step(&[0.2], &mut o).unwrap();
         if step.terminated || step.truncated {
             env.reset(None, &mut o);
+            episodes += 1;
         }
     }
     let ns = t.elapsed().as_nanos() as f64 / n as f64;
-    println!("quadrotor-lqr: {ns:.1} ns/step");
+    println!("quadrotor-lqr: {ns:.1} ns/step including resets ({episodes} episodes)");
+    let t = std::time::Instant::now();
+    for _ in 0..n {
+        env.reset(None, &mut o);
+    }
+    let ns = t.elapsed().as_nanos() as f64 / n as f64;
+    println!("quadrotor-lqr: {ns:.1} ns/reset");
 }

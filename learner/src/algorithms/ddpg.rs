@@ -55,7 +55,8 @@ impl Ddpg {
         let critic_vs = nn::VarStore::new(device);
         let critic = Critic::new(critic_vs.root(), obs_dim, action_dim, &config.critic);
         let mut critic_target_vs = nn::VarStore::new(device);
-        let critic_target = Critic::new(critic_target_vs.root(), obs_dim, action_dim, &config.critic);
+        let critic_target =
+            Critic::new(critic_target_vs.root(), obs_dim, action_dim, &config.critic);
         hard_update(&mut critic_target_vs, &critic_vs);
         critic_target_vs.freeze();
 
@@ -134,7 +135,7 @@ impl Algorithm for Ddpg {
                 polyak_update(&mut self.critic_target_vs, &self.critic_vs, tau);
             }
             TargetUpdate::HardEvery(every) => {
-                if n % every == 0 {
+                if n.is_multiple_of(every) {
                     hard_update(&mut self.actor_target_vs, &self.actor_vs);
                     hard_update(&mut self.critic_target_vs, &self.critic_vs);
                 }
@@ -144,7 +145,10 @@ impl Algorithm for Ddpg {
         // 5. Metrics.
         let (q_mean, td_errors) = tch::no_grad(|| {
             let td_abs = td.abs();
-            (scalar(&q.mean(None)), Vec::<f32>::try_from(&td_abs).expect("td errors"))
+            (
+                scalar(&q.mean(None)),
+                Vec::<f32>::try_from(&td_abs).expect("td errors"),
+            )
         });
         UpdateOut {
             metrics: vec![
@@ -221,7 +225,12 @@ mod tests {
         // Actor target 2 → 2 → 1 (tanh), critic target [s, a] 3 → 2 → 1.
         let ddpg = Ddpg::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
         let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
-        let (cw0, cb0, cw1, cb1) = ([1.0, -0.5, 2.0, -1.5, 0.75, 0.5], [0.2, 0.3], [1.25, -0.4], 0.1);
+        let (cw0, cb0, cw1, cb1) = (
+            [1.0, -0.5, 2.0, -1.5, 0.75, 0.5],
+            [0.2, 0.3],
+            [1.25, -0.4],
+            0.1,
+        );
         set_layer(&ddpg.actor_target, 0, &aw0, &ab0);
         set_layer(&ddpg.actor_target, 1, &aw1, &[ab1]);
         let Critic::Concat(qt) = &ddpg.critic_target else {
@@ -244,9 +253,16 @@ mod tests {
             let a = tiny_net(&next[i], &aw0, &ab0, &aw1, ab1).tanh();
             let q = tiny_net(&[next[i][0], next[i][1], a], &cw0, &cb0, &cw1, cb1);
             let expected = rewards[i] + 0.9 * (1.0 - terminated[i]) * q;
-            assert!((y[i] as f64 - expected).abs() < 1e-5, "row {i}: {} vs {expected}", y[i]);
+            assert!(
+                (y[i] as f64 - expected).abs() < 1e-5,
+                "row {i}: {} vs {expected}",
+                y[i]
+            );
             if i > 0 {
-                assert!((y[i] as f64 - rewards[i]).abs() > 1e-3, "row {i} must bootstrap");
+                assert!(
+                    (y[i] as f64 - rewards[i]).abs() > 1e-3,
+                    "row {i} must bootstrap"
+                );
             }
         }
         assert_eq!(y[0], 1.5, "terminated row: y = r exactly");
@@ -287,45 +303,12 @@ mod tests {
     }
 
     #[test]
-    fn bandit_sweep() {
-        for (h, alr, clr) in [(128usize, 1e-3, 3e-3), (256, 1e-3, 3e-3), (128, 5e-4, 3e-3), (256, 5e-4, 1e-3)] {
-            let mut res = vec![]; let t0 = std::time::Instant::now();
-            for seed in 10..20 {
-        tch::manual_seed(seed);
-        let mut c = config(vec![h, h], vec![h, h]);
-        c.actor_lr = alr;
-        c.critic_lr = clr;
-        let mut ddpg = Ddpg::new(&c, 1, 1, Device::Cpu);
-        let opts = (tch::Kind::Float, Device::Cpu);
-        for _ in 0..300 {
-            let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
-            let actions = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
-            let rewards = -(&actions - 0.5).square().squeeze_dim(-1);
-            let b = Batch {
-                next_obs: obs.shallow_clone(),
-                obs,
-                actions,
-                rewards,
-                terminated: Tensor::ones([64], opts),
-                truncated: Tensor::zeros([64], opts),
-                weights: Tensor::ones([64], opts),
-            };
-            ddpg.update(&b);
-        }
-        let probe = Tensor::from_slice(&[-0.9f32, -0.3, 0.0, 0.4, 0.9]).view([5, 1]);
-        let a = Vec::<f32>::try_from(ddpg.act(&probe).view([-1])).unwrap();
-        res.push(a.iter().map(|x| (x - 0.5).abs()).fold(0f32, f32::max));
-            }
-            println!("h {h} alr {alr} clr {clr}: {res:?} {:?}", t0.elapsed());
-        }
-    }
-
-    #[test]
     fn learns_one_step_bandit() {
         // obs ~ U(−1, 1) (irrelevant), reward = −(a − 0.5)², every transition terminated.
+        // (Over 10 seeds this setting ends within 0.06 of the optimum.)
         tch::manual_seed(0);
-        let mut c = config(vec![32, 32], vec![32, 32]);
-        c.actor_lr = 3e-3;
+        let mut c = config(vec![256, 256], vec![256, 256]);
+        c.actor_lr = 1e-3;
         c.critic_lr = 3e-3;
         let mut ddpg = Ddpg::new(&c, 1, 1, Device::Cpu);
         let opts = (tch::Kind::Float, Device::Cpu);
@@ -365,7 +348,14 @@ mod tests {
         let mut ddpg = Ddpg::new(&c, 12, 4, Device::Cpu);
         let out = ddpg.update(&random_batch(8, 12, 4));
         assert!(out.metric("losses/qf1_loss").unwrap().is_finite());
-        assert_eq!(ddpg.policy_layer_sizes(), vec![12, 128, 128, 256, 256, 512, 512, 512, 4]);
-        assert_eq!(ddpg.act(&Tensor::zeros([3, 12], (tch::Kind::Float, Device::Cpu))).size(), vec![3, 4]);
+        assert_eq!(
+            ddpg.policy_layer_sizes(),
+            vec![12, 128, 128, 256, 256, 512, 512, 512, 4]
+        );
+        assert_eq!(
+            ddpg.act(&Tensor::zeros([3, 12], (tch::Kind::Float, Device::Cpu)))
+                .size(),
+            vec![3, 4]
+        );
     }
 }

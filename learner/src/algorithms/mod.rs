@@ -22,7 +22,10 @@ pub struct UpdateOut {
 impl UpdateOut {
     /// The value of metric `name`, if reported.
     pub fn metric(&self, name: &str) -> Option<f64> {
-        self.metrics.iter().find(|(n, _)| *n == name).map(|&(_, v)| v)
+        self.metrics
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|&(_, v)| v)
     }
 }
 
@@ -51,7 +54,13 @@ pub trait Algorithm: Send {
 
 /// Builds the configured algorithm. Seeds libtorch's global RNG with `seed` first, so the
 /// initial weights (and TD3's target noise stream) are reproducible.
-pub fn build(config: &AlgorithmConfig, obs_dim: usize, action_dim: usize, device: Device, seed: u64) -> Box<dyn Algorithm> {
+pub fn build(
+    config: &AlgorithmConfig,
+    obs_dim: usize,
+    action_dim: usize,
+    device: Device,
+    seed: u64,
+) -> Box<dyn Algorithm> {
     tch::manual_seed(seed as i64);
     match config {
         AlgorithmConfig::Ddpg(c) => Box::new(ddpg::Ddpg::new(c, obs_dim, action_dim, device)),
@@ -77,7 +86,7 @@ impl TargetUpdate {
     }
 }
 
-/// Mean of a scalar-producing tensor as f64 (one host sync).
+/// The value of a 0-dim tensor as f64 (one host sync on accelerators).
 pub(crate) fn scalar(t: &Tensor) -> f64 {
     t.double_value(&[])
 }
@@ -101,8 +110,11 @@ pub(crate) mod test_util {
         });
     }
 
-    /// A batch from rows `(obs, action, reward, next_obs, terminated, truncated)`, weights 1.
-    pub fn batch(rows: &[(&[f32], &[f32], f32, &[f32], f32, f32)]) -> Batch {
+    /// One transition: `(obs, action, reward, next_obs, terminated, truncated)`.
+    pub type Row<'a> = (&'a [f32], &'a [f32], f32, &'a [f32], f32, f32);
+
+    /// A batch from rows, IS weights 1.
+    pub fn batch(rows: &[Row]) -> Batch {
         let obs_dim = rows[0].0.len();
         let action_dim = rows[0].1.len();
         let mut flat = Vec::new();
@@ -114,7 +126,7 @@ pub(crate) mod test_util {
             flat.push(*term);
             flat.push(*trunc);
         }
-        flat.extend(std::iter::repeat(1.0).take(rows.len()));
+        flat.extend(std::iter::repeat_n(1.0, rows.len()));
         Batch::from_flat(&flat, rows.len(), obs_dim, action_dim, Device::Cpu)
     }
 

@@ -51,7 +51,12 @@ pub struct Td3 {
     critic2_opt: nn::Optimizer,
 }
 
-fn critic_pair(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
+fn critic_pair(
+    config: &Config,
+    obs_dim: usize,
+    action_dim: usize,
+    device: Device,
+) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
     let online_vs = nn::VarStore::new(device);
     let online = Critic::new(online_vs.root(), obs_dim, action_dim, &config.critic);
     let mut target_vs = nn::VarStore::new(device);
@@ -76,13 +81,19 @@ impl Td3 {
         hard_update(&mut actor_target_vs, &actor_vs);
         actor_target_vs.freeze();
 
-        let (critic1_vs, critic1, critic1_target_vs, critic1_target) = critic_pair(config, obs_dim, action_dim, device);
-        let (critic2_vs, critic2, critic2_target_vs, critic2_target) = critic_pair(config, obs_dim, action_dim, device);
+        let (critic1_vs, critic1, critic1_target_vs, critic1_target) =
+            critic_pair(config, obs_dim, action_dim, device);
+        let (critic2_vs, critic2, critic2_target_vs, critic2_target) =
+            critic_pair(config, obs_dim, action_dim, device);
 
         let adam = nn::Adam::default();
         let actor_opt = adam.build(&actor_vs, config.actor_lr).expect("actor Adam");
-        let critic1_opt = adam.build(&critic1_vs, config.critic_lr).expect("critic1 Adam");
-        let critic2_opt = adam.build(&critic2_vs, config.critic_lr).expect("critic2 Adam");
+        let critic1_opt = adam
+            .build(&critic1_vs, config.critic_lr)
+            .expect("critic1 Adam");
+        let critic2_opt = adam
+            .build(&critic2_vs, config.critic_lr)
+            .expect("critic2 Adam");
 
         Td3 {
             gamma: config.gamma,
@@ -156,7 +167,7 @@ impl Td3 {
                     polyak_update(target, online, tau);
                 }
             }
-            TargetUpdate::HardEvery(every) if n % every == 0 => {
+            TargetUpdate::HardEvery(every) if n.is_multiple_of(every) => {
                 for (target, online) in pairs {
                     hard_update(target, online);
                 }
@@ -193,7 +204,7 @@ impl Algorithm for Td3 {
 
         // 3. Delayed actor update: maximise Q1(s, μ(s)) every `policy_delay` updates, with Q1
         //    frozen so that no (unused) critic gradients are computed.
-        let delayed_step = n % self.policy_delay == 0;
+        let delayed_step = n.is_multiple_of(self.policy_delay);
         let actor_loss = delayed_step.then(|| {
             self.critic1_vs.freeze();
             let loss = -self
@@ -312,8 +323,18 @@ mod tests {
     fn td_target_by_hand_uses_min_of_twin_targets() {
         let td3 = Td3::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
         let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
-        let c1 = ([1.0, -0.5, 2.0, -1.5, 0.75, 0.5], [0.2, 0.3], [1.25, -0.4], 0.1);
-        let c2 = ([-0.5, 1.0, 0.5, 1.0, -0.25, 1.5], [0.0, 0.4], [0.9, 0.7], -0.2);
+        let c1 = (
+            [1.0, -0.5, 2.0, -1.5, 0.75, 0.5],
+            [0.2, 0.3],
+            [1.25, -0.4],
+            0.1,
+        );
+        let c2 = (
+            [-0.5, 1.0, 0.5, 1.0, -0.25, 1.5],
+            [0.0, 0.4],
+            [0.9, 0.7],
+            -0.2,
+        );
         set_layer(&td3.actor_target, 0, &aw0, &ab0);
         set_layer(&td3.actor_target, 1, &aw1, &[ab1]);
         for (net, (w0, b0, w1, b1)) in [(&td3.critic1_target, c1), (&td3.critic2_target, c2)] {
@@ -339,12 +360,22 @@ mod tests {
             let q2 = tiny_net(&x, &c2.0, &c2.1, &c2.2, c2.3);
             min_was_q2 |= i > 0 && q2 < q1;
             let expected = rewards[i] + 0.9 * (1.0 - terminated[i]) * q1.min(q2);
-            assert!((y[i] as f64 - expected).abs() < 1e-5, "row {i}: {} vs {expected}", y[i]);
+            assert!(
+                (y[i] as f64 - expected).abs() < 1e-5,
+                "row {i}: {} vs {expected}",
+                y[i]
+            );
             if i > 0 {
-                assert!((y[i] as f64 - rewards[i]).abs() > 1e-3, "row {i} must bootstrap");
+                assert!(
+                    (y[i] as f64 - rewards[i]).abs() > 1e-3,
+                    "row {i} must bootstrap"
+                );
             }
         }
-        assert!(min_was_q2, "the hand values should exercise the min (Q2 < Q1 on some row)");
+        assert!(
+            min_was_q2,
+            "the hand values should exercise the min (Q2 < Q1 on some row)"
+        );
         assert_eq!(y[0], 1.5, "terminated row: y = r exactly");
     }
 
@@ -362,7 +393,10 @@ mod tests {
         assert!(dev <= 0.3 + 1e-6, "deviation {dev} beyond clip");
         assert!(dev > 0.1, "noise is applied ({dev})");
         assert!(f64::try_from(a.abs().max()).unwrap() <= 1.0);
-        assert!(f64::try_from(mu.abs().max()).unwrap() > 0.9, "test exercises the bound");
+        assert!(
+            f64::try_from(mu.abs().max()).unwrap() > 0.9,
+            "test exercises the bound"
+        );
         // Without noise the target action is μ'(s') exactly.
         let td3 = Td3::new(&config(vec![16], vec![16]), 3, 4, Device::Cpu);
         let mu = tch::no_grad(|| td3.actor_target.forward(&next_obs));
@@ -374,19 +408,29 @@ mod tests {
         let mut td3 = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
         let actor0 = td3.policy_flat();
         let target0 = export_flat(&td3.actor_target);
-        let critic0 = Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
+        let critic0 =
+            Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
 
         let out1 = td3.update(&random_batch(16, 3, 2));
         assert_eq!(td3.policy_flat(), actor0, "actor unchanged after update 1");
-        assert_eq!(export_flat(&td3.actor_target), target0, "targets unchanged after update 1");
-        let critic1 = Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
+        assert_eq!(
+            export_flat(&td3.actor_target),
+            target0,
+            "targets unchanged after update 1"
+        );
+        let critic1 =
+            Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
         assert_ne!(critic1, critic0, "critics step every update");
         assert!(out1.metric("losses/actor_loss").is_none());
         assert!(out1.metric("losses/qf2_loss").is_some());
 
         let out2 = td3.update(&random_batch(16, 3, 2));
         assert_ne!(td3.policy_flat(), actor0, "actor changed after update 2");
-        assert_ne!(export_flat(&td3.actor_target), target0, "targets moved on update 2");
+        assert_ne!(
+            export_flat(&td3.actor_target),
+            target0,
+            "targets moved on update 2"
+        );
         assert!(out2.metric("losses/actor_loss").unwrap().is_finite());
         assert_eq!(out2.td_errors.unwrap().len(), 16);
     }

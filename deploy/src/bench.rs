@@ -1,0 +1,1241 @@
+//! Throughput benchmarks. `deploy/bench [SUITE]` builds the binaries and calls
+//! `shmrl bench suite SUITE`; every figure is printed beside a baseline measured in the same run,
+//! and the ratio. Stages:
+//!
+//! - **env**: `quadrotor-lqr` and `quadrotor` steps per CPU-second (one thread, fixed action,
+//!   reset on episode end) against the same step written in numpy
+//!   (`deploy/benchmarks/quadrotor_numpy.py`, which rebuilds the LQR matrices every step as the
+//!   notebook does). Both sides step in rounds of the same number of steps.
+//! - **transport**: transitions/s from 1 and 2 synthetic publisher processes (`shmrl bench
+//!   publish`, the actor's publishing path with pre-filled chunks) to a real `replay-server`
+//!   over iceoryx2 shared memory, against an in-process copy of the same chunks into a ring of
+//!   the same capacity (the memory-bandwidth bound). Published = received + refused is
+//!   reconciled from the processes' JSON reports; the difference is printed as lost.
+//! - **actor_env_steps**: the same with real `actor` processes stepping `quadrotor` (random
+//!   actions: no learner runs), against in-process `quadrotor` steps with random actions.
+//! - **learner**: DDPG / TD3 updates/s (`bench_updates`, tch) against the same update in
+//!   PyTorch (`deploy/benchmarks/torch_updates.py`), one intra-op thread each, one after the
+//!   other.
+//!
+//! Results: `<out>/<suite>-<timestamp>.json` (and `latest-<suite>.json`), a list of
+//! `{"stage", "figure", "unit", "baseline", "baseline_figure", "ratio"}`, plus
+//! `<out>/<suite>-<timestamp>.md` with the table and the details.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use iceoryx2::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use shmrl_proto::channels::{latest, Ipc, RunNode};
+use shmrl_proto::wire::{transition_row_len, ReplayStats, TransitionHeader};
+use shmrl_proto::Topology;
+use std::fs::File;
+use std::io::Write;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// `shmrl bench`: throughput benchmarks, each figure beside a baseline measured in the same run.
+#[derive(Parser)]
+#[command(name = "shmrl bench")]
+struct BenchCli {
+    #[command(subcommand)]
+    command: BenchCmd,
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Run a suite (all, env, transport, learner): table on stdout, JSON + markdown in --out.
+    Suite(SuiteArgs),
+    /// Time one env's step in this process (one thread); prints JSON.
+    EnvSteps(EnvStepsArgs),
+    /// A synthetic transition publisher process (the actor's publishing path, pre-filled chunks).
+    Publish(PublishArgs),
+}
+
+#[derive(Args)]
+struct SuiteArgs {
+    /// all, env, transport or learner.
+    #[arg(default_value = "all")]
+    suite: String,
+    /// Results folder.
+    #[arg(long, default_value = "bench/results")]
+    out: PathBuf,
+    /// Folder of replay-server, actor and bench_updates (default: beside this binary).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Python with numpy for the env baseline (default: $SHMRL_PYTHON, else python3).
+    #[arg(long)]
+    python: Option<String>,
+    /// Python with the full torch==2.11.0 for the learner baseline.
+    #[arg(long, default_value = ".venv-bench/bin/python")]
+    torch_python: PathBuf,
+    /// Folder of quadrotor_numpy.py and torch_updates.py.
+    #[arg(long, default_value = "deploy/benchmarks")]
+    scripts: PathBuf,
+    /// Length of every timed section, seconds.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Steps per round of the env stage (both sides step whole rounds).
+    #[arg(long, default_value_t = 20_000)]
+    env_round: u64,
+    /// Transitions per chunk of the transport stage.
+    #[arg(long, default_value_t = 1024)]
+    chunk_size: usize,
+    /// Replay capacity (transitions) of the transport stages and of the copy baseline.
+    #[arg(long, default_value_t = 1 << 20)]
+    capacity: usize,
+    /// Envs per actor process in the actor_env_steps stage (local-2core.toml has 4).
+    #[arg(long, default_value_t = 4)]
+    actor_envs: usize,
+    /// Transitions per chunk in the actor_env_steps stage (local-2core.toml has 32).
+    #[arg(long, default_value_t = 32)]
+    actor_chunk_size: usize,
+}
+
+#[derive(Args)]
+struct EnvStepsArgs {
+    #[arg(long, default_value = "quadrotor-lqr")]
+    env: String,
+    /// Fixed action, comma-separated (default: zeros).
+    #[arg(long)]
+    action: Option<String>,
+    /// Uniformly random actions in [-1, 1] instead of a fixed one.
+    #[arg(long)]
+    random_actions: bool,
+    #[arg(long, default_value_t = 20_000)]
+    round: u64,
+    #[arg(long, default_value_t = 2.0)]
+    min_seconds: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct PublishArgs {
+    #[arg(long)]
+    run_id: String,
+    #[arg(long)]
+    topology: PathBuf,
+    /// Actor id used in the headers (0-based).
+    #[arg(long)]
+    index: usize,
+    /// Folder for actor-<index>.json at exit.
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Stop by itself after this long even without SIGINT.
+    #[arg(long, default_value_t = 300.0)]
+    max_seconds: f64,
+}
+
+pub fn main(args: Vec<String>) -> Result<()> {
+    let cli = match BenchCli::try_parse_from(std::iter::once("shmrl bench".to_string()).chain(args)) {
+        Ok(cli) => cli,
+        Err(e)
+            if matches!(
+                e.kind(),
+                clap::error::ErrorKind::DisplayHelp | clap::error::ErrorKind::DisplayVersion
+            ) =>
+        {
+            print!("{e}");
+            return Ok(());
+        }
+        Err(e) => bail!("{e}"),
+    };
+    match cli.command {
+        BenchCmd::Suite(a) => suite(a),
+        BenchCmd::EnvSteps(a) => {
+            let action = match &a.action {
+                Some(s) => Some(parse_floats(s).with_context(|| format!("--action {s:?}"))?),
+                None => None,
+            };
+            let t = time_env(&a.env, action.as_deref(), a.random_actions, a.round, a.min_seconds, a.seed)?;
+            println!("{}", serde_json::to_string(&t)?);
+            Ok(())
+        }
+        BenchCmd::Publish(a) => publish(a),
+    }
+}
+
+fn parse_floats(s: &str) -> Result<Vec<f32>> {
+    s.split(',')
+        .map(|v| v.trim().parse::<f32>().map_err(|e| anyhow!("{v:?}: {e}")))
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// results
+
+#[derive(Debug, Clone, Serialize)]
+struct Row {
+    stage: String,
+    figure: f64,
+    unit: String,
+    baseline: String,
+    baseline_figure: Option<f64>,
+    ratio: Option<f64>,
+}
+
+impl Row {
+    fn new(stage: &str, figure: f64, unit: &str, baseline: &str, baseline_figure: Option<f64>) -> Row {
+        Row {
+            stage: stage.to_string(),
+            figure,
+            unit: unit.to_string(),
+            baseline: baseline.to_string(),
+            baseline_figure,
+            ratio: baseline_figure.filter(|b| *b > 0.0).map(|b| figure / b),
+        }
+    }
+}
+
+struct Report {
+    rows: Vec<Row>,
+    notes: Vec<String>,
+}
+
+impl Report {
+    fn note(&mut self, line: String) {
+        eprintln!("[bench]   {line}");
+        self.notes.push(line);
+    }
+    fn push(&mut self, row: Row) {
+        eprintln!(
+            "[bench] {}: {} {} (baseline {}: {}; ratio {})",
+            row.stage,
+            fmt_num(row.figure),
+            row.unit,
+            row.baseline,
+            row.baseline_figure.map(fmt_num).unwrap_or_else(|| "n/a".into()),
+            row.ratio.map(fmt_ratio).unwrap_or_else(|| "n/a".into()),
+        );
+        self.rows.push(row);
+    }
+}
+
+fn fmt_num(x: f64) -> String {
+    if x >= 1e6 {
+        format!("{:.2} M", x / 1e6)
+    } else if x >= 1e4 {
+        format!("{:.1} k", x / 1e3)
+    } else {
+        format!("{x:.1}")
+    }
+}
+
+fn fmt_ratio(r: f64) -> String {
+    if r >= 100.0 {
+        format!("{r:.0}×")
+    } else {
+        format!("{r:.2}×")
+    }
+}
+
+fn markdown_table(rows: &[Row]) -> String {
+    let mut s = String::from(
+        "| stage | figure | unit | baseline | baseline figure | ratio |\n| --- | ---: | --- | --- | ---: | ---: |\n",
+    );
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            r.stage,
+            fmt_num(r.figure),
+            r.unit,
+            r.baseline,
+            r.baseline_figure.map(fmt_num).unwrap_or_else(|| "n/a".into()),
+            r.ratio.map(fmt_ratio).unwrap_or_else(|| "n/a".into()),
+        );
+    }
+    s
+}
+
+/// The goals of the suite, one line each, checked against this run's rows.
+fn goal_lines(rows: &[Row]) -> Vec<String> {
+    let mut out = Vec::new();
+    let verdict = |ok: bool| if ok { "met" } else { "NOT met" };
+    for r in rows {
+        let line = match r.stage.as_str() {
+            "env_quadrotor_lqr" => r.ratio.map(|x| {
+                format!("{}: ≥ 500× the numpy notebook step — {} ({})", r.stage, verdict(x >= 500.0), fmt_ratio(x))
+            }),
+            s if s.starts_with("transport_") => Some(format!(
+                "{}: ≥ 5 M transitions/s — {} ({} /s)",
+                r.stage,
+                verdict(r.figure >= 5e6),
+                fmt_num(r.figure)
+            )),
+            s if s.starts_with("learner_") => r.ratio.map(|x| {
+                format!("{}: ≥ 1.3× PyTorch — {} ({})", r.stage, verdict(x >= 1.3), fmt_ratio(x))
+            }),
+            _ => None,
+        };
+        out.extend(line);
+    }
+    out
+}
+
+/// `YYYYmmdd-HHMMSS` (UTC) of a Unix time.
+fn utc_stamp(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // civil-from-days (H. Hinnant)
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
+}
+
+// ---------------------------------------------------------------------------------------------
+// the suite
+
+struct Ctx {
+    bin_dir: PathBuf,
+    python: String,
+    torch_python: PathBuf,
+    scripts: PathBuf,
+    scratch: PathBuf,
+    seconds: f64,
+    env_round: u64,
+    chunk_size: usize,
+    capacity: usize,
+    actor_envs: usize,
+    actor_chunk_size: usize,
+}
+
+fn suite(a: SuiteArgs) -> Result<()> {
+    let stages: &[&str] = match a.suite.as_str() {
+        "all" => &["env", "transport", "learner"],
+        "env" => &["env"],
+        "transport" => &["transport"],
+        "learner" => &["learner"],
+        other => bail!("suite {other:?}: expected all, env, transport or learner"),
+    };
+    if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
+        bail!("--seconds {}: expected ≥ 0.5", a.seconds);
+    }
+    if a.chunk_size == 0 || a.capacity < a.chunk_size || a.env_round == 0 {
+        bail!("--chunk-size, --capacity (≥ chunk size) and --env-round must be ≥ 1");
+    }
+    let bin_dir = match a.bin_dir {
+        Some(d) => d,
+        None => std::env::current_exe()?
+            .parent()
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(".")),
+    };
+    let started = SystemTime::now().duration_since(UNIX_EPOCH)?.as_secs();
+    let stamp = utc_stamp(started);
+    let scratch = std::env::temp_dir().join(format!("shmrl-bench-{}-{stamp}", std::process::id()));
+    std::fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    let ctx = Ctx {
+        bin_dir,
+        python: a
+            .python
+            .or_else(|| std::env::var("SHMRL_PYTHON").ok())
+            .unwrap_or_else(|| "python3".into()),
+        torch_python: a.torch_python,
+        scripts: a.scripts,
+        scratch: scratch.clone(),
+        seconds: a.seconds,
+        env_round: a.env_round,
+        chunk_size: a.chunk_size,
+        capacity: a.capacity,
+        actor_envs: a.actor_envs,
+        actor_chunk_size: a.actor_chunk_size,
+    };
+    let mut report = Report {
+        rows: Vec::new(),
+        notes: Vec::new(),
+    };
+    let t0 = Instant::now();
+    for stage in stages {
+        eprintln!("[bench] stage {stage}");
+        let result = match *stage {
+            "env" => env_stage(&ctx, &mut report),
+            "transport" => transport_stage(&ctx, &mut report),
+            _ => learner_stage(&ctx, &mut report),
+        };
+        if let Err(e) = result {
+            eprintln!("[bench] stage {stage} failed; logs kept in {}", scratch.display());
+            return Err(e.context(format!("bench stage {stage}")));
+        }
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+
+    let table = markdown_table(&report.rows);
+    let goals = goal_lines(&report.rows);
+    println!("{table}");
+    for g in &goals {
+        println!("goal {g}");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let json = serde_json::to_string_pretty(&report.rows)?;
+    let base = a.out.join(format!("{}-{stamp}", a.suite));
+    let json_path = base.with_extension("json");
+    std::fs::write(&json_path, &json).with_context(|| format!("writing {}", json_path.display()))?;
+    let latest_path = a.out.join(format!("latest-{}.json", a.suite));
+    std::fs::write(&latest_path, &json).with_context(|| format!("writing {}", latest_path.display()))?;
+    let mut md = format!(
+        "# shmrl bench `{}` — {stamp} UTC\n\n{table}\n## Goals\n\n",
+        a.suite
+    );
+    for g in &goals {
+        md += &format!("- {g}\n");
+    }
+    md += "\n## Details\n\n";
+    for n in &report.notes {
+        md += &format!("- {n}\n");
+    }
+    md += &format!("\nSuite time: {elapsed:.0} s (installs and builds excluded).\n");
+    let md_path = base.with_extension("md");
+    std::fs::write(&md_path, md).with_context(|| format!("writing {}", md_path.display()))?;
+    eprintln!(
+        "[bench] wrote {}, {} and {} ({elapsed:.0} s)",
+        json_path.display(),
+        latest_path.display(),
+        md_path.display()
+    );
+    let _ = std::fs::remove_dir_all(&scratch);
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// child processes
+
+/// Children of this bench: stdout/stderr go to files in `dir`; whatever is still running when
+/// this is dropped gets SIGINT, then SIGKILL.
+struct Procs {
+    dir: PathBuf,
+    children: Vec<(String, Child)>,
+}
+
+impl Procs {
+    fn new(dir: &Path) -> Procs {
+        Procs {
+            dir: dir.to_path_buf(),
+            children: Vec::new(),
+        }
+    }
+
+    fn log_path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.log"))
+    }
+
+    fn stdout_path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.out"))
+    }
+
+    fn spawn(&mut self, name: &str, mut cmd: Command) -> Result<()> {
+        let out = File::create(self.stdout_path(name))?;
+        let err = File::create(self.log_path(name))?;
+        cmd.stdin(Stdio::null()).stdout(out).stderr(err);
+        // SAFETY: prctl is async-signal-safe; the child gets SIGINT if this process dies first.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGINT);
+                Ok(())
+            });
+        }
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("starting {name} ({:?})", cmd.get_program()))?;
+        self.children.push((name.to_string(), child));
+        Ok(())
+    }
+
+    fn tail(&self, name: &str) -> String {
+        let text = std::fs::read_to_string(self.log_path(name)).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(15)..].join("\n")
+    }
+
+    /// Fails if any child has exited.
+    fn check_alive(&mut self) -> Result<()> {
+        for (name, child) in &mut self.children {
+            if let Some(status) = child.try_wait()? {
+                let name = name.clone();
+                bail!("{name} exited early ({status}); its log:\n{}", self.tail(&name));
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits for `name` to exit by itself (up to `timeout`, then SIGKILL) and returns its status.
+    fn wait(&mut self, name: &str, timeout: Duration) -> Result<ExitStatus> {
+        self.finish(name, None, timeout)
+    }
+
+    /// SIGINT to `name`, wait up to `grace`, then SIGKILL.
+    fn stop(&mut self, name: &str, grace: Duration) -> Result<ExitStatus> {
+        self.finish(name, Some(libc::SIGINT), grace)
+    }
+
+    fn finish(&mut self, name: &str, signal: Option<i32>, grace: Duration) -> Result<ExitStatus> {
+        let i = self
+            .children
+            .iter()
+            .position(|(n, _)| n == name)
+            .ok_or_else(|| anyhow!("no child named {name}"))?;
+        let (_, mut child) = self.children.remove(i);
+        if let Some(sig) = signal {
+            // SAFETY: plain kill(2) on our own child's pid.
+            unsafe { libc::kill(child.id() as i32, sig) };
+        }
+        let deadline = Instant::now() + grace;
+        loop {
+            if let Some(status) = child.try_wait()? {
+                return Ok(status);
+            }
+            if Instant::now() >= deadline {
+                let _ = child.kill();
+                let _ = child.wait();
+                bail!(
+                    "{name} did not exit within {:.0} s and was killed; its log:\n{}",
+                    grace.as_secs_f64(),
+                    self.tail(name)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Runs `cmd` to completion (killed after `timeout`) and parses its stdout as JSON.
+    fn run_json(&mut self, name: &str, cmd: Command, timeout: Duration) -> Result<serde_json::Value> {
+        self.spawn(name, cmd)?;
+        let status = self.wait(name, timeout)?;
+        if !status.success() {
+            bail!("{name} failed ({status}); its log:\n{}", self.tail(name));
+        }
+        let out = std::fs::read_to_string(self.stdout_path(name))?;
+        let line = out.lines().rev().find(|l| l.trim_start().starts_with('{')).unwrap_or("");
+        serde_json::from_str(line).with_context(|| format!("{name}: stdout is not one JSON object: {out:?}"))
+    }
+}
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.children {
+            if let Ok(None) = child.try_wait() {
+                // SAFETY: plain kill(2) on our own child's pid.
+                unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+            }
+        }
+        let deadline = Instant::now() + Duration::from_secs(5);
+        for (name, child) in &mut self.children {
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if Instant::now() >= deadline => {
+                        eprintln!("[bench] killing {name} (no exit after SIGINT)");
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(5)),
+                }
+            }
+        }
+    }
+}
+
+fn num(v: &serde_json::Value, key: &str) -> Result<f64> {
+    v.get(key)
+        .and_then(|x| x.as_f64())
+        .ok_or_else(|| anyhow!("field {key:?} missing or not a number in {v}"))
+}
+
+fn python_cmd(python: &Path, script: &Path) -> Command {
+    let mut cmd = Command::new(python);
+    cmd.arg(script);
+    // one thread: no BLAS / OpenMP pools
+    for var in ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"] {
+        cmd.env(var, "1");
+    }
+    cmd
+}
+
+// ---------------------------------------------------------------------------------------------
+// env stage
+
+#[derive(Debug, Serialize)]
+struct EnvTiming {
+    env: String,
+    steps: u64,
+    episodes: u64,
+    seconds: f64,
+    cpu_seconds: f64,
+    steps_per_s: f64,
+    steps_per_cpu_s: f64,
+}
+
+fn thread_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into the pointer it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Steps `env_id` in rounds of `round` steps until `min_seconds` passed: a fixed action (zeros
+/// unless given) or uniform random actions; reset (continuing the seeded stream) on episode end.
+fn time_env(
+    env_id: &str,
+    action: Option<&[f32]>,
+    random_actions: bool,
+    round: u64,
+    min_seconds: f64,
+    seed: u64,
+) -> Result<EnvTiming> {
+    let mut env = shmrl_envs::make(env_id, &toml::Table::new())?;
+    let act_dim = env.action_space().dim();
+    let mut act = match action {
+        Some(a) if a.len() != act_dim => bail!("action {a:?}: env {env_id} expects {act_dim} values"),
+        Some(a) => a.to_vec(),
+        None => vec![0.0; act_dim],
+    };
+    let mut obs = vec![0.0f32; env.observation_space().dim()];
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut run = |env: &mut Box<dyn shmrl_envs::Env>, n: u64, act: &mut Vec<f32>| -> Result<u64> {
+        let mut episodes = 0;
+        for _ in 0..n {
+            if random_actions {
+                for a in act.iter_mut() {
+                    *a = rng.gen_range(-1.0f32..=1.0);
+                }
+            }
+            let step = env.step(act, &mut obs)?;
+            if step.terminated || step.truncated {
+                env.reset(None, &mut obs);
+                episodes += 1;
+            }
+        }
+        std::hint::black_box(&obs);
+        Ok(episodes)
+    };
+    run(&mut env, round.min(10_000), &mut act)?; // warm-up
+    env.reset(Some(seed), &mut obs);
+    let (mut steps, mut episodes) = (0u64, 0u64);
+    let cpu0 = thread_cpu_seconds();
+    let t0 = Instant::now();
+    loop {
+        episodes += run(&mut env, round, &mut act)?;
+        steps += round;
+        if t0.elapsed().as_secs_f64() >= min_seconds {
+            break;
+        }
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let cpu_seconds = (thread_cpu_seconds() - cpu0).max(1e-9);
+    Ok(EnvTiming {
+        env: env_id.to_string(),
+        steps,
+        episodes,
+        seconds,
+        cpu_seconds,
+        steps_per_s: steps as f64 / seconds,
+        steps_per_cpu_s: steps as f64 / cpu_seconds,
+    })
+}
+
+fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
+    let dir = ctx.scratch.join("env");
+    std::fs::create_dir_all(&dir)?;
+    let mut procs = Procs::new(&dir);
+    let script = ctx.scripts.join("quadrotor_numpy.py");
+    for (stage, env_id, action) in [
+        ("env_quadrotor_lqr", "quadrotor-lqr", "0"),
+        ("env_quadrotor", "quadrotor", "0,0"),
+    ] {
+        let fixed = parse_floats(action)?;
+        let rust = time_env(env_id, Some(&fixed), false, ctx.env_round, ctx.seconds, 0)?;
+        let mut cmd = python_cmd(Path::new(&ctx.python), &script);
+        cmd.args(["--env", env_id, "--action", action])
+            .args(["--steps", &ctx.env_round.to_string()])
+            .args(["--min-seconds", &ctx.seconds.to_string()]);
+        let numpy = procs.run_json(&format!("numpy-{env_id}"), cmd, Duration::from_secs(300));
+        let (baseline_figure, baseline) = match &numpy {
+            Ok(v) => (
+                Some(num(v, "steps_per_cpu_s")?),
+                format!(
+                    "{} step ({})",
+                    v.get("impl").and_then(|s| s.as_str()).unwrap_or("numpy"),
+                    if env_id == "quadrotor-lqr" {
+                        "notebook: K, A_cl, N with 2 inverses per step"
+                    } else {
+                        "thrust/torque dynamics"
+                    }
+                ),
+            ),
+            Err(e) => {
+                report.note(format!("{stage}: numpy baseline failed: {e:#}"));
+                (None, "numpy (failed)".to_string())
+            }
+        };
+        report.note(format!(
+            "{stage}: Rust {} steps in {:.2} s wall / {:.2} s CPU ({} episodes, fixed action [{action}], rounds of {}) = {} steps/s wall{}",
+            rust.steps,
+            rust.seconds,
+            rust.cpu_seconds,
+            rust.episodes,
+            ctx.env_round,
+            fmt_num(rust.steps_per_s),
+            match &numpy {
+                Ok(v) => format!(
+                    "; numpy {} steps in {:.2} s wall / {:.2} s CPU = {} steps/s wall",
+                    num(v, "steps")?,
+                    num(v, "seconds")?,
+                    num(v, "cpu_seconds")?,
+                    fmt_num(num(v, "steps_per_s")?)
+                ),
+                Err(_) => String::new(),
+            }
+        ));
+        report.push(Row::new(stage, rust.steps_per_cpu_s, "steps/CPU-s", &baseline, baseline_figure));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// transport stage
+
+/// `count` valid transition rows (finite values, flags 0/1), as an actor would publish them.
+fn synthetic_chunk(count: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut chunk = Vec::with_capacity(count * transition_row_len(obs_dim, act_dim));
+    for _ in 0..count {
+        chunk.extend((0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)));
+        chunk.extend((0..act_dim).map(|_| rng.gen_range(-1.0f32..1.0)));
+        chunk.push(rng.gen_range(-2.0f32..0.0));
+        chunk.extend((0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)));
+        chunk.push(0.0);
+        chunk.push(0.0);
+    }
+    chunk
+}
+
+/// The memory-bandwidth bound: one thread copies the same chunk, again and again, into a ring of
+/// `capacity` rows (wrapping like the replay buffer). Returns transitions/s.
+fn copy_baseline(chunk: &[f32], row_len: usize, capacity: usize, seconds: f64) -> f64 {
+    let rows = chunk.len() / row_len;
+    let mut ring = vec![0.0f32; capacity * row_len];
+    let mut next = 0usize; // row index
+    let mut copy = |ring: &mut [f32], next: &mut usize| {
+        let mut src = chunk;
+        while !src.is_empty() {
+            let room = (capacity - *next).min(src.len() / row_len);
+            let (now, rest) = src.split_at(room * row_len);
+            ring[*next * row_len..(*next + room) * row_len].copy_from_slice(now);
+            *next = (*next + room) % capacity;
+            src = rest;
+        }
+    };
+    // untimed: one pass over the whole ring, so its pages are mapped (the replay server's ring
+    // is mapped during the transport warm-up too)
+    for _ in 0..capacity.div_ceil(rows) {
+        copy(&mut ring, &mut next);
+    }
+    let mut copied = 0u64;
+    let t0 = Instant::now();
+    loop {
+        for _ in 0..16 {
+            copy(&mut ring, &mut next);
+        }
+        copied += 16 * rows as u64;
+        std::hint::black_box(&ring);
+        if t0.elapsed().as_secs_f64() >= seconds {
+            break;
+        }
+    }
+    copied as f64 / t0.elapsed().as_secs_f64()
+}
+
+fn bench_topology(name: &str, count: usize, envs_per_actor: usize, chunk_size: usize, capacity: usize) -> String {
+    format!(
+        r#"# written by `shmrl bench`: no learner runs, so the actors must not throttle themselves
+[run]
+name = "{name}"
+seed = 1
+env_steps = 1000000000000
+
+[env]
+id = "quadrotor"
+
+[algorithm]
+name = "td3"
+actor_hidden = [128, 128]
+critic = {{ kind = "concat", hidden = [128, 128] }}
+
+[actors]
+count = {count}
+envs_per_actor = {envs_per_actor}
+chunk_size = {chunk_size}
+max_steps_ahead = 0
+
+[replay]
+capacity = {capacity}
+
+[learner]
+learning_starts = 5000
+"#
+    )
+}
+
+enum FleetKind {
+    /// `shmrl bench publish` processes.
+    Synthetic,
+    /// `actor` processes.
+    Actors,
+}
+
+struct FleetOutcome {
+    rate: f64,
+    window_s: f64,
+    published: u64,
+    received: u64,
+    refused: u64,
+    gap_chunks: u64,
+    lost: i64,
+    acknowledged: bool,
+}
+
+fn wait_stats(
+    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, ReplayStats, ()>,
+    node: &RunNode,
+    procs: &mut Procs,
+    timeout: Duration,
+    what: &str,
+    ok: impl Fn(&ReplayStats) -> bool,
+) -> Result<(Instant, ReplayStats)> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(s) = latest(sub) {
+            if ok(&s) {
+                return Ok((Instant::now(), s));
+            }
+        }
+        procs.check_alive()?;
+        if Instant::now() >= deadline {
+            bail!("timed out after {:.0} s waiting for {what}", timeout.as_secs_f64());
+        }
+        if !node.wait(Duration::from_micros(250)) {
+            bail!("interrupted");
+        }
+    }
+}
+
+/// Sleeps `d` while watching the children and for SIGINT.
+fn watch(node: &RunNode, procs: &mut Procs, d: Duration) -> Result<()> {
+    let end = Instant::now() + d;
+    while Instant::now() < end {
+        procs.check_alive()?;
+        let left = end.saturating_duration_since(Instant::now());
+        if !node.wait(left.min(Duration::from_millis(50))) {
+            bail!("interrupted");
+        }
+    }
+    Ok(())
+}
+
+/// Starts a replay server and `count` publishers on a fresh run, measures the replay server's
+/// insert rate over `ctx.seconds` after a warm-up, stops everything and reconciles the reports.
+fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text: &str) -> Result<FleetOutcome> {
+    let dir = ctx.scratch.join(name);
+    std::fs::create_dir_all(&dir)?;
+    let topo_path = dir.join("topology.toml");
+    std::fs::write(&topo_path, topology_text)?;
+    Topology::parse(topology_text, &topo_path.display().to_string(), &[])?;
+    let run_id = format!("bench-{name}-{}", std::process::id());
+    let node = RunNode::create(&run_id, "bench")?;
+    let stats = node
+        .replay_stats()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+    let mut procs = Procs::new(&dir);
+    let run_args = |cmd: &mut Command| {
+        cmd.arg("--run-id")
+            .arg(&run_id)
+            .arg("--topology")
+            .arg(&topo_path)
+            .arg("--run-dir")
+            .arg(&dir)
+            .env("RUST_LOG", "warn");
+    };
+
+    let mut replay = Command::new(ctx.bin_dir.join("replay-server"));
+    run_args(&mut replay);
+    procs.spawn("replay-server", replay)?;
+    wait_stats(&stats, &node, &mut procs, Duration::from_secs(30), "the replay server", |_| true)?;
+
+    let names: Vec<String> = (0..count).map(|i| format!("publisher-{i}")).collect();
+    for (i, pname) in names.iter().enumerate() {
+        let mut cmd = match kind {
+            FleetKind::Synthetic => {
+                let mut c = Command::new(std::env::current_exe()?);
+                c.args(["bench", "publish"]);
+                c
+            }
+            FleetKind::Actors => Command::new(ctx.bin_dir.join("actor")),
+        };
+        run_args(&mut cmd);
+        cmd.arg("--index").arg(i.to_string());
+        procs.spawn(pname, cmd)?;
+    }
+    wait_stats(&stats, &node, &mut procs, Duration::from_secs(30), "every publisher's first chunk", |s| {
+        (0..count).all(|i| s.actors[i].transitions > 0)
+    })?;
+    // warm-up: the replay ring's pages get mapped, the processes reach their steady state
+    watch(&node, &mut procs, Duration::from_secs_f64(1.0))?;
+    let _ = latest(&stats);
+    let (t0, s0) = wait_stats(&stats, &node, &mut procs, Duration::from_secs(10), "fresh replay stats", |_| true)?;
+    watch(&node, &mut procs, Duration::from_secs_f64(ctx.seconds))?;
+    let _ = latest(&stats);
+    let (t1, s1) = wait_stats(&stats, &node, &mut procs, Duration::from_secs(10), "fresh replay stats", |_| true)?;
+    let window_s = (t1 - t0).as_secs_f64();
+    let rate = (s1.total_inserted - s0.total_inserted) as f64 / window_s;
+
+    // Stop the publishers first (they wait for the replay server to confirm every chunk), then
+    // the replay server (which writes replay.json).
+    for (_, c) in procs.children.iter().filter(|(n, _)| names.contains(n)) {
+        // SAFETY: plain kill(2) on our own child's pid.
+        unsafe { libc::kill(c.id() as i32, libc::SIGINT) };
+    }
+    let mut published = 0u64;
+    let mut acknowledged = true;
+    for (i, pname) in names.iter().enumerate() {
+        let status = procs.wait(pname, Duration::from_secs(20))?;
+        if !status.success() {
+            bail!("{pname} failed ({status}); its log:\n{}", procs.tail(pname));
+        }
+        let path = dir.join(format!("actor-{i}.json"));
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+        )?;
+        published += num(&v, "published")? as u64;
+        acknowledged &= v.get("acknowledged").and_then(|a| a.as_bool()).unwrap_or(false);
+    }
+    let status = procs.stop("replay-server", Duration::from_secs(20))?;
+    if !status.success() {
+        bail!("replay-server failed ({status}); its log:\n{}", procs.tail("replay-server"));
+    }
+    let path = dir.join("replay.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+    let (mut received, mut refused, mut gap_chunks) = (0u64, 0u64, 0u64);
+    for a in v
+        .get("actors")
+        .and_then(|a| a.as_array())
+        .ok_or_else(|| anyhow!("{}: no actors list", path.display()))?
+    {
+        received += num(a, "received")? as u64;
+        refused += num(a, "refused")? as u64;
+        gap_chunks += num(a, "gap_chunks")? as u64;
+    }
+    Ok(FleetOutcome {
+        rate,
+        window_s,
+        published,
+        received,
+        refused,
+        gap_chunks,
+        lost: published as i64 - received as i64 - refused as i64,
+        acknowledged,
+    })
+}
+
+fn fleet_note(report: &mut Report, stage: &str, f: &FleetOutcome) {
+    report.note(format!(
+        "{stage}: {} over a {:.2} s window; reconciled at exit: published {} = received {} + refused {} + lost {} (sequence gaps: {} chunks; every publisher acknowledged: {})",
+        fmt_num(f.rate),
+        f.window_s,
+        f.published,
+        f.received,
+        f.refused,
+        f.lost,
+        f.gap_chunks,
+        f.acknowledged
+    ));
+    if f.lost != 0 || f.gap_chunks != 0 {
+        report.note(format!("WARNING {stage}: {} transitions lost, {} chunks missing", f.lost, f.gap_chunks));
+    }
+}
+
+fn transport_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
+    let env = shmrl_envs::make("quadrotor", &toml::Table::new())?;
+    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
+    let row_len = transition_row_len(obs_dim, act_dim);
+
+    let chunk = synthetic_chunk(ctx.chunk_size, obs_dim, act_dim, 0);
+    let copy_rate = copy_baseline(&chunk, row_len, ctx.capacity, ctx.seconds);
+    let copy_label = format!(
+        "in-process copy of the same {}-transition chunks into a {}-row ring (1 thread)",
+        ctx.chunk_size, ctx.capacity
+    );
+    report.note(format!(
+        "transport: chunks of {} transitions × {} B (obs {obs_dim}, act {act_dim}) = {} KiB; copy baseline {} transitions/s = {:.2} GB/s",
+        ctx.chunk_size,
+        row_len * 4,
+        chunk.len() * 4 / 1024,
+        fmt_num(copy_rate),
+        copy_rate * (row_len * 4) as f64 / 1e9
+    ));
+    for p in [1usize, 2] {
+        let stage = format!("transport_{p}pub");
+        let text = bench_topology("bench-transport", p, 1, ctx.chunk_size, ctx.capacity);
+        let f = run_fleet(ctx, &stage, FleetKind::Synthetic, p, &text)?;
+        fleet_note(report, &stage, &f);
+        report.push(Row::new(&stage, f.rate, "transitions/s", &copy_label, Some(copy_rate)));
+    }
+
+    let step_rate = time_env("quadrotor", None, true, 10_000, ctx.seconds, 1)?.steps_per_s;
+    let step_label = "in-process `quadrotor` env.step, random actions (1 thread, no IPC)";
+    for p in [1usize, 2] {
+        let stage = format!("actor_env_steps_{p}actor");
+        let text = bench_topology("bench-actors", p, ctx.actor_envs, ctx.actor_chunk_size, ctx.capacity);
+        let f = run_fleet(ctx, &stage, FleetKind::Actors, p, &text)?;
+        fleet_note(report, &stage, &f);
+        report.push(Row::new(&stage, f.rate, "transitions/s", step_label, Some(step_rate)));
+    }
+    report.note(format!(
+        "actor_env_steps: `actor` processes, {} envs each, chunks of {}, random actions (no learner, max_steps_ahead = 0)",
+        ctx.actor_envs, ctx.actor_chunk_size
+    ));
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// learner stage
+
+fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
+    let dir = ctx.scratch.join("learner");
+    std::fs::create_dir_all(&dir)?;
+    let mut procs = Procs::new(&dir);
+    let script = ctx.scripts.join("torch_updates.py");
+    let cases = [
+        ("ddpg", "halfcheetah", 17, 6, "256,256"),
+        ("td3", "halfcheetah", 17, 6, "256,256"),
+        ("ddpg", "quadrotor", 9, 2, "128,128"),
+        ("td3", "quadrotor", 9, 2, "128,128"),
+    ];
+    let timeout = Duration::from_secs_f64(120.0 + 4.0 * ctx.seconds);
+    for (algo, preset, obs, act, hidden) in cases {
+        let stage = format!("learner_{algo}_{preset}");
+        let args = [
+            "--algo".to_string(),
+            algo.to_string(),
+            "--obs".into(),
+            obs.to_string(),
+            "--act".into(),
+            act.to_string(),
+            "--hidden".into(),
+            hidden.to_string(),
+            "--batch".into(),
+            "256".into(),
+            "--warmup".into(),
+            "50".into(),
+            "--seconds".into(),
+            ctx.seconds.to_string(),
+            "--threads".into(),
+            "1".into(),
+        ];
+        let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
+        rust_cmd.args(&args);
+        let rust = procs.run_json(&format!("tch-{stage}"), rust_cmd, timeout)?;
+        let mut torch_cmd = python_cmd(&ctx.torch_python, &script);
+        torch_cmd.args(&args);
+        let torch = procs.run_json(&format!("torch-{stage}"), torch_cmd, timeout);
+        let figure = num(&rust, "updates_per_s")?;
+        let label = format!("PyTorch (torch_updates.py, same update, 1 thread), obs {obs}, act {act}, [{hidden}], batch 256");
+        let (baseline_figure, baseline) = match &torch {
+            Ok(v) => (
+                Some(num(v, "updates_per_s")?),
+                label.replace(
+                    "PyTorch",
+                    v.get("impl").and_then(|s| s.as_str()).unwrap_or("PyTorch"),
+                ),
+            ),
+            Err(e) => {
+                report.note(format!("{stage}: PyTorch baseline failed: {e:#}"));
+                (None, format!("{label} (failed)"))
+            }
+        };
+        let cpu_ratio = match &torch {
+            Ok(v) => format!(
+                "; per CPU-second {} vs {} ({})",
+                fmt_num(num(&rust, "updates_per_cpu_s")?),
+                fmt_num(num(v, "updates_per_cpu_s")?),
+                fmt_ratio(num(&rust, "updates_per_cpu_s")? / num(v, "updates_per_cpu_s")?)
+            ),
+            Err(_) => String::new(),
+        };
+        report.note(format!(
+            "{stage}: tch {} updates in {:.2} s{cpu_ratio}",
+            num(&rust, "updates")?,
+            num(&rust, "seconds")?
+        ));
+        report.push(Row::new(&stage, figure, "updates/s", &baseline, baseline_figure));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// synthetic publisher process
+
+#[derive(Serialize)]
+struct PublisherReport {
+    id: usize,
+    published_chunks: u64,
+    published: u64,
+    seconds: f64,
+    acknowledged: bool,
+}
+
+fn publish(args: PublishArgs) -> Result<()> {
+    let topo = Topology::load(&args.topology, &[])?;
+    let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
+        .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
+    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
+    drop(env);
+    let spec = topo.run_spec(obs_dim, act_dim);
+    let spec_hash = spec.hash();
+    let chunk_size = topo.actors.chunk_size;
+    let chunk = synthetic_chunk(chunk_size, obs_dim, act_dim, args.index as u64 + 1);
+
+    let node = RunNode::create(&args.run_id, &format!("bench-publisher-{}", args.index))?;
+    let transitions = node.transitions()?;
+    let publisher = transitions
+        .publisher_builder()
+        .initial_max_slice_len(chunk.len())
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(|e| anyhow!("transition publisher: {e:?}"))?;
+    let stats_sub = node
+        .replay_stats()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+
+    // As the actor: nothing is sent before the replay server is subscribed and its spec matches.
+    let waited = Instant::now();
+    let stats = loop {
+        if let Some(s) = latest(&stats_sub) {
+            break s;
+        }
+        if !node.wait(Duration::from_millis(2)) {
+            return Ok(());
+        }
+        if waited.elapsed() > Duration::from_secs(60) {
+            bail!("no replay server answered on run {:?} within 60 s", args.run_id);
+        }
+    };
+    if stats.spec_hash != spec_hash {
+        bail!("run spec mismatch: this publisher has {}", spec.describe());
+    }
+    while transitions.dynamic_config().number_of_subscribers() == 0 {
+        if !node.wait(Duration::from_millis(1)) {
+            return Ok(());
+        }
+    }
+
+    let mut report = PublisherReport {
+        id: args.index,
+        published_chunks: 0,
+        published: 0,
+        seconds: 0.0,
+        acknowledged: false,
+    };
+    let t0 = Instant::now();
+    loop {
+        if report.published_chunks % 8 == 0
+            && (!node.keep_running() || t0.elapsed().as_secs_f64() > args.max_seconds)
+        {
+            break;
+        }
+        let mut sample = publisher
+            .loan_slice_uninit(chunk.len())
+            .map_err(|e| anyhow!("loaning a transition chunk: {e:?}"))?;
+        *sample.user_header_mut() = TransitionHeader {
+            spec_hash,
+            actor_id: args.index as u32,
+            count: chunk_size as u32,
+            sequence: report.published_chunks,
+            obs_dim: obs_dim as u32,
+            action_dim: act_dim as u32,
+        };
+        sample
+            .write_from_slice(&chunk)
+            .send()
+            .map_err(|e| anyhow!("sending a transition chunk: {e:?}"))?;
+        report.published_chunks += 1;
+        report.published += chunk_size as u64;
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+    // Stay until the replay server has counted every chunk (a departing publisher's queued
+    // chunks would be discarded).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if let Some(s) = latest(&stats_sub) {
+            let c = &s.actors[args.index];
+            if c.chunks + c.refused_chunks >= report.published_chunks {
+                report.acknowledged = true;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let path = args.run_dir.join(format!("actor-{}.json", args.index));
+    let mut f = File::create(&path).with_context(|| format!("writing {}", path.display()))?;
+    writeln!(f, "{}", serde_json::to_string_pretty(&report)?)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_stamp_matches_known_dates() {
+        assert_eq!(utc_stamp(0), "19700101-000000");
+        assert_eq!(utc_stamp(951_782_400), "20000229-000000");
+        assert_eq!(utc_stamp(1_700_000_000), "20231114-221320");
+    }
+
+    #[test]
+    fn ratio_is_figure_over_baseline() {
+        let r = Row::new("s", 10.0, "u", "b", Some(4.0));
+        assert_eq!(r.ratio, Some(2.5));
+        assert_eq!(Row::new("s", 10.0, "u", "b", None).ratio, None);
+    }
+
+    #[test]
+    fn bench_topologies_parse() {
+        for (count, envs, chunk) in [(1, 1, 1024), (2, 4, 32)] {
+            let text = bench_topology("bench-t", count, envs, chunk, 1 << 20);
+            let t = Topology::parse(&text, "bench", &[]).unwrap();
+            assert_eq!(t.actors.max_steps_ahead, 0);
+            assert_eq!(t.actors.count, count);
+        }
+    }
+
+    #[test]
+    fn synthetic_chunk_rows_are_valid() {
+        let c = synthetic_chunk(8, 9, 2, 0);
+        assert_eq!(c.len(), 8 * transition_row_len(9, 2));
+        assert!(c.iter().all(|v| v.is_finite()));
+    }
+}

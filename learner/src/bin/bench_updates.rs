@@ -1,0 +1,150 @@
+//! DDPG / TD3 updates per second of shmrl's learner (tch), for `deploy/bench learner`.
+//!
+//! Builds the algorithm exactly as the learner does (`algorithms::build` from an
+//! `AlgorithmConfig`), pre-generates random batches through `Batch::from_flat`, runs untimed
+//! warm-up updates, then times `Algorithm::update` (metrics and |TD| read-back included) on one
+//! intra-op thread for at least `--seconds`. One JSON object goes to stdout; the PyTorch side is
+//! deploy/benchmarks/torch_updates.py with the same arguments.
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use rand::{Rng, SeedableRng};
+use shmrl_learner::algorithms;
+use shmrl_learner::batch::Batch;
+use shmrl_proto::config::AlgorithmConfig;
+use std::time::Instant;
+use tch::Device;
+
+#[derive(Parser)]
+#[command(about = "Times DDPG / TD3 updates of the shmrl learner on random batches")]
+struct Cli {
+    /// "ddpg" or "td3".
+    #[arg(long)]
+    algo: String,
+    #[arg(long)]
+    obs: usize,
+    #[arg(long)]
+    act: usize,
+    /// Hidden sizes of the actor and of the (concat) critic, comma-separated.
+    #[arg(long, default_value = "256,256")]
+    hidden: String,
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Pre-generated batches, used in turn.
+    #[arg(long, default_value_t = 16)]
+    batches: usize,
+    /// Untimed updates first.
+    #[arg(long, default_value_t = 50)]
+    warmup: usize,
+    /// Timed for at least this long.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// CPU time of this process, in seconds.
+fn process_cpu_seconds() -> f64 {
+    let mut ts = Timespec::default();
+    // SAFETY: clock_gettime writes one timespec into the pointer it is given.
+    unsafe { clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+// The learner crate does not depend on libc; the one call needed is declared here.
+#[repr(C)]
+#[derive(Default)]
+struct Timespec {
+    tv_sec: i64,
+    tv_nsec: i64,
+}
+const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
+extern "C" {
+    fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if cli.batch == 0 || cli.batches == 0 || cli.obs == 0 || cli.act == 0 {
+        bail!("--batch, --batches, --obs and --act must be ≥ 1");
+    }
+    let hidden: Vec<usize> = cli
+        .hidden
+        .split(',')
+        .map(|h| h.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--hidden {:?}: expected sizes like 256,256", cli.hidden))?;
+    let config_json = match cli.algo.as_str() {
+        "ddpg" | "td3" => serde_json::json!({
+            "name": cli.algo,
+            "actor_hidden": hidden,
+            "critic": { "kind": "concat", "hidden": hidden },
+            "actor_lr": 1e-3,
+            "critic_lr": 1e-3,
+            "gamma": 0.99,
+            "tau": 0.005,
+        }),
+        other => bail!("--algo {other:?}: expected \"ddpg\" or \"td3\""),
+    };
+    let config: AlgorithmConfig =
+        serde_json::from_value(config_json).context("building the algorithm config")?;
+
+    tch::set_num_threads(cli.threads);
+    tch::set_num_interop_threads(1);
+    let mut algo = algorithms::build(&config, cli.obs, cli.act, Device::Cpu, cli.seed);
+
+    // Random batches: obs/next_obs ~ U(−2, 2), actions ~ U(−1, 1), rewards ~ U(−1, 1),
+    // terminated with probability 0.02, IS weights 1.
+    let mut rng = rand::rngs::StdRng::seed_from_u64(cli.seed + 1);
+    let batches: Vec<Batch> = (0..cli.batches)
+        .map(|_| {
+            let mut flat = Vec::with_capacity(cli.batch * (Batch::row_len(cli.obs, cli.act) + 1));
+            for _ in 0..cli.batch {
+                flat.extend((0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)));
+                flat.extend((0..cli.act).map(|_| rng.gen_range(-1.0f32..1.0)));
+                flat.push(rng.gen_range(-1.0f32..1.0));
+                flat.extend((0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)));
+                flat.push(if rng.gen_bool(0.02) { 1.0 } else { 0.0 });
+                flat.push(0.0);
+            }
+            flat.extend(std::iter::repeat(1.0f32).take(cli.batch));
+            Batch::from_flat(&flat, cli.batch, cli.obs, cli.act, Device::Cpu)
+        })
+        .collect();
+
+    for i in 0..cli.warmup {
+        algo.update(&batches[i % batches.len()]);
+    }
+    let mut updates = 0usize;
+    let cpu0 = process_cpu_seconds();
+    let t0 = Instant::now();
+    loop {
+        let out = algo.update(&batches[updates % batches.len()]);
+        std::hint::black_box(&out);
+        updates += 1;
+        if updates >= 10 && t0.elapsed().as_secs_f64() >= cli.seconds {
+            break;
+        }
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu = process_cpu_seconds() - cpu0;
+    let report = serde_json::json!({
+        "impl": "tch 0.24 (libtorch 2.11.0)",
+        "algo": cli.algo,
+        "obs": cli.obs,
+        "act": cli.act,
+        "hidden": hidden,
+        "batch": cli.batch,
+        "threads": tch::get_num_threads(),
+        "updates": updates,
+        "seconds": wall,
+        "cpu_seconds": cpu,
+        "updates_per_s": updates as f64 / wall,
+        "updates_per_cpu_s": if cpu > 0.0 { Some(updates as f64 / cpu) } else { None },
+    });
+    println!("{report}");
+    Ok(())
+}

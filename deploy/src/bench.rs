@@ -23,6 +23,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use iceoryx2::port::SendError;
 use iceoryx2::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -93,6 +94,9 @@ struct SuiteArgs {
     /// Transitions per chunk in the actor_env_steps stage (local-2core.toml has 32).
     #[arg(long, default_value_t = 32)]
     actor_chunk_size: usize,
+    /// Learner stage: runs of each side, alternating; the best of each is tabled.
+    #[arg(long, default_value_t = 2)]
+    repeats: usize,
 }
 
 #[derive(Args)]
@@ -131,7 +135,8 @@ struct PublishArgs {
 }
 
 pub fn main(args: Vec<String>) -> Result<()> {
-    let cli = match BenchCli::try_parse_from(std::iter::once("shmrl bench".to_string()).chain(args)) {
+    let cli = match BenchCli::try_parse_from(std::iter::once("shmrl bench".to_string()).chain(args))
+    {
         Ok(cli) => cli,
         Err(e)
             if matches!(
@@ -151,7 +156,14 @@ pub fn main(args: Vec<String>) -> Result<()> {
                 Some(s) => Some(parse_floats(s).with_context(|| format!("--action {s:?}"))?),
                 None => None,
             };
-            let t = time_env(&a.env, action.as_deref(), a.random_actions, a.round, a.min_seconds, a.seed)?;
+            let t = time_env(
+                &a.env,
+                action.as_deref(),
+                a.random_actions,
+                a.round,
+                a.min_seconds,
+                a.seed,
+            )?;
             println!("{}", serde_json::to_string(&t)?);
             Ok(())
         }
@@ -179,7 +191,13 @@ struct Row {
 }
 
 impl Row {
-    fn new(stage: &str, figure: f64, unit: &str, baseline: &str, baseline_figure: Option<f64>) -> Row {
+    fn new(
+        stage: &str,
+        figure: f64,
+        unit: &str,
+        baseline: &str,
+        baseline_figure: Option<f64>,
+    ) -> Row {
         Row {
             stage: stage.to_string(),
             figure,
@@ -208,7 +226,9 @@ impl Report {
             fmt_num(row.figure),
             row.unit,
             row.baseline,
-            row.baseline_figure.map(fmt_num).unwrap_or_else(|| "n/a".into()),
+            row.baseline_figure
+                .map(fmt_num)
+                .unwrap_or_else(|| "n/a".into()),
             row.ratio.map(fmt_ratio).unwrap_or_else(|| "n/a".into()),
         );
         self.rows.push(row);
@@ -244,7 +264,9 @@ fn markdown_table(rows: &[Row]) -> String {
             fmt_num(r.figure),
             r.unit,
             r.baseline,
-            r.baseline_figure.map(fmt_num).unwrap_or_else(|| "n/a".into()),
+            r.baseline_figure
+                .map(fmt_num)
+                .unwrap_or_else(|| "n/a".into()),
             r.ratio.map(fmt_ratio).unwrap_or_else(|| "n/a".into()),
         );
     }
@@ -258,7 +280,12 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
     for r in rows {
         let line = match r.stage.as_str() {
             "env_quadrotor_lqr" => r.ratio.map(|x| {
-                format!("{}: ≥ 500× the numpy notebook step — {} ({})", r.stage, verdict(x >= 500.0), fmt_ratio(x))
+                format!(
+                    "{}: ≥ 500× the numpy notebook step — {} ({})",
+                    r.stage,
+                    verdict(x >= 500.0),
+                    fmt_ratio(x)
+                )
             }),
             s if s.starts_with("transport_") => Some(format!(
                 "{}: ≥ 5 M transitions/s — {} ({} /s)",
@@ -267,7 +294,12 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                 fmt_num(r.figure)
             )),
             s if s.starts_with("learner_") => r.ratio.map(|x| {
-                format!("{}: ≥ 1.3× PyTorch — {} ({})", r.stage, verdict(x >= 1.3), fmt_ratio(x))
+                format!(
+                    "{}: ≥ 1.3× PyTorch — {} ({})",
+                    r.stage,
+                    verdict(x >= 1.3),
+                    fmt_ratio(x)
+                )
             }),
             _ => None,
         };
@@ -303,6 +335,8 @@ fn utc_stamp(secs: u64) -> String {
 
 struct Ctx {
     bin_dir: PathBuf,
+    /// This binary (for `shmrl bench publish`), resolved once at the start.
+    shmrl_exe: PathBuf,
     python: String,
     torch_python: PathBuf,
     scripts: PathBuf,
@@ -313,6 +347,7 @@ struct Ctx {
     capacity: usize,
     actor_envs: usize,
     actor_chunk_size: usize,
+    repeats: usize,
 }
 
 fn suite(a: SuiteArgs) -> Result<()> {
@@ -326,8 +361,8 @@ fn suite(a: SuiteArgs) -> Result<()> {
     if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
         bail!("--seconds {}: expected ≥ 0.5", a.seconds);
     }
-    if a.chunk_size == 0 || a.capacity < a.chunk_size || a.env_round == 0 {
-        bail!("--chunk-size, --capacity (≥ chunk size) and --env-round must be ≥ 1");
+    if a.chunk_size == 0 || a.capacity < a.chunk_size || a.env_round == 0 || a.repeats == 0 {
+        bail!("--chunk-size, --capacity (≥ chunk size), --env-round and --repeats must be ≥ 1");
     }
     let bin_dir = match a.bin_dir {
         Some(d) => d,
@@ -340,8 +375,16 @@ fn suite(a: SuiteArgs) -> Result<()> {
     let stamp = utc_stamp(started);
     let scratch = std::env::temp_dir().join(format!("shmrl-bench-{}-{stamp}", std::process::id()));
     std::fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    // If the binary was rebuilt while this runs, /proc/self/exe names "… (deleted)": the path
+    // without that suffix holds the new build.
+    let exe = std::env::current_exe().context("locating the shmrl binary")?;
+    let shmrl_exe = match exe.to_str().and_then(|s| s.strip_suffix(" (deleted)")) {
+        Some(s) => PathBuf::from(s),
+        None => exe,
+    };
     let ctx = Ctx {
         bin_dir,
+        shmrl_exe,
         python: a
             .python
             .or_else(|| std::env::var("SHMRL_PYTHON").ok())
@@ -355,6 +398,7 @@ fn suite(a: SuiteArgs) -> Result<()> {
         capacity: a.capacity,
         actor_envs: a.actor_envs,
         actor_chunk_size: a.actor_chunk_size,
+        repeats: a.repeats,
     };
     let mut report = Report {
         rows: Vec::new(),
@@ -369,7 +413,10 @@ fn suite(a: SuiteArgs) -> Result<()> {
             _ => learner_stage(&ctx, &mut report),
         };
         if let Err(e) = result {
-            eprintln!("[bench] stage {stage} failed; logs kept in {}", scratch.display());
+            eprintln!(
+                "[bench] stage {stage} failed; logs kept in {}",
+                scratch.display()
+            );
             return Err(e.context(format!("bench stage {stage}")));
         }
     }
@@ -385,9 +432,11 @@ fn suite(a: SuiteArgs) -> Result<()> {
     let json = serde_json::to_string_pretty(&report.rows)?;
     let base = a.out.join(format!("{}-{stamp}", a.suite));
     let json_path = base.with_extension("json");
-    std::fs::write(&json_path, &json).with_context(|| format!("writing {}", json_path.display()))?;
+    std::fs::write(&json_path, &json)
+        .with_context(|| format!("writing {}", json_path.display()))?;
     let latest_path = a.out.join(format!("latest-{}.json", a.suite));
-    std::fs::write(&latest_path, &json).with_context(|| format!("writing {}", latest_path.display()))?;
+    std::fs::write(&latest_path, &json)
+        .with_context(|| format!("writing {}", latest_path.display()))?;
     let mut md = format!(
         "# shmrl bench `{}` — {stamp} UTC\n\n{table}\n## Goals\n\n",
         a.suite
@@ -467,7 +516,10 @@ impl Procs {
         for (name, child) in &mut self.children {
             if let Some(status) = child.try_wait()? {
                 let name = name.clone();
-                bail!("{name} exited early ({status}); its log:\n{}", self.tail(&name));
+                bail!(
+                    "{name} exited early ({status}); its log:\n{}",
+                    self.tail(&name)
+                );
             }
         }
         Ok(())
@@ -513,15 +565,25 @@ impl Procs {
     }
 
     /// Runs `cmd` to completion (killed after `timeout`) and parses its stdout as JSON.
-    fn run_json(&mut self, name: &str, cmd: Command, timeout: Duration) -> Result<serde_json::Value> {
+    fn run_json(
+        &mut self,
+        name: &str,
+        cmd: Command,
+        timeout: Duration,
+    ) -> Result<serde_json::Value> {
         self.spawn(name, cmd)?;
         let status = self.wait(name, timeout)?;
         if !status.success() {
             bail!("{name} failed ({status}); its log:\n{}", self.tail(name));
         }
         let out = std::fs::read_to_string(self.stdout_path(name))?;
-        let line = out.lines().rev().find(|l| l.trim_start().starts_with('{')).unwrap_or("");
-        serde_json::from_str(line).with_context(|| format!("{name}: stdout is not one JSON object: {out:?}"))
+        let line = out
+            .lines()
+            .rev()
+            .find(|l| l.trim_start().starts_with('{'))
+            .unwrap_or("");
+        serde_json::from_str(line)
+            .with_context(|| format!("{name}: stdout is not one JSON object: {out:?}"))
     }
 }
 
@@ -604,13 +666,19 @@ fn time_env(
     let mut env = shmrl_envs::make(env_id, &toml::Table::new())?;
     let act_dim = env.action_space().dim();
     let mut act = match action {
-        Some(a) if a.len() != act_dim => bail!("action {a:?}: env {env_id} expects {act_dim} values"),
+        Some(a) if a.len() != act_dim => {
+            bail!("action {a:?}: env {env_id} expects {act_dim} values")
+        }
         Some(a) => a.to_vec(),
         None => vec![0.0; act_dim],
     };
     let mut obs = vec![0.0f32; env.observation_space().dim()];
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut run = |env: &mut Box<dyn shmrl_envs::Env>, n: u64, act: &mut Vec<f32>| -> Result<u64> {
+    let mut run = |env: &mut Box<dyn shmrl_envs::Env>,
+                   n: u64,
+                   act: &mut [f32],
+                   obs: &mut [f32]|
+     -> Result<u64> {
         let mut episodes = 0;
         for _ in 0..n {
             if random_actions {
@@ -618,22 +686,22 @@ fn time_env(
                     *a = rng.gen_range(-1.0f32..=1.0);
                 }
             }
-            let step = env.step(act, &mut obs)?;
+            let step = env.step(act, obs)?;
             if step.terminated || step.truncated {
-                env.reset(None, &mut obs);
+                env.reset(None, obs);
                 episodes += 1;
             }
         }
         std::hint::black_box(&obs);
         Ok(episodes)
     };
-    run(&mut env, round.min(10_000), &mut act)?; // warm-up
+    run(&mut env, round.min(10_000), &mut act, &mut obs)?; // warm-up
     env.reset(Some(seed), &mut obs);
     let (mut steps, mut episodes) = (0u64, 0u64);
     let cpu0 = thread_cpu_seconds();
     let t0 = Instant::now();
     loop {
-        episodes += run(&mut env, round, &mut act)?;
+        episodes += run(&mut env, round, &mut act, &mut obs)?;
         steps += round;
         if t0.elapsed().as_secs_f64() >= min_seconds {
             break;
@@ -705,7 +773,13 @@ fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
                 Err(_) => String::new(),
             }
         ));
-        report.push(Row::new(stage, rust.steps_per_cpu_s, "steps/CPU-s", &baseline, baseline_figure));
+        report.push(Row::new(
+            stage,
+            rust.steps_per_cpu_s,
+            "steps/CPU-s",
+            &baseline,
+            baseline_figure,
+        ));
     }
     Ok(())
 }
@@ -734,7 +808,7 @@ fn copy_baseline(chunk: &[f32], row_len: usize, capacity: usize, seconds: f64) -
     let rows = chunk.len() / row_len;
     let mut ring = vec![0.0f32; capacity * row_len];
     let mut next = 0usize; // row index
-    let mut copy = |ring: &mut [f32], next: &mut usize| {
+    let copy = |ring: &mut [f32], next: &mut usize| {
         let mut src = chunk;
         while !src.is_empty() {
             let room = (capacity - *next).min(src.len() / row_len);
@@ -764,7 +838,13 @@ fn copy_baseline(chunk: &[f32], row_len: usize, capacity: usize, seconds: f64) -
     copied as f64 / t0.elapsed().as_secs_f64()
 }
 
-fn bench_topology(name: &str, count: usize, envs_per_actor: usize, chunk_size: usize, capacity: usize) -> String {
+fn bench_topology(
+    name: &str,
+    count: usize,
+    envs_per_actor: usize,
+    chunk_size: usize,
+    capacity: usize,
+) -> String {
     format!(
         r#"# written by `shmrl bench`: no learner runs, so the actors must not throttle themselves
 [run]
@@ -809,8 +889,13 @@ struct FleetOutcome {
     received: u64,
     refused: u64,
     gap_chunks: u64,
-    lost: i64,
+    /// None when a publisher failed to report what it published.
+    lost: Option<i64>,
     acknowledged: bool,
+    /// Publishers that exited with an error (their reports are missing).
+    failures: Vec<String>,
+    /// Transitions the replay server took from each publisher during the window.
+    window_counts: Vec<u64>,
 }
 
 fn wait_stats(
@@ -830,7 +915,10 @@ fn wait_stats(
         }
         procs.check_alive()?;
         if Instant::now() >= deadline {
-            bail!("timed out after {:.0} s waiting for {what}", timeout.as_secs_f64());
+            bail!(
+                "timed out after {:.0} s waiting for {what}",
+                timeout.as_secs_f64()
+            );
         }
         if !node.wait(Duration::from_micros(250)) {
             bail!("interrupted");
@@ -853,7 +941,13 @@ fn watch(node: &RunNode, procs: &mut Procs, d: Duration) -> Result<()> {
 
 /// Starts a replay server and `count` publishers on a fresh run, measures the replay server's
 /// insert rate over `ctx.seconds` after a warm-up, stops everything and reconciles the reports.
-fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text: &str) -> Result<FleetOutcome> {
+fn run_fleet(
+    ctx: &Ctx,
+    name: &str,
+    kind: FleetKind,
+    count: usize,
+    topology_text: &str,
+) -> Result<FleetOutcome> {
     let dir = ctx.scratch.join(name);
     std::fs::create_dir_all(&dir)?;
     let topo_path = dir.join("topology.toml");
@@ -880,13 +974,20 @@ fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text
     let mut replay = Command::new(ctx.bin_dir.join("replay-server"));
     run_args(&mut replay);
     procs.spawn("replay-server", replay)?;
-    wait_stats(&stats, &node, &mut procs, Duration::from_secs(30), "the replay server", |_| true)?;
+    wait_stats(
+        &stats,
+        &node,
+        &mut procs,
+        Duration::from_secs(30),
+        "the replay server",
+        |_| true,
+    )?;
 
     let names: Vec<String> = (0..count).map(|i| format!("publisher-{i}")).collect();
     for (i, pname) in names.iter().enumerate() {
         let mut cmd = match kind {
             FleetKind::Synthetic => {
-                let mut c = Command::new(std::env::current_exe()?);
+                let mut c = Command::new(&ctx.shmrl_exe);
                 c.args(["bench", "publish"]);
                 c
             }
@@ -896,18 +997,44 @@ fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text
         cmd.arg("--index").arg(i.to_string());
         procs.spawn(pname, cmd)?;
     }
-    wait_stats(&stats, &node, &mut procs, Duration::from_secs(30), "every publisher's first chunk", |s| {
-        (0..count).all(|i| s.actors[i].transitions > 0)
-    })?;
+    wait_stats(
+        &stats,
+        &node,
+        &mut procs,
+        Duration::from_secs(30),
+        "the first chunk",
+        |s| s.total_inserted > 0,
+    )?;
+    // Not "every publisher's first chunk": iceoryx2 0.10's Subscriber::receive scans its
+    // publishers in connection order, so a saturated replay server may take nothing from a
+    // later publisher for as long as an earlier one keeps its queue non-empty. The per-publisher
+    // shares of the window are reported instead.
     // warm-up: the replay ring's pages get mapped, the processes reach their steady state
     watch(&node, &mut procs, Duration::from_secs_f64(1.0))?;
     let _ = latest(&stats);
-    let (t0, s0) = wait_stats(&stats, &node, &mut procs, Duration::from_secs(10), "fresh replay stats", |_| true)?;
+    let (t0, s0) = wait_stats(
+        &stats,
+        &node,
+        &mut procs,
+        Duration::from_secs(10),
+        "fresh replay stats",
+        |_| true,
+    )?;
     watch(&node, &mut procs, Duration::from_secs_f64(ctx.seconds))?;
     let _ = latest(&stats);
-    let (t1, s1) = wait_stats(&stats, &node, &mut procs, Duration::from_secs(10), "fresh replay stats", |_| true)?;
+    let (t1, s1) = wait_stats(
+        &stats,
+        &node,
+        &mut procs,
+        Duration::from_secs(10),
+        "fresh replay stats",
+        |_| true,
+    )?;
     let window_s = (t1 - t0).as_secs_f64();
     let rate = (s1.total_inserted - s0.total_inserted) as f64 / window_s;
+    let window_counts: Vec<u64> = (0..count)
+        .map(|i| s1.actors[i].transitions - s0.actors[i].transitions)
+        .collect();
 
     // Stop the publishers first (they wait for the replay server to confirm every chunk), then
     // the replay server (which writes replay.json).
@@ -917,25 +1044,43 @@ fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text
     }
     let mut published = 0u64;
     let mut acknowledged = true;
+    let mut failures = Vec::new();
     for (i, pname) in names.iter().enumerate() {
         let status = procs.wait(pname, Duration::from_secs(20))?;
         if !status.success() {
-            bail!("{pname} failed ({status}); its log:\n{}", procs.tail(pname));
+            // reported, not fatal: the window's rate is still measured; the loss count is not
+            let log = std::fs::read_to_string(procs.log_path(pname)).unwrap_or_default();
+            let why = log
+                .lines()
+                .find(|l| l.starts_with("Error:"))
+                .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
+                .unwrap_or("(empty log)");
+            failures.push(format!("{pname} exited with {status} on SIGINT: {why}"));
+            acknowledged = false;
+            continue;
         }
         let path = dir.join(format!("actor-{i}.json"));
         let v: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+            &std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?,
         )?;
         published += num(&v, "published")? as u64;
-        acknowledged &= v.get("acknowledged").and_then(|a| a.as_bool()).unwrap_or(false);
+        acknowledged &= v
+            .get("acknowledged")
+            .and_then(|a| a.as_bool())
+            .unwrap_or(false);
     }
     let status = procs.stop("replay-server", Duration::from_secs(20))?;
     if !status.success() {
-        bail!("replay-server failed ({status}); its log:\n{}", procs.tail("replay-server"));
+        bail!(
+            "replay-server failed ({status}); its log:\n{}",
+            procs.tail("replay-server")
+        );
     }
     let path = dir.join("replay.json");
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+    )?;
     let (mut received, mut refused, mut gap_chunks) = (0u64, 0u64, 0u64);
     for a in v
         .get("actors")
@@ -953,25 +1098,56 @@ fn run_fleet(ctx: &Ctx, name: &str, kind: FleetKind, count: usize, topology_text
         received,
         refused,
         gap_chunks,
-        lost: published as i64 - received as i64 - refused as i64,
+        lost: failures
+            .is_empty()
+            .then(|| published as i64 - received as i64 - refused as i64),
         acknowledged,
+        failures,
+        window_counts,
     })
 }
 
 fn fleet_note(report: &mut Report, stage: &str, f: &FleetOutcome) {
+    let lost = match f.lost {
+        Some(l) => l.to_string(),
+        None => "unknown".to_string(),
+    };
     report.note(format!(
-        "{stage}: {} over a {:.2} s window; reconciled at exit: published {} = received {} + refused {} + lost {} (sequence gaps: {} chunks; every publisher acknowledged: {})",
+        "{stage}: {} over a {:.2} s window; reconciled at exit: published {} = received {} + refused {} + lost {lost} (sequence gaps: {} chunks; every publisher acknowledged: {})",
         fmt_num(f.rate),
         f.window_s,
         f.published,
         f.received,
         f.refused,
-        f.lost,
         f.gap_chunks,
         f.acknowledged
     ));
-    if f.lost != 0 || f.gap_chunks != 0 {
-        report.note(format!("WARNING {stage}: {} transitions lost, {} chunks missing", f.lost, f.gap_chunks));
+    let total: u64 = f.window_counts.iter().sum();
+    if f.window_counts.len() > 1 && total > 0 {
+        let shares: Vec<String> = f
+            .window_counts
+            .iter()
+            .map(|&c| format!("{:.1} %", 100.0 * c as f64 / total as f64))
+            .collect();
+        report.note(format!(
+            "{stage}: share of the window per publisher: [{}]",
+            shares.join(", ")
+        ));
+        let fair = total as f64 / f.window_counts.len() as f64;
+        if f.window_counts.iter().any(|&c| (c as f64) < 0.1 * fair) {
+            report.note(format!(
+                "WARNING {stage}: a publisher got under 10 % of its fair share (the replay server's single subscriber drains its publishers in connection order; a saturated server starves the later ones — nothing is lost, they block under back-pressure)"
+            ));
+        }
+    }
+    for failure in &f.failures {
+        report.note(format!("WARNING {stage}: {failure}"));
+    }
+    if f.lost.is_some_and(|l| l != 0) || f.gap_chunks != 0 {
+        report.note(format!(
+            "WARNING {stage}: {lost} transitions lost, {} chunks missing",
+            f.gap_chunks
+        ));
     }
 }
 
@@ -999,17 +1175,35 @@ fn transport_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         let text = bench_topology("bench-transport", p, 1, ctx.chunk_size, ctx.capacity);
         let f = run_fleet(ctx, &stage, FleetKind::Synthetic, p, &text)?;
         fleet_note(report, &stage, &f);
-        report.push(Row::new(&stage, f.rate, "transitions/s", &copy_label, Some(copy_rate)));
+        report.push(Row::new(
+            &stage,
+            f.rate,
+            "transitions/s",
+            &copy_label,
+            Some(copy_rate),
+        ));
     }
 
     let step_rate = time_env("quadrotor", None, true, 10_000, ctx.seconds, 1)?.steps_per_s;
     let step_label = "in-process `quadrotor` env.step, random actions (1 thread, no IPC)";
     for p in [1usize, 2] {
         let stage = format!("actor_env_steps_{p}actor");
-        let text = bench_topology("bench-actors", p, ctx.actor_envs, ctx.actor_chunk_size, ctx.capacity);
+        let text = bench_topology(
+            "bench-actors",
+            p,
+            ctx.actor_envs,
+            ctx.actor_chunk_size,
+            ctx.capacity,
+        );
         let f = run_fleet(ctx, &stage, FleetKind::Actors, p, &text)?;
         fleet_note(report, &stage, &f);
-        report.push(Row::new(&stage, f.rate, "transitions/s", step_label, Some(step_rate)));
+        report.push(Row::new(
+            &stage,
+            f.rate,
+            "transitions/s",
+            step_label,
+            Some(step_rate),
+        ));
     }
     report.note(format!(
         "actor_env_steps: `actor` processes, {} envs each, chunks of {}, random actions (no learner, max_steps_ahead = 0)",
@@ -1053,12 +1247,51 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             "--threads".into(),
             "1".into(),
         ];
-        let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
-        rust_cmd.args(&args);
-        let rust = procs.run_json(&format!("tch-{stage}"), rust_cmd, timeout)?;
-        let mut torch_cmd = python_cmd(&ctx.torch_python, &script);
-        torch_cmd.args(&args);
-        let torch = procs.run_json(&format!("torch-{stage}"), torch_cmd, timeout);
+        // The two sides alternate (tch, PyTorch, tch, …), never concurrently; each side's best
+        // run counts, which keeps a busy neighbour on the shared cores from deciding the ratio.
+        let mut rust_runs = Vec::new();
+        let mut torch_runs = Vec::new();
+        let mut torch_error = None;
+        for rep in 0..ctx.repeats {
+            let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
+            rust_cmd.args(&args);
+            rust_runs.push(procs.run_json(&format!("tch-{stage}-{rep}"), rust_cmd, timeout)?);
+            if torch_error.is_none() {
+                let mut torch_cmd = python_cmd(&ctx.torch_python, &script);
+                torch_cmd.args(&args);
+                match procs.run_json(&format!("torch-{stage}-{rep}"), torch_cmd, timeout) {
+                    Ok(v) => torch_runs.push(v),
+                    Err(e) => torch_error = Some(e),
+                }
+            }
+        }
+        let best = |runs: &[serde_json::Value]| -> Result<Option<serde_json::Value>> {
+            let mut best: Option<(f64, &serde_json::Value)> = None;
+            for v in runs {
+                let x = num(v, "updates_per_s")?;
+                if best.is_none_or(|(b, _)| x > b) {
+                    best = Some((x, v));
+                }
+            }
+            Ok(best.map(|(_, v)| v.clone()))
+        };
+        let rust = best(&rust_runs)?.ok_or_else(|| anyhow!("no tch run"))?;
+        let torch = match (best(&torch_runs)?, torch_error) {
+            (Some(v), _) => Ok(v),
+            (None, Some(e)) => Err(e),
+            (None, None) => Err(anyhow!("no PyTorch run")),
+        };
+        let all = |runs: &[serde_json::Value]| {
+            runs.iter()
+                .map(|v| num(v, "updates_per_s").map(|x| format!("{x:.1}")))
+                .collect::<Result<Vec<_>>>()
+                .map(|v| v.join(", "))
+        };
+        report.note(format!(
+            "{stage}: updates/s of each run — tch [{}], PyTorch [{}]; the best of each is tabled",
+            all(&rust_runs)?,
+            all(&torch_runs)?
+        ));
         let figure = num(&rust, "updates_per_s")?;
         let label = format!("PyTorch (torch_updates.py, same update, 1 thread), obs {obs}, act {act}, [{hidden}], batch 256");
         let (baseline_figure, baseline) = match &torch {
@@ -1084,11 +1317,17 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             Err(_) => String::new(),
         };
         report.note(format!(
-            "{stage}: tch {} updates in {:.2} s{cpu_ratio}",
+            "{stage}: best tch run {} updates in {:.2} s{cpu_ratio}",
             num(&rust, "updates")?,
             num(&rust, "seconds")?
         ));
-        report.push(Row::new(&stage, figure, "updates/s", &baseline, baseline_figure));
+        report.push(Row::new(
+            &stage,
+            figure,
+            "updates/s",
+            &baseline,
+            baseline_figure,
+        ));
     }
     Ok(())
 }
@@ -1140,7 +1379,10 @@ fn publish(args: PublishArgs) -> Result<()> {
             return Ok(());
         }
         if waited.elapsed() > Duration::from_secs(60) {
-            bail!("no replay server answered on run {:?} within 60 s", args.run_id);
+            bail!(
+                "no replay server answered on run {:?} within 60 s",
+                args.run_id
+            );
         }
     };
     if stats.spec_hash != spec_hash {
@@ -1161,26 +1403,33 @@ fn publish(args: PublishArgs) -> Result<()> {
     };
     let t0 = Instant::now();
     loop {
-        if report.published_chunks % 8 == 0
+        if report.published_chunks.is_multiple_of(8)
             && (!node.keep_running() || t0.elapsed().as_secs_f64() > args.max_seconds)
         {
             break;
         }
-        let mut sample = publisher
-            .loan_slice_uninit(chunk.len())
-            .map_err(|e| anyhow!("loaning a transition chunk: {e:?}"))?;
-        *sample.user_header_mut() = TransitionHeader {
-            spec_hash,
-            actor_id: args.index as u32,
-            count: chunk_size as u32,
-            sequence: report.published_chunks,
-            obs_dim: obs_dim as u32,
-            action_dim: act_dim as u32,
-        };
-        sample
-            .write_from_slice(&chunk)
-            .send()
-            .map_err(|e| anyhow!("sending a transition chunk: {e:?}"))?;
+        // A signal (the SIGINT that stops this process) arriving while the send waits on a full
+        // queue (back-pressure) makes iceoryx2 return InternalError (EINTR) without delivering
+        // the chunk: send it again under the same sequence number.
+        let mut interrupted = 0;
+        loop {
+            let mut sample = publisher
+                .loan_slice_uninit(chunk.len())
+                .map_err(|e| anyhow!("loaning a transition chunk: {e:?}"))?;
+            *sample.user_header_mut() = TransitionHeader {
+                spec_hash,
+                actor_id: args.index as u32,
+                count: chunk_size as u32,
+                sequence: report.published_chunks,
+                obs_dim: obs_dim as u32,
+                action_dim: act_dim as u32,
+            };
+            match sample.write_from_slice(&chunk).send() {
+                Ok(_) => break,
+                Err(SendError::InternalError) if interrupted < 100 => interrupted += 1,
+                Err(e) => bail!("sending a transition chunk: {e:?}"),
+            }
+        }
         report.published_chunks += 1;
         report.published += chunk_size as u64;
     }

@@ -115,7 +115,8 @@ impl Progress {
     pub fn tick(&mut self) {
         let (t0, s0, u0) = self.last_rate;
         let dt = t0.elapsed().as_secs_f64();
-        if dt >= 1.0 {
+        // Rates over at least 2 s: actors pause and resume under the samples-per-insert limit.
+        if dt >= 2.0 {
             let steps = self.replay.map_or(0, |r| r.total_inserted);
             let updates = self.learner.map_or(0, |l| l.updates);
             self.rates = (

@@ -128,6 +128,9 @@ pub struct QuadrotorConfig {
     pub start_z_std: f64,
     /// Standard deviation of the start φ around 0 (rad).
     pub start_phi_std: f64,
+    /// Added to the reward of the step that enters the target box (any preset). 0 keeps the
+    /// preset as it is; a bonus that no hovering can beat makes arriving sturdier to learn.
+    pub success_bonus: f64,
     /// Reward preset: "shifted" (default) or "notebook".
     pub reward: RewardPreset,
     /// Velocity failure test: "abs" (default) or "notebook".
@@ -157,6 +160,7 @@ impl Default for QuadrotorConfig {
             start_z_mean: 10.0,
             start_z_std: 1.0,
             start_phi_std: 0.01,
+            success_bonus: 0.0,
             reward: RewardPreset::Shifted,
             velocity_check: VelocityCheck::Abs,
         }
@@ -238,6 +242,7 @@ impl QuadrotorConfig {
         }
         non_negative("start_z_std", self.start_z_std)?;
         non_negative("start_phi_std", self.start_phi_std)?;
+        non_negative("success_bonus", self.success_bonus)?;
         Ok(())
     }
 }
@@ -425,7 +430,7 @@ impl Core {
         let reward = match c.reward {
             RewardPreset::Notebook => notebook_reward,
             RewardPreset::Shifted => notebook_reward - 1.0,
-        };
+        } + if success { c.success_bonus } else { 0.0 };
         let terminated = success || failure;
         let truncated = !terminated && self.steps >= c.max_steps;
         Outcome {

@@ -115,3 +115,55 @@ fn actor_with_another_run_spec_is_refused_naming_both() {
     let report = read_json(&dir.join("replay.json"));
     assert_eq!(u(&report, "total_inserted"), 0);
 }
+
+fn iceoryx_segments() -> std::collections::BTreeSet<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("iox2_"))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
+    let before = iceoryx_segments();
+    let dir = scratch("ctrl-c");
+    let runs = dir.join("runs");
+    let mut launcher = Command::new(binary("shmrl"))
+        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", "ctrl-c"])
+        .args(["--runs-dir", runs.to_str().unwrap(), "--set", "run.learner_updates=1000000"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_dir = runs.join("ctrl-c");
+    // Wait until the learner is training (its first metrics rows appear every 100 updates).
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let rows = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
+        if rows.contains("losses/qf1_loss") {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the learner never started updating");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    unsafe { libc::kill(launcher.id() as i32, libc::SIGINT) };
+    let status = launcher.wait().unwrap();
+    assert!(status.success(), "launcher exit after Ctrl-C: {status}");
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(summary["stop_reason"], "interrupted (Ctrl-C)");
+    assert!(u(&summary, "learner_updates") >= 100);
+    for a in summary["actors"].as_array().unwrap() {
+        assert_eq!(u(a, "published"), u(a, "received") + u(a, "refused"), "{a}");
+    }
+    for f in ["checkpoints/last.safetensors", "checkpoints/best.safetensors", "learner.json"] {
+        assert!(run_dir.join(f).exists(), "{f} missing after Ctrl-C");
+    }
+    let after = iceoryx_segments();
+    let left: Vec<_> = after.difference(&before).collect();
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}

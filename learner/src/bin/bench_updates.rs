@@ -110,7 +110,7 @@ fn main() -> Result<()> {
                 flat.push(if rng.gen_bool(0.02) { 1.0 } else { 0.0 });
                 flat.push(0.0);
             }
-            flat.extend(std::iter::repeat(1.0f32).take(cli.batch));
+            flat.extend(std::iter::repeat_n(1.0f32, cli.batch));
             Batch::from_flat(&flat, cli.batch, cli.obs, cli.act, Device::Cpu)
         })
         .collect();

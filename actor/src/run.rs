@@ -90,7 +90,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let expected_layout = layout_hash(&layer_sizes);
 
     let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;
-    let transitions = node.transitions()?;
+    let transitions = node.transitions(index)?;
     let publisher = transitions
         .publisher_builder()
         .initial_max_slice_len(topo.actors.chunk_size * row_len)
@@ -180,10 +180,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             chunk[obs_dim + act_dim] = f32::NAN;
             report.nan_chunks_injected += 1;
         }
-        let mut sample = publisher
-            .loan_slice_uninit(chunk.len())
-            .map_err(|e| anyhow::anyhow!("loaning a transition chunk: {e:?}"))?;
-        *sample.user_header_mut() = TransitionHeader {
+        let header = TransitionHeader {
             spec_hash,
             actor_id: index as u32,
             count: count as u32,
@@ -191,10 +188,24 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             obs_dim: obs_dim as u32,
             action_dim: act_dim as u32,
         };
-        sample
-            .write_from_slice(chunk)
-            .send()
-            .map_err(|e| anyhow::anyhow!("sending a transition chunk: {e:?}"))?;
+        // A signal arriving while a send waits on a full queue interrupts it undelivered;
+        // send the chunk again under the same sequence number.
+        let mut attempt = 0;
+        loop {
+            let mut sample = publisher
+                .loan_slice_uninit(chunk.len())
+                .map_err(|e| anyhow::anyhow!("loaning a transition chunk: {e:?}"))?;
+            *sample.user_header_mut() = header;
+            match sample.write_from_slice(chunk).send() {
+                Ok(_) => break,
+                Err(e) if attempt < 100 => {
+                    attempt += 1;
+                    tracing::debug!("resending chunk {} after {e:?}", header.sequence);
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => anyhow::bail!("sending transition chunk {}: {e:?}", header.sequence),
+            }
+        }
         report.published_chunks += 1;
         report.published += count as u64;
         chunk.clear();

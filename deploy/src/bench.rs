@@ -1356,7 +1356,7 @@ fn publish(args: PublishArgs) -> Result<()> {
     let chunk = synthetic_chunk(chunk_size, obs_dim, act_dim, args.index as u64 + 1);
 
     let node = RunNode::create(&args.run_id, &format!("bench-publisher-{}", args.index))?;
-    let transitions = node.transitions()?;
+    let transitions = node.transitions(args.index)?;
     let publisher = transitions
         .publisher_builder()
         .initial_max_slice_len(chunk.len())

@@ -61,22 +61,33 @@ pub const LQR_NOTEBOOK_ACTION_DIM: usize = 12;
 /// Reward preset. With `d = ‖(y, z) − (y_t, z_t)‖ / 100` after the update:
 ///
 /// - `notebook`: `r = 1 − d^0.4`, minus 0.25 unless at the target (success), −50 on failure.
-/// - `shifted` (default): the notebook's reward − 1 on every step: `−d^0.4 − 0.25` off target,
+/// - `shifted`: the notebook's reward − 1 on every step: `−d^0.4 − 0.25` off target,
 ///   `−d^0.4` at the target, −51 on failure.
+/// - `arrival` (default): `shifted` plus a bonus of +50 on the step that enters the box.
 ///
 /// Why the default is shifted (reference/quadrotor.md, "It rewards hovering, not arriving"):
 /// the notebook's reward pays ≈ +0.6–0.7 for every step spent hovering beside the target, while
 /// arriving pays ≈ 0.95 once and ends the episode, so under γ = 0.99 hovering (≈ 68) beats
 /// arriving (≈ 1) and trained policies learn to hover. Shifting by −1 makes every step cost, so
 /// ending the episode at the target is optimal under γ = 0.99 (measured: TD3 ≥ 95 % success at
-/// ≈ 80 k env steps).
+/// ≈ 80 k env steps). The shift alone leaves a thin margin (arriving ≈ −32 against crashing
+/// early ≈ −50, discounted) and a weak signal near the box, where `d^0.4` barely changes; the
+/// arrival bonus makes entering the box clearly the best outcome. Measured on the 2-core
+/// topology, TD3, seed 2: best greedy success 0.22 after 86 k updates with `shifted`, 1.00 with
+/// `arrival` (README, "Results").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum RewardPreset {
     #[default]
+    Arrival,
     Shifted,
     Notebook,
 }
+
+/// Bonus of the `arrival` preset on entering the target box: more than the failure penalty's
+/// magnitude is not needed; it only has to make arriving worth clearly more than any hovering,
+/// which under the −1 shift never earns a positive step.
+pub const ARRIVAL_BONUS: f64 = 50.0;
 
 /// Velocity failure test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -161,7 +172,7 @@ impl Default for QuadrotorConfig {
             start_z_std: 1.0,
             start_phi_std: 0.01,
             success_bonus: 0.0,
-            reward: RewardPreset::Shifted,
+            reward: RewardPreset::Arrival,
             velocity_check: VelocityCheck::Abs,
         }
     }
@@ -430,6 +441,8 @@ impl Core {
         let reward = match c.reward {
             RewardPreset::Notebook => notebook_reward,
             RewardPreset::Shifted => notebook_reward - 1.0,
+            RewardPreset::Arrival if success => notebook_reward - 1.0 + ARRIVAL_BONUS,
+            RewardPreset::Arrival => notebook_reward - 1.0,
         } + if success { c.success_bonus } else { 0.0 };
         let terminated = success || failure;
         let truncated = !terminated && self.steps >= c.max_steps;

@@ -92,12 +92,15 @@ impl RunNode {
         self.node.wait(cycle).is_ok()
     }
 
-    pub fn transitions(&self) -> Result<SliceService<TransitionHeader>, ChannelError> {
+    /// One service per actor: a subscriber's `receive` serves its publishers in connection
+    /// order, so one shared service lets a saturating first actor starve the others. With one
+    /// service each, the replay server takes from every actor in turn.
+    pub fn transitions(&self, actor: usize) -> Result<SliceService<TransitionHeader>, ChannelError> {
         self.node
-            .service_builder(&self.name(TRANSITIONS)?)
+            .service_builder(&self.name(&format!("{TRANSITIONS}/{actor}"))?)
             .publish_subscribe::<[f32]>()
             .user_header::<TransitionHeader>()
-            .max_publishers(MAX_ACTORS + 8)
+            .max_publishers(4)
             .max_subscribers(4)
             .max_nodes(MAX_ACTORS + 16)
             .subscriber_max_buffer_size(TRANSITION_QUEUE)

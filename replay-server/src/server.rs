@@ -63,12 +63,16 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let mut ingest = Ingest::new(spec_hash, obs_dim, act_dim);
 
     let node = RunNode::create(&args.run_id, "replay-server")?;
-    let transitions = node
-        .transitions()?
-        .subscriber_builder()
-        .buffer_size(shmrl_proto::channels::TRANSITION_QUEUE)
-        .create()
-        .map_err(|e| anyhow!("transition subscriber: {e:?}"))?;
+    let mut transitions = Vec::with_capacity(topo.actors.count);
+    for actor in 0..topo.actors.count {
+        transitions.push(
+            node.transitions(actor)?
+                .subscriber_builder()
+                .buffer_size(shmrl_proto::channels::TRANSITION_QUEUE)
+                .create()
+                .map_err(|e| anyhow!("transition subscriber of actor {actor}: {e:?}"))?,
+        );
+    }
     let requests = node
         .sample_requests()?
         .subscriber_builder()
@@ -114,14 +118,18 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let mut iteration = 0u64;
 
     let drain = |buffer: &mut RingBuffer, ingest: &mut Ingest, sampler: &mut Box<dyn Sampler>, limit: usize| -> Result<usize> {
+        // Round-robin over the actors, at most `limit` chunks from each.
         let mut n = 0;
-        while n < limit {
-            let Some(sample) = transitions
+        for (actor, subscriber) in transitions.iter().enumerate() {
+          let mut taken = 0;
+          while taken < limit {
+            let Some(sample) = subscriber
                 .receive()
-                .map_err(|e| anyhow!("receiving transitions: {e:?}"))?
+                .map_err(|e| anyhow!("receiving transitions of actor {actor}: {e:?}"))?
             else {
                 break;
             };
+            taken += 1;
             n += 1;
             let payload = sample.payload();
             if let Ok(accepted) = ingest.check(sample.user_header(), payload) {
@@ -131,6 +139,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
                     });
                 }
             }
+          }
         }
         Ok(n)
     };
@@ -140,7 +149,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         if iteration.is_multiple_of(64) && !node.keep_running() {
             break;
         }
-        let received = drain(&mut buffer, &mut ingest, &mut sampler, 256)?;
+        let received = drain(&mut buffer, &mut ingest, &mut sampler, 64)?;
         dirty |= received > 0;
 
         while let Some(req) = requests

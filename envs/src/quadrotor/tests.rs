@@ -262,9 +262,32 @@ fn reward_notebook_preset() {
 }
 
 #[test]
-fn reward_shifted_preset_is_default() {
-    assert_eq!(QuadrotorConfig::default().reward, RewardPreset::Shifted);
+fn reward_arrival_preset_is_default_and_adds_the_bonus_only_on_arrival() {
+    assert_eq!(QuadrotorConfig::default().reward, RewardPreset::Arrival);
     let mut env = Quadrotor::default();
+    let step = step_from(&mut env, [50.0, 10.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25)).abs() < 1e-12);
+    let step = step_from(&mut env, [0.06, 10.08, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!(step.info.success);
+    assert!((step.reward - (50.0 - 0.001f64.powf(0.4))).abs() < 1e-12);
+    let step = step_from(&mut env, [1.0, -1.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!(step.info.crashed);
+    assert_eq!(step.reward, -51.0);
+    // success_bonus adds on top of any preset, only on arrival
+    let mut env = quad(QuadrotorConfig {
+        reward: RewardPreset::Notebook,
+        success_bonus: 10.0,
+        ..QuadrotorConfig::default()
+    });
+    let step = step_from(&mut env, [0.06, 10.08, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!((step.reward - (11.0 - 0.001f64.powf(0.4))).abs() < 1e-12);
+    let step = step_from(&mut env, [50.0, 10.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!((step.reward - (1.0 - 0.5f64.powf(0.4) - 0.25)).abs() < 1e-12);
+}
+
+#[test]
+fn reward_shifted_preset() {
+    let mut env = with_reward(RewardPreset::Shifted);
     let step = step_from(&mut env, [50.0, 10.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
     assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25)).abs() < 1e-12);
     let step = step_from(&mut env, [0.06, 10.08, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);

@@ -140,8 +140,16 @@ fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
 
 impl Policy for MlpPolicy {
     fn act(&mut self, obs: &[f32], batch: usize, actions: &mut [f32]) {
-        assert_eq!(obs.len(), batch * self.input_dim(), "observation batch size");
-        assert_eq!(actions.len(), batch * self.output_dim(), "action batch size");
+        assert_eq!(
+            obs.len(),
+            batch * self.input_dim(),
+            "observation batch size"
+        );
+        assert_eq!(
+            actions.len(),
+            batch * self.output_dim(),
+            "action batch size"
+        );
         // Column-major [in × batch]: each observation row becomes one column, no copy of layout.
         let input = DMatrix::from_column_slice(self.input_dim(), batch, obs);
         if self.scratch.len() != self.layers.len() || self.scratch[0].ncols() != batch {

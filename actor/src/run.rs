@@ -79,7 +79,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let act_dim = action_space.dim();
     let (low, high) = match &action_space {
         Space::Box { low, high } => (low.clone(), high.clone()),
-        Space::Discrete(_) => bail!("env {}: discrete actions need a Q-learning actor", topo.env.id),
+        Space::Discrete(_) => bail!(
+            "env {}: discrete actions need a Q-learning actor",
+            topo.env.id
+        ),
     };
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
@@ -131,7 +134,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         }
         stats = latest(&replay_stats);
         if waited.elapsed() > Duration::from_secs(60) {
-            bail!("no replay server answered on run {:?} within 60 s", args.run_id);
+            bail!(
+                "no replay server answered on run {:?} within 60 s",
+                args.run_id
+            );
         }
     }
     let stats = stats.unwrap();
@@ -175,7 +181,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             return Ok(());
         }
         let count = chunk.len() / row_len;
-        if args.inject_nan_every > 0 && (report.published_chunks + 1).is_multiple_of(args.inject_nan_every)
+        if args.inject_nan_every > 0
+            && (report.published_chunks + 1).is_multiple_of(args.inject_nan_every)
         {
             chunk[obs_dim + act_dim] = f32::NAN;
             report.nan_chunks_injected += 1;
@@ -252,7 +259,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
                 + allowed_ahead as f64;
             // The replay statistics lag behind; this actor's own count times the fleet size
             // is exact for its share and reacts at once.
-            let fleet = (fleet_inserted as f64).max((report.published * topo.actors.count as u64) as f64);
+            let fleet =
+                (fleet_inserted as f64).max((report.published * topo.actors.count as u64) as f64);
             if fleet > allowed {
                 send_chunk(&mut chunk, &mut report)?;
                 if !node.wait(Duration::from_micros(500)) {

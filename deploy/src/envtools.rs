@@ -21,8 +21,10 @@ pub fn env_params(assignments: &[String]) -> Result<toml::Table> {
 }
 
 fn read_json_file(path: &Path, what: &str) -> Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {what} {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{what} {}: not valid JSON", path.display()))
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {what} {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{what} {}: not valid JSON", path.display()))
 }
 
 fn numbers(v: &Value, what: &str) -> Result<Vec<f64>> {
@@ -30,7 +32,10 @@ fn numbers(v: &Value, what: &str) -> Result<Vec<f64>> {
         .ok_or_else(|| anyhow!("{what}: expected a list of numbers, got {v}"))?
         .iter()
         .enumerate()
-        .map(|(i, x)| x.as_f64().ok_or_else(|| anyhow!("{what}[{i}]: {x} is not a number")))
+        .map(|(i, x)| {
+            x.as_f64()
+                .ok_or_else(|| anyhow!("{what}[{i}]: {x} is not a number"))
+        })
         .collect()
 }
 
@@ -59,7 +64,9 @@ pub fn trace(env_id: &str, params: &toml::Table, init: &Path, actions: &Path) ->
             s.extend(numbers(o.get("qvel").unwrap_or(&json!([])), "--init.qvel")?);
             s
         }
-        other => bail!("--init: expected a list, {{\"state\": [...]}} or {{\"qpos\", \"qvel\"}}, got {other}"),
+        other => bail!(
+            "--init: expected a list, {{\"state\": [...]}} or {{\"qpos\", \"qvel\"}}, got {other}"
+        ),
     };
     let mut obs = vec![0.0f32; env.observation_space().dim()];
     env.set_state(&state, &mut obs)?;
@@ -117,10 +124,16 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
         })),
         "zero" => Ok(Box::new(ConstantPolicy(vec![0.0; space.dim()]))),
         s if s.starts_with("constant:") => {
-            let values: Result<Vec<f32>, _> = s["constant:".len()..].split(',').map(str::parse).collect();
-            let values = values.map_err(|e| anyhow!("--policy {s:?}: {e}; expected constant:a,b,…"))?;
+            let values: Result<Vec<f32>, _> =
+                s["constant:".len()..].split(',').map(str::parse).collect();
+            let values =
+                values.map_err(|e| anyhow!("--policy {s:?}: {e}; expected constant:a,b,…"))?;
             if values.len() != space.dim() {
-                bail!("--policy {s:?}: {} values, expected {} (the action dimension)", values.len(), space.dim());
+                bail!(
+                    "--policy {s:?}: {} values, expected {} (the action dimension)",
+                    values.len(),
+                    space.dim()
+                );
             }
             Ok(Box::new(ConstantPolicy(values)))
         }
@@ -149,7 +162,10 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
         if best.with_extension("safetensors").exists() {
             return Ok(best);
         }
-        bail!("{}: a folder without checkpoints/best.safetensors", path.display());
+        bail!(
+            "{}: a folder without checkpoints/best.safetensors",
+            path.display()
+        );
     }
     let stem = match path.extension().and_then(|e| e.to_str()) {
         Some("safetensors") | Some("json") => path.with_extension(""),
@@ -164,7 +180,13 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
     Ok(stem)
 }
 
-pub fn rollout(env_id: &str, params: &toml::Table, policy: &str, episodes: usize, seed: u64) -> Result<Value> {
+pub fn rollout(
+    env_id: &str,
+    params: &toml::Table,
+    policy: &str,
+    episodes: usize,
+    seed: u64,
+) -> Result<Value> {
     let make_env = || shmrl_envs::make(env_id, params);
     let probe = make_env()?;
     let mut policy = make_policy(policy, probe.as_ref(), seed)?;

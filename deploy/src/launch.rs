@@ -48,7 +48,13 @@ struct Proc {
 const MAX_ACTOR_RESTARTS: u32 = 3;
 
 impl Proc {
-    fn spawn(role: &str, binary: &Path, args: Vec<String>, cpu: Option<usize>, log: PathBuf) -> Result<Proc> {
+    fn spawn(
+        role: &str,
+        binary: &Path,
+        args: Vec<String>,
+        cpu: Option<usize>,
+        log: PathBuf,
+    ) -> Result<Proc> {
         let child = spawn_child(binary, &args, cpu, &log)?;
         Ok(Proc {
             role: role.to_string(),
@@ -116,7 +122,10 @@ impl Proc {
 
 fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -> Result<Child> {
     if !binary.exists() {
-        bail!("{} not found: build it with `cargo build --release` (deploy/run does)", binary.display());
+        bail!(
+            "{} not found: build it with `cargo build --release` (deploy/run does)",
+            binary.display()
+        );
     }
     let out = std::fs::OpenOptions::new()
         .create(true)
@@ -163,7 +172,12 @@ pub fn timestamp() -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + (m <= 2) as i64;
-    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, (rem / 60) % 60, rem % 60)
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
 }
 
 /// Loads and validates a topology, including its env section (which only the env crate knows).
@@ -178,10 +192,14 @@ pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, usi
 pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let started = Instant::now();
     let (topology, obs_dim, act_dim) = load_topology(&opts.topology_path, &opts.overrides)?;
-    let run_id = opts
-        .run_id
-        .clone()
-        .unwrap_or_else(|| format!("{}-s{}-{}", topology.run.name, topology.run.seed, timestamp()));
+    let run_id = opts.run_id.clone().unwrap_or_else(|| {
+        format!(
+            "{}-s{}-{}",
+            topology.run.name,
+            topology.run.seed,
+            timestamp()
+        )
+    });
     let run_dir = opts.runs_dir.join(&run_id);
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -236,11 +254,17 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
             break;
         }
         if let Some(status) = replay.poll() {
-            bail!("replay-server exited during start-up ({status}):\n{}", replay.log_tail());
+            bail!(
+                "replay-server exited during start-up ({status}):\n{}",
+                replay.log_tail()
+            );
         }
         if waited.elapsed() > Duration::from_secs(60) || !node.wait(Duration::from_millis(5)) {
             replay.stop(Duration::from_secs(5));
-            bail!("replay-server not ready within 60 s:\n{}", replay.log_tail());
+            bail!(
+                "replay-server not ready within 60 s:\n{}",
+                replay.log_tail()
+            );
         }
     }
     let mut learner = Proc::spawn(
@@ -290,12 +314,18 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         progress.tick();
         if let Some(status) = learner.poll() {
             if !status.success() {
-                failure = Some(format!("learner failed ({status}):\n{}", learner.log_tail()));
+                failure = Some(format!(
+                    "learner failed ({status}):\n{}",
+                    learner.log_tail()
+                ));
             }
             break;
         }
         if let Some(status) = replay.poll() {
-            failure = Some(format!("replay-server failed ({status}):\n{}", replay.log_tail()));
+            failure = Some(format!(
+                "replay-server failed ({status}):\n{}",
+                replay.log_tail()
+            ));
             break;
         }
         for actor in actors.iter_mut() {
@@ -333,10 +363,16 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let replay_status = replay.stop(Duration::from_secs(20));
     let train_end = Instant::now();
     if failure.is_none() && !learner_status.success() {
-        failure = Some(format!("learner failed ({learner_status}):\n{}", learner.log_tail()));
+        failure = Some(format!(
+            "learner failed ({learner_status}):\n{}",
+            learner.log_tail()
+        ));
     }
     if !replay_status.success() && failure.is_none() {
-        failure = Some(format!("replay-server failed ({replay_status}):\n{}", replay.log_tail()));
+        failure = Some(format!(
+            "replay-server failed ({replay_status}):\n{}",
+            replay.log_tail()
+        ));
     }
 
     let restarts: Vec<u32> = actors.iter().map(|a| a.restarts).collect();
@@ -352,7 +388,10 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         plots: opts.plots,
     })?;
     if let Some(f) = failure {
-        bail!("run {run_id} failed: {f}\n(summary: {})", run_dir.join("summary.json").display());
+        bail!(
+            "run {run_id} failed: {f}\n(summary: {})",
+            run_dir.join("summary.json").display()
+        );
     }
     Ok(RunOutcome { run_dir, summary })
 }

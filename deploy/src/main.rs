@@ -114,9 +114,9 @@ fn main() -> Result<()> {
             };
             let mut actor_extra_args = Vec::new();
             for a in actor_args {
-                let (idx, args) = a
-                    .split_once(':')
-                    .ok_or_else(|| anyhow::anyhow!("--actor-args {a:?}: expected INDEX:ARG,ARG…"))?;
+                let (idx, args) = a.split_once(':').ok_or_else(|| {
+                    anyhow::anyhow!("--actor-args {a:?}: expected INDEX:ARG,ARG…")
+                })?;
                 actor_extra_args.push((idx.parse()?, args.split(',').map(String::from).collect()));
             }
             let outcome = launch::launch(launch::LaunchOptions {
@@ -136,7 +136,10 @@ fn main() -> Result<()> {
             target,
             episodes,
             seed,
-        } => println!("{}", serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?),
+        } => println!(
+            "{}",
+            serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?
+        ),
         Cmd::Bench { args } => shmrl_deploy::bench::main(args)?,
         Cmd::Env { command } => match command {
             EnvCmd::Trace {
@@ -155,7 +158,13 @@ fn main() -> Result<()> {
                 seed,
                 params,
             } => {
-                let out = envtools::rollout(&env, &envtools::env_params(&params)?, &policy, episodes, seed)?;
+                let out = envtools::rollout(
+                    &env,
+                    &envtools::env_params(&params)?,
+                    &policy,
+                    episodes,
+                    seed,
+                )?;
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         },

@@ -84,9 +84,9 @@ impl Progress {
     pub fn line(&self) -> String {
         let steps = self.replay.map_or(0, |r| r.total_inserted);
         let updates = self.learner.map_or(0, |l| l.updates);
-        let fill = self
-            .replay
-            .map_or(0.0, |r| 100.0 * r.buffer_len as f64 / r.capacity.max(1) as f64);
+        let fill = self.replay.map_or(0.0, |r| {
+            100.0 * r.buffer_len as f64 / r.capacity.max(1) as f64
+        });
         let n = self.recent.len().max(1) as f64;
         let mean_return = self.recent.iter().map(|r| r.0).sum::<f64>() / n;
         let success = self.recent.iter().filter(|r| r.1).count() as f64 / n;
@@ -94,7 +94,10 @@ impl Progress {
             if l.evals == 0 {
                 "-".into()
             } else {
-                format!("{:.2} (best {:.2})", l.last_eval_success, l.best_eval_success)
+                format!(
+                    "{:.2} (best {:.2})",
+                    l.last_eval_success, l.best_eval_success
+                )
             }
         });
         format!(

@@ -37,7 +37,10 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
     let learner = read_json(&dir.join("learner.json")).unwrap_or(Value::Null);
     let replay = read_json(&dir.join("replay.json")).unwrap_or(Value::Null);
     let empty = Vec::new();
-    let replay_actors = replay.get("actors").and_then(Value::as_array).unwrap_or(&empty);
+    let replay_actors = replay
+        .get("actors")
+        .and_then(Value::as_array)
+        .unwrap_or(&empty);
 
     let mut actors = Vec::new();
     let mut env_steps = 0u64;
@@ -71,7 +74,11 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
     let best = dir.join("checkpoints").join("best");
     let eval = if best.with_extension("safetensors").exists() {
         let mut policy = MlpPolicy::from_checkpoint(&best)?;
-        let seeds = eval_seeds(topo.run.seed, "final-eval", topo.run.final_eval_episodes as usize);
+        let seeds = eval_seeds(
+            topo.run.seed,
+            "final-eval",
+            topo.run.final_eval_episodes as usize,
+        );
         let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
         let stats = evaluate(&make_env, &mut policy, &seeds, 5)?;
         let trajectories = json!({
@@ -80,7 +87,10 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
             "seeds": &seeds[..seeds.len().min(5)],
             "episodes": stats.trajectories,
         });
-        std::fs::write(dir.join("trajectories.json"), serde_json::to_string(&trajectories)?)?;
+        std::fs::write(
+            dir.join("trajectories.json"),
+            serde_json::to_string(&trajectories)?,
+        )?;
         json!({
             "episodes": stats.episodes,
             "mean_return": stats.mean_return,
@@ -138,7 +148,11 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
 fn plot(dir: &Path) {
     let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/plot_run.py");
-    match std::process::Command::new(&python).arg(script).arg(dir).output() {
+    match std::process::Command::new(&python)
+        .arg(script)
+        .arg(dir)
+        .output()
+    {
         Ok(out) if out.status.success() => {}
         Ok(out) => eprintln!(
             "plots skipped: {python} {script} failed:\n{}",

@@ -63,7 +63,8 @@ pub const LQR_NOTEBOOK_ACTION_DIM: usize = 12;
 /// - `notebook`: `r = 1 − d^0.4`, minus 0.25 unless at the target (success), −50 on failure.
 /// - `shifted`: the notebook's reward − 1 on every step: `−d^0.4 − 0.25` off target,
 ///   `−d^0.4` at the target, −51 on failure.
-/// - `arrival` (default): `shifted` plus a bonus of +50 on the step that enters the box.
+/// - `arrival` (default): `shifted` with a bonus of +50 on the step that enters the box and
+///   −100 on failure.
 ///
 /// Why the default is shifted (reference/quadrotor.md, "It rewards hovering, not arriving"):
 /// the notebook's reward pays ≈ +0.6–0.7 for every step spent hovering beside the target, while
@@ -84,10 +85,16 @@ pub enum RewardPreset {
     Notebook,
 }
 
-/// Bonus of the `arrival` preset on entering the target box: more than the failure penalty's
-/// magnitude is not needed; it only has to make arriving worth clearly more than any hovering,
-/// which under the −1 shift never earns a positive step.
+/// Bonus of the `arrival` preset on entering the target box: it only has to make arriving worth
+/// clearly more than any hovering, which under the −1 shift never earns a positive step.
 pub const ARRIVAL_BONUS: f64 = 50.0;
+
+/// Failure reward of the `arrival` preset. Under the shift alone a crash within ten steps
+/// (≈ −51 discounted) costs about as much as hovering 2 m off for the whole episode (≈ −46 at
+/// γ = 0.99), and TD3 was seen settling on crashing at once (seed 1: greedy crash after 15 steps
+/// for 67 k updates). −100 is more than the costliest arrival (a PD controller's, ≈ −72
+/// undiscounted), so surviving pays before arriving is found.
+pub const ARRIVAL_FAILURE_REWARD: f64 = -100.0;
 
 /// Velocity failure test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -441,6 +448,7 @@ impl Core {
         let reward = match c.reward {
             RewardPreset::Notebook => notebook_reward,
             RewardPreset::Shifted => notebook_reward - 1.0,
+            RewardPreset::Arrival if failure => ARRIVAL_FAILURE_REWARD,
             RewardPreset::Arrival if success => notebook_reward - 1.0 + ARRIVAL_BONUS,
             RewardPreset::Arrival => notebook_reward - 1.0,
         } + if success { c.success_bonus } else { 0.0 };

@@ -54,7 +54,8 @@ struct Metrics {
 
 impl Metrics {
     fn create(path: &std::path::Path) -> Result<Metrics> {
-        let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = std::io::BufWriter::new(file);
         writeln!(out, "wall_s,updates,env_steps,name,value")?;
         Ok(Metrics {
@@ -79,7 +80,9 @@ fn device(name: &str) -> Result<tch::Device> {
             let n = other
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse().ok())
-                .ok_or_else(|| anyhow!("learner.device {other:?}: expected \"cpu\", \"cuda\" or \"cuda:N\""))?;
+                .ok_or_else(|| {
+                    anyhow!("learner.device {other:?}: expected \"cpu\", \"cuda\" or \"cuda:N\"")
+                })?;
             Ok(tch::Device::Cuda(n))
         }
     }
@@ -93,7 +96,10 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let device = device(&cfg.device)?;
     if let tch::Device::Cuda(n) = device {
         if !tch::Cuda::is_available() || n >= tch::Cuda::device_count() as usize {
-            bail!("learner.device {:?}: no such CUDA device on this machine", cfg.device);
+            bail!(
+                "learner.device {:?}: no such CUDA device on this machine",
+                cfg.device
+            );
         }
     }
     let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
@@ -176,7 +182,10 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let waited = Instant::now();
     while request_service.dynamic_config().number_of_subscribers() == 0 {
         if !node.wait(Duration::from_millis(2)) {
-            bail!("stopped before the replay server of run {:?} appeared", args.run_id);
+            bail!(
+                "stopped before the replay server of run {:?} appeared",
+                args.run_id
+            );
         }
         if waited.elapsed() > Duration::from_secs(60) {
             bail!("no replay server on run {:?} within 60 s", args.run_id);
@@ -289,7 +298,12 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
                 let (t0, u0) = last_sps;
                 let dt = t0.elapsed().as_secs_f64();
                 if dt > 0.0 {
-                    metrics.log(updates, total_inserted, "charts/updates_per_second", (updates - u0) as f64 / dt);
+                    metrics.log(
+                        updates,
+                        total_inserted,
+                        "charts/updates_per_second",
+                        (updates - u0) as f64 / dt,
+                    );
                 }
                 last_sps = (Instant::now(), updates);
             }
@@ -306,9 +320,24 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
                     mean_return: stats.mean_return,
                     mean_length: stats.mean_length,
                 };
-                metrics.log(updates, total_inserted, "eval/success_rate", stats.success_rate);
-                metrics.log(updates, total_inserted, "eval/mean_return", stats.mean_return);
-                metrics.log(updates, total_inserted, "eval/mean_length", stats.mean_length);
+                metrics.log(
+                    updates,
+                    total_inserted,
+                    "eval/success_rate",
+                    stats.success_rate,
+                );
+                metrics.log(
+                    updates,
+                    total_inserted,
+                    "eval/mean_return",
+                    stats.mean_return,
+                );
+                metrics.log(
+                    updates,
+                    total_inserted,
+                    "eval/mean_length",
+                    stats.mean_length,
+                );
                 last_eval = (stats.success_rate, stats.mean_return);
                 let better = best.as_ref().is_none_or(|b| {
                     (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
@@ -340,10 +369,25 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         while let Ok(Some(ep)) = episodes.receive() {
             let ep = *ep.payload();
             let updates = algorithm.updates();
-            metrics.log(updates, total_inserted, "charts/episodic_return", ep.episode_return);
-            metrics.log(updates, total_inserted, "charts/episodic_length", ep.length as f64);
+            metrics.log(
+                updates,
+                total_inserted,
+                "charts/episodic_return",
+                ep.episode_return,
+            );
+            metrics.log(
+                updates,
+                total_inserted,
+                "charts/episodic_length",
+                ep.length as f64,
+            );
             metrics.log(updates, total_inserted, "charts/success", ep.success as f64);
-            metrics.log(updates, total_inserted, "charts/exploration_sigma", ep.exploration_sigma as f64);
+            metrics.log(
+                updates,
+                total_inserted,
+                "charts/exploration_sigma",
+                ep.exploration_sigma as f64,
+            );
         }
         if last_status.elapsed() >= Duration::from_millis(100) {
             let _ = status_publisher.send_copy(LearnerStatus {
@@ -379,8 +423,18 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             mean_return: stats.mean_return,
             mean_length: stats.mean_length,
         };
-        metrics.log(updates, total_inserted, "eval/success_rate", stats.success_rate);
-        metrics.log(updates, total_inserted, "eval/mean_return", stats.mean_return);
+        metrics.log(
+            updates,
+            total_inserted,
+            "eval/success_rate",
+            stats.success_rate,
+        );
+        metrics.log(
+            updates,
+            total_inserted,
+            "eval/mean_return",
+            stats.mean_return,
+        );
         let better = best.as_ref().is_none_or(|b| {
             (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
         });

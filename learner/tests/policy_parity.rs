@@ -11,7 +11,12 @@ fn config(text: &str) -> AlgorithmConfig {
     toml::from_str(text).unwrap()
 }
 
-fn max_difference(algorithm: &dyn shmrl_learner::algorithms::Algorithm, policy: &mut MlpPolicy, obs_dim: usize, act_dim: usize) -> f32 {
+fn max_difference(
+    algorithm: &dyn shmrl_learner::algorithms::Algorithm,
+    policy: &mut MlpPolicy,
+    obs_dim: usize,
+    act_dim: usize,
+) -> f32 {
     let batch = 64;
     tch::manual_seed(11);
     // Large inputs drive the hidden units well past zero and the tanh into saturation.
@@ -30,9 +35,21 @@ fn max_difference(algorithm: &dyn shmrl_learner::algorithms::Algorithm, policy: 
 #[test]
 fn nalgebra_forward_equals_tch_forward() {
     for (text, obs_dim, act_dim) in [
-        ("name = \"td3\"\nactor_hidden = [128, 128]\nactor_output_init = 0.5", 9, 2),
-        ("name = \"ddpg\"\nactor_hidden = [400, 300]\nactor_output_init = 0.5", 17, 6),
-        ("name = \"ddpg\"\nactor_hidden = [128, 128, 256, 256, 512, 512, 512]", 9, 1),
+        (
+            "name = \"td3\"\nactor_hidden = [128, 128]\nactor_output_init = 0.5",
+            9,
+            2,
+        ),
+        (
+            "name = \"ddpg\"\nactor_hidden = [400, 300]\nactor_output_init = 0.5",
+            17,
+            6,
+        ),
+        (
+            "name = \"ddpg\"\nactor_hidden = [128, 128, 256, 256, 512, 512, 512]",
+            9,
+            1,
+        ),
     ] {
         let algorithm = build(&config(text), obs_dim, act_dim, Device::Cpu, 5);
         let sizes = algorithm.policy_layer_sizes();
@@ -44,11 +61,22 @@ fn nalgebra_forward_equals_tch_forward() {
 
 #[test]
 fn checkpoint_policy_read_without_libtorch_matches() {
-    let algorithm = build(&config("name = \"td3\"\nactor_hidden = [32, 16]\nactor_output_init = 0.5"), 9, 2, Device::Cpu, 9);
+    let algorithm = build(
+        &config("name = \"td3\"\nactor_hidden = [32, 16]\nactor_output_init = 0.5"),
+        9,
+        2,
+        Device::Cpu,
+        9,
+    );
     let dir = std::env::temp_dir().join(format!("shmrl-parity-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let stem = dir.join("best");
-    checkpoint::save(algorithm.as_ref(), &stem, &serde_json::json!({"updates": 0})).unwrap();
+    checkpoint::save(
+        algorithm.as_ref(),
+        &stem,
+        &serde_json::json!({"updates": 0}),
+    )
+    .unwrap();
     let mut policy = MlpPolicy::from_checkpoint(&stem).unwrap();
     assert_eq!(policy.layer_sizes(), &[9, 32, 16, 2]);
     let diff = max_difference(algorithm.as_ref(), &mut policy, 9, 2);

@@ -54,7 +54,11 @@ impl RunNode {
     /// Creates this process's node (named after its role) and removes what dead processes of
     /// earlier runs left in shared memory.
     pub fn create(run_id: &str, role: &str) -> Result<RunNode, ChannelError> {
-        if run_id.is_empty() || !run_id.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
+        if run_id.is_empty()
+            || !run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        {
             return Err(fail(
                 "run id",
                 format!("{run_id:?}: expected ASCII letters, digits, '-', '_' or '.'"),
@@ -95,7 +99,10 @@ impl RunNode {
     /// One service per actor: a subscriber's `receive` serves its publishers in connection
     /// order, so one shared service lets a saturating first actor starve the others. With one
     /// service each, the replay server takes from every actor in turn.
-    pub fn transitions(&self, actor: usize) -> Result<SliceService<TransitionHeader>, ChannelError> {
+    pub fn transitions(
+        &self,
+        actor: usize,
+    ) -> Result<SliceService<TransitionHeader>, ChannelError> {
         self.node
             .service_builder(&self.name(&format!("{TRANSITIONS}/{actor}"))?)
             .publish_subscribe::<[f32]>()

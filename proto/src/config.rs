@@ -441,7 +441,11 @@ impl Topology {
             ));
         }
         if a.envs_per_actor == 0 || a.envs_per_actor > 4096 {
-            return Err(invalid("actors.envs_per_actor", a.envs_per_actor, "1..=4096"));
+            return Err(invalid(
+                "actors.envs_per_actor",
+                a.envs_per_actor,
+                "1..=4096",
+            ));
         }
         if a.chunk_size == 0 || a.chunk_size > 65_536 {
             return Err(invalid("actors.chunk_size", a.chunk_size, "1..=65536"));
@@ -571,7 +575,9 @@ impl Topology {
         };
         check_layers("algorithm.actor_hidden", actor_hidden, false)?;
         match critic {
-            CriticShape::Concat { hidden } => check_layers("algorithm.critic.hidden", hidden, false)?,
+            CriticShape::Concat { hidden } => {
+                check_layers("algorithm.critic.hidden", hidden, false)?
+            }
             CriticShape::TwoTower {
                 state_tower,
                 action_tower,
@@ -582,7 +588,10 @@ impl Topology {
                 check_layers("algorithm.critic.head", head, false)?;
             }
         }
-        for (field, lr) in [("algorithm.actor_lr", actor_lr), ("algorithm.critic_lr", critic_lr)] {
+        for (field, lr) in [
+            ("algorithm.actor_lr", actor_lr),
+            ("algorithm.critic_lr", critic_lr),
+        ] {
             if !(lr > 0.0 && lr < 1.0) {
                 return Err(invalid(field, lr, "a learning rate in (0, 1)"));
             }
@@ -613,7 +622,11 @@ fn check_layers(field: &str, layers: &[usize], nonempty: bool) -> Result<(), Con
         return Err(invalid(field, "[]", "at least one layer"));
     }
     if let Some(&bad) = layers.iter().find(|&&n| n == 0 || n > 65_536) {
-        return Err(invalid(field, format!("{layers:?} (layer {bad})"), "layer sizes in 1..=65536"));
+        return Err(invalid(
+            field,
+            format!("{layers:?} (layer {bad})"),
+            "layer sizes in 1..=65536",
+        ));
     }
     Ok(())
 }
@@ -678,7 +691,11 @@ mod tests {
         let t = Topology::parse(
             MINIMAL,
             "test",
-            &["seed=7".into(), "algorithm.tau=0.01".into(), "env.reward=\"notebook\"".into()],
+            &[
+                "seed=7".into(),
+                "algorithm.tau=0.01".into(),
+                "env.reward=\"notebook\"".into(),
+            ],
         )
         .unwrap();
         assert_eq!(t.run.seed, 7);
@@ -705,7 +722,10 @@ mod tests {
         let err = Topology::parse(MINIMAL, "test", &["algorithm.gamma=1.5".into()])
             .unwrap_err()
             .to_string();
-        assert!(err.contains("algorithm.gamma") && err.contains("1.5"), "{err}");
+        assert!(
+            err.contains("algorithm.gamma") && err.contains("1.5"),
+            "{err}"
+        );
     }
 
     #[test]

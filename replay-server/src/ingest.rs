@@ -57,7 +57,11 @@ impl Ingest {
     }
 
     /// Checks one chunk. On `Err` nothing of it is stored; on `Ok` the listed rows are.
-    pub fn check(&mut self, header: &TransitionHeader, payload: &[f32]) -> Result<Accepted, Refusal> {
+    pub fn check(
+        &mut self,
+        header: &TransitionHeader,
+        payload: &[f32],
+    ) -> Result<Accepted, Refusal> {
         let actor = header.actor_id;
         if actor as usize >= MAX_ACTORS {
             let r = Refusal::UnknownActor(actor);
@@ -121,14 +125,20 @@ impl Ingest {
                 (Some(col), _) => {
                     accepted.refused_rows += 1;
                     first_bad.get_or_insert_with(|| {
-                        format!("actor {actor}: row {i} column {col} is {}, expected a finite number", row[col])
+                        format!(
+                            "actor {actor}: row {i} column {col} is {}, expected a finite number",
+                            row[col]
+                        )
                     });
                 }
                 (None, Some(f)) => {
                     accepted.refused_rows += 1;
                     first_bad.get_or_insert_with(|| {
                         let name = if f == 0 { "terminated" } else { "truncated" };
-                        format!("actor {actor}: row {i} {name} flag {}, expected 0 or 1", row[flags + f])
+                        format!(
+                            "actor {actor}: row {i} {name} flag {}, expected 0 or 1",
+                            row[flags + f]
+                        )
                     });
                 }
             }
@@ -163,7 +173,26 @@ mod tests {
     fn nan_rows_refused_good_rows_kept() {
         let mut ing = Ingest::new(7, 1, 1);
         // row: obs, act, rew, next, term, trunc
-        let payload = [0., 0., 1., 0., 0., 0., 0., 0., f32::NAN, 0., 0., 0., 0., 0., 1., 0., 0., 1.];
+        let payload = [
+            0.,
+            0.,
+            1.,
+            0.,
+            0.,
+            0.,
+            0.,
+            0.,
+            f32::NAN,
+            0.,
+            0.,
+            0.,
+            0.,
+            0.,
+            1.,
+            0.,
+            0.,
+            1.,
+        ];
         let acc = ing.check(&header(3, 0), &payload).unwrap();
         assert_eq!(acc.rows, vec![0, 2]);
         assert_eq!(acc.refused_rows, 1);
@@ -174,7 +203,9 @@ mod tests {
     #[test]
     fn bad_flag_is_refused() {
         let mut ing = Ingest::new(7, 1, 1);
-        let acc = ing.check(&header(1, 0), &[0., 0., 1., 0., 0.5, 0.]).unwrap();
+        let acc = ing
+            .check(&header(1, 0), &[0., 0., 1., 0., 0.5, 0.])
+            .unwrap();
         assert_eq!(acc.refused_rows, 1);
     }
 

@@ -117,29 +117,33 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let mut dirty = false;
     let mut iteration = 0u64;
 
-    let drain = |buffer: &mut RingBuffer, ingest: &mut Ingest, sampler: &mut Box<dyn Sampler>, limit: usize| -> Result<usize> {
+    let drain = |buffer: &mut RingBuffer,
+                 ingest: &mut Ingest,
+                 sampler: &mut Box<dyn Sampler>,
+                 limit: usize|
+     -> Result<usize> {
         // Round-robin over the actors, at most `limit` chunks from each.
         let mut n = 0;
         for (actor, subscriber) in transitions.iter().enumerate() {
-          let mut taken = 0;
-          while taken < limit {
-            let Some(sample) = subscriber
-                .receive()
-                .map_err(|e| anyhow!("receiving transitions of actor {actor}: {e:?}"))?
-            else {
-                break;
-            };
-            taken += 1;
-            n += 1;
-            let payload = sample.payload();
-            if let Ok(accepted) = ingest.check(sample.user_header(), payload) {
-                for &r in &accepted.rows {
-                    buffer.insert_rows(&payload[r * row_len..(r + 1) * row_len], |slot| {
-                        sampler.on_insert(slot)
-                    });
+            let mut taken = 0;
+            while taken < limit {
+                let Some(sample) = subscriber
+                    .receive()
+                    .map_err(|e| anyhow!("receiving transitions of actor {actor}: {e:?}"))?
+                else {
+                    break;
+                };
+                taken += 1;
+                n += 1;
+                let payload = sample.payload();
+                if let Ok(accepted) = ingest.check(sample.user_header(), payload) {
+                    for &r in &accepted.rows {
+                        buffer.insert_rows(&payload[r * row_len..(r + 1) * row_len], |slot| {
+                            sampler.on_insert(slot)
+                        });
+                    }
                 }
             }
-          }
         }
         Ok(n)
     };
@@ -157,7 +161,10 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             .map_err(|e| anyhow!("receiving sample requests: {e:?}"))?
         {
             let req = *req.payload();
-            if req.spec_hash != spec_hash || req.batch_size == 0 || req.batch_size as usize > max_batch {
+            if req.spec_hash != spec_hash
+                || req.batch_size == 0
+                || req.batch_size as usize > max_batch
+            {
                 refused_requests += 1;
                 tracing::warn!(
                     "refused sample request {}: spec hash {:#x} (expected {:#x}), batch {} (expected 1..={max_batch})",
@@ -190,7 +197,10 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             };
             let out = sample.payload_mut();
             for (r, &slot) in slots.iter().enumerate() {
-                for (dst, &v) in out[r * row_len..(r + 1) * row_len].iter_mut().zip(buffer.row(slot)) {
+                for (dst, &v) in out[r * row_len..(r + 1) * row_len]
+                    .iter_mut()
+                    .zip(buffer.row(slot))
+                {
                     dst.write(v);
                 }
             }
@@ -199,7 +209,9 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             }
             // SAFETY: every element of the slice was written just above.
             let sample = unsafe { sample.assume_init() };
-            sample.send().map_err(|e| anyhow!("sending a batch: {e:?}"))?;
+            sample
+                .send()
+                .map_err(|e| anyhow!("sending a batch: {e:?}"))?;
             stats.batches_served += 1;
             served += 1;
         }

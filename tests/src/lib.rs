@@ -5,7 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 pub fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// A release binary; the tests start real processes, so they need `cargo build --release --bins`
@@ -47,7 +50,14 @@ pub fn run_topology(name: &str, topology: &str, extra: &[&str]) -> (Value, PathB
     let runs = dir.join("runs");
     let runs_s = runs.display().to_string();
     let mut args = vec![
-        "run", topology, "--runs-dir", &runs_s, "--run-id", name, "--quiet", "--no-plots",
+        "run",
+        topology,
+        "--runs-dir",
+        &runs_s,
+        "--run-id",
+        name,
+        "--quiet",
+        "--no-plots",
     ];
     args.extend_from_slice(extra);
     let out = shmrl(&args);
@@ -63,5 +73,7 @@ pub fn run_topology(name: &str, topology: &str, extra: &[&str]) -> (Value, PathB
 }
 
 pub fn u(v: &Value, key: &str) -> u64 {
-    v[key].as_u64().unwrap_or_else(|| panic!("{key} missing in {v}"))
+    v[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("{key} missing in {v}"))
 }

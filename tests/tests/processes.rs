@@ -31,15 +31,26 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
     let report = read_json(&run_dir.join("actor-1.json"));
     let injected = u(&report, "nan_chunks_injected");
     assert!(injected > 0);
-    assert_eq!(u(&actors[1], "refused"), injected, "one refused row per corrupted chunk");
+    assert_eq!(
+        u(&actors[1], "refused"),
+        injected,
+        "one refused row per corrupted chunk"
+    );
     assert_eq!(u(&actors[0], "refused"), 0);
     let total: u64 = actors.iter().map(|a| u(a, "received")).sum();
     assert_eq!(u(&summary["replay"], "total_inserted"), total);
     assert_eq!(u(&summary, "learner_updates"), 1500);
     assert_eq!(summary["stop_reason"], "learner_updates 1500 reached");
     // The run leaves its artefacts.
-    for f in ["metrics.csv", "checkpoints/best.safetensors", "checkpoints/best.json",
-              "checkpoints/last.safetensors", "learner.json", "replay.json", "trajectories.json"] {
+    for f in [
+        "metrics.csv",
+        "checkpoints/best.safetensors",
+        "checkpoints/best.json",
+        "checkpoints/last.safetensors",
+        "learner.json",
+        "replay.json",
+        "trajectories.json",
+    ] {
         assert!(run_dir.join(f).exists(), "{f} missing");
     }
     assert_eq!(u(&summary["eval"], "episodes"), 20);
@@ -50,7 +61,11 @@ fn malformed_topology_names_the_field() {
     let dir = scratch("malformed");
     let cases = [
         ("[actors]\ncount = 0\n", "actors.count", "0"),
-        ("[learner]\nbatch_size = 64\nlearning_starts = 10\n", "learner.learning_starts", "10"),
+        (
+            "[learner]\nbatch_size = 64\nlearning_starts = 10\n",
+            "learner.learning_starts",
+            "10",
+        ),
         ("[actors]\ncuont = 2\n", "cuont", ""),
         ("[replay]\ncapacity = \"big\"\n", "capacity", "big"),
     ];
@@ -72,16 +87,36 @@ fn malformed_topology_names_the_field() {
         text.push_str(extra);
         let path = dir.join(format!("bad-{i}.toml"));
         std::fs::write(&path, text).unwrap();
-        let out = shmrl(&["run", path.to_str().unwrap(), "--quiet", "--runs-dir", dir.to_str().unwrap()]);
+        let out = shmrl(&[
+            "run",
+            path.to_str().unwrap(),
+            "--quiet",
+            "--runs-dir",
+            dir.to_str().unwrap(),
+        ]);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "case {i} should fail");
-        assert!(stderr.contains(field) && stderr.contains(value), "case {i}: {stderr}");
+        assert!(
+            stderr.contains(field) && stderr.contains(value),
+            "case {i}: {stderr}"
+        );
     }
     // An env parameter out of range is named too (the env crate validates its own section).
-    let out = shmrl(&["run", QUICK, "--quiet", "--runs-dir", dir.to_str().unwrap(), "--set", "env.mass_kg=-1"]);
+    let out = shmrl(&[
+        "run",
+        QUICK,
+        "--quiet",
+        "--runs-dir",
+        dir.to_str().unwrap(),
+        "--set",
+        "env.mass_kg=-1",
+    ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains("mass_kg") && stderr.contains("-1"), "{stderr}");
+    assert!(
+        stderr.contains("mass_kg") && stderr.contains("-1"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -90,13 +125,25 @@ fn actor_with_another_run_spec_is_refused_naming_both() {
     let run_id = format!("spec-mismatch-{}", std::process::id());
     let topology = shmrl_tests::root().join(QUICK);
     let mut replay = Command::new(binary("replay-server"))
-        .args(["--run-id", &run_id, "--topology", topology.to_str().unwrap()])
+        .args([
+            "--run-id",
+            &run_id,
+            "--topology",
+            topology.to_str().unwrap(),
+        ])
         .args(["--run-dir", dir.to_str().unwrap()])
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
     let out = Command::new(binary("actor"))
-        .args(["--run-id", &run_id, "--topology", topology.to_str().unwrap(), "--index", "0"])
+        .args([
+            "--run-id",
+            &run_id,
+            "--topology",
+            topology.to_str().unwrap(),
+            "--index",
+            "0",
+        ])
         .args(["--set", "algorithm.actor_hidden=[32]"])
         .output()
         .unwrap();
@@ -107,10 +154,19 @@ fn actor_with_another_run_spec_is_refused_naming_both() {
     }
     let _ = replay.kill();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "the actor must refuse to run: {stderr}");
+    assert!(
+        !out.status.success(),
+        "the actor must refuse to run: {stderr}"
+    );
     assert!(stderr.contains("run spec mismatch"), "{stderr}");
-    assert!(stderr.contains("policy_hidden=[32]"), "names the actor's spec: {stderr}");
-    assert!(stderr.contains("policy_hidden=[64, 64]"), "names the replay server's spec: {stderr}");
+    assert!(
+        stderr.contains("policy_hidden=[32]"),
+        "names the actor's spec: {stderr}"
+    );
+    assert!(
+        stderr.contains("policy_hidden=[64, 64]"),
+        "names the replay server's spec: {stderr}"
+    );
     // Nothing reached the buffer.
     let report = read_json(&dir.join("replay.json"));
     assert_eq!(u(&report, "total_inserted"), 0);
@@ -134,7 +190,12 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     let runs = dir.join("runs");
     let mut launcher = Command::new(binary("shmrl"))
         .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", "ctrl-c"])
-        .args(["--runs-dir", runs.to_str().unwrap(), "--set", "run.learner_updates=1000000"])
+        .args([
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--set",
+            "run.learner_updates=1000000",
+        ])
         .current_dir(shmrl_tests::root())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -148,7 +209,10 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
         if rows.contains("losses/qf1_loss") {
             break;
         }
-        assert!(Instant::now() < deadline, "the learner never started updating");
+        assert!(
+            Instant::now() < deadline,
+            "the learner never started updating"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     unsafe { libc::kill(launcher.id() as i32, libc::SIGINT) };
@@ -160,10 +224,59 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     for a in summary["actors"].as_array().unwrap() {
         assert_eq!(u(a, "published"), u(a, "received") + u(a, "refused"), "{a}");
     }
-    for f in ["checkpoints/last.safetensors", "checkpoints/best.safetensors", "learner.json"] {
+    for f in [
+        "checkpoints/last.safetensors",
+        "checkpoints/best.safetensors",
+        "learner.json",
+    ] {
         assert!(run_dir.join(f).exists(), "{f} missing after Ctrl-C");
     }
     let after = iceoryx_segments();
     let left: Vec<_> = after.difference(&before).collect();
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
+    let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
+    args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);
+    args.extend_from_slice(extra);
+    let out = shmrl(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["success_rate"].as_f64().unwrap()
+}
+
+#[test]
+fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
+    // The same env config as tests/topologies/learn.toml, measured in this run.
+    let random = rollout_success("random", &["--set", "target_box_m=0.3"]);
+    let zero = rollout_success("zero", &["--set", "target_box_m=0.3"]);
+    assert!(
+        random < 0.2 && zero < 0.2,
+        "baselines moved: random {random}, zero {zero}"
+    );
+    let (summary, run_dir) = run_topology("learn", "tests/topologies/learn.toml", &[]);
+    let eval = &summary["eval"];
+    let learned = eval["success_rate"].as_f64().unwrap();
+    assert_eq!(u(eval, "episodes"), 100);
+    // A learner that does not learn keeps the initial near-zero action (≈ zero's rate) or
+    // crashes; 0.2 above the better baseline is out of its reach.
+    assert!(
+        learned >= random.max(zero) + 0.2,
+        "learned {learned} vs random {random}, zero {zero}"
+    );
+    // `shmrl eval` on the run folder reproduces the summary's evaluation exactly (same seeds).
+    let out = shmrl(&["eval", run_dir.to_str().unwrap(), "--episodes", "100"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let again: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(again["success_rate"].as_f64(), Some(learned));
+    assert_eq!(again["mean_return"], eval["mean_return"]);
 }

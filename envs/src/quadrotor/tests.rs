@@ -272,7 +272,7 @@ fn reward_arrival_preset_is_default_and_adds_the_bonus_only_on_arrival() {
     assert!((step.reward - (50.0 - 0.001f64.powf(0.4))).abs() < 1e-12);
     let step = step_from(&mut env, [1.0, -1.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
     assert!(step.info.crashed);
-    assert_eq!(step.reward, -51.0);
+    assert_eq!(step.reward, -100.0);
     // success_bonus adds on top of any preset, only on arrival
     let mut env = quad(QuadrotorConfig {
         reward: RewardPreset::Notebook,

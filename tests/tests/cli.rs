@@ -1,0 +1,134 @@
+//! The env tools of the launcher: JSON in, JSON out, errors that name what is wrong.
+
+use shmrl_tests::{scratch, shmrl};
+
+#[test]
+fn env_trace_replays_actions_from_a_state() {
+    let dir = scratch("trace");
+    let init = dir.join("init.json");
+    let actions = dir.join("actions.json");
+    // 1 m beside the target, at rest, hover thrust and no torque: nothing moves but time.
+    std::fs::write(
+        &init,
+        "{\"state\": [1.0, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0]}",
+    )
+    .unwrap();
+    std::fs::write(&actions, "[[0.0, 0.0], [0.0, 0.0]]").unwrap();
+    let out = shmrl(&[
+        "env",
+        "trace",
+        "--env",
+        "quadrotor",
+        "--init",
+        init.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let steps: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let steps = steps.as_array().unwrap();
+    assert_eq!(steps.len(), 2);
+    for step in steps {
+        let obs: Vec<f64> = step["obs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(obs, vec![1.0, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0]);
+        let expected = -(0.01f64.powf(0.4)) - 0.25;
+        assert!(
+            (step["reward"].as_f64().unwrap() - expected).abs() < 1e-9,
+            "{step}"
+        );
+        assert_eq!(step["terminated"], false);
+        assert_eq!(step["truncated"], false);
+        assert!((step["info"]["distance_m"].as_f64().unwrap() - 1.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn env_trace_refuses_a_wrong_action_naming_the_step() {
+    let dir = scratch("trace-bad");
+    let init = dir.join("init.json");
+    let actions = dir.join("actions.json");
+    std::fs::write(&init, "[1.0, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0]").unwrap();
+    std::fs::write(&actions, "[[0.0, 0.0], [0.0, 0.0, 1.0]]").unwrap();
+    let out = shmrl(&[
+        "env",
+        "trace",
+        "--env",
+        "quadrotor",
+        "--init",
+        init.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--actions[1]") && stderr.contains("length 3, expected 2"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn env_rollout_reports_the_reference_baselines() {
+    // reference/quadrotor.md: random actions ≈ 5 % success, 95 % break the tilt limit.
+    let out = shmrl(&[
+        "env",
+        "rollout",
+        "--env",
+        "quadrotor",
+        "--policy",
+        "random",
+        "--episodes",
+        "100",
+        "--seed",
+        "0",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["episodes"], 100);
+    let success = v["success_rate"].as_f64().unwrap();
+    let crash = v["crash_rate"].as_f64().unwrap();
+    assert!((0.0..=0.12).contains(&success), "{v}");
+    assert!(crash >= 0.85, "{v}");
+    // The notebook's reward pays hovering: the zero action scores ≈ 278 there.
+    let out = shmrl(&[
+        "env",
+        "rollout",
+        "--env",
+        "quadrotor",
+        "--policy",
+        "zero",
+        "--episodes",
+        "100",
+        "--seed",
+        "0",
+        "--set",
+        "reward=notebook",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ret = v["mean_return"].as_f64().unwrap();
+    assert!((240.0..=310.0).contains(&ret), "{v}");
+    // A policy the env cannot take is refused by name.
+    let out = shmrl(&[
+        "env",
+        "rollout",
+        "--env",
+        "quadrotor",
+        "--policy",
+        "constant:0.5",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 values, expected 2"));
+}

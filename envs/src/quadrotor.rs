@@ -63,8 +63,9 @@ pub const LQR_NOTEBOOK_ACTION_DIM: usize = 12;
 /// - `notebook`: `r = 1 − d^0.4`, minus 0.25 unless at the target (success), −50 on failure.
 /// - `shifted`: the notebook's reward − 1 on every step: `−d^0.4 − 0.25` off target,
 ///   `−d^0.4` at the target, −51 on failure.
-/// - `arrival` (default): `shifted` with a bonus of +50 on the step that enters the box and
-///   −100 on failure.
+/// - `arrival` (default): `shifted` with a bonus of +50 on the step that enters the box, −100
+///   on failure, and the potential-based shaping term `k·(d_before − γ·d_after)` (distances in
+///   m, k = `shaping_per_m` = 10, γ = `shaping_gamma` = 0.99) on every step that does not fail.
 ///
 /// Why the default is shifted (reference/quadrotor.md, "It rewards hovering, not arriving"):
 /// the notebook's reward pays ≈ +0.6–0.7 for every step spent hovering beside the target, while
@@ -149,6 +150,10 @@ pub struct QuadrotorConfig {
     /// Added to the reward of the step that enters the target box (any preset). 0 keeps the
     /// preset as it is; a bonus that no hovering can beat makes arriving sturdier to learn.
     pub success_bonus: f64,
+    /// `arrival` preset: k of the shaping potential Φ = −k·distance (per m); 0 turns it off.
+    pub shaping_per_m: f64,
+    /// `arrival` preset: the γ of the shaping term (the learner's γ keeps it policy-invariant).
+    pub shaping_gamma: f64,
     /// Reward preset: "shifted" (default) or "notebook".
     pub reward: RewardPreset,
     /// Velocity failure test: "abs" (default) or "notebook".
@@ -179,6 +184,8 @@ impl Default for QuadrotorConfig {
             start_z_std: 1.0,
             start_phi_std: 0.01,
             success_bonus: 0.0,
+            shaping_per_m: 10.0,
+            shaping_gamma: 0.99,
             reward: RewardPreset::Arrival,
             velocity_check: VelocityCheck::Abs,
         }
@@ -261,6 +268,14 @@ impl QuadrotorConfig {
         non_negative("start_z_std", self.start_z_std)?;
         non_negative("start_phi_std", self.start_phi_std)?;
         non_negative("success_bonus", self.success_bonus)?;
+        non_negative("shaping_per_m", self.shaping_per_m)?;
+        if !(0.0..=1.0).contains(&self.shaping_gamma) {
+            return Err(config_error(
+                "shaping_gamma",
+                self.shaping_gamma,
+                "a discount in [0, 1]",
+            ));
+        }
         Ok(())
     }
 }
@@ -337,6 +352,8 @@ struct Core {
     state: [f64; STATE_DIM],
     steps: u32,
     rng: ChaCha8Rng,
+    /// Distance to the target of the current state, for the shaping term of the next step.
+    distance_m: f64,
 }
 
 /// The result of the terminal checks and the reward of one step.
@@ -352,6 +369,7 @@ impl Core {
             state: [0.0; STATE_DIM],
             steps: 0,
             rng: ChaCha8Rng::seed_from_u64(0),
+            distance_m: 0.0,
             config,
         };
         core.state[6..9].copy_from_slice(&core.config.target);
@@ -386,6 +404,12 @@ impl Core {
             .sample(&mut self.rng);
         self.state = [y, z, phi, 0.0, 0.0, 0.0, target[0], target[1], target[2]];
         self.steps = 0;
+        self.distance_m = self.current_distance_m();
+    }
+
+    fn current_distance_m(&self) -> f64 {
+        let [y, z, _, _, _, _, y_t, z_t, _] = self.state;
+        (y - y_t).hypot(z - z_t)
     }
 
     fn write_obs(&self, obs: &mut [f32]) {
@@ -415,6 +439,7 @@ impl Core {
         }
         self.state.copy_from_slice(state);
         self.steps = 0;
+        self.distance_m = self.current_distance_m();
         Ok(())
     }
 
@@ -449,9 +474,19 @@ impl Core {
             RewardPreset::Notebook => notebook_reward,
             RewardPreset::Shifted => notebook_reward - 1.0,
             RewardPreset::Arrival if failure => ARRIVAL_FAILURE_REWARD,
-            RewardPreset::Arrival if success => notebook_reward - 1.0 + ARRIVAL_BONUS,
-            RewardPreset::Arrival => notebook_reward - 1.0,
+            RewardPreset::Arrival if success => {
+                notebook_reward - 1.0
+                    + ARRIVAL_BONUS
+                    + c.shaping_per_m * (self.distance_m - c.shaping_gamma * distance_m)
+            }
+            // Potential-based shaping with Φ = −k·distance (Ng, Harada & Russell 1999) leaves
+            // the optimal policy as it is and rewards every step towards the target.
+            RewardPreset::Arrival => {
+                notebook_reward - 1.0
+                    + c.shaping_per_m * (self.distance_m - c.shaping_gamma * distance_m)
+            }
         } + if success { c.success_bonus } else { 0.0 };
+        self.distance_m = distance_m;
         let terminated = success || failure;
         let truncated = !terminated && self.steps >= c.max_steps;
         Outcome {

@@ -63,9 +63,9 @@ pub const LQR_NOTEBOOK_ACTION_DIM: usize = 12;
 /// - `notebook`: `r = 1 − d^0.4`, minus 0.25 unless at the target (success), −50 on failure.
 /// - `shifted`: the notebook's reward − 1 on every step: `−d^0.4 − 0.25` off target,
 ///   `−d^0.4` at the target, −51 on failure.
-/// - `arrival` (default): `shifted` with a bonus of +50 on the step that enters the box, −100
-///   on failure, and the potential-based shaping term `k·(d_before − γ·d_after)` (distances in
-///   m, k = `shaping_per_m` = 10, γ = `shaping_gamma` = 0.99) on every step that does not fail.
+/// - `arrival` (default): `shifted` with a bonus of +50 on the step that enters the box; an
+///   optional potential-based shaping term `k·(d_before − γ·d_after)` (distances in m,
+///   k = `shaping_per_m`, default 0; γ = `shaping_gamma`, 0.99) on every step that does not fail.
 ///
 /// Why the default is shifted (reference/quadrotor.md, "It rewards hovering, not arriving"):
 /// the notebook's reward pays ≈ +0.6–0.7 for every step spent hovering beside the target, while
@@ -90,12 +90,7 @@ pub enum RewardPreset {
 /// clearly more than any hovering, which under the −1 shift never earns a positive step.
 pub const ARRIVAL_BONUS: f64 = 50.0;
 
-/// Failure reward of the `arrival` preset. Under the shift alone a crash within ten steps
-/// (≈ −51 discounted) costs about as much as hovering 2 m off for the whole episode (≈ −46 at
-/// γ = 0.99), and TD3 was seen settling on crashing at once (seed 1: greedy crash after 15 steps
-/// for 67 k updates). −100 is more than the costliest arrival (a PD controller's, ≈ −72
-/// undiscounted), so surviving pays before arriving is found.
-pub const ARRIVAL_FAILURE_REWARD: f64 = -100.0;
+
 
 /// Velocity failure test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -150,7 +145,7 @@ pub struct QuadrotorConfig {
     /// Added to the reward of the step that enters the target box (any preset). 0 keeps the
     /// preset as it is; a bonus that no hovering can beat makes arriving sturdier to learn.
     pub success_bonus: f64,
-    /// `arrival` preset: k of the shaping potential Φ = −k·distance (per m); 0 turns it off.
+    /// `arrival` preset: k of the shaping potential Φ = −k·distance (per m); 0 (default) is off.
     pub shaping_per_m: f64,
     /// `arrival` preset: the γ of the shaping term (the learner's γ keeps it policy-invariant).
     pub shaping_gamma: f64,
@@ -184,7 +179,7 @@ impl Default for QuadrotorConfig {
             start_z_std: 1.0,
             start_phi_std: 0.01,
             success_bonus: 0.0,
-            shaping_per_m: 10.0,
+            shaping_per_m: 0.0,
             shaping_gamma: 0.99,
             reward: RewardPreset::Arrival,
             velocity_check: VelocityCheck::Abs,
@@ -473,7 +468,6 @@ impl Core {
         let reward = match c.reward {
             RewardPreset::Notebook => notebook_reward,
             RewardPreset::Shifted => notebook_reward - 1.0,
-            RewardPreset::Arrival if failure => ARRIVAL_FAILURE_REWARD,
             RewardPreset::Arrival if success => {
                 notebook_reward - 1.0
                     + ARRIVAL_BONUS

@@ -297,6 +297,12 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
                 }
                 let (t0, u0) = last_sps;
                 let dt = t0.elapsed().as_secs_f64();
+                metrics.log(
+                    updates,
+                    total_inserted,
+                    "charts/SPS",
+                    total_inserted as f64 / start.elapsed().as_secs_f64().max(1e-9),
+                );
                 if dt > 0.0 {
                     metrics.log(
                         updates,

@@ -265,16 +265,22 @@ fn reward_notebook_preset() {
 fn reward_arrival_preset_is_default_and_adds_the_bonus_only_on_arrival() {
     assert_eq!(QuadrotorConfig::default().reward, RewardPreset::Arrival);
     let mut env = Quadrotor::default();
-    // Hovering at rest 50 m off: the shaping term is k·(d − γ·d) = 10·50·0.01 = 5.
     let step = step_from(&mut env, [50.0, 10.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
-    assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25 + 5.0)).abs() < 1e-9);
+    assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25)).abs() < 1e-12);
     let step = step_from(&mut env, [0.06, 10.08, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
     assert!(step.info.success);
-    let shaping = 10.0 * (0.1 - 0.99 * 0.1);
-    assert!((step.reward - (50.0 - 0.001f64.powf(0.4) + shaping)).abs() < 1e-9);
-    // Moving towards the target pays: closing at 1 m/s from 2 m off.
-    let mut moving = Quadrotor::default();
-    let closer = step_from(&mut moving, [2.0, 10.0, 0.0, -1.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!((step.reward - (50.0 - 0.001f64.powf(0.4))).abs() < 1e-12);
+    // With shaping on, hovering at rest 50 m off costs k·(d − γ·d) = 10·50·0.01 = 5 less…
+    let shaped = || {
+        quad(QuadrotorConfig {
+            shaping_per_m: 10.0,
+            ..QuadrotorConfig::default()
+        })
+    };
+    let step = step_from(&mut shaped(), [50.0, 10.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+    assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25 + 5.0)).abs() < 1e-9);
+    // …and closing at 1 m/s from 2 m off pays k·(2 − γ·1.99).
+    let closer = step_from(&mut shaped(), [2.0, 10.0, 0.0, -1.0, 0.0, 0.0], &[0.0, 0.0]);
     let d_after = 2.0 - 0.01;
     let expected = -((d_after / 100.0f64).powf(0.4)) - 0.25 + 10.0 * (2.0 - 0.99 * d_after);
     assert!((closer.reward - expected).abs() < 1e-9, "{}", closer.reward);
@@ -286,7 +292,7 @@ fn reward_arrival_preset_is_default_and_adds_the_bonus_only_on_arrival() {
     assert!((step.reward - (-(0.5f64.powf(0.4)) - 0.25)).abs() < 1e-12);
     let step = step_from(&mut env, [1.0, -1.0, 0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]);
     assert!(step.info.crashed);
-    assert_eq!(step.reward, -100.0);
+    assert_eq!(step.reward, -51.0);
     // success_bonus adds on top of any preset, only on arrival
     let mut env = quad(QuadrotorConfig {
         reward: RewardPreset::Notebook,

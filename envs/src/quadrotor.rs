@@ -90,8 +90,6 @@ pub enum RewardPreset {
 /// clearly more than any hovering, which under the −1 shift never earns a positive step.
 pub const ARRIVAL_BONUS: f64 = 50.0;
 
-
-
 /// Velocity failure test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]

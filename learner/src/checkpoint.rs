@@ -190,6 +190,7 @@ mod tests {
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 0.5,
+            actor_preactivation_l2: 0.0,
             policy_delay: 2,
             target_noise: 0.2,
             target_noise_clip: 0.5,
@@ -282,6 +283,7 @@ mod tests {
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
+            actor_preactivation_l2: 0.0,
         });
         let mut c = build(&ddpg, 5, 3, Device::Cpu, 1);
         let err = load(c.as_mut(), &stem).unwrap_err().to_string();

@@ -64,6 +64,16 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        let out = self.forward_pre_activation(x);
+        if self.tanh_output {
+            out.tanh()
+        } else {
+            out
+        }
+    }
+
+    /// The last layer's output before the output activation (the pre-tanh action).
+    pub fn forward_pre_activation(&self, x: &Tensor) -> Tensor {
         let last = self.layers.len() - 1;
         let mut h = self.layers[0].forward(x);
         for (i, layer) in self.layers.iter().enumerate() {
@@ -76,11 +86,7 @@ impl Mlp {
                 let _ = h.relu_();
             }
         }
-        if self.tanh_output {
-            h.tanh()
-        } else {
-            h
-        }
+        h
     }
 
     /// `[in, hidden..., out]`.

@@ -145,6 +145,10 @@ pub struct DdpgConfig {
     /// The actor's last layer is drawn from U(±init): keeps first actions near zero (DDPG paper).
     #[serde(default = "defaults::output_init")]
     pub actor_output_init: f64,
+    /// Weight of `mean(pre_tanh²)` in the actor loss: keeps the tanh head out of saturation,
+    /// where its gradient vanishes and a saturated policy cannot recover (0 = off).
+    #[serde(default)]
+    pub actor_preactivation_l2: f64,
 }
 
 /// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
@@ -168,6 +172,9 @@ pub struct Td3Config {
     pub hard_update_every: u64,
     #[serde(default = "defaults::output_init")]
     pub actor_output_init: f64,
+    /// Weight of `mean(pre_tanh²)` in the actor loss (see DDPG's).
+    #[serde(default)]
+    pub actor_preactivation_l2: f64,
     /// Actor and target updates happen every `policy_delay` critic updates.
     #[serde(default = "defaults::policy_delay")]
     pub policy_delay: u64,
@@ -540,6 +547,17 @@ impl Topology {
     }
 
     fn validate_algorithm(&self) -> Result<(), ConfigError> {
+        let l2 = match &self.algorithm {
+            AlgorithmConfig::Ddpg(c) => c.actor_preactivation_l2,
+            AlgorithmConfig::Td3(c) => c.actor_preactivation_l2,
+        };
+        if !(l2 >= 0.0 && l2.is_finite()) {
+            return Err(invalid(
+                "algorithm.actor_preactivation_l2",
+                l2,
+                "a finite weight ≥ 0",
+            ));
+        }
         let (actor_hidden, critic, actor_lr, critic_lr, gamma, tau) = match &self.algorithm {
             AlgorithmConfig::Ddpg(c) => (
                 &c.actor_hidden,

@@ -77,7 +77,7 @@ fn malformed_topology_names_the_field() {
         let mut skip = false;
         for line in base.lines() {
             if line.starts_with('[') {
-                skip = line == *section;
+                skip = line == section;
             }
             if !skip {
                 text.push_str(line);

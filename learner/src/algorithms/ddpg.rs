@@ -21,6 +21,7 @@ use tch::{Device, Tensor};
 
 pub struct Ddpg {
     gamma: f64,
+    preactivation_l2: f64,
     target_update: TargetUpdate,
     device: Device,
     updates: u64,
@@ -69,6 +70,7 @@ impl Ddpg {
 
         Ddpg {
             gamma: config.gamma,
+            preactivation_l2: config.actor_preactivation_l2,
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
             device,
             updates: 0,
@@ -119,12 +121,14 @@ impl Algorithm for Ddpg {
         self.critic_opt.backward_step(&critic_loss);
 
         // 3. Update the actor: maximise Q(s, μ(s)). The critic is frozen meanwhile so that no
-        //    (unused) critic weight gradients are computed.
+        //    (unused) critic weight gradients are computed. An optional penalty on the pre-tanh
+        //    action keeps the head out of saturation, where no gradient reaches it.
         self.critic_vs.freeze();
-        let actor_loss = -self
-            .critic
-            .forward(&batch.obs, &self.actor.forward(&batch.obs))
-            .mean(None);
+        let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
+        let mut actor_loss = -self.critic.forward(&batch.obs, &pre_tanh.tanh()).mean(None);
+        if self.preactivation_l2 > 0.0 {
+            actor_loss = actor_loss + pre_tanh.square().mean(None) * self.preactivation_l2;
+        }
         self.actor_opt.backward_step(&actor_loss);
         self.critic_vs.unfreeze();
 
@@ -217,6 +221,7 @@ mod tests {
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
+            actor_preactivation_l2: 0.0,
         }
     }
 

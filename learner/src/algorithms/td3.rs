@@ -24,6 +24,7 @@ use tch::{Device, Tensor};
 
 pub struct Td3 {
     gamma: f64,
+    preactivation_l2: f64,
     policy_delay: u64,
     target_noise: f64,
     target_noise_clip: f64,
@@ -97,6 +98,7 @@ impl Td3 {
 
         Td3 {
             gamma: config.gamma,
+            preactivation_l2: config.actor_preactivation_l2,
             policy_delay: config.policy_delay,
             target_noise: config.target_noise,
             target_noise_clip: config.target_noise_clip,
@@ -207,10 +209,14 @@ impl Algorithm for Td3 {
         let delayed_step = n.is_multiple_of(self.policy_delay);
         let actor_loss = delayed_step.then(|| {
             self.critic1_vs.freeze();
-            let loss = -self
+            let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
+            let mut loss = -self
                 .critic1
-                .forward(&batch.obs, &self.actor.forward(&batch.obs))
+                .forward(&batch.obs, &pre_tanh.tanh())
                 .mean(None);
+            if self.preactivation_l2 > 0.0 {
+                loss = loss + pre_tanh.square().mean(None) * self.preactivation_l2;
+            }
             self.actor_opt.backward_step(&loss);
             self.critic1_vs.unfreeze();
             loss
@@ -306,6 +312,7 @@ mod tests {
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
+            actor_preactivation_l2: 0.0,
             policy_delay: 2,
             target_noise: 0.0,
             target_noise_clip: 0.5,
@@ -317,6 +324,38 @@ mod tests {
             Critic::Concat(m) => m,
             _ => panic!("concat critic"),
         }
+    }
+
+    /// Mean |pre-tanh action| after `n` updates of an actor whose head starts saturated.
+    fn saturation_after(l2: f64, n: usize) -> f64 {
+        tch::manual_seed(4);
+        let mut c = config(vec![8], vec![8]);
+        c.actor_preactivation_l2 = l2;
+        c.policy_delay = 1;
+        c.actor_lr = 1e-2;
+        let mut td3 = Td3::new(&c, 2, 1, Device::Cpu);
+        set_layer(&td3.actor, 1, &[0.0; 8], &[6.0]); // tanh(6) ≈ 1: full action everywhere
+        let batch = random_batch(64, 2, 1);
+        for _ in 0..n {
+            td3.update(&batch);
+        }
+        tch::no_grad(|| {
+            td3.actor
+                .forward_pre_activation(&batch.obs)
+                .abs()
+                .mean(None)
+                .double_value(&[])
+        })
+    }
+
+    #[test]
+    fn preactivation_penalty_pulls_a_saturated_head_back() {
+        // At pre-tanh 6 the critic's gradient reaches the head through tanh' ≈ 2e-5; the
+        // penalty's 2·λ·6 dominates and pulls the head back towards the unsaturated range.
+        let untouched = saturation_after(0.1, 0);
+        let penalised = saturation_after(0.1, 200);
+        assert!((untouched - 6.0).abs() < 1e-6, "{untouched}");
+        assert!(penalised < 4.5, "{penalised}");
     }
 
     #[test]

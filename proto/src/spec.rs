@@ -48,6 +48,31 @@ pub fn layout_hash(layer_sizes: &[usize]) -> u64 {
     fnv1a(text.join("-").as_bytes())
 }
 
+/// Seed of one random stream: the run seed, the process role ("actor", "eval", ...) and an
+/// index, mixed so neighbouring indices give unrelated streams (splitmix64 finaliser).
+pub fn derive_seed(run_seed: u64, role: &str, index: u64) -> u64 {
+    let mut x = run_seed ^ fnv1a(role.as_bytes()) ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    x ^ (x >> 31)
+}
+
+/// A spec's description in a fixed buffer, so it can travel in a plain shared-memory message.
+pub fn spec_text(spec: &RunSpec) -> [u8; SPEC_TEXT_LEN] {
+    let mut out = [0u8; SPEC_TEXT_LEN];
+    let text = spec.describe();
+    let n = text.len().min(SPEC_TEXT_LEN);
+    out[..n].copy_from_slice(&text.as_bytes()[..n]);
+    out
+}
+
+pub fn spec_text_str(bytes: &[u8; SPEC_TEXT_LEN]) -> String {
+    let end = bytes.iter().position(|&b| b == 0).unwrap_or(SPEC_TEXT_LEN);
+    String::from_utf8_lossy(&bytes[..end]).into_owned()
+}
+
+pub const SPEC_TEXT_LEN: usize = 256;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -80,28 +105,3 @@ mod tests {
         assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
     }
 }
-
-/// Seed of one random stream: the run seed, the process role ("actor", "eval", ...) and an
-/// index, mixed so neighbouring indices give unrelated streams (splitmix64 finaliser).
-pub fn derive_seed(run_seed: u64, role: &str, index: u64) -> u64 {
-    let mut x = run_seed ^ fnv1a(role.as_bytes()) ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    x ^ (x >> 31)
-}
-
-/// A spec's description in a fixed buffer, so it can travel in a plain shared-memory message.
-pub fn spec_text(spec: &RunSpec) -> [u8; SPEC_TEXT_LEN] {
-    let mut out = [0u8; SPEC_TEXT_LEN];
-    let text = spec.describe();
-    let n = text.len().min(SPEC_TEXT_LEN);
-    out[..n].copy_from_slice(&text.as_bytes()[..n]);
-    out
-}
-
-pub fn spec_text_str(bytes: &[u8; SPEC_TEXT_LEN]) -> String {
-    let end = bytes.iter().position(|&b| b == 0).unwrap_or(SPEC_TEXT_LEN);
-    String::from_utf8_lossy(&bytes[..end]).into_owned()
-}
-
-pub const SPEC_TEXT_LEN: usize = 256;

@@ -125,10 +125,12 @@ impl Algorithm for Ddpg {
         //    action keeps the head out of saturation, where no gradient reaches it.
         self.critic_vs.freeze();
         let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
-        let mut actor_loss = -self.critic.forward(&batch.obs, &pre_tanh.tanh()).mean(None);
-        if self.preactivation_l2 > 0.0 {
-            actor_loss = actor_loss + pre_tanh.square().mean(None) * self.preactivation_l2;
-        }
+        let q_loss = -self.critic.forward(&batch.obs, &pre_tanh.tanh()).mean(None);
+        let actor_loss = if self.preactivation_l2 > 0.0 {
+            q_loss + pre_tanh.square().mean(None) * self.preactivation_l2
+        } else {
+            q_loss
+        };
         self.actor_opt.backward_step(&actor_loss);
         self.critic_vs.unfreeze();
 

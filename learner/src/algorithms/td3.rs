@@ -210,13 +210,15 @@ impl Algorithm for Td3 {
         let actor_loss = delayed_step.then(|| {
             self.critic1_vs.freeze();
             let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
-            let mut loss = -self
+            let q_loss = -self
                 .critic1
                 .forward(&batch.obs, &pre_tanh.tanh())
                 .mean(None);
-            if self.preactivation_l2 > 0.0 {
-                loss = loss + pre_tanh.square().mean(None) * self.preactivation_l2;
-            }
+            let loss = if self.preactivation_l2 > 0.0 {
+                q_loss + pre_tanh.square().mean(None) * self.preactivation_l2
+            } else {
+                q_loss
+            };
             self.actor_opt.backward_step(&loss);
             self.critic1_vs.unfreeze();
             loss

@@ -146,7 +146,15 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
 
 /// learning_curve.png and trajectories.png through the project's Python (matplotlib).
 fn plot(dir: &Path) {
-    let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| "python3".into());
+    // deploy/env.sh names the project's venv; without it, use the venv beside the sources.
+    let venv = concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python");
+    let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| {
+        if Path::new(venv).exists() {
+            venv.to_string()
+        } else {
+            "python3".to_string()
+        }
+    });
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/plot_run.py");
     match std::process::Command::new(&python)
         .arg(script)

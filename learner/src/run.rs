@@ -211,6 +211,41 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         let mut policy = MlpPolicy::from_flat(&layer_sizes, &algorithm.policy_flat(), true)?;
         Ok(evaluate(&make_env, &mut policy, &seeds, 0)?)
     };
+    // Greedy evaluation on the fixed seeds; a new best (success, then return) is saved.
+    let evaluate_and_keep_best = |algorithm: &dyn Algorithm,
+                                  env_steps: u64,
+                                  wall_s: f64,
+                                  metrics: &mut Metrics,
+                                  best: &mut Option<EvalPoint>,
+                                  evals: &mut Vec<EvalPoint>|
+     -> Result<EvalPoint> {
+        let stats = run_eval(algorithm)?;
+        let updates = algorithm.updates();
+        let point = EvalPoint {
+            updates,
+            env_steps,
+            wall_s,
+            success_rate: stats.success_rate,
+            mean_return: stats.mean_return,
+            mean_length: stats.mean_length,
+        };
+        metrics.log(updates, env_steps, "eval/success_rate", stats.success_rate);
+        metrics.log(updates, env_steps, "eval/mean_return", stats.mean_return);
+        metrics.log(updates, env_steps, "eval/mean_length", stats.mean_length);
+        let better = best.as_ref().is_none_or(|b| {
+            (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
+        });
+        if better {
+            checkpoint::save(
+                algorithm,
+                &checkpoints.join("best"),
+                &metadata(updates, env_steps, Some(&point)),
+            )?;
+            *best = Some(point.clone());
+        }
+        evals.push(point.clone());
+        Ok(point)
+    };
 
     let start = Instant::now();
     let mut total_inserted = 0u64;
@@ -317,51 +352,20 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
                 broadcast(algorithm.as_ref(), &mut version)?;
             }
             if updates.is_multiple_of(cfg.eval_every) {
-                let stats = run_eval(algorithm.as_ref())?;
-                let point = EvalPoint {
-                    updates,
-                    env_steps: total_inserted,
-                    wall_s: start.elapsed().as_secs_f64(),
-                    success_rate: stats.success_rate,
-                    mean_return: stats.mean_return,
-                    mean_length: stats.mean_length,
-                };
-                metrics.log(
-                    updates,
+                let point = evaluate_and_keep_best(
+                    algorithm.as_ref(),
                     total_inserted,
-                    "eval/success_rate",
-                    stats.success_rate,
-                );
-                metrics.log(
-                    updates,
-                    total_inserted,
-                    "eval/mean_return",
-                    stats.mean_return,
-                );
-                metrics.log(
-                    updates,
-                    total_inserted,
-                    "eval/mean_length",
-                    stats.mean_length,
-                );
-                last_eval = (stats.success_rate, stats.mean_return);
-                let better = best.as_ref().is_none_or(|b| {
-                    (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
-                });
-                if better {
-                    checkpoint::save(
-                        algorithm.as_ref(),
-                        &checkpoints.join("best"),
-                        &metadata(updates, total_inserted, Some(&point)),
-                    )?;
-                    best_success = point.success_rate;
-                    best = Some(point.clone());
-                }
+                    start.elapsed().as_secs_f64(),
+                    &mut metrics,
+                    &mut best,
+                    &mut evals,
+                )?;
+                last_eval = (point.success_rate, point.mean_return);
+                best_success = best.as_ref().map_or(f64::NAN, |b| b.success_rate);
                 tracing::info!(
                     "eval at {updates} updates / {total_inserted} env steps: success {:.2}, return {:.1} (best {:.2})",
                     point.success_rate, point.mean_return, best_success
                 );
-                evals.push(point);
             }
             if updates.is_multiple_of(cfg.checkpoint_every) {
                 checkpoint::save(
@@ -420,39 +424,14 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     // One last evaluation so a short run still has a best checkpoint to hand over.
     let updates = algorithm.updates();
     if evals.last().is_none_or(|e| e.updates != updates) {
-        let stats = run_eval(algorithm.as_ref())?;
-        let point = EvalPoint {
-            updates,
-            env_steps: total_inserted,
-            wall_s: train_seconds,
-            success_rate: stats.success_rate,
-            mean_return: stats.mean_return,
-            mean_length: stats.mean_length,
-        };
-        metrics.log(
-            updates,
+        evaluate_and_keep_best(
+            algorithm.as_ref(),
             total_inserted,
-            "eval/success_rate",
-            stats.success_rate,
-        );
-        metrics.log(
-            updates,
-            total_inserted,
-            "eval/mean_return",
-            stats.mean_return,
-        );
-        let better = best.as_ref().is_none_or(|b| {
-            (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
-        });
-        if better {
-            checkpoint::save(
-                algorithm.as_ref(),
-                &checkpoints.join("best"),
-                &metadata(updates, total_inserted, Some(&point)),
-            )?;
-            best = Some(point.clone());
-        }
-        evals.push(point);
+            train_seconds,
+            &mut metrics,
+            &mut best,
+            &mut evals,
+        )?;
     }
     checkpoint::save(
         algorithm.as_ref(),

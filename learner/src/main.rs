@@ -1,37 +1,28 @@
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Parser;
 use shmrl_learner::run::{run, LearnerArgs};
-use shmrl_proto::Topology;
-use std::path::PathBuf;
+use shmrl_proto::process::{init_logging, ProcessArgs};
 
 /// The learner of a run: trains on batches from the replay server, broadcasts policy weights.
 #[derive(Parser)]
 struct Cli {
-    #[arg(long)]
-    run_id: String,
-    #[arg(long)]
-    topology: PathBuf,
-    #[arg(long = "set")]
-    overrides: Vec<String>,
-    /// Folder for metrics.csv, checkpoints/ and learner.json.
-    #[arg(long)]
-    run_dir: PathBuf,
+    #[command(flatten)]
+    process: ProcessArgs,
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
+    init_logging();
     let cli = Cli::parse();
-    let topology = Topology::load(&cli.topology, &cli.overrides)?;
-    std::fs::create_dir_all(&cli.run_dir)?;
+    let topology = cli.process.load_topology()?;
+    let run_dir = cli
+        .process
+        .run_dir
+        .context("--run-dir: required for the learner (metrics.csv, checkpoints/, learner.json)")?;
+    std::fs::create_dir_all(&run_dir)?;
     let report = run(LearnerArgs {
-        run_id: cli.run_id,
+        run_id: cli.process.run_id,
         topology,
-        run_dir: cli.run_dir,
+        run_dir,
     })?;
     tracing::info!(
         "learner done: {} updates ({:.0}/s), stop: {}",

@@ -17,6 +17,9 @@ use shmrl_proto::Topology;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+/// Iterations between looks at the weights, learner status and replay statistics.
+const CONTROL_POLL: u64 = 8;
+
 pub struct ActorArgs {
     pub run_id: String,
     pub topology: Topology,
@@ -224,8 +227,14 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         if iteration.is_multiple_of(16) && !node.keep_running() {
             break;
         }
+        // Control traffic changes every few ms while an iteration takes µs: look every
+        // CONTROL_POLL iterations (the pacing below also counts this actor's own chunks).
+        let poll_control = iteration.is_multiple_of(CONTROL_POLL);
         // Newest policy, if the learner broadcast one.
-        if let Ok(Some(sample)) = weights.receive() {
+        if let Some(sample) = poll_control
+            .then(|| weights.receive().ok().flatten())
+            .flatten()
+        {
             let header: WeightsHeader = *sample.user_header();
             if header.spec_hash != spec_hash || header.layout_hash != expected_layout {
                 if !warned_weights {
@@ -246,11 +255,13 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
                 }
             }
         }
-        if let Some(s) = latest(&learner_status) {
-            learner_updates = s.updates;
-        }
-        if let Some(s) = latest(&replay_stats) {
-            fleet_inserted = s.total_inserted;
+        if poll_control {
+            if let Some(s) = latest(&learner_status) {
+                learner_updates = s.updates;
+            }
+            if let Some(s) = latest(&replay_stats) {
+                fleet_inserted = s.total_inserted;
+            }
         }
         // Keep the fleet from running far ahead of what the learner consumes.
         if allowed_ahead > 0 {

@@ -70,21 +70,20 @@ pub fn trace(env_id: &str, params: &toml::Table, init: &Path, actions: &Path) ->
     };
     let mut obs = vec![0.0f32; env.observation_space().dim()];
     env.set_state(&state, &mut obs)?;
+    // the f64 path: Gymnasium takes float64 actions and returns float64 observations
+    let mut obs_f64 = vec![0.0f64; obs.len()];
     let actions = read_json_file(actions, "--actions")?;
     let list = actions
         .as_array()
         .ok_or_else(|| anyhow!("--actions: expected a list of action lists"))?;
     let mut out = Vec::with_capacity(list.len());
     for (t, a) in list.iter().enumerate() {
-        let action: Vec<f32> = numbers(a, &format!("--actions[{t}]"))?
-            .into_iter()
-            .map(|x| x as f32)
-            .collect();
+        let action = numbers(a, &format!("--actions[{t}]"))?;
         let step = env
-            .step(&action, &mut obs)
+            .step_f64(&action, &mut obs_f64)
             .map_err(|e| anyhow!("--actions[{t}]: {e}"))?;
         out.push(json!({
-            "obs": obs,
+            "obs": obs_f64,
             "reward": step.reward,
             "terminated": step.terminated,
             "truncated": step.truncated,

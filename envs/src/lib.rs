@@ -4,7 +4,9 @@
 //!
 //! Env ids: see [`env_ids`]; build one with [`make`].
 
+pub mod half_cheetah;
 pub mod quadrotor;
+mod table;
 
 /// An observation or action space.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,6 +78,18 @@ pub trait Env: Send {
     /// Refuses a wrong-length or non-finite action with EnvError::Action and leaves the state unchanged.
     /// Finite actions outside the Box bounds are clipped to the bounds.
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<Step, EnvError>;
+    /// [`Env::step`] with an f64 action and an f64 observation: the path of `env trace`, for
+    /// parity with Gymnasium, which takes float64 actions and returns float64 observations.
+    /// The default goes through the f32 path; envs whose state is f64 override it.
+    fn step_f64(&mut self, action: &[f64], obs: &mut [f64]) -> Result<Step, EnvError> {
+        let action: Vec<f32> = action.iter().map(|&a| a as f32).collect();
+        let mut obs32 = vec![0.0f32; obs.len()];
+        let step = self.step(&action, &mut obs32)?;
+        for (o, x) in obs.iter_mut().zip(obs32) {
+            *o = f64::from(x);
+        }
+        Ok(step)
+    }
     /// The full simulator state as f64s (quadrotor: the 9-vector `[y,z,φ,ẏ,ż,φ̇,y_t,z_t,φ_t]`).
     fn state(&self) -> Vec<f64>;
     /// Sets the full simulator state (used by `env trace`); also resets the step counter to 0
@@ -85,9 +99,13 @@ pub trait Env: Send {
     fn max_episode_steps(&self) -> u32;
 }
 
-const ENV_IDS: &[&str] = &[quadrotor::QUADROTOR_ID, quadrotor::QUADROTOR_LQR_ID];
+const ENV_IDS: &[&str] = &[
+    quadrotor::QUADROTOR_ID,
+    quadrotor::QUADROTOR_LQR_ID,
+    half_cheetah::HALF_CHEETAH_ID,
+];
 
-/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr"]`.
+/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr", "half-cheetah"]`.
 pub fn env_ids() -> &'static [&'static str] {
     ENV_IDS
 }
@@ -104,6 +122,10 @@ pub fn make(id: &str, params: &toml::Table) -> Result<Box<dyn Env>, EnvError> {
         quadrotor::QUADROTOR_LQR_ID => {
             let config = quadrotor::QuadrotorConfig::lqr_from_table(params)?;
             Ok(Box::new(quadrotor::QuadrotorLqr::new(config)?))
+        }
+        half_cheetah::HALF_CHEETAH_ID => {
+            let config = half_cheetah::HalfCheetahConfig::from_table(params)?;
+            Ok(Box::new(half_cheetah::HalfCheetah::new(config)?))
         }
         _ => Err(EnvError::UnknownEnv(
             id.to_string(),
@@ -140,8 +162,14 @@ mod tests {
         for id in env_ids() {
             let env = make(id, &toml::Table::new()).unwrap();
             assert_eq!(env.id(), *id);
-            assert_eq!(env.observation_space().dim(), 9);
-            assert_eq!(env.max_episode_steps(), 500);
+            let (obs_dim, action_dim, max_steps) = match *id {
+                half_cheetah::HALF_CHEETAH_ID => (17, 6, 1000),
+                quadrotor::QUADROTOR_LQR_ID => (9, 1, 500),
+                _ => (9, 2, 500),
+            };
+            assert_eq!(env.observation_space().dim(), obs_dim, "{id}");
+            assert_eq!(env.action_space().dim(), action_dim, "{id}");
+            assert_eq!(env.max_episode_steps(), max_steps, "{id}");
         }
     }
 

@@ -24,6 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::Deserialize;
 
+use crate::table::{config_error, non_negative, positive};
 use crate::{check_finite, Env, EnvError, Info, Space, Step};
 
 pub const QUADROTOR_ID: &str = "quadrotor";
@@ -273,69 +274,9 @@ impl QuadrotorConfig {
     }
 }
 
-fn config_error(
-    field: &str,
-    value: impl std::fmt::Display,
-    expected: impl Into<String>,
-) -> EnvError {
-    EnvError::Config {
-        field: field.to_string(),
-        value: value.to_string(),
-        expected: expected.into(),
-    }
-}
-
-fn positive(field: &str, value: f64) -> Result<(), EnvError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(())
-    } else {
-        Err(config_error(field, value, "a finite number > 0"))
-    }
-}
-
-fn non_negative(field: &str, value: f64) -> Result<(), EnvError> {
-    if value.is_finite() && value >= 0.0 {
-        Ok(())
-    } else {
-        Err(config_error(field, value, "a finite number ≥ 0"))
-    }
-}
-
-/// Deserialises the table, keeping serde's message (it names an unknown field and the known ones).
+/// Deserialises a quadrotor config table (see [`crate::table::parse`]).
 fn parse_table(params: &toml::Table) -> Result<QuadrotorConfig, EnvError> {
-    let parse = |table: toml::Table| {
-        toml::Value::Table(table)
-            .try_into::<QuadrotorConfig>()
-            .map_err(|e| e.message().trim().to_string())
-    };
-    let message = match parse(params.clone()) {
-        Ok(config) => return Ok(config),
-        Err(message) => message,
-    };
-    // serde names an unknown key in backticks ("unknown field `mass`, expected one of ...")
-    if let Some(name) = message
-        .split('`')
-        .nth(1)
-        .filter(|n| params.contains_key(*n))
-    {
-        return Err(config_error(
-            name,
-            &params[name],
-            format!("a known field ({message})"),
-        ));
-    }
-    // a bad value's message does not name its key: find the key that fails on its own
-    for (key, value) in params {
-        let single: toml::Table = [(key.clone(), value.clone())].into_iter().collect();
-        if let Err(key_message) = parse(single) {
-            return Err(config_error(
-                key,
-                value,
-                format!("a valid value ({key_message})"),
-            ));
-        }
-    }
-    Err(config_error("(env table)", "-", message))
+    crate::table::parse(params)
 }
 
 /// What both quadrotor envs share: config, state, step counter and RNG.

@@ -81,6 +81,7 @@ pub struct EnvSection {
 pub enum AlgorithmConfig {
     Ddpg(DdpgConfig),
     Td3(Td3Config),
+    DdpgDqnClipped(DdpgDqnClippedConfig),
 }
 
 impl AlgorithmConfig {
@@ -88,12 +89,14 @@ impl AlgorithmConfig {
         match self {
             AlgorithmConfig::Ddpg(_) => "ddpg",
             AlgorithmConfig::Td3(_) => "td3",
+            AlgorithmConfig::DdpgDqnClipped(_) => "ddpg-dqn-clipped",
         }
     }
     pub fn actor_hidden(&self) -> &[usize] {
         match self {
             AlgorithmConfig::Ddpg(c) => &c.actor_hidden,
             AlgorithmConfig::Td3(c) => &c.actor_hidden,
+            AlgorithmConfig::DdpgDqnClipped(c) => &c.actor_hidden,
         }
     }
 }
@@ -183,6 +186,56 @@ pub struct Td3Config {
     pub target_noise: f64,
     #[serde(default = "defaults::target_noise_clip")]
     pub target_noise_clip: f64,
+}
+
+/// The HalfCheetah report's "clipped double Q" DDPG: a DDPG actor and critic plus a separate
+/// state–action Q network; both critics regress to `r + γ·(1 − terminated)·min(Q'(s', a'),
+/// Q_dqn'(s', a'))` with `a'` the target actor's action plus clipped Gaussian noise; the actor
+/// follows the DDPG critic only.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DdpgDqnClippedConfig {
+    #[serde(default = "defaults::hidden")]
+    pub actor_hidden: Vec<usize>,
+    /// The DDPG critic, which the actor follows.
+    #[serde(default)]
+    pub critic: CriticShape,
+    /// The separate Q network (absent → the critic's shape).
+    #[serde(default)]
+    pub q_network: Option<CriticShape>,
+    #[serde(default = "defaults::lr")]
+    pub actor_lr: f64,
+    #[serde(default = "defaults::lr")]
+    pub critic_lr: f64,
+    /// Learning rate of the Q network (absent → `critic_lr`).
+    #[serde(default)]
+    pub q_lr: Option<f64>,
+    #[serde(default = "defaults::gamma")]
+    pub gamma: f64,
+    #[serde(default = "defaults::tau")]
+    pub tau: f64,
+    /// Exact target copies every N updates (the report: 800); 0 = Polyak with `tau`.
+    #[serde(default)]
+    pub hard_update_every: u64,
+    #[serde(default = "defaults::output_init")]
+    pub actor_output_init: f64,
+    #[serde(default)]
+    pub actor_preactivation_l2: f64,
+    /// σ of the Gaussian noise on the target action `a'` (action units).
+    #[serde(default = "defaults::target_noise")]
+    pub target_noise: f64,
+    /// The noise is clipped to ±this; `a'` is then clamped to [−1, 1].
+    #[serde(default = "defaults::target_noise_clip")]
+    pub target_noise_clip: f64,
+}
+
+impl DdpgDqnClippedConfig {
+    pub fn q_network_shape(&self) -> &CriticShape {
+        self.q_network.as_ref().unwrap_or(&self.critic)
+    }
+    pub fn q_learning_rate(&self) -> f64 {
+        self.q_lr.unwrap_or(self.critic_lr)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -547,10 +600,60 @@ impl Topology {
     }
 
     fn validate_algorithm(&self) -> Result<(), ConfigError> {
-        let l2 = match &self.algorithm {
-            AlgorithmConfig::Ddpg(c) => c.actor_preactivation_l2,
-            AlgorithmConfig::Td3(c) => c.actor_preactivation_l2,
+        struct Common<'a> {
+            actor_hidden: &'a [usize],
+            critic: &'a CriticShape,
+            actor_lr: f64,
+            critic_lr: f64,
+            gamma: f64,
+            tau: f64,
+            preactivation_l2: f64,
+        }
+        let common = match &self.algorithm {
+            AlgorithmConfig::Ddpg(c) => Common {
+                actor_hidden: &c.actor_hidden,
+                critic: &c.critic,
+                actor_lr: c.actor_lr,
+                critic_lr: c.critic_lr,
+                gamma: c.gamma,
+                tau: c.tau,
+                preactivation_l2: c.actor_preactivation_l2,
+            },
+            AlgorithmConfig::Td3(c) => {
+                if c.policy_delay == 0 {
+                    return Err(invalid("algorithm.policy_delay", 0, "≥ 1"));
+                }
+                check_target_noise(c.target_noise, c.target_noise_clip)?;
+                Common {
+                    actor_hidden: &c.actor_hidden,
+                    critic: &c.critic,
+                    actor_lr: c.actor_lr,
+                    critic_lr: c.critic_lr,
+                    gamma: c.gamma,
+                    tau: c.tau,
+                    preactivation_l2: c.actor_preactivation_l2,
+                }
+            }
+            AlgorithmConfig::DdpgDqnClipped(c) => {
+                check_target_noise(c.target_noise, c.target_noise_clip)?;
+                if let Some(q) = &c.q_network {
+                    check_critic_shape("algorithm.q_network", q)?;
+                }
+                if let Some(lr) = c.q_lr {
+                    check_learning_rate("algorithm.q_lr", lr)?;
+                }
+                Common {
+                    actor_hidden: &c.actor_hidden,
+                    critic: &c.critic,
+                    actor_lr: c.actor_lr,
+                    critic_lr: c.critic_lr,
+                    gamma: c.gamma,
+                    tau: c.tau,
+                    preactivation_l2: c.actor_preactivation_l2,
+                }
+            }
         };
+        let l2 = common.preactivation_l2;
         if !(l2 >= 0.0 && l2.is_finite()) {
             return Err(invalid(
                 "algorithm.actor_preactivation_l2",
@@ -558,67 +661,23 @@ impl Topology {
                 "a finite weight ≥ 0",
             ));
         }
-        let (actor_hidden, critic, actor_lr, critic_lr, gamma, tau) = match &self.algorithm {
-            AlgorithmConfig::Ddpg(c) => (
-                &c.actor_hidden,
-                &c.critic,
-                c.actor_lr,
-                c.critic_lr,
-                c.gamma,
-                c.tau,
-            ),
-            AlgorithmConfig::Td3(c) => {
-                if c.policy_delay == 0 {
-                    return Err(invalid("algorithm.policy_delay", 0, "≥ 1"));
-                }
-                if !(c.target_noise >= 0.0 && c.target_noise.is_finite()) {
-                    return Err(invalid("algorithm.target_noise", c.target_noise, "σ ≥ 0"));
-                }
-                if !(c.target_noise_clip >= 0.0 && c.target_noise_clip.is_finite()) {
-                    return Err(invalid(
-                        "algorithm.target_noise_clip",
-                        c.target_noise_clip,
-                        "a bound ≥ 0",
-                    ));
-                }
-                (
-                    &c.actor_hidden,
-                    &c.critic,
-                    c.actor_lr,
-                    c.critic_lr,
-                    c.gamma,
-                    c.tau,
-                )
-            }
-        };
-        check_layers("algorithm.actor_hidden", actor_hidden, false)?;
-        match critic {
-            CriticShape::Concat { hidden } => {
-                check_layers("algorithm.critic.hidden", hidden, false)?
-            }
-            CriticShape::TwoTower {
-                state_tower,
-                action_tower,
-                head,
-            } => {
-                check_layers("algorithm.critic.state_tower", state_tower, true)?;
-                check_layers("algorithm.critic.action_tower", action_tower, true)?;
-                check_layers("algorithm.critic.head", head, false)?;
-            }
+        check_layers("algorithm.actor_hidden", common.actor_hidden, false)?;
+        check_critic_shape("algorithm.critic", common.critic)?;
+        check_learning_rate("algorithm.actor_lr", common.actor_lr)?;
+        check_learning_rate("algorithm.critic_lr", common.critic_lr)?;
+        if !(0.0..=1.0).contains(&common.gamma) {
+            return Err(invalid(
+                "algorithm.gamma",
+                common.gamma,
+                "a discount in [0, 1]",
+            ));
         }
-        for (field, lr) in [
-            ("algorithm.actor_lr", actor_lr),
-            ("algorithm.critic_lr", critic_lr),
-        ] {
-            if !(lr > 0.0 && lr < 1.0) {
-                return Err(invalid(field, lr, "a learning rate in (0, 1)"));
-            }
-        }
-        if !(0.0..=1.0).contains(&gamma) {
-            return Err(invalid("algorithm.gamma", gamma, "a discount in [0, 1]"));
-        }
-        if !(tau > 0.0 && tau <= 1.0) {
-            return Err(invalid("algorithm.tau", tau, "a Polyak factor in (0, 1]"));
+        if !(common.tau > 0.0 && common.tau <= 1.0) {
+            return Err(invalid(
+                "algorithm.tau",
+                common.tau,
+                "a Polyak factor in (0, 1]",
+            ));
         }
         Ok(())
     }
@@ -631,6 +690,40 @@ impl Topology {
             action_dim,
             algorithm: self.algorithm.name().to_string(),
             policy_hidden: self.algorithm.actor_hidden().to_vec(),
+        }
+    }
+}
+
+fn check_target_noise(sigma: f64, clip: f64) -> Result<(), ConfigError> {
+    if !(sigma >= 0.0 && sigma.is_finite()) {
+        return Err(invalid("algorithm.target_noise", sigma, "σ ≥ 0"));
+    }
+    if !(clip >= 0.0 && clip.is_finite()) {
+        return Err(invalid("algorithm.target_noise_clip", clip, "a bound ≥ 0"));
+    }
+    Ok(())
+}
+
+fn check_learning_rate(field: &str, lr: f64) -> Result<(), ConfigError> {
+    if lr > 0.0 && lr < 1.0 {
+        Ok(())
+    } else {
+        Err(invalid(field, lr, "a learning rate in (0, 1)"))
+    }
+}
+
+/// `prefix` is the critic's field path, e.g. "algorithm.critic".
+fn check_critic_shape(prefix: &str, shape: &CriticShape) -> Result<(), ConfigError> {
+    match shape {
+        CriticShape::Concat { hidden } => check_layers(&format!("{prefix}.hidden"), hidden, false),
+        CriticShape::TwoTower {
+            state_tower,
+            action_tower,
+            head,
+        } => {
+            check_layers(&format!("{prefix}.state_tower"), state_tower, true)?;
+            check_layers(&format!("{prefix}.action_tower"), action_tower, true)?;
+            check_layers(&format!("{prefix}.head"), head, false)
         }
     }
 }

@@ -2,6 +2,7 @@
 //! line in [`build`].
 
 pub mod ddpg;
+pub mod ddpg_dqn_clipped;
 pub mod td3;
 
 use crate::batch::Batch;
@@ -65,6 +66,9 @@ pub fn build(
     match config {
         AlgorithmConfig::Ddpg(c) => Box::new(ddpg::Ddpg::new(c, obs_dim, action_dim, device)),
         AlgorithmConfig::Td3(c) => Box::new(td3::Td3::new(c, obs_dim, action_dim, device)),
+        AlgorithmConfig::DdpgDqnClipped(c) => Box::new(ddpg_dqn_clipped::DdpgDqnClipped::new(
+            c, obs_dim, action_dim, device,
+        )),
     }
 }
 
@@ -84,6 +88,29 @@ impl TargetUpdate {
             TargetUpdate::Polyak(tau)
         }
     }
+}
+
+/// a' = clamp(μ'(s') + clamp(ε, −clip, clip), −1, 1), ε ~ N(0, σ²), without grad: TD3's target
+/// policy smoothing, also the noisy next action of the clipped DDPG variant. With σ = 0 it is
+/// exactly μ'(s') and no random numbers are drawn.
+pub(crate) fn smoothed_target_action(
+    actor_target: &crate::nets::Mlp,
+    next_obs: &Tensor,
+    sigma: f64,
+    clip: f64,
+) -> Tensor {
+    tch::no_grad(|| {
+        let mu = actor_target.forward(next_obs);
+        if sigma == 0.0 {
+            return mu;
+        }
+        let mut a = mu.randn_like();
+        a *= sigma;
+        let _ = a.clamp_(-clip, clip);
+        a += &mu;
+        let _ = a.clamp_(-1.0, 1.0);
+        a
+    })
 }
 
 /// The value of a 0-dim tensor as f64 (one host sync on accelerators).

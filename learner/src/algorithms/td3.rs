@@ -16,7 +16,7 @@
 
 pub use shmrl_proto::config::Td3Config as Config;
 
-use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
+use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
 use tch::nn::{self, OptimizerConfig};
@@ -126,19 +126,12 @@ impl Td3 {
     /// Smoothed target action a' = clamp(μ'(s') + clamp(N(0, σ²), ±c), −1, 1), without grad.
     /// With σ = 0 it is exactly μ'(s') (no random numbers drawn).
     pub fn target_action(&self, next_obs: &Tensor) -> Tensor {
-        tch::no_grad(|| {
-            let mu = self.actor_target.forward(next_obs);
-            if self.target_noise == 0.0 {
-                return mu;
-            }
-            let c = self.target_noise_clip;
-            let mut a = mu.randn_like();
-            a *= self.target_noise;
-            let _ = a.clamp_(-c, c);
-            a += &mu;
-            let _ = a.clamp_(-1.0, 1.0);
-            a
-        })
+        smoothed_target_action(
+            &self.actor_target,
+            next_obs,
+            self.target_noise,
+            self.target_noise_clip,
+        )
     }
 
     /// y = r + γ·(1 − terminated)·min(Q1', Q2')(s', a'), `[B]`, without grad. `truncated` is

@@ -3,6 +3,7 @@
 use crate::exploration::GaussianSchedule;
 use crate::policy::{MlpPolicy, Policy, RandomPolicy};
 use anyhow::{bail, Context, Result};
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -177,6 +178,15 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let mut warned_weights = false;
     let ratio = topo.learner.updates_per_insert;
     let allowed_ahead = topo.actors.max_steps_ahead;
+    // This actor's share of the run's env-step budget: the fleet stops stepping at the budget
+    // (overshooting by less than envs_per_actor) while the learner finishes its updates.
+    let step_budget = match topo.run.env_steps {
+        0 => u64::MAX,
+        total => {
+            let count = topo.actors.count as u64;
+            total / count + u64::from((index as u64) < total % count)
+        }
+    };
     let mut iteration = 0u64;
 
     let send_chunk = |chunk: &mut Vec<f32>, report: &mut ActorReport| -> Result<()> {
@@ -256,12 +266,22 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             }
         }
         if poll_control {
+            // hands the episode history to a learner that subscribed after those episodes ended
+            let _ = episodes.update_connections();
             if let Some(s) = latest(&learner_status) {
                 learner_updates = s.updates;
             }
             if let Some(s) = latest(&replay_stats) {
                 fleet_inserted = s.total_inserted;
             }
+        }
+        if report.env_steps >= step_budget {
+            send_chunk(&mut chunk, &mut report)?;
+            let _ = episodes.update_connections();
+            if !node.wait(Duration::from_millis(5)) {
+                break;
+            }
+            continue;
         }
         // Keep the fleet from running far ahead of what the learner consumes.
         if allowed_ahead > 0 {

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod envtools;
+pub mod experiment;
 pub mod launch;
 pub mod progress;
 pub mod summary;

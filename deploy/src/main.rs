@@ -46,6 +46,30 @@ enum Cmd {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// The report's protocol: N runs of E training episodes, 100 test episodes each; a table
+    /// and a mean learning curve in experiments/<name>-<time>/.
+    Experiment {
+        /// A name in deploy/experiments/ (without .toml) or a topology path.
+        experiment: String,
+        #[arg(long, default_value_t = 3)]
+        runs: u32,
+        /// Training episodes per run (default: the topology's own budget).
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// Deterministic test episodes of each run's final policy.
+        #[arg(long, default_value_t = 100)]
+        test_episodes: usize,
+        /// key=value overrides of the topology.
+        #[arg(long = "set")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        #[arg(long, default_value = "experiments")]
+        out_dir: PathBuf,
+        /// No live progress line.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Throughput benchmarks (deploy/bench runs the suite): `shmrl bench --help`.
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -87,6 +111,14 @@ enum EnvCmd {
     },
 }
 
+/// The process binaries live beside this one.
+fn default_bin_dir() -> Result<PathBuf> {
+    Ok(std::env::current_exe()?
+        .parent()
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(".")))
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -107,10 +139,7 @@ fn main() -> Result<()> {
         } => {
             let bin_dir = match bin_dir {
                 Some(d) => d,
-                None => std::env::current_exe()?
-                    .parent()
-                    .map(PathBuf::from)
-                    .unwrap_or_else(|| PathBuf::from(".")),
+                None => default_bin_dir()?,
             };
             let mut actor_extra_args = Vec::new();
             for a in actor_args {
@@ -140,6 +169,28 @@ fn main() -> Result<()> {
             "{}",
             serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?
         ),
+        Cmd::Experiment {
+            experiment,
+            runs,
+            episodes,
+            test_episodes,
+            overrides,
+            runs_dir,
+            out_dir,
+            quiet,
+        } => {
+            shmrl_deploy::experiment::run(shmrl_deploy::experiment::ExperimentOptions {
+                experiment,
+                runs,
+                episodes,
+                test_episodes,
+                overrides,
+                runs_dir,
+                out_dir,
+                bin_dir: default_bin_dir()?,
+                show_progress: !quiet,
+            })?;
+        }
         Cmd::Bench { args } => shmrl_deploy::bench::main(args)?,
         Cmd::Env { command } => match command {
             EnvCmd::Trace {

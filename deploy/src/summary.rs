@@ -146,6 +146,12 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
 
 /// learning_curve.png and trajectories.png through the project's Python (matplotlib).
 fn plot(dir: &Path) {
+    plot_script("plot_run.py", &[dir.to_path_buf()], "");
+}
+
+/// Runs `deploy/<script> ARGS… [TITLE]` with the project's Python (matplotlib); a failure only
+/// skips the plot, with the reason on stderr.
+pub fn plot_script(script: &str, args: &[std::path::PathBuf], title: &str) {
     // deploy/env.sh names the project's venv; without it, use the venv beside the sources.
     let venv = concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python");
     let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| {
@@ -155,15 +161,17 @@ fn plot(dir: &Path) {
             "python3".to_string()
         }
     });
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/plot_run.py");
-    match std::process::Command::new(&python)
-        .arg(script)
-        .arg(dir)
-        .output()
-    {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join(script);
+    let mut cmd = std::process::Command::new(&python);
+    cmd.arg(&script).args(args);
+    if !title.is_empty() {
+        cmd.arg(title);
+    }
+    match cmd.output() {
         Ok(out) if out.status.success() => {}
         Ok(out) => eprintln!(
-            "plots skipped: {python} {script} failed:\n{}",
+            "plots skipped: {python} {} failed:\n{}",
+            script.display(),
             String::from_utf8_lossy(&out.stderr)
         ),
         Err(e) => eprintln!("plots skipped: cannot run {python}: {e} (deploy/setup installs it)"),

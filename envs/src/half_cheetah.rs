@@ -23,7 +23,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, Once, Weak};
 
-use mujoco_rs::prelude::{set_log_handler, MjData, MjLogMessage, MjModel};
+use mujoco_rs::prelude::{set_log_handler, MjData, MjLogMessage, MjModel, MjtLogLevel};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -131,7 +131,11 @@ impl HalfCheetahConfig {
     }
 }
 
+/// Warnings and errors only: MuJoCo also reports compile timings at info level on every load.
 fn mujoco_message_to_stderr(message: &MjLogMessage) {
+    if (message.level() as i32) < (MjtLogLevel::mjLOG_WARNING as i32) {
+        return;
+    }
     eprintln!(
         "mujoco {:?}: {} {}",
         message.level(),

@@ -69,4 +69,3 @@ pub(crate) fn parse<T: DeserializeOwned>(params: &toml::Table) -> Result<T, EnvE
     }
     Err(config_error("(env table)", "-", message))
 }
-

@@ -11,7 +11,7 @@ use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
 use shmrl_actor::MlpPolicy;
 use shmrl_proto::channels::{latest, RunNode};
 use shmrl_proto::spec::layout_hash;
-use shmrl_proto::wire::{LearnerStatus, SampleRequest, WeightsHeader};
+use shmrl_proto::wire::{EpisodeRecord, LearnerStatus, SampleRequest, WeightsHeader};
 use shmrl_proto::Topology;
 use std::io::Write;
 use std::path::PathBuf;
@@ -44,6 +44,28 @@ pub struct LearnerReport {
     pub evals: Vec<EvalPoint>,
     pub best: Option<EvalPoint>,
     pub batches_refused: u64,
+}
+
+fn log_episode(metrics: &mut Metrics, updates: u64, env_steps: u64, ep: &EpisodeRecord) {
+    metrics.log(
+        updates,
+        env_steps,
+        "charts/episodic_return",
+        ep.episode_return,
+    );
+    metrics.log(
+        updates,
+        env_steps,
+        "charts/episodic_length",
+        ep.length as f64,
+    );
+    metrics.log(updates, env_steps, "charts/success", ep.success as f64);
+    metrics.log(
+        updates,
+        env_steps,
+        "charts/exploration_sigma",
+        ep.exploration_sigma as f64,
+    );
 }
 
 /// Appends `wall_s,updates,env_steps,name,value` rows (long format: any metric, one schema).
@@ -256,6 +278,9 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let mut last_sps = (Instant::now(), 0u64);
     let mut best_success = f64::NAN;
     let mut last_eval = (f64::NAN, f64::NAN);
+    let updates_earned = |inserted: u64| {
+        (inserted.saturating_sub(cfg.learning_starts) as f64 * cfg.updates_per_insert) as u64
+    };
     let stop_reason;
     loop {
         if !node.keep_running() {
@@ -271,7 +296,12 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             stop_reason = format!("learner_updates {} reached", budget.learner_updates);
             break;
         }
-        if budget.env_steps > 0 && total_inserted >= budget.env_steps {
+        // The env-step budget ends the run once the learner has also done the updates those
+        // steps earn (the actors stop stepping at the budget and wait).
+        if budget.env_steps > 0
+            && total_inserted >= budget.env_steps
+            && updates >= updates_earned(budget.env_steps)
+        {
             stop_reason = format!("env_steps {} reached", budget.env_steps);
             break;
         }
@@ -282,7 +312,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
 
         // Samples-per-insert limit: never run ahead of what the buffer has earned.
         let allowed = if total_inserted >= cfg.learning_starts {
-            ((total_inserted - cfg.learning_starts) as f64 * cfg.updates_per_insert) as u64 + 1
+            updates_earned(total_inserted) + 1
         } else {
             0
         };
@@ -377,26 +407,11 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         }
 
         while let Ok(Some(ep)) = episodes.receive() {
-            let ep = *ep.payload();
-            let updates = algorithm.updates();
-            metrics.log(
-                updates,
+            log_episode(
+                &mut metrics,
+                algorithm.updates(),
                 total_inserted,
-                "charts/episodic_return",
-                ep.episode_return,
-            );
-            metrics.log(
-                updates,
-                total_inserted,
-                "charts/episodic_length",
-                ep.length as f64,
-            );
-            metrics.log(updates, total_inserted, "charts/success", ep.success as f64);
-            metrics.log(
-                updates,
-                total_inserted,
-                "charts/exploration_sigma",
-                ep.exploration_sigma as f64,
+                ep.payload(),
             );
         }
         if last_status.elapsed() >= Duration::from_millis(100) {
@@ -420,6 +435,15 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         }
     }
     let train_seconds = start.elapsed().as_secs_f64();
+    // Episodes that ended just before the stop still belong to the learning curve.
+    while let Ok(Some(ep)) = episodes.receive() {
+        log_episode(
+            &mut metrics,
+            algorithm.updates(),
+            total_inserted,
+            ep.payload(),
+        );
+    }
 
     // One last evaluation so a short run still has a best checkpoint to hand over.
     let updates = algorithm.updates();

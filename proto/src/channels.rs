@@ -19,6 +19,8 @@ pub const SAMPLE_REQUESTS: &str = "sample_requests";
 pub const BATCHES: &str = "batches";
 pub const WEIGHTS: &str = "weights";
 pub const EPISODES: &str = "episodes";
+/// Episode records a publisher keeps for subscribers that connect after they were sent.
+const EPISODE_HISTORY: usize = 256;
 pub const REPLAY_STATS: &str = "replay_stats";
 pub const LEARNER_STATUS: &str = "learner_status";
 
@@ -172,7 +174,9 @@ impl RunNode {
             .max_subscribers(8)
             .max_nodes(MAX_ACTORS + 16)
             .subscriber_max_buffer_size(4096)
-            .history_size(0)
+            // an actor can finish episodes before the learner has subscribed (long episodes
+            // start at once, libtorch takes a while to load); history hands them over late
+            .history_size(EPISODE_HISTORY)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| fail(EPISODES, e))

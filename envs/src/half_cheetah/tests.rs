@@ -179,7 +179,11 @@ fn bad_actions_and_config_are_named() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("element 1 is NaN"), "{err}");
-    assert_eq!(env.state(), before, "a refused action leaves the state unchanged");
+    assert_eq!(
+        env.state(),
+        before,
+        "a refused action leaves the state unchanged"
+    );
 
     let err = HalfCheetahConfig::from_table(&"frame_skip = 0".parse().unwrap())
         .unwrap_err()
@@ -189,9 +193,10 @@ fn bad_actions_and_config_are_named() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("`ctrl_cost`"), "{err}");
-    let cfg =
-        HalfCheetahConfig::from_table(&"model_path = \"/nonexistent/cheetah.xml\"".parse().unwrap())
-            .unwrap();
+    let cfg = HalfCheetahConfig::from_table(
+        &"model_path = \"/nonexistent/cheetah.xml\"".parse().unwrap(),
+    )
+    .unwrap();
     let err = HalfCheetah::new(cfg).err().unwrap().to_string();
     assert!(
         err.contains("`model_path`: value /nonexistent/cheetah.xml"),

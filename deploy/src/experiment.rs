@@ -1,0 +1,262 @@
+//! `shmrl experiment NAME --runs N [--episodes E]`: the HalfCheetah report's protocol for one of
+//! `deploy/experiments/*.toml` — N independent runs (seeds 1..=N) of E training episodes each,
+//! then 100 deterministic test episodes of each run's final policy; a results table like the
+//! report's and a mean learning curve with a band over runs.
+//!
+//! Leaves `experiments/<name>-<time>/`: `results.json`, `results.md`, `curves.csv` (one row per
+//! run and training episode) and `learning_curve.png`, beside the run folders in `runs/`.
+
+use crate::launch::{self, LaunchOptions};
+use anyhow::{bail, Context, Result};
+use serde_json::{json, Value};
+use shmrl_actor::eval::{eval_seeds, evaluate};
+use shmrl_actor::MlpPolicy;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct ExperimentOptions {
+    /// A name in `deploy/experiments/` or a topology path.
+    pub experiment: String,
+    pub runs: u32,
+    /// Training episodes per run (absent: the topology's own budget).
+    pub episodes: Option<u64>,
+    pub test_episodes: usize,
+    pub overrides: Vec<String>,
+    pub runs_dir: PathBuf,
+    pub out_dir: PathBuf,
+    pub bin_dir: PathBuf,
+    pub show_progress: bool,
+}
+
+/// `deploy/experiments/NAME.toml`, or NAME itself when it is a file.
+pub fn resolve(experiment: &str) -> Result<PathBuf> {
+    let as_path = PathBuf::from(experiment);
+    if as_path.is_file() {
+        return Ok(as_path);
+    }
+    let named = Path::new("deploy/experiments").join(format!("{experiment}.toml"));
+    if named.is_file() {
+        return Ok(named);
+    }
+    let known: Vec<String> = std::fs::read_dir("deploy/experiments")
+        .map(|d| {
+            let mut names: Vec<String> = d
+                .filter_map(|e| e.ok())
+                .filter_map(|e| {
+                    let p = e.path();
+                    (p.extension()? == "toml").then(|| p.file_stem()?.to_str().map(String::from))?
+                })
+                .collect();
+            names.sort();
+            names
+        })
+        .unwrap_or_default();
+    bail!(
+        "experiment {experiment:?}: not a topology file and not in deploy/experiments/ (known: {})",
+        known.join(", ")
+    )
+}
+
+/// One run's outcome as the table needs it.
+struct RunResult {
+    seed: u64,
+    run_dir: PathBuf,
+    train_seconds: f64,
+    total_seconds: f64,
+    episodes: Vec<f64>,
+    test: Value,
+    best_eval: Value,
+}
+
+fn training_returns(metrics_csv: &Path) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(metrics_csv)
+        .with_context(|| format!("reading {}", metrics_csv.display()))?;
+    let mut returns = Vec::new();
+    for line in text.lines().skip(1) {
+        let fields: Vec<&str> = line.split(',').collect();
+        if fields.len() == 5 && fields[3] == "charts/episodic_return" {
+            returns.push(
+                fields[4].parse::<f64>().with_context(|| {
+                    format!("{}: return {:?}", metrics_csv.display(), fields[4])
+                })?,
+            );
+        }
+    }
+    Ok(returns)
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+pub fn run(opts: ExperimentOptions) -> Result<Value> {
+    if opts.runs == 0 {
+        bail!("--runs 0: expected at least 1 run");
+    }
+    if opts.episodes == Some(0) {
+        bail!("--episodes 0: expected at least 1 training episode");
+    }
+    let topology_path = resolve(&opts.experiment)?;
+    let (topology, _, _) = launch::load_topology(&topology_path, &opts.overrides)?;
+    let name = topology_path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("experiment")
+        .to_string();
+    let probe = shmrl_envs::make(&topology.env.id, &topology.env.params)?;
+    let episode_steps = u64::from(probe.max_episode_steps());
+    let out = opts.out_dir.join(format!("{name}-{}", launch::timestamp()));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+
+    let mut results = Vec::new();
+    for i in 0..opts.runs {
+        let seed = topology.run.seed + u64::from(i);
+        let mut overrides = opts.overrides.clone();
+        overrides.push(format!("run.seed={seed}"));
+        if let Some(e) = opts.episodes {
+            // an episode budget is exact for envs that never terminate early (HalfCheetah)
+            overrides.push(format!("run.env_steps={}", e * episode_steps));
+            overrides.push("run.max_train_seconds=0".into());
+        }
+        eprintln!(
+            "[experiment] {name}: run {}/{} (seed {seed})",
+            i + 1,
+            opts.runs
+        );
+        let started = Instant::now();
+        let outcome = launch::launch(LaunchOptions {
+            topology_path: topology_path.clone(),
+            overrides,
+            runs_dir: opts.runs_dir.clone(),
+            run_id: None,
+            bin_dir: opts.bin_dir.clone(),
+            actor_extra_args: Vec::new(),
+            show_progress: opts.show_progress,
+            plots: false,
+        })?;
+        let summary = &outcome.summary;
+        if let Some(reason) = summary["stop_reason"].as_str() {
+            if reason.starts_with("failed") {
+                bail!("run {} {reason}", outcome.run_dir.display());
+            }
+        }
+        // The report's test: the final policy, deterministic, on seeds no run trained on.
+        let last = outcome.run_dir.join("checkpoints").join("last");
+        let mut policy = MlpPolicy::from_checkpoint(&last)?;
+        let seeds = eval_seeds(seed, "experiment-test", opts.test_episodes);
+        let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
+        let stats = evaluate(&make_env, &mut policy, &seeds, 0)?;
+        let test = crate::envtools::stats_json(&stats);
+        results.push(RunResult {
+            seed,
+            run_dir: outcome.run_dir.clone(),
+            train_seconds: num(summary, "train_seconds"),
+            total_seconds: started.elapsed().as_secs_f64(),
+            episodes: training_returns(&outcome.run_dir.join("metrics.csv"))?,
+            test,
+            best_eval: summary["eval"].clone(),
+        });
+    }
+
+    let end: Vec<f64> = results
+        .iter()
+        .map(|r| num(&r.test, "mean_return"))
+        .collect();
+    let best: Vec<f64> = results
+        .iter()
+        .map(|r| num(&r.best_eval, "mean_return"))
+        .collect();
+    let train: Vec<f64> = results.iter().map(|r| r.train_seconds).collect();
+    let total: Vec<f64> = results.iter().map(|r| r.total_seconds).collect();
+    let (end_mean, end_std) = mean_std(&end);
+    let (best_mean, _) = mean_std(&best);
+    let (train_mean, _) = mean_std(&train);
+    let (total_mean, _) = mean_std(&total);
+    let report = json!({
+        "experiment": name,
+        "topology": topology_path.display().to_string(),
+        "env": topology.env.id,
+        "algorithm": topology.algorithm.name(),
+        "runs": opts.runs,
+        "training_episodes": opts.episodes,
+        "test_episodes": opts.test_episodes,
+        "end_performance_mean": end_mean,
+        "end_performance_std": end_std,
+        "best_checkpoint_return_mean": best_mean,
+        "training_seconds_mean": train_mean,
+        "total_seconds_mean": total_mean,
+        "per_run": results.iter().map(|r| json!({
+            "seed": r.seed,
+            "run_dir": r.run_dir.display().to_string(),
+            "training_episodes": r.episodes.len(),
+            "training_seconds": r.train_seconds,
+            "total_seconds": r.total_seconds,
+            "test": r.test,
+            "best_checkpoint_eval": r.best_eval,
+        })).collect::<Vec<_>>(),
+    });
+    std::fs::write(
+        out.join("results.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# {name}: {} run(s) × {} training episodes, {} test episodes each\n",
+        opts.runs,
+        opts.episodes
+            .map_or_else(|| "(topology budget)".to_string(), |e| e.to_string()),
+        opts.test_episodes
+    );
+    let _ = writeln!(
+        md,
+        "| run | seed | average end performance (test return) | best-checkpoint return | training time (s) | total time (s) |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    for (i, r) in results.iter().enumerate() {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.1} ± {:.1} | {:.1} | {:.0} | {:.0} |",
+            i + 1,
+            r.seed,
+            num(&r.test, "mean_return"),
+            num(&r.test, "std_return"),
+            num(&r.best_eval, "mean_return"),
+            r.train_seconds,
+            r.total_seconds
+        );
+    }
+    let _ = writeln!(
+        md,
+        "| **mean** | | **{end_mean:.1}** (± {end_std:.1} over runs) | {best_mean:.1} | {train_mean:.0} | {total_mean:.0} |"
+    );
+    std::fs::write(out.join("results.md"), &md)?;
+
+    let mut csv = String::from("run,seed,episode,return\n");
+    for (i, r) in results.iter().enumerate() {
+        for (e, ret) in r.episodes.iter().enumerate() {
+            let _ = writeln!(csv, "{},{},{},{ret}", i + 1, r.seed, e + 1);
+        }
+    }
+    std::fs::write(out.join("curves.csv"), csv)?;
+    crate::summary::plot_script(
+        "plot_experiment.py",
+        &[out.join("curves.csv"), out.join("learning_curve.png")],
+        &format!("{name} ({} runs)", opts.runs),
+    );
+    print!("{md}");
+    eprintln!("experiment folder: {}", out.display());
+    Ok(report)
+}

@@ -132,3 +132,56 @@ fn env_rollout_reports_the_reference_baselines() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("1 values, expected 2"));
 }
+
+/// The parity check a user can run: Gymnasium's HalfCheetah-v5 trace replayed through the CLI
+/// (float64 actions in, float64 observations out) matches to 1e-9 at every step.
+#[test]
+fn env_trace_reproduces_the_gymnasium_half_cheetah_trace() {
+    let reference_path = shmrl_tests::root()
+        .join("..")
+        .join("shared/reference/half_cheetah_v5_trace_mj3.17.0.json");
+    let reference = shmrl_tests::read_json(&reference_path);
+    let dir = scratch("trace-half-cheetah");
+    let init = dir.join("init.json");
+    let actions = dir.join("actions.json");
+    let init_json = serde_json::json!({"qpos": reference["qpos0"], "qvel": reference["qvel0"]});
+    std::fs::write(&init, init_json.to_string()).unwrap();
+    std::fs::write(&actions, reference["actions"].to_string()).unwrap();
+    let out = shmrl(&[
+        "env",
+        "trace",
+        "--env",
+        "half-cheetah",
+        "--init",
+        init.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let steps: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let steps = steps.as_array().unwrap();
+    assert_eq!(steps.len(), 200);
+    for (t, step) in steps.iter().enumerate() {
+        let obs = step["obs"].as_array().unwrap();
+        let want = reference["obs"][t].as_array().unwrap();
+        assert_eq!(obs.len(), 17);
+        for (j, (o, w)) in obs.iter().zip(want).enumerate() {
+            let err = (o.as_f64().unwrap() - w.as_f64().unwrap()).abs();
+            assert!(err <= 1e-9, "step {t} obs[{j}]: off by {err:e}");
+        }
+        let err = (step["reward"].as_f64().unwrap() - reference["reward"][t].as_f64().unwrap()).abs();
+        assert!(err <= 1e-9, "step {t} reward: off by {err:e}");
+        let x = step["info"]["x_position"].as_f64().unwrap();
+        assert!((x - reference["x_position"][t].as_f64().unwrap()).abs() <= 1e-9);
+        assert_eq!(step["terminated"], false);
+        assert_eq!(step["truncated"], false);
+    }
+    assert!(
+        !shmrl_tests::root().join("MUJOCO_LOG.TXT").exists(),
+        "MuJoCo wrote its log file into the working directory"
+    );
+}

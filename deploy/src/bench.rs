@@ -21,6 +21,8 @@
 //! `{"stage", "figure", "unit", "baseline", "baseline_figure", "ratio"}`, plus
 //! `<out>/<suite>-<timestamp>.md` with the table and the details.
 
+mod half_cheetah;
+
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use iceoryx2::port::SendError;
@@ -48,7 +50,7 @@ struct BenchCli {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Run a suite (all, env, transport, learner): table on stdout, JSON + markdown in --out.
+    /// Run a suite (all, env, transport, learner, e2e): table on stdout, JSON + markdown in --out.
     Suite(SuiteArgs),
     /// Time one env's step in this process (one thread); prints JSON.
     EnvSteps(EnvStepsArgs),
@@ -58,7 +60,7 @@ enum BenchCmd {
 
 #[derive(Args)]
 struct SuiteArgs {
-    /// all, env, transport or learner.
+    /// all, env, transport, learner or e2e.
     #[arg(default_value = "all")]
     suite: String,
     /// Results folder.
@@ -279,6 +281,14 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
     let verdict = |ok: bool| if ok { "met" } else { "NOT met" };
     for r in rows {
         let line = match r.stage.as_str() {
+            "env_half_cheetah" => r.ratio.map(|x| {
+                format!(
+                    "{}: ≥ 0.95 of the raw MuJoCo bound — {} ({})",
+                    r.stage,
+                    verdict(x >= 0.95),
+                    fmt_ratio(x)
+                )
+            }),
             "env_quadrotor_lqr" => r.ratio.map(|x| {
                 format!(
                     "{}: ≥ 500× the numpy notebook step — {} ({})",
@@ -352,11 +362,12 @@ struct Ctx {
 
 fn suite(a: SuiteArgs) -> Result<()> {
     let stages: &[&str] = match a.suite.as_str() {
-        "all" => &["env", "transport", "learner"],
+        "all" => &["env", "transport", "learner", "e2e"],
         "env" => &["env"],
         "transport" => &["transport"],
         "learner" => &["learner"],
-        other => bail!("suite {other:?}: expected all, env, transport or learner"),
+        "e2e" => &["e2e"],
+        other => bail!("suite {other:?}: expected all, env, transport, learner or e2e"),
     };
     if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
         bail!("--seconds {}: expected ≥ 0.5", a.seconds);
@@ -408,8 +419,10 @@ fn suite(a: SuiteArgs) -> Result<()> {
     for stage in stages {
         eprintln!("[bench] stage {stage}");
         let result = match *stage {
-            "env" => env_stage(&ctx, &mut report),
+            "env" => env_stage(&ctx, &mut report)
+                .and_then(|_| half_cheetah::env_stage(&ctx, &mut report)),
             "transport" => transport_stage(&ctx, &mut report),
+            "e2e" => half_cheetah::end_to_end_stage(&ctx, &mut report),
             _ => learner_stage(&ctx, &mut report),
         };
         if let Err(e) = result {

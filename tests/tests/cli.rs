@@ -173,7 +173,8 @@ fn env_trace_reproduces_the_gymnasium_half_cheetah_trace() {
             let err = (o.as_f64().unwrap() - w.as_f64().unwrap()).abs();
             assert!(err <= 1e-9, "step {t} obs[{j}]: off by {err:e}");
         }
-        let err = (step["reward"].as_f64().unwrap() - reference["reward"][t].as_f64().unwrap()).abs();
+        let err =
+            (step["reward"].as_f64().unwrap() - reference["reward"][t].as_f64().unwrap()).abs();
         assert!(err <= 1e-9, "step {t} reward: off by {err:e}");
         let x = step["info"]["x_position"].as_f64().unwrap();
         assert!((x - reference["x_position"][t].as_f64().unwrap()).abs() <= 1e-9);

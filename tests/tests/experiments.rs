@@ -49,10 +49,7 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
             String::from_utf8_lossy(&out.stderr)
         );
         let table = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            table.contains("average end performance"),
-            "{name}: {table}"
-        );
+        assert!(table.contains("average end performance"), "{name}: {table}");
         let folder = std::fs::read_dir(dir.join("out"))
             .unwrap()
             .next()
@@ -79,7 +76,11 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
         assert_eq!(u(actor, "received"), 1000);
         assert_eq!(u(actor, "lost"), 0);
         let curves = std::fs::read_to_string(folder.join("curves.csv")).unwrap();
-        assert_eq!(curves.lines().count(), 2, "{name}: header + 1 episode\n{curves}");
+        assert_eq!(
+            curves.lines().count(),
+            2,
+            "{name}: header + 1 episode\n{curves}"
+        );
         assert!(folder.join("learning_curve.png").exists(), "{name}");
         assert!(folder.join("results.md").exists(), "{name}");
     }

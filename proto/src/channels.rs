@@ -3,8 +3,8 @@
 //! iceoryx2 refuses to open a service whose settings differ from its creator's.
 
 use crate::wire::{
-    BatchHeader, EpisodeRecord, LearnerStatus, ReplayStats, SampleRequest, TransitionHeader,
-    WeightsHeader, MAX_ACTORS,
+    BatchHeader, EpisodeRecord, LearnerStatus, PrioritiesHeader, PriorityUpdate, ReplayStats,
+    SampleRequest, TransitionHeader, WeightsHeader, MAX_ACTORS,
 };
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
@@ -17,10 +17,15 @@ pub type PlainService<T> = PortFactory<Ipc, T, ()>;
 pub const TRANSITIONS: &str = "transitions";
 pub const SAMPLE_REQUESTS: &str = "sample_requests";
 pub const BATCHES: &str = "batches";
+pub const PRIORITIES: &str = "priorities";
 pub const WEIGHTS: &str = "weights";
 pub const EPISODES: &str = "episodes";
 pub const REPLAY_STATS: &str = "replay_stats";
 pub const LEARNER_STATUS: &str = "learner_status";
+
+/// Queue depth of the replay server's priority subscriber: one message per learner update; with
+/// back-pressure on, a learner that runs ahead waits instead of dropping updates.
+pub const PRIORITY_QUEUE: usize = 64;
 
 /// Queue depth of the replay server's transition subscriber: with back-pressure on, a full
 /// queue makes actors wait instead of dropping chunks.
@@ -145,6 +150,24 @@ impl RunNode {
             .enable_safe_overflow(false)
             .open_or_create()
             .map_err(|e| fail(BATCHES, e))
+    }
+
+    /// New |TD| priorities of trained batches (learner → replay server, prioritized replay).
+    pub fn priorities(
+        &self,
+    ) -> Result<PortFactory<Ipc, [PriorityUpdate], PrioritiesHeader>, ChannelError> {
+        self.node
+            .service_builder(&self.name(PRIORITIES)?)
+            .publish_subscribe::<[PriorityUpdate]>()
+            .user_header::<PrioritiesHeader>()
+            .max_publishers(4)
+            .max_subscribers(4)
+            .max_nodes(MAX_ACTORS + 16)
+            .subscriber_max_buffer_size(PRIORITY_QUEUE)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| fail(PRIORITIES, e))
     }
 
     /// Actors keep only the newest weights: a one-deep queue that overwrites, and a history of

@@ -245,11 +245,32 @@ impl Default for ActorsConfig {
 pub struct ReplayConfig {
     #[serde(default = "defaults::capacity")]
     pub capacity: usize,
-    /// "uniform" (prioritized replay comes later behind the same interface).
+    /// "uniform", or "prioritized": proportional prioritized replay (Schaul et al. 2016,
+    /// arXiv:1511.05952) — P(i) = p_i^α / Σ_k p_k^α with p_i = |δ_i| + ε from the learner's
+    /// latest TD error, new transitions at the largest priority seen so far, IS weights
+    /// (N·P(i))^(−β) normalised by their largest value over the stored transitions.
     #[serde(default = "defaults::sampler")]
     pub sampler: String,
+    /// Prioritization exponent α (0 = uniform, 1 = fully proportional).
+    #[serde(default = "defaults::alpha")]
+    pub alpha: f64,
+    /// IS-correction exponent β at the first batch; it grows linearly to 1.
+    #[serde(default = "defaults::beta0")]
+    pub beta0: f64,
+    /// Sampled batches over which β goes from `beta0` to 1 (then stays at 1).
+    #[serde(default = "defaults::beta_steps")]
+    pub beta_steps: u64,
+    /// ε added to |δ| so that no transition's priority reaches 0 (it would never be replayed).
+    #[serde(default = "defaults::priority_eps")]
+    pub priority_eps: f64,
     #[serde(default)]
     pub cpu: Option<usize>,
+}
+
+impl ReplayConfig {
+    pub fn prioritized(&self) -> bool {
+        self.sampler == "prioritized"
+    }
 }
 
 impl Default for ReplayConfig {
@@ -360,6 +381,19 @@ mod defaults {
     }
     pub fn sampler() -> String {
         "uniform".into()
+    }
+    // Schaul et al. 2016, proportional variant (also the highway-env tutorial's α).
+    pub fn alpha() -> f64 {
+        0.6
+    }
+    pub fn beta0() -> f64 {
+        0.4
+    }
+    pub fn beta_steps() -> u64 {
+        100_000
+    }
+    pub fn priority_eps() -> f64 {
+        1e-6
     }
     pub fn batch_size() -> usize {
         256
@@ -482,12 +516,29 @@ impl Topology {
         if self.replay.capacity < 1 {
             return Err(invalid("replay.capacity", self.replay.capacity, "≥ 1"));
         }
-        if self.replay.sampler != "uniform" {
+        let r = &self.replay;
+        if r.capacity > u32::MAX as usize {
+            // Batches name their slots with u32 (wire::SampledSlot).
+            return Err(invalid("replay.capacity", r.capacity, "≤ 4294967295"));
+        }
+        if r.sampler != "uniform" && r.sampler != "prioritized" {
             return Err(invalid(
                 "replay.sampler",
-                format!("{:?}", self.replay.sampler),
-                "\"uniform\"",
+                format!("{:?}", r.sampler),
+                "\"uniform\" or \"prioritized\"",
             ));
+        }
+        if !(0.0..=1.0).contains(&r.alpha) {
+            return Err(invalid("replay.alpha", r.alpha, "an exponent in [0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&r.beta0) {
+            return Err(invalid("replay.beta0", r.beta0, "an exponent in [0, 1]"));
+        }
+        if r.beta_steps == 0 {
+            return Err(invalid("replay.beta_steps", 0, "≥ 1"));
+        }
+        if !(r.priority_eps > 0.0 && r.priority_eps.is_finite()) {
+            return Err(invalid("replay.priority_eps", r.priority_eps, "a finite ε > 0"));
         }
         let l = &self.learner;
         if l.batch_size == 0 || l.batch_size > 65_536 {
@@ -744,6 +795,51 @@ mod tests {
             err.contains("algorithm.gamma") && err.contains("1.5"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn replay_sampler_and_per_fields_are_checked() {
+        let t = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!(t.replay.sampler, "uniform");
+        assert!(!t.replay.prioritized());
+        assert_eq!(
+            (t.replay.alpha, t.replay.beta0, t.replay.priority_eps),
+            (0.6, 0.4, 1e-6)
+        );
+        let t = Topology::parse(MINIMAL, "test", &["replay.sampler=prioritized".into()]).unwrap();
+        assert!(t.replay.prioritized());
+        let cases = [
+            (
+                "replay.sampler=\"rank\"",
+                "field `replay.sampler`: value \"rank\", expected \"uniform\" or \"prioritized\"",
+            ),
+            (
+                "replay.alpha=1.5",
+                "field `replay.alpha`: value 1.5, expected an exponent in [0, 1]",
+            ),
+            (
+                "replay.beta0=-0.1",
+                "field `replay.beta0`: value -0.1, expected an exponent in [0, 1]",
+            ),
+            (
+                "replay.beta_steps=0",
+                "field `replay.beta_steps`: value 0, expected ≥ 1",
+            ),
+            (
+                "replay.priority_eps=0.0",
+                "field `replay.priority_eps`: value 0, expected a finite ε > 0",
+            ),
+            (
+                "replay.alpha=nan",
+                "field `replay.alpha`: value NaN, expected an exponent in [0, 1]",
+            ),
+        ];
+        for (assignment, message) in cases {
+            let err = Topology::parse(MINIMAL, "test", &[assignment.into()])
+                .unwrap_err()
+                .to_string();
+            assert_eq!(err, message, "{assignment}");
+        }
     }
 
     #[test]

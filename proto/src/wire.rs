@@ -34,8 +34,10 @@ pub struct SampleRequest {
     pub _pad: u32,
 }
 
-/// Header of one sampled batch. Payload: `count` transition rows, then `count` importance
-/// weights (all 1 for uniform sampling).
+/// Header of one sampled batch. Payload ([`batch_payload_len`] floats): `count` transition
+/// rows, then `count` importance weights (all 1 for uniform sampling), then `count`
+/// [`SampledSlot`]s, two words each (see [`write_sampled_slots`]), which the learner echoes back
+/// with the new priorities.
 #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 pub struct BatchHeader {
@@ -48,6 +50,73 @@ pub struct BatchHeader {
     /// Transitions stored when the batch was drawn, and inserted since the start.
     pub buffer_len: u64,
     pub total_inserted: u64,
+}
+
+/// Floats in the payload of a batch of `count` rows of `row_len` floats.
+pub const fn batch_payload_len(count: usize, row_len: usize) -> usize {
+    count * (row_len + 1 + SAMPLED_SLOT_WORDS)
+}
+
+/// Which stored transition a batch row is: its ring slot and how many times that slot had been
+/// written when the row was drawn. A priority update whose generation no longer matches the
+/// slot's is stale (the slot holds a newer transition) and is ignored.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct SampledSlot {
+    pub slot: u32,
+    pub generation: u32,
+}
+
+/// Words of one [`SampledSlot`] in the `f32` batch payload.
+pub const SAMPLED_SLOT_WORDS: usize = 2;
+
+/// Writes `slots` into the batch payload's tail, each `u32` bit for bit in one `f32` word (the
+/// batch stays one flat `f32` slice; the learner reads them back with [`read_sampled_slots`]
+/// and never treats them as numbers).
+pub fn write_sampled_slots(
+    slots: impl ExactSizeIterator<Item = SampledSlot>,
+    out: &mut [std::mem::MaybeUninit<f32>],
+) {
+    assert_eq!(out.len(), slots.len() * SAMPLED_SLOT_WORDS);
+    for (s, pair) in slots.zip(out.chunks_exact_mut(SAMPLED_SLOT_WORDS)) {
+        pair[0].write(f32::from_bits(s.slot));
+        pair[1].write(f32::from_bits(s.generation));
+    }
+}
+
+/// The [`SampledSlot`]s of a batch payload of `count` rows of `row_len` floats.
+pub fn read_sampled_slots(payload: &[f32], count: usize, row_len: usize) -> Vec<SampledSlot> {
+    let tail = &payload[count * (row_len + 1)..batch_payload_len(count, row_len)];
+    tail.chunks_exact(SAMPLED_SLOT_WORDS)
+        .map(|pair| SampledSlot {
+            slot: pair[0].to_bits(),
+            generation: pair[1].to_bits(),
+        })
+        .collect()
+}
+
+/// Header of a priority update (learner → replay server) for one trained batch. Payload:
+/// `count` [`PriorityUpdate`]s, in batch order.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct PrioritiesHeader {
+    pub spec_hash: u64,
+    /// The learner's update number that produced these TD errors.
+    pub learner_update: u64,
+    /// The sample request the batch answered.
+    pub request_id: u64,
+    pub count: u32,
+    pub _pad: u32,
+}
+
+/// New priority of one sampled transition: the batch row's slot and generation, echoed, and
+/// its |TD error| (the replay server adds ε and raises it to α).
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct PriorityUpdate {
+    pub slot: u32,
+    pub generation: u32,
+    pub td_abs: f32,
 }
 
 /// Header of a policy weight broadcast. Payload: the flat parameters (layer by layer, weight
@@ -105,6 +174,15 @@ pub struct ReplayStats {
     pub total_inserted: u64,
     pub batches_served: u64,
     pub refused_wrong_spec: u64,
+    /// Priority updates (entries) received on the priorities channel: applied, ignored because
+    /// their slot was overwritten since it was sampled, or refused as malformed. They add up to
+    /// what the learner sent once everything queued has been taken.
+    pub priority_updates_applied: u64,
+    pub priority_updates_stale: u64,
+    pub priority_updates_refused: u64,
+    /// Priority messages received, and those refused whole (wrong spec hash or count).
+    pub priority_messages: u64,
+    pub priority_messages_refused: u64,
     pub actors: [ActorCounts; MAX_ACTORS],
     /// The replay server's run spec, so a mismatching process can name both specs.
     pub spec_text: [u8; crate::spec::SPEC_TEXT_LEN],
@@ -119,6 +197,11 @@ impl Default for ReplayStats {
             total_inserted: 0,
             batches_served: 0,
             refused_wrong_spec: 0,
+            priority_updates_applied: 0,
+            priority_updates_stale: 0,
+            priority_updates_refused: 0,
+            priority_messages: 0,
+            priority_messages_refused: 0,
             actors: [ActorCounts::default(); MAX_ACTORS],
             spec_text: [0; crate::spec::SPEC_TEXT_LEN],
         }
@@ -139,4 +222,27 @@ pub struct LearnerStatus {
     pub evals: u64,
     pub finished: u8,
     pub _pad: [u8; 7],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::MaybeUninit;
+
+    #[test]
+    fn sampled_slots_survive_the_f32_payload_bit_for_bit() {
+        // Bit patterns that are NaNs, infinities, subnormals and zero as f32.
+        let slots = [
+            SampledSlot { slot: 0, generation: u32::MAX },
+            SampledSlot { slot: 0x7fc0_0001, generation: 0x7f80_0000 },
+            SampledSlot { slot: 1, generation: 0xffc0_1234 },
+        ];
+        let (count, row_len) = (slots.len(), 2);
+        let mut payload = vec![MaybeUninit::new(0.5f32); batch_payload_len(count, row_len)];
+        write_sampled_slots(slots.iter().copied(), &mut payload[count * (row_len + 1)..]);
+        // SAFETY: every element was initialised above.
+        let flat: Vec<f32> = payload.iter().map(|v| unsafe { v.assume_init() }).collect();
+        assert_eq!(read_sampled_slots(&flat, count, row_len), slots);
+        assert!(flat[..count * (row_len + 1)].iter().all(|&v| v == 0.5));
+    }
 }

@@ -1,10 +1,16 @@
 //! Fixed-capacity ring of transition rows stored in one flat `f32` vector.
 
+use shmrl_proto::wire::{write_sampled_slots, SampledSlot};
+use std::mem::MaybeUninit;
+
 #[derive(Debug)]
 pub struct RingBuffer {
     row_len: usize,
     capacity: usize,
     data: Vec<f32>,
+    /// Writes into each slot so far: a batch row names its slot and generation, so a priority
+    /// update for a slot overwritten since then can be told apart and ignored.
+    generations: Vec<u32>,
     len: usize,
     next: usize,
     total_inserted: u64,
@@ -16,6 +22,7 @@ impl RingBuffer {
             row_len,
             capacity,
             data: vec![0.0; capacity * row_len],
+            generations: vec![0; capacity],
             len: 0,
             next: 0,
             total_inserted: 0,
@@ -49,6 +56,8 @@ impl RingBuffer {
         for row in rows.chunks_exact(self.row_len) {
             let start = self.next * self.row_len;
             self.data[start..start + self.row_len].copy_from_slice(row);
+            // Wraps after 2^32 writes into one slot; equality is all a staleness check needs.
+            self.generations[self.next] = self.generations[self.next].wrapping_add(1);
             on_slot(self.next);
             self.next = (self.next + 1) % self.capacity;
             self.len = (self.len + 1).min(self.capacity);
@@ -58,6 +67,37 @@ impl RingBuffer {
 
     pub fn row(&self, slot: usize) -> &[f32] {
         &self.data[slot * self.row_len..(slot + 1) * self.row_len]
+    }
+
+    /// Writes into `slot` so far (0 for a slot never written).
+    pub fn generation(&self, slot: usize) -> u32 {
+        self.generations[slot]
+    }
+
+    /// Fills a batch payload (`wire::batch_payload_len(slots.len(), row_len)` floats, e.g. a
+    /// loaned shared-memory slice): the rows of `slots`, their IS `weights`, and each row's
+    /// slot and generation.
+    pub fn write_batch(&self, slots: &[usize], weights: &[f32], out: &mut [MaybeUninit<f32>]) {
+        let (count, row_len) = (slots.len(), self.row_len);
+        assert_eq!(weights.len(), count);
+        assert_eq!(out.len(), shmrl_proto::wire::batch_payload_len(count, row_len));
+        let (rows, rest) = out.split_at_mut(count * row_len);
+        let (weights_out, ids_out) = rest.split_at_mut(count);
+        for (dst, &slot) in rows.chunks_exact_mut(row_len).zip(slots) {
+            for (d, &v) in dst.iter_mut().zip(self.row(slot)) {
+                d.write(v);
+            }
+        }
+        for (d, &w) in weights_out.iter_mut().zip(weights) {
+            d.write(w);
+        }
+        write_sampled_slots(
+            slots.iter().map(|&slot| SampledSlot {
+                slot: slot as u32,
+                generation: self.generations[slot],
+            }),
+            ids_out,
+        );
     }
 }
 
@@ -75,5 +115,21 @@ mod tests {
         assert_eq!(b.total_inserted(), 4);
         assert_eq!(b.row(0), &[4., 4.]);
         assert_eq!(b.row(1), &[2., 2.]);
+        assert_eq!((b.generation(0), b.generation(1), b.generation(2)), (2, 1, 1));
+    }
+
+    #[test]
+    fn batch_payload_holds_rows_weights_and_generations() {
+        let mut b = RingBuffer::new(3, 2);
+        b.insert_rows(&[1., 1., 2., 2., 3., 3., 4., 4.], |_| {});
+        let slots = [0, 2, 0];
+        let mut out = vec![MaybeUninit::uninit(); shmrl_proto::wire::batch_payload_len(3, 2)];
+        b.write_batch(&slots, &[0.5, 1.0, 0.25], &mut out);
+        // SAFETY: write_batch writes every element (it asserts the length).
+        let flat: Vec<f32> = out.iter().map(|v| unsafe { v.assume_init() }).collect();
+        assert_eq!(&flat[..9], &[4., 4., 3., 3., 4., 4., 0.5, 1.0, 0.25]);
+        let ids = shmrl_proto::wire::read_sampled_slots(&flat, 3, 2);
+        let pairs: Vec<(u32, u32)> = ids.iter().map(|s| (s.slot, s.generation)).collect();
+        assert_eq!(pairs, vec![(0, 2), (2, 1), (0, 2)]);
     }
 }

@@ -1,15 +1,19 @@
-//! The replay-server process loop: ingest chunks, answer sample requests, publish statistics.
+//! The replay-server process loop: ingest chunks, apply priority updates, answer sample
+//! requests, publish statistics.
 
 use crate::buffer::RingBuffer;
 use crate::ingest::Ingest;
-use crate::sampler::{Sampler, UniformSampler};
+use crate::priorities::{PriorityCounts, PriorityIngest};
+use crate::sampler::Sampler;
 use anyhow::{anyhow, Context, Result};
 use iceoryx2::prelude::*;
 use rand::SeedableRng;
 use serde::Serialize;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::spec::{derive_seed, spec_text};
-use shmrl_proto::wire::{transition_row_len, BatchHeader, ReplayStats, SampleRequest, MAX_ACTORS};
+use shmrl_proto::wire::{
+    batch_payload_len, transition_row_len, BatchHeader, ReplayStats, SampleRequest, MAX_ACTORS,
+};
 use shmrl_proto::Topology;
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -40,6 +44,12 @@ pub struct ServerReport {
     pub batches_served: u64,
     pub refused_wrong_spec: u64,
     pub refused_requests: u64,
+    /// "uniform" or "prioritized", and β of the next batch (prioritized only).
+    pub sampler: String,
+    pub beta: Option<f64>,
+    /// Priority updates received from the learner (entries and messages); applied + stale +
+    /// refused entries add up to what it sent.
+    pub priority_updates: PriorityCounts,
     pub actors: Vec<ActorIngest>,
 }
 
@@ -57,10 +67,12 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let spec_hash = spec.hash();
     let row_len = transition_row_len(obs_dim, act_dim);
     let mut buffer = RingBuffer::new(topo.replay.capacity, row_len);
-    let mut sampler: Box<dyn Sampler> = Box::new(UniformSampler::new(
+    let mut sampler: Box<dyn Sampler> = crate::sampler::build(
+        &topo.replay,
         rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "replay", 0)),
-    ));
+    );
     let mut ingest = Ingest::new(spec_hash, obs_dim, act_dim);
+    let mut priority_ingest = PriorityIngest::new(spec_hash);
 
     let node = RunNode::create(&args.run_id, "replay-server")?;
     let mut transitions = Vec::with_capacity(topo.actors.count);
@@ -73,6 +85,14 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
                 .map_err(|e| anyhow!("transition subscriber of actor {actor}: {e:?}"))?,
         );
     }
+    // Subscribed before the request subscriber appears: the learner starts once that one does,
+    // so its first priority update finds this one connected.
+    let priorities = node
+        .priorities()?
+        .subscriber_builder()
+        .buffer_size(shmrl_proto::channels::PRIORITY_QUEUE)
+        .create()
+        .map_err(|e| anyhow!("priority subscriber: {e:?}"))?;
     let requests = node
         .sample_requests()?
         .subscriber_builder()
@@ -82,7 +102,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let batches = node
         .batches()?
         .publisher_builder()
-        .initial_max_slice_len(max_batch * (row_len + 1))
+        .initial_max_slice_len(batch_payload_len(max_batch, row_len))
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .create()
@@ -99,14 +119,22 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         spec_text: spec_text(&spec),
         ..Default::default()
     };
-    let publish_stats = |stats: &mut ReplayStats, buffer: &RingBuffer, ingest: &Ingest| {
+    let publish_stats = |stats: &mut ReplayStats,
+                         buffer: &RingBuffer,
+                         ingest: &Ingest,
+                         priorities: &PriorityCounts| {
         stats.buffer_len = buffer.len() as u64;
         stats.total_inserted = buffer.total_inserted();
         stats.refused_wrong_spec = ingest.refused_wrong_spec;
+        stats.priority_updates_applied = priorities.applied;
+        stats.priority_updates_stale = priorities.stale;
+        stats.priority_updates_refused = priorities.refused;
+        stats.priority_messages = priorities.messages;
+        stats.priority_messages_refused = priorities.messages_refused;
         stats.actors = ingest.counts;
         let _ = stats_publisher.send_copy(*stats);
     };
-    publish_stats(&mut stats, &buffer, &ingest);
+    publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
     tracing::info!("replay server ready: {}", spec.describe());
 
     let mut pending: VecDeque<SampleRequest> = VecDeque::new();
@@ -116,6 +144,28 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let mut last_stats = Instant::now();
     let mut dirty = false;
     let mut iteration = 0u64;
+
+    // Every queued priority message, applied in arrival order.
+    let drain_priorities = |buffer: &RingBuffer,
+                            sampler: &mut Box<dyn Sampler>,
+                            priority_ingest: &mut PriorityIngest|
+     -> Result<usize> {
+        let mut n = 0;
+        while let Some(sample) = priorities
+            .receive()
+            .map_err(|e| anyhow!("receiving priorities: {e:?}"))?
+        {
+            n += 1;
+            // A refusal is logged and counted inside; nothing stored changes.
+            let _ = priority_ingest.apply(
+                sample.user_header(),
+                sample.payload(),
+                buffer,
+                sampler.as_mut(),
+            );
+        }
+        Ok(n)
+    };
 
     let drain = |buffer: &mut RingBuffer,
                  ingest: &mut Ingest,
@@ -153,7 +203,8 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         if iteration.is_multiple_of(64) && !node.keep_running() {
             break;
         }
-        let received = drain(&mut buffer, &mut ingest, &mut sampler, 64)?;
+        let received = drain(&mut buffer, &mut ingest, &mut sampler, 64)?
+            + drain_priorities(&buffer, &mut sampler, &mut priority_ingest)?;
         dirty |= received > 0;
 
         while let Some(req) = requests
@@ -183,7 +234,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             pending.pop_front();
             sampler.sample(buffer.len(), count, &mut slots, &mut weights);
             let mut sample = batches
-                .loan_slice_uninit(count * (row_len + 1))
+                .loan_slice_uninit(batch_payload_len(count, row_len))
                 .map_err(|e| anyhow!("loaning a batch: {e:?}"))?;
             *sample.user_header_mut() = BatchHeader {
                 spec_hash,
@@ -195,19 +246,8 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
                 buffer_len: buffer.len() as u64,
                 total_inserted: buffer.total_inserted(),
             };
-            let out = sample.payload_mut();
-            for (r, &slot) in slots.iter().enumerate() {
-                for (dst, &v) in out[r * row_len..(r + 1) * row_len]
-                    .iter_mut()
-                    .zip(buffer.row(slot))
-                {
-                    dst.write(v);
-                }
-            }
-            for (dst, &w) in out[count * row_len..].iter_mut().zip(&weights) {
-                dst.write(w);
-            }
-            // SAFETY: every element of the slice was written just above.
+            buffer.write_batch(&slots, &weights, sample.payload_mut());
+            // SAFETY: write_batch writes every element of the slice (it checks the length).
             let sample = unsafe { sample.assume_init() };
             sample
                 .send()
@@ -219,7 +259,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         // sample only on the next send.
         let since = last_stats.elapsed();
         if (dirty && since >= STATS_PERIOD) || since >= STATS_IDLE_PERIOD {
-            publish_stats(&mut stats, &buffer, &ingest);
+            publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
             last_stats = Instant::now();
             dirty = false;
         }
@@ -228,16 +268,20 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         }
     }
 
-    // Take what is still queued: actors wait for these counts before they exit.
+    // Take what is still queued: actors (and the learner, for priorities) wait for these
+    // counts before they exit.
     let mut quiet_since = Instant::now();
     while quiet_since.elapsed() < Duration::from_millis(50) {
-        if drain(&mut buffer, &mut ingest, &mut sampler, usize::MAX)? > 0 {
+        if drain(&mut buffer, &mut ingest, &mut sampler, usize::MAX)?
+            + drain_priorities(&buffer, &mut sampler, &mut priority_ingest)?
+            > 0
+        {
             quiet_since = Instant::now();
         }
-        publish_stats(&mut stats, &buffer, &ingest);
+        publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
         std::thread::sleep(Duration::from_millis(1));
     }
-    publish_stats(&mut stats, &buffer, &ingest);
+    publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
 
     let report = ServerReport {
         buffer_len: buffer.len(),
@@ -246,6 +290,9 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         batches_served: stats.batches_served,
         refused_wrong_spec: ingest.refused_wrong_spec,
         refused_requests,
+        sampler: topo.replay.sampler.clone(),
+        beta: sampler.beta(),
+        priority_updates: priority_ingest.counts,
         actors: (0..MAX_ACTORS)
             .filter(|&i| ingest.counts[i].next_sequence > 0 || i < topo.actors.count)
             .map(|i| {

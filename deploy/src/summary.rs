@@ -131,6 +131,8 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
             "buffer_len": u(&replay, "buffer_len"),
             "batches_served": u(&replay, "batches_served"),
             "refused_wrong_spec": u(&replay, "refused_wrong_spec"),
+            "sampler": replay.get("sampler").cloned().unwrap_or(Value::Null),
+            "priority_updates": replay.get("priority_updates").cloned().unwrap_or(Value::Null),
         },
         "eval": eval,
         "best_training_eval": learner.get("best").cloned().unwrap_or(Value::Null),

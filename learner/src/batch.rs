@@ -29,7 +29,8 @@ impl Batch {
     }
 
     /// `flat` holds `count` rows of `[obs(obs_dim), action(action_dim), reward,
-    /// next_obs(obs_dim), terminated, truncated]`, then `count` IS weights.
+    /// next_obs(obs_dim), terminated, truncated]`, then `count` IS weights: a batch payload
+    /// without its sampled-slot tail (see `shmrl_proto::wire::batch_payload_len`).
     ///
     /// Panics if `flat.len()` is not `count · row_len + count`.
     pub fn from_flat(

@@ -1,5 +1,6 @@
 //! The learner process loop: keep sample requests in flight, update on every batch that
-//! arrives, broadcast policy weights, evaluate the greedy policy and keep the best checkpoint.
+//! arrives, send the batch's new |TD| priorities back (prioritized replay), broadcast policy
+//! weights, evaluate the greedy policy and keep the best checkpoint.
 
 use crate::algorithms::{build, Algorithm};
 use crate::batch::Batch;
@@ -11,7 +12,10 @@ use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
 use shmrl_actor::MlpPolicy;
 use shmrl_proto::channels::{latest, RunNode};
 use shmrl_proto::spec::layout_hash;
-use shmrl_proto::wire::{LearnerStatus, SampleRequest, WeightsHeader};
+use shmrl_proto::wire::{
+    batch_payload_len, read_sampled_slots, LearnerStatus, PrioritiesHeader, PriorityUpdate,
+    SampleRequest, WeightsHeader,
+};
 use shmrl_proto::Topology;
 use std::io::Write;
 use std::path::PathBuf;
@@ -44,6 +48,11 @@ pub struct LearnerReport {
     pub evals: Vec<EvalPoint>,
     pub best: Option<EvalPoint>,
     pub batches_refused: u64,
+    /// Prioritized replay: priority entries (one per trained batch row) and messages sent, and
+    /// whether the replay server had counted them all before the learner left.
+    pub priority_updates_sent: u64,
+    pub priority_messages_sent: u64,
+    pub priorities_acknowledged: bool,
 }
 
 /// Appends `wall_s,updates,env_steps,name,value` rows (long format: any metric, one schema).
@@ -156,6 +165,19 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         .subscriber_builder()
         .create()
         .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+    // Only prioritized replay has use for TD errors; with uniform replay nothing is published.
+    let priorities = if topo.replay.prioritized() {
+        Some(
+            node.priorities()?
+                .publisher_builder()
+                .initial_max_slice_len(cfg.batch_size)
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .create()
+                .map_err(|e| anyhow!("priorities publisher: {e:?}"))?,
+        )
+    } else {
+        None
+    };
 
     let mut version = 0u64;
     let broadcast = |algorithm: &dyn Algorithm, version: &mut u64| -> Result<()> {
@@ -252,6 +274,8 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let mut in_flight = 0usize;
     let mut next_request = 0u64;
     let mut batches_refused = 0u64;
+    let (mut priority_updates_sent, mut priority_messages_sent) = (0u64, 0u64);
+    let mut replay_priorities_received = 0u64;
     let mut last_status = Instant::now();
     let mut last_sps = (Instant::now(), 0u64);
     let mut best_success = f64::NAN;
@@ -264,6 +288,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         }
         if let Some(s) = latest(&replay_stats) {
             total_inserted = s.total_inserted;
+            replay_priorities_received = priorities_received(&s);
         }
         let updates = algorithm.updates();
         let budget = &topo.run;
@@ -311,21 +336,67 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             if header.spec_hash != spec_hash
                 || header.obs_dim as usize != obs_dim
                 || header.action_dim as usize != act_dim
-                || sample.payload().len() != count * (row_len + 1)
+                || sample.payload().len() != batch_payload_len(count, row_len)
             {
                 batches_refused += 1;
                 tracing::warn!(
                     "refused batch {}: spec {:#x} dims {}x{} len {}, expected spec {spec_hash:#x} dims {obs_dim}x{act_dim} len {}",
                     header.request_id, header.spec_hash, header.obs_dim, header.action_dim,
-                    sample.payload().len(), count * (row_len + 1)
+                    sample.payload().len(), batch_payload_len(count, row_len)
                 );
                 continue;
             }
             total_inserted = total_inserted.max(header.total_inserted);
-            let batch = Batch::from_flat(sample.payload(), count, obs_dim, act_dim, device);
+            // Rows and IS weights become tensors; the rows' slots stay here for the priorities.
+            let payload = sample.payload();
+            let batch = Batch::from_flat(
+                &payload[..count * (row_len + 1)],
+                count,
+                obs_dim,
+                act_dim,
+                device,
+            );
+            let sampled = priorities
+                .is_some()
+                .then(|| read_sampled_slots(payload, count, row_len));
             drop(sample);
             let out = algorithm.update(&batch);
             let updates = algorithm.updates();
+            if let (Some(publisher), Some(sampled)) = (&priorities, sampled) {
+                let Some(td) = &out.td_errors else {
+                    bail!(
+                        "algorithm {} returns no TD errors; replay.sampler = \"prioritized\" needs them",
+                        algorithm.name()
+                    );
+                };
+                if td.len() != count {
+                    bail!(
+                        "algorithm {} returned {} TD errors for a batch of {count}",
+                        algorithm.name(),
+                        td.len()
+                    );
+                }
+                let sample = publisher
+                    .loan_slice_uninit(count)
+                    .map_err(|e| anyhow!("loaning a priority update: {e:?}"))?;
+                let mut sample = sample.write_from_fn(|i| PriorityUpdate {
+                    slot: sampled[i].slot,
+                    generation: sampled[i].generation,
+                    td_abs: td[i],
+                });
+                *sample.user_header_mut() = PrioritiesHeader {
+                    spec_hash,
+                    learner_update: updates,
+                    request_id: header.request_id,
+                    count: count as u32,
+                    _pad: 0,
+                };
+                sample
+                    .send()
+                    .map_err(|e| anyhow!("sending a priority update: {e:?}"))?;
+                priority_updates_sent += count as u64;
+                priority_messages_sent += 1;
+            }
             if updates.is_multiple_of(100) {
                 for (name, value) in &out.metrics {
                     metrics.log(updates, total_inserted, name, *value);
@@ -439,6 +510,23 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         &metadata(updates, total_inserted, evals.last()),
     )?;
     metrics.out.flush()?;
+    // A departing publisher's queued samples are discarded: stay until the replay server has
+    // counted every priority update sent (it is still running; it stops after the learner).
+    // After Ctrl-C the replay server may be stopping too: wait less.
+    let patience = Duration::from_millis(if stop_reason == "interrupted" { 500 } else { 10_000 });
+    let mut priorities_acknowledged = replay_priorities_received >= priority_updates_sent;
+    let waited = Instant::now();
+    while !priorities_acknowledged && waited.elapsed() < patience {
+        if let Some(s) = latest(&replay_stats) {
+            priorities_acknowledged = priorities_received(&s) >= priority_updates_sent;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if !priorities_acknowledged {
+        tracing::warn!(
+            "the replay server counted fewer priority updates than the {priority_updates_sent} sent"
+        );
+    }
     let _ = status_publisher.send_copy(LearnerStatus {
         spec_hash,
         updates,
@@ -461,9 +549,17 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         evals,
         best,
         batches_refused,
+        priority_updates_sent,
+        priority_messages_sent,
+        priorities_acknowledged,
     };
     let path = args.run_dir.join("learner.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(report)
+}
+
+/// Priority entries the replay server has taken, whatever became of them.
+fn priorities_received(s: &shmrl_proto::wire::ReplayStats) -> u64 {
+    s.priority_updates_applied + s.priority_updates_stale + s.priority_updates_refused
 }

@@ -54,6 +54,61 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
         assert!(run_dir.join(f).exists(), "{f} missing");
     }
     assert_eq!(u(&summary["eval"], "episodes"), 20);
+    // Uniform replay: no priorities travel.
+    let learner = read_json(&run_dir.join("learner.json"));
+    assert_eq!(u(&learner, "priority_messages_sent"), 0);
+    assert_eq!(u(&summary["replay"]["priority_updates"], "messages"), 0);
+}
+
+#[test]
+fn prioritized_replay_priorities_come_back_and_reconcile() {
+    // A ring smaller than the run's transitions, so slots are overwritten while their batches
+    // are in flight and some updates arrive stale; β anneals to 1 within the run.
+    let (summary, run_dir) = run_topology(
+        "per",
+        QUICK,
+        &[
+            "--set",
+            "replay.sampler=prioritized",
+            "--set",
+            "replay.capacity=2000",
+            "--set",
+            "replay.beta_steps=500",
+            "--set",
+            "run.learner_updates=1000",
+        ],
+    );
+    for a in summary["actors"].as_array().unwrap() {
+        assert!(u(a, "published") > 0, "{a}");
+        assert_eq!(u(a, "published"), u(a, "received") + u(a, "refused"), "{a}");
+        assert_eq!(a["lost"].as_i64(), Some(0), "{a}");
+    }
+    let total: u64 = summary["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| u(a, "received"))
+        .sum();
+    assert_eq!(u(&summary["replay"], "total_inserted"), total);
+    assert!(total > 2000, "the ring wrapped: {total} inserted");
+    assert_eq!(u(&summary, "learner_updates"), 1000);
+
+    let learner = read_json(&run_dir.join("learner.json"));
+    let replay = read_json(&run_dir.join("replay.json"));
+    assert_eq!(replay["sampler"], "prioritized");
+    assert_eq!(replay["beta"].as_f64(), Some(1.0), "β annealed to 1");
+    // One message per update, one entry per batch row (batch 64).
+    let sent = u(&learner, "priority_updates_sent");
+    assert_eq!(u(&learner, "priority_messages_sent"), 1000);
+    assert_eq!(sent, 1000 * 64);
+    assert_eq!(learner["priorities_acknowledged"], true);
+    let p = &replay["priority_updates"];
+    assert_eq!(u(p, "messages"), 1000);
+    assert_eq!(u(p, "messages_refused"), 0);
+    assert_eq!(u(p, "refused"), 0);
+    assert_eq!(u(p, "applied") + u(p, "stale"), sent, "{p}");
+    assert!(u(p, "applied") > sent / 2, "{p}");
+    assert_eq!(summary["replay"]["priority_updates"], *p);
 }
 
 #[test]

@@ -16,6 +16,8 @@
 //! - **learner**: DDPG / TD3 updates/s (`bench_updates`, tch) against the same update in
 //!   PyTorch (`deploy/benchmarks/torch_updates.py`), one intra-op thread each, one after the
 //!   other.
+//! - **replay**: batch sampling, priority updates and inserts of the replay buffer in this
+//!   process, uniform and prioritized, at 10 k / 100 k / 1 M (`bench_replay.rs`).
 //!
 //! Results: `<out>/<suite>-<timestamp>.json` (and `latest-<suite>.json`), a list of
 //! `{"stage", "figure", "unit", "baseline", "baseline_figure", "ratio"}`, plus
@@ -38,6 +40,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+#[path = "bench_replay.rs"]
+mod replay;
+
 /// `shmrl bench`: throughput benchmarks, each figure beside a baseline measured in the same run.
 #[derive(Parser)]
 #[command(name = "shmrl bench")]
@@ -48,7 +53,8 @@ struct BenchCli {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Run a suite (all, env, transport, learner): table on stdout, JSON + markdown in --out.
+    /// Run a suite (all, env, transport, learner, replay): table on stdout, JSON + markdown in
+    /// --out.
     Suite(SuiteArgs),
     /// Time one env's step in this process (one thread); prints JSON.
     EnvSteps(EnvStepsArgs),
@@ -58,7 +64,7 @@ enum BenchCmd {
 
 #[derive(Args)]
 struct SuiteArgs {
-    /// all, env, transport or learner.
+    /// all, env, transport, learner or replay.
     #[arg(default_value = "all")]
     suite: String,
     /// Results folder.
@@ -301,6 +307,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                     fmt_ratio(x)
                 )
             }),
+            s if s.starts_with("replay_") => replay::goal_line(r),
             _ => None,
         };
         out.extend(line);
@@ -352,11 +359,12 @@ struct Ctx {
 
 fn suite(a: SuiteArgs) -> Result<()> {
     let stages: &[&str] = match a.suite.as_str() {
-        "all" => &["env", "transport", "learner"],
+        "all" => &["env", "transport", "learner", "replay"],
         "env" => &["env"],
         "transport" => &["transport"],
         "learner" => &["learner"],
-        other => bail!("suite {other:?}: expected all, env, transport or learner"),
+        "replay" => &["replay"],
+        other => bail!("suite {other:?}: expected all, env, transport, learner or replay"),
     };
     if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
         bail!("--seconds {}: expected ≥ 0.5", a.seconds);
@@ -410,6 +418,7 @@ fn suite(a: SuiteArgs) -> Result<()> {
         let result = match *stage {
             "env" => env_stage(&ctx, &mut report),
             "transport" => transport_stage(&ctx, &mut report),
+            "replay" => replay::replay_stage(ctx.seconds, &mut report),
             _ => learner_stage(&ctx, &mut report),
         };
         if let Err(e) = result {

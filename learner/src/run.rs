@@ -513,7 +513,11 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     // A departing publisher's queued samples are discarded: stay until the replay server has
     // counted every priority update sent (it is still running; it stops after the learner).
     // After Ctrl-C the replay server may be stopping too: wait less.
-    let patience = Duration::from_millis(if stop_reason == "interrupted" { 500 } else { 10_000 });
+    let patience = Duration::from_millis(if stop_reason == "interrupted" {
+        500
+    } else {
+        10_000
+    });
     let mut priorities_acknowledged = replay_priorities_received >= priority_updates_sent;
     let waited = Instant::now();
     while !priorities_acknowledged && waited.elapsed() < patience {

@@ -538,7 +538,11 @@ impl Topology {
             return Err(invalid("replay.beta_steps", 0, "≥ 1"));
         }
         if !(r.priority_eps > 0.0 && r.priority_eps.is_finite()) {
-            return Err(invalid("replay.priority_eps", r.priority_eps, "a finite ε > 0"));
+            return Err(invalid(
+                "replay.priority_eps",
+                r.priority_eps,
+                "a finite ε > 0",
+            ));
         }
         let l = &self.learner;
         if l.batch_size == 0 || l.batch_size > 65_536 {

@@ -233,9 +233,18 @@ mod tests {
     fn sampled_slots_survive_the_f32_payload_bit_for_bit() {
         // Bit patterns that are NaNs, infinities, subnormals and zero as f32.
         let slots = [
-            SampledSlot { slot: 0, generation: u32::MAX },
-            SampledSlot { slot: 0x7fc0_0001, generation: 0x7f80_0000 },
-            SampledSlot { slot: 1, generation: 0xffc0_1234 },
+            SampledSlot {
+                slot: 0,
+                generation: u32::MAX,
+            },
+            SampledSlot {
+                slot: 0x7fc0_0001,
+                generation: 0x7f80_0000,
+            },
+            SampledSlot {
+                slot: 1,
+                generation: 0xffc0_1234,
+            },
         ];
         let (count, row_len) = (slots.len(), 2);
         let mut payload = vec![MaybeUninit::new(0.5f32); batch_payload_len(count, row_len)];

@@ -80,17 +80,16 @@ impl RingBuffer {
     pub fn write_batch(&self, slots: &[usize], weights: &[f32], out: &mut [MaybeUninit<f32>]) {
         let (count, row_len) = (slots.len(), self.row_len);
         assert_eq!(weights.len(), count);
-        assert_eq!(out.len(), shmrl_proto::wire::batch_payload_len(count, row_len));
+        assert_eq!(
+            out.len(),
+            shmrl_proto::wire::batch_payload_len(count, row_len)
+        );
         let (rows, rest) = out.split_at_mut(count * row_len);
         let (weights_out, ids_out) = rest.split_at_mut(count);
         for (dst, &slot) in rows.chunks_exact_mut(row_len).zip(slots) {
-            for (d, &v) in dst.iter_mut().zip(self.row(slot)) {
-                d.write(v);
-            }
+            dst.write_copy_of_slice(self.row(slot));
         }
-        for (d, &w) in weights_out.iter_mut().zip(weights) {
-            d.write(w);
-        }
+        weights_out.write_copy_of_slice(weights);
         write_sampled_slots(
             slots.iter().map(|&slot| SampledSlot {
                 slot: slot as u32,
@@ -115,7 +114,10 @@ mod tests {
         assert_eq!(b.total_inserted(), 4);
         assert_eq!(b.row(0), &[4., 4.]);
         assert_eq!(b.row(1), &[2., 2.]);
-        assert_eq!((b.generation(0), b.generation(1), b.generation(2)), (2, 1, 1));
+        assert_eq!(
+            (b.generation(0), b.generation(1), b.generation(2)),
+            (2, 1, 1)
+        );
     }
 
     #[test]

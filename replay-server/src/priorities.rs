@@ -12,8 +12,14 @@ use std::collections::HashSet;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MessageRefusal {
-    #[error("priority update {update}: run spec hash {got:#018x}, expected this run's {expected:#018x}")]
-    WrongSpec { update: u64, got: u64, expected: u64 },
+    #[error(
+        "priority update {update}: run spec hash {got:#018x}, expected this run's {expected:#018x}"
+    )]
+    WrongSpec {
+        update: u64,
+        got: u64,
+        expected: u64,
+    },
     #[error("priority update {update}: count {count}, expected the payload's {entries} entries")]
     CountMismatch {
         update: u64,
@@ -43,6 +49,7 @@ pub struct PriorityIngest {
     spec_hash: u64,
     pub counts: PriorityCounts,
     logged: HashSet<&'static str>,
+    valid: Vec<(usize, f32)>,
 }
 
 impl PriorityIngest {
@@ -51,6 +58,7 @@ impl PriorityIngest {
             spec_hash,
             counts: PriorityCounts::default(),
             logged: HashSet::new(),
+            valid: Vec::new(),
         }
     }
 
@@ -94,6 +102,7 @@ impl PriorityIngest {
             self.log_once(kind, &r.to_string());
             return Err(r);
         }
+        self.valid.clear();
         for (row, e) in entries.iter().enumerate() {
             let slot = e.slot as usize;
             let bad = if slot >= buffer.len() {
@@ -135,10 +144,12 @@ impl PriorityIngest {
                 // is gone.
                 self.counts.stale += 1;
             } else {
-                sampler.update_priority(slot, e.td_abs);
-                self.counts.applied += 1;
+                self.valid.push((slot, e.td_abs));
             }
         }
+        // One call for the message: the sum tree updates a batch of leaves level by level.
+        sampler.update_priorities(&self.valid);
+        self.counts.applied += self.valid.len() as u64;
         Ok(())
     }
 }
@@ -252,8 +263,15 @@ mod tests {
             "priority update 12: count 3, expected the payload's 2 entries"
         );
         let c = ingest.counts;
-        assert_eq!((c.messages, c.messages_refused, c.refused, c.applied), (2, 2, 4, 0));
-        assert_eq!((sampler.leaf(1), sampler.leaf(2)), (1.0, 1.0), "nothing applied");
+        assert_eq!(
+            (c.messages, c.messages_refused, c.refused, c.applied),
+            (2, 2, 4, 0)
+        );
+        assert_eq!(
+            (sampler.leaf(1), sampler.leaf(2)),
+            (1.0, 1.0),
+            "nothing applied"
+        );
         assert_eq!(buffer.len(), 3, "nothing stored was lost");
     }
 }

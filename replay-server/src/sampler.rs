@@ -15,6 +15,13 @@ pub trait Sampler: Send {
     /// The learner's new |TD error| (finite, ≥ 0) for the transition stored in `slot`.
     /// Samplers without priorities ignore it.
     fn update_priority(&mut self, _slot: usize, _td_abs: f32) {}
+    /// [`Sampler::update_priority`] for each `(slot, td_abs)` in order (a later entry for the
+    /// same slot wins).
+    fn update_priorities(&mut self, updates: &[(usize, f32)]) {
+        for &(slot, td_abs) in updates {
+            self.update_priority(slot, td_abs);
+        }
+    }
     /// The IS exponent the next batch gets (`None` where there is no IS correction).
     fn beta(&self) -> Option<f64> {
         None
@@ -77,6 +84,8 @@ pub struct PrioritizedSampler {
     batches_sampled: u64,
     rng: ChaCha8Rng,
     targets: Vec<f64>,
+    leaf_updates: Vec<(usize, f64)>,
+    nodes: Vec<usize>,
 }
 
 impl PrioritizedSampler {
@@ -93,6 +102,8 @@ impl PrioritizedSampler {
             batches_sampled: 0,
             rng,
             targets: Vec::new(),
+            leaf_updates: Vec::new(),
+            nodes: Vec::new(),
         }
     }
 
@@ -108,6 +119,17 @@ impl PrioritizedSampler {
 
     pub fn batches_sampled(&self) -> u64 {
         self.batches_sampled
+    }
+
+    /// p^α for p = |δ| + ε, raising the running maximum on the way.
+    fn leaf_value(&mut self, td_abs: f32) -> f64 {
+        let p = td_abs as f64 + self.eps;
+        let leaf = p.powf(self.alpha);
+        if p > self.max_priority {
+            self.max_priority = p;
+            self.max_leaf = leaf;
+        }
+        leaf
     }
 
     fn current_beta(&self) -> f64 {
@@ -134,21 +156,31 @@ impl Sampler for PrioritizedSampler {
         }
         self.tree.find_many(&mut self.targets, slots);
         let min_leaf = self.tree.min_positive();
+        let beta = beta as f32;
         weights.clear();
+        // f32 powers: the weights travel as f32 anyway, and f64 pow costs twice as much.
         weights.extend(
             slots
                 .iter()
-                .map(|&s| (min_leaf / self.tree.get(s)).powf(beta) as f32),
+                .map(|&s| ((min_leaf / self.tree.get(s)) as f32).powf(beta)),
         );
     }
 
     fn update_priority(&mut self, slot: usize, td_abs: f32) {
-        let p = td_abs as f64 + self.eps;
-        if p > self.max_priority {
-            self.max_priority = p;
-            self.max_leaf = p.powf(self.alpha);
-        }
-        self.tree.set(slot, p.powf(self.alpha));
+        let leaf = self.leaf_value(td_abs);
+        self.tree.set(slot, leaf);
+    }
+
+    fn update_priorities(&mut self, updates: &[(usize, f32)]) {
+        let mut leaf_updates = std::mem::take(&mut self.leaf_updates);
+        leaf_updates.clear();
+        leaf_updates.extend(
+            updates
+                .iter()
+                .map(|&(slot, td)| (slot, self.leaf_value(td))),
+        );
+        self.tree.set_many(&leaf_updates, &mut self.nodes);
+        self.leaf_updates = leaf_updates;
     }
 
     fn beta(&self) -> Option<f64> {
@@ -201,7 +233,9 @@ mod tests {
         let c = config(0.6, 0.4, 1000, 1e-6);
         let mut s = per(53, &c);
         let written = 50;
-        let td: Vec<f32> = (0..written).map(|i| 0.01 * 1.15f32.powi(i as i32)).collect();
+        let td: Vec<f32> = (0..written)
+            .map(|i| 0.01 * 1.15f32.powi(i as i32))
+            .collect();
         for (slot, &d) in td.iter().enumerate() {
             s.on_insert(slot);
             s.update_priority(slot, d);
@@ -230,7 +264,10 @@ mod tests {
         let wrong_total: f64 = wrong_mass.iter().sum();
         let wrong: Vec<f64> = wrong_mass.iter().map(|m| m / wrong_total).collect();
         let (chi2_wrong, _) = chi_square(&counts, &wrong);
-        assert!(chi2_wrong > 10.0 * critical, "χ² against α = 1: {chi2_wrong:.1}");
+        assert!(
+            chi2_wrong > 10.0 * critical,
+            "χ² against α = 1: {chi2_wrong:.1}"
+        );
         // Unwritten slots (mass 0) never came up: chi_square asserts it.
     }
 
@@ -249,7 +286,8 @@ mod tests {
             let w = |x: f64| (4.0 * x / 7.5).powf(-0.5);
             w(leaf) / w(0.5)
         };
-        let hand = [1.0, 0.707_106_78, 0.5, 0.353_553_39];
+        // By hand: w_i = (p_min^α / p_i^α)^β = (0.5 / p_i^α)^0.5.
+        let hand = [1.0, 0.5f64.sqrt(), 0.5, 0.125f64.sqrt()];
         for (slot, &h) in hand.iter().enumerate() {
             assert!((by_definition([0.5, 1.0, 2.0, 4.0][slot]) - h).abs() < 1e-8);
         }

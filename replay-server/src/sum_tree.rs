@@ -64,6 +64,32 @@ impl SumTree {
         }
     }
 
+    /// [`SumTree::set`] for every `(leaf, value)`, in order (a later value for the same leaf
+    /// wins). All leaves are written first, then the ancestors are recomputed level by level:
+    /// when a level is recomputed its children are final, and, as in
+    /// [`SumTree::find_many`], the loads of one level overlap. `nodes` is scratch space.
+    pub fn set_many(&mut self, updates: &[(usize, f64)], nodes: &mut Vec<usize>) {
+        nodes.clear();
+        for &(leaf, value) in updates {
+            assert!(leaf < self.capacity, "leaf {leaf} of {}", self.capacity);
+            debug_assert!(value >= 0.0 && value.is_finite(), "leaf value {value}");
+            let node = self.leaves + leaf;
+            self.sums[node] = value;
+            self.mins[node] = if value > 0.0 { value } else { f64::INFINITY };
+            nodes.push(node);
+        }
+        let mut width = self.leaves;
+        while width > 1 {
+            for node in nodes.iter_mut() {
+                *node /= 2;
+                let (l, r) = (2 * *node, 2 * *node + 1);
+                self.sums[*node] = self.sums[l] + self.sums[r];
+                self.mins[*node] = self.mins[l].min(self.mins[r]);
+            }
+            width /= 2;
+        }
+    }
+
     /// The leaf whose cumulative range `[Σ_{j<i} v_j, Σ_{j≤i} v_j)` holds `target`. Never a
     /// 0 leaf while the total is positive: a target at or past the total (rounding) gives the
     /// last positive leaf.
@@ -75,9 +101,7 @@ impl SumTree {
             // Right only when the target is past the left mass and there is mass to the right;
             // otherwise the left subtree (the node's mass is positive, so it holds some).
             let right = (rest >= left) & (self.sums[2 * node + 1] > 0.0);
-            if right {
-                rest -= left;
-            }
+            rest -= left * f64::from(right as u8);
             node = 2 * node + right as usize;
         }
         node - self.leaves
@@ -96,9 +120,8 @@ impl SumTree {
             for (node, rest) in out.iter_mut().zip(targets.iter_mut()) {
                 let left = self.sums[2 * *node];
                 let right = (*rest >= left) & (self.sums[2 * *node + 1] > 0.0);
-                if right {
-                    *rest -= left;
-                }
+                // Arithmetic, not a branch: the direction is a coin flip the CPU cannot predict.
+                *rest -= left * f64::from(right as u8);
                 *node = 2 * *node + right as usize;
             }
             width *= 2;
@@ -161,7 +184,11 @@ pub(crate) mod tests {
         }
         let sum: f64 = v.iter().sum();
         assert!((t.total() - sum).abs() < 1e-12 * sum);
-        let min = v.iter().copied().filter(|&x| x > 0.0).fold(f64::INFINITY, f64::min);
+        let min = v
+            .iter()
+            .copied()
+            .filter(|&x| x > 0.0)
+            .fold(f64::INFINITY, f64::min);
         assert_eq!(t.min_positive(), min);
         // Raising the smallest leaf moves the minimum to the next one; zeroing it drops it.
         let argmin = v.iter().position(|&x| x == min).unwrap();
@@ -230,7 +257,10 @@ pub(crate) mod tests {
             .map(|&x| if x > 0.0 { 1.0 / positive } else { 0.0 })
             .collect();
         let (chi2_wrong, _) = chi_square(&counts, &wrong);
-        assert!(chi2_wrong > 10.0 * critical, "χ² against uniform {chi2_wrong:.1}");
+        assert!(
+            chi2_wrong > 10.0 * critical,
+            "χ² against uniform {chi2_wrong:.1}"
+        );
     }
 
     #[test]
@@ -261,6 +291,30 @@ pub(crate) mod tests {
         }
         assert_eq!(t.total(), 0.0);
         assert_eq!(t.min_positive(), f64::INFINITY);
+    }
+
+    #[test]
+    fn set_many_equals_set_one_by_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (mut one, mut many) = (SumTree::new(1000), SumTree::new(1000));
+        let mut nodes = Vec::new();
+        for _ in 0..50 {
+            // Repeated leaves included: the later value must win in both.
+            let updates: Vec<(usize, f64)> = (0..64)
+                .map(|_| {
+                    (
+                        rng.gen_range(0..1000),
+                        rng.gen::<f64>() * (rng.gen::<f64>() > 0.1) as u8 as f64,
+                    )
+                })
+                .collect();
+            for &(leaf, value) in &updates {
+                one.set(leaf, value);
+            }
+            many.set_many(&updates, &mut nodes);
+            assert_eq!(one.sums, many.sums);
+            assert_eq!(one.mins, many.mins);
+        }
     }
 
     #[test]

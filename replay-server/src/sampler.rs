@@ -64,7 +64,7 @@ impl Sampler for UniformSampler {
 /// * A transition's priority is p = |δ| + ε from its latest TD error δ; the tree stores p^α,
 ///   so P(i) = p_i^α / Σ_k p_k^α.
 /// * A new transition gets the largest p seen so far (1 until a larger one arrives), so it is
-///   replayed soon at least once. The maximum is a running one: it never decreases.
+///   likely to be replayed before long. The maximum is a running one: it never decreases.
 /// * Stratified sampling: the total mass is cut into `batch` equal segments and one target is
 ///   drawn uniformly inside each, so a batch spans the whole distribution (each row's marginal
 ///   is still exactly P(i)).

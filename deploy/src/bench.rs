@@ -16,12 +16,15 @@
 //! - **learner**: DDPG / TD3 updates/s (`bench_updates`, tch) against the same update in
 //!   PyTorch (`deploy/benchmarks/torch_updates.py`), one intra-op thread each, one after the
 //!   other.
+//! - **replay**: batch sampling, priority updates and inserts of the replay buffer in this
+//!   process, uniform and prioritized, at 10 k / 100 k / 1 M (`bench_replay.rs`).
 //!
 //! Results: `<out>/<suite>-<timestamp>.json` (and `latest-<suite>.json`), a list of
 //! `{"stage", "figure", "unit", "baseline", "baseline_figure", "ratio"}`, plus
 //! `<out>/<suite>-<timestamp>.md` with the table and the details.
 
 mod half_cheetah;
+mod replay;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -50,7 +53,8 @@ struct BenchCli {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Run a suite (all, env, transport, learner, e2e): table on stdout, JSON + markdown in --out.
+    /// Run a suite (all, env, transport, learner, replay, e2e): table on stdout, JSON + markdown
+    /// in --out.
     Suite(SuiteArgs),
     /// Time one env's step in this process (one thread); prints JSON.
     EnvSteps(EnvStepsArgs),
@@ -60,7 +64,7 @@ enum BenchCmd {
 
 #[derive(Args)]
 struct SuiteArgs {
-    /// all, env, transport, learner or e2e.
+    /// all, env, transport, learner, replay or e2e.
     #[arg(default_value = "all")]
     suite: String,
     /// Results folder.
@@ -311,6 +315,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                     fmt_ratio(x)
                 )
             }),
+            s if s.starts_with("replay_") => replay::goal_line(r),
             _ => None,
         };
         out.extend(line);
@@ -362,12 +367,13 @@ struct Ctx {
 
 fn suite(a: SuiteArgs) -> Result<()> {
     let stages: &[&str] = match a.suite.as_str() {
-        "all" => &["env", "transport", "learner", "e2e"],
+        "all" => &["env", "transport", "learner", "replay", "e2e"],
         "env" => &["env"],
         "transport" => &["transport"],
         "learner" => &["learner"],
+        "replay" => &["replay"],
         "e2e" => &["e2e"],
-        other => bail!("suite {other:?}: expected all, env, transport, learner or e2e"),
+        other => bail!("suite {other:?}: expected all, env, transport, learner, replay or e2e"),
     };
     if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
         bail!("--seconds {}: expected ≥ 0.5", a.seconds);
@@ -423,6 +429,7 @@ fn suite(a: SuiteArgs) -> Result<()> {
                 .and_then(|_| half_cheetah::env_stage(&ctx, &mut report)),
             "transport" => transport_stage(&ctx, &mut report),
             "e2e" => half_cheetah::end_to_end_stage(&ctx, &mut report),
+            "replay" => replay::replay_stage(ctx.seconds, &mut report),
             _ => learner_stage(&ctx, &mut report),
         };
         if let Err(e) = result {

@@ -147,6 +147,15 @@ fn env_trace_reproduces_the_gymnasium_half_cheetah_trace() {
     let init_json = serde_json::json!({"qpos": reference["qpos0"], "qvel": reference["qvel0"]});
     std::fs::write(&init, init_json.to_string()).unwrap();
     std::fs::write(&actions, reference["actions"].to_string()).unwrap();
+    // MuJoCo appends to this file unless its messages are routed elsewhere; another program
+    // (a Python MuJoCo run) may have left one, so the test looks for a change, not for absence.
+    let mujoco_log = shmrl_tests::root().join("MUJOCO_LOG.TXT");
+    let log_stamp = || {
+        std::fs::metadata(&mujoco_log)
+            .map(|m| (m.len(), m.modified().ok()))
+            .ok()
+    };
+    let log_before = log_stamp();
     let out = shmrl(&[
         "env",
         "trace",
@@ -181,8 +190,9 @@ fn env_trace_reproduces_the_gymnasium_half_cheetah_trace() {
         assert_eq!(step["terminated"], false);
         assert_eq!(step["truncated"], false);
     }
-    assert!(
-        !shmrl_tests::root().join("MUJOCO_LOG.TXT").exists(),
+    assert_eq!(
+        log_stamp(),
+        log_before,
         "MuJoCo wrote its log file into the working directory"
     );
 }

@@ -87,9 +87,11 @@ pub(super) fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
 
     let mut cmd = python_cmd(
         Path::new(&ctx.python),
-        &ctx.scripts.join("half_cheetah_gymnasium.py"),
+        &std::path::absolute(ctx.scripts.join("half_cheetah_gymnasium.py"))?,
     );
-    cmd.args(["--steps", "5000", "--min-seconds", &ctx.seconds.to_string()]);
+    // Python's MuJoCo writes MUJOCO_LOG.TXT into its working directory
+    cmd.current_dir(&dir)
+        .args(["--steps", "5000", "--min-seconds", &ctx.seconds.to_string()]);
     let gymnasium = procs.run_json("gymnasium-half-cheetah", cmd, Duration::from_secs(300));
     let (figure, label) = match &gymnasium {
         Ok(v) => {
@@ -194,8 +196,11 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         "e2e_half_cheetah_td3: shmrl (1 actor + replay on core 0, learner on core 1) {steps} env steps in {seconds:.1} s of learning phase"
     ));
 
-    let mut py = python_cmd(&ctx.torch_python, &ctx.scripts.join("cleanrl_td3_loop.py"));
-    py.args([
+    let mut py = python_cmd(
+        &std::path::absolute(&ctx.torch_python)?,
+        &std::path::absolute(ctx.scripts.join("cleanrl_td3_loop.py"))?,
+    );
+    py.current_dir(&dir).args([
         "--learning-starts",
         &learning_starts.to_string(),
         "--learn-steps",

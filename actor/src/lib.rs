@@ -1,9 +1,12 @@
 //! The actor role: K envs per process, batched policy inference in pure Rust (nalgebra) from
-//! the newest broadcast weights, exploration schedules, transition chunks with sequence numbers.
+//! the newest broadcast weights (tanh MLP or greedy Q-network), exploration schedules,
+//! transition chunks with sequence numbers.
 
 pub mod eval;
 pub mod exploration;
 pub mod policy;
+pub mod q_policy;
 pub mod run;
 
 pub use policy::{MlpPolicy, Policy};
+pub use q_policy::QPolicy;

@@ -1,7 +1,12 @@
 //! Policies the actors run: a batch of observations in, a batch of actions out. The MLP runs on
 //! nalgebra so actor processes never load libtorch; a learner test holds it equal to tch.
+//! Q-networks (discrete actions) are in [`crate::q_policy`].
 
+use crate::q_policy::QPolicy;
 use nalgebra::{DMatrix, DVector};
+use shmrl_envs::Space;
+use shmrl_proto::config::{AlgorithmConfig, ConfigError};
+use shmrl_proto::layout::PolicyLayout;
 use std::path::Path;
 
 pub trait Policy {
@@ -21,6 +26,86 @@ pub enum PolicyError {
     Layout(Vec<usize>),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: String, message: String },
+    #[error("Q-network weights: {len} values, expected {expected} for layout {layout}")]
+    QLength {
+        len: usize,
+        expected: usize,
+        layout: String,
+    },
+    #[error("algorithm {algorithm} needs {needs} actions; env {env} has {space}")]
+    ActionSpace {
+        algorithm: String,
+        needs: &'static str,
+        env: String,
+        space: String,
+    },
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+/// The layout of the policy `algorithm` trains on an env with these spaces (what the learner
+/// broadcasts and the actors run). Refuses a Q-learner on continuous actions, an actor–critic
+/// on discrete actions, and a CNN that does not fit the observation.
+pub fn layout_for_env(
+    algorithm: &AlgorithmConfig,
+    env_id: &str,
+    obs_dim: usize,
+    action_space: &Space,
+) -> Result<PolicyLayout, PolicyError> {
+    let mismatch = |needs| PolicyError::ActionSpace {
+        algorithm: algorithm.name().to_string(),
+        needs,
+        env: env_id.to_string(),
+        space: match action_space {
+            Space::Box { low, .. } => format!("Box({})", low.len()),
+            Space::Discrete(n) => format!("Discrete({n})"),
+        },
+    };
+    let outputs = match (algorithm.q_learning().is_some(), action_space) {
+        (true, Space::Discrete(n)) => *n,
+        (false, Space::Box { low, .. }) => low.len(),
+        (true, Space::Box { .. }) => return Err(mismatch("discrete")),
+        (false, Space::Discrete(_)) => return Err(mismatch("continuous (Box)")),
+    };
+    Ok(PolicyLayout::for_algorithm(algorithm, obs_dim, outputs)?)
+}
+
+/// The policy of `layout` from its flat weights: a tanh MLP or a greedy Q-network.
+pub fn from_layout(layout: &PolicyLayout, flat: &[f32]) -> Result<Box<dyn Policy>, PolicyError> {
+    Ok(match layout {
+        PolicyLayout::TanhMlp { layer_sizes } => {
+            Box::new(MlpPolicy::from_flat(layer_sizes, flat, true)?)
+        }
+        PolicyLayout::QNetwork(q) => Box::new(QPolicy::from_flat(q, flat)?),
+    })
+}
+
+/// The `policy_layout` recorded in `<stem>.json`, if the checkpoint has one (checkpoints of
+/// actor–critic runs written before layouts were recorded do not).
+pub fn checkpoint_layout(stem: &Path) -> Result<Option<PolicyLayout>, PolicyError> {
+    let path = stem.with_extension("json");
+    let err = |message: String| PolicyError::Checkpoint {
+        path: path.display().to_string(),
+        message,
+    };
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    let meta: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    match meta.get("policy_layout") {
+        None => Ok(None),
+        Some(v) => serde_json::from_value(v.clone())
+            .map(Some)
+            .map_err(|e| err(format!("policy_layout: {e}"))),
+    }
+}
+
+/// The greedy policy of a learner checkpoint, whichever kind it holds.
+pub fn load_checkpoint(stem: &Path) -> Result<Box<dyn Policy>, PolicyError> {
+    match checkpoint_layout(stem)? {
+        Some(PolicyLayout::QNetwork(_)) => Ok(Box::new(QPolicy::from_checkpoint(stem)?)),
+        _ => Ok(Box::new(MlpPolicy::from_checkpoint(stem)?)),
+    }
 }
 
 /// Linear layers with ReLU between them and tanh after the last (actions in [-1, 1]).
@@ -132,7 +217,7 @@ impl MlpPolicy {
     }
 }
 
-fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
+pub(crate) fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
     bytes
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -193,6 +278,21 @@ impl Policy for RandomPolicy {
             for j in 0..dim {
                 actions[row * dim + j] = self.rng.gen_range(self.low[j]..=self.high[j]);
             }
+        }
+    }
+}
+
+/// Uniformly random action indices `0..n` of a discrete action space, one float each.
+pub struct DiscreteRandomPolicy {
+    pub n: usize,
+    pub rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Policy for DiscreteRandomPolicy {
+    fn act(&mut self, _obs: &[f32], batch: usize, actions: &mut [f32]) {
+        use rand::Rng;
+        for a in actions.iter_mut().take(batch) {
+            *a = self.rng.gen_range(0..self.n) as f32;
         }
     }
 }

@@ -1,7 +1,7 @@
 //! The actor process: step K envs, publish transition chunks, follow the newest weights.
 
-use crate::exploration::GaussianSchedule;
-use crate::policy::{MlpPolicy, Policy, RandomPolicy};
+use crate::exploration::{EpsilonGreedy, Exploration, GaussianSchedule};
+use crate::policy::{from_layout, layout_for_env, DiscreteRandomPolicy, Policy, RandomPolicy};
 use anyhow::{bail, Context, Result};
 use iceoryx2::prelude::*;
 use rand::SeedableRng;
@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use shmrl_envs::{Env, Space};
 use shmrl_proto::channels::{latest, RunNode};
-use shmrl_proto::spec::{derive_seed, layout_hash, spec_text_str};
+use shmrl_proto::spec::{derive_seed, spec_text_str};
 use shmrl_proto::wire::{
     transition_row_len, EpisodeRecord, TransitionHeader, WeightsHeader, MAX_ACTORS,
 };
@@ -49,7 +49,7 @@ struct EnvSlot {
     obs: Vec<f32>,
     episode_return: f64,
     episode_length: u32,
-    noise: GaussianSchedule,
+    exploration: Exploration,
 }
 
 pub fn run(args: ActorArgs) -> Result<ActorReport> {
@@ -62,38 +62,49 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         );
     }
     let k = topo.actors.envs_per_actor;
+    let mut envs = Vec::with_capacity(k);
+    for _ in 0..k {
+        envs.push(
+            shmrl_envs::make(&topo.env.id, &topo.env.params)
+                .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?,
+        );
+    }
+    let obs_dim = envs[0].observation_space().dim();
+    let action_space = envs[0].action_space();
+    let act_dim = action_space.dim();
+    let layout = layout_for_env(&topo.algorithm, &topo.env.id, obs_dim, &action_space)?;
+    let (low, high) = match &action_space {
+        Space::Box { low, high } => (low.clone(), high.clone()),
+        Space::Discrete(n) => (vec![0.0], vec![(*n - 1) as f32]),
+    };
+    // Ape-X's i and N run over every env of the fleet.
+    let fleet_envs = topo.actors.count * k;
     let mut slots = Vec::with_capacity(k);
-    for e in 0..k {
-        let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
-            .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
+    for (e, env) in envs.into_iter().enumerate() {
+        let exploration = match (&action_space, topo.algorithm.q_learning()) {
+            (Space::Discrete(n), Some(q)) => Exploration::EpsilonGreedy(EpsilonGreedy::new(
+                &q.epsilon,
+                *n,
+                index * k + e,
+                fleet_envs,
+            )),
+            _ => Exploration::Gaussian(GaussianSchedule::new(&topo.actors.exploration)),
+        };
         slots.push(EnvSlot {
-            obs: vec![0.0; env.observation_space().dim()],
+            obs: vec![0.0; obs_dim],
             env,
             episode_return: 0.0,
             episode_length: 0,
-            noise: GaussianSchedule::new(&topo.actors.exploration),
+            exploration,
         });
         let seed = derive_seed(topo.run.seed, "actor-env", (index * 4096 + e) as u64);
         let slot = slots.last_mut().unwrap();
         slot.env.reset(Some(seed), &mut slot.obs);
     }
-    let obs_dim = slots[0].env.observation_space().dim();
-    let action_space = slots[0].env.action_space();
-    let act_dim = action_space.dim();
-    let (low, high) = match &action_space {
-        Space::Box { low, high } => (low.clone(), high.clone()),
-        Space::Discrete(_) => bail!(
-            "env {}: discrete actions need a Q-learning actor",
-            topo.env.id
-        ),
-    };
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
     let row_len = transition_row_len(obs_dim, act_dim);
-    let mut layer_sizes = vec![obs_dim];
-    layer_sizes.extend_from_slice(&spec.policy_hidden);
-    layer_sizes.push(act_dim);
-    let expected_layout = layout_hash(&layer_sizes);
+    let expected_layout = layout.hash();
 
     let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;
     let transitions = node.transitions(index)?;
@@ -158,12 +169,20 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     }
 
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor", index as u64));
-    let mut random = RandomPolicy {
-        low: low.clone(),
-        high: high.clone(),
-        rng: ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor-random", index as u64)),
+    let random_rng =
+        ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor-random", index as u64));
+    let mut random: Box<dyn Policy> = match &action_space {
+        Space::Discrete(n) => Box::new(DiscreteRandomPolicy {
+            n: *n,
+            rng: random_rng,
+        }),
+        Space::Box { .. } => Box::new(RandomPolicy {
+            low: low.clone(),
+            high: high.clone(),
+            rng: random_rng,
+        }),
     };
-    let mut policy: Option<MlpPolicy> = None;
+    let mut policy: Option<Box<dyn Policy>> = None;
     let mut report = ActorReport {
         id: index,
         ..Default::default()
@@ -245,7 +264,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
                     warned_weights = true;
                 }
             } else if header.version > report.weight_version {
-                match MlpPolicy::from_flat(&layer_sizes, sample.payload(), true) {
+                match from_layout(&layout, sample.payload()) {
                     Ok(p) => {
                         policy = Some(p);
                         report.weight_version = header.version;
@@ -281,19 +300,22 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             }
         }
 
-        // Act: random until the policy exists and the warm-up is over, then policy + noise.
+        // Act: random until the policy exists and the warm-up is over, then policy + noise
+        // (or ε-greedy; its schedules count the fleet's steps as this actor's times the fleet).
         for (e, slot) in slots.iter().enumerate() {
             batch_obs[e * obs_dim..(e + 1) * obs_dim].copy_from_slice(&slot.obs);
         }
+        let fleet_steps = report.env_steps * topo.actors.count as u64;
         match policy.as_mut() {
             Some(p) if report.env_steps >= topo.actors.random_steps => {
                 p.act(&batch_obs, k, &mut actions);
                 for (e, slot) in slots.iter().enumerate() {
-                    slot.noise.perturb(
+                    slot.exploration.perturb(
                         &mut rng,
                         &mut actions[e * act_dim..(e + 1) * act_dim],
                         &low,
                         &high,
+                        fleet_steps,
                     );
                 }
             }
@@ -326,12 +348,13 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
                     truncated: step.truncated as u8,
                     actor_env_steps: report.env_steps,
                     weight_version: report.weight_version,
-                    exploration_sigma: slot.noise.sigma as f32,
+                    // σ of the Gaussian noise, or ε of ε-greedy.
+                    exploration_sigma: slot.exploration.level(fleet_steps) as f32,
                     _pad: 0,
                 };
                 let _ = episodes.send_copy(record);
                 report.episodes += 1;
-                slot.noise.on_episode_end();
+                slot.exploration.on_episode_end();
                 slot.episode_return = 0.0;
                 slot.episode_length = 0;
                 slot.env.reset(None, &mut slot.obs);

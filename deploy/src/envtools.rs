@@ -5,9 +5,12 @@ use anyhow::{anyhow, bail, Context, Result};
 use rand::SeedableRng;
 use serde_json::{json, Value};
 use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
-use shmrl_actor::policy::{ConstantPolicy, Policy, RandomPolicy};
-use shmrl_actor::MlpPolicy;
+use shmrl_actor::policy::{
+    checkpoint_layout, load_checkpoint, ConstantPolicy, DiscreteRandomPolicy, Policy, RandomPolicy,
+};
+use shmrl_actor::{MlpPolicy, QPolicy};
 use shmrl_envs::{Env, Space};
+use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::Topology;
 use std::path::{Path, PathBuf};
 
@@ -117,6 +120,10 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
         Space::Discrete(n) => (vec![0.0], vec![(*n - 1) as f32]),
     };
     match spec {
+        "random" if matches!(space, Space::Discrete(_)) => Ok(Box::new(DiscreteRandomPolicy {
+            n: high[0] as usize + 1,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+        })),
         "random" => Ok(Box::new(RandomPolicy {
             low,
             high,
@@ -139,8 +146,23 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
         }
         path => {
             let stem = checkpoint_stem(Path::new(path))?;
-            let policy = MlpPolicy::from_checkpoint(&stem)?;
             let obs_dim = env.observation_space().dim();
+            if let Some(PolicyLayout::QNetwork(_)) = checkpoint_layout(&stem)? {
+                let policy = QPolicy::from_checkpoint(&stem)?;
+                let q = policy.layout();
+                if q.obs_dim != obs_dim || space != Space::Discrete(q.actions) {
+                    bail!(
+                        "checkpoint {}: Q-network over {} observations and {} actions, env {} has {} observations and {space:?}",
+                        stem.display(),
+                        q.obs_dim,
+                        q.actions,
+                        env.id(),
+                        obs_dim
+                    );
+                }
+                return Ok(Box::new(policy));
+            }
+            let policy = MlpPolicy::from_checkpoint(&stem)?;
             if policy.input_dim() != obs_dim || policy.output_dim() != space.dim() {
                 bail!(
                     "checkpoint {}: policy {:?}, expected input {obs_dim} and output {} for env {}",
@@ -206,10 +228,10 @@ pub fn eval(target: &Path, episodes: usize, seed: Option<u64>) -> Result<Value> 
     let topology: Topology = serde_json::from_value(meta["topology"].clone())
         .with_context(|| format!("{}: field topology", meta_path.display()))?;
     let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
-    let mut policy = MlpPolicy::from_checkpoint(&stem)?;
+    let mut policy = load_checkpoint(&stem)?;
     let seed = seed.unwrap_or(topology.run.seed);
     let seeds = eval_seeds(seed, "final-eval", episodes);
-    let stats = evaluate(&make_env, &mut policy, &seeds, 0)?;
+    let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
     let mut out = stats_json(&stats);
     out["checkpoint"] = json!(stem.display().to_string());
     out["env"] = json!(topology.env.id);

@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use shmrl_actor::eval::{eval_seeds, evaluate};
-use shmrl_actor::MlpPolicy;
+use shmrl_actor::policy::load_checkpoint;
 use shmrl_proto::Topology;
 use std::path::Path;
 use std::time::Instant;
@@ -73,14 +73,14 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
 
     let best = dir.join("checkpoints").join("best");
     let eval = if best.with_extension("safetensors").exists() {
-        let mut policy = MlpPolicy::from_checkpoint(&best)?;
+        let mut policy = load_checkpoint(&best)?;
         let seeds = eval_seeds(
             topo.run.seed,
             "final-eval",
             topo.run.final_eval_episodes as usize,
         );
         let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
-        let stats = evaluate(&make_env, &mut policy, &seeds, 5)?;
+        let stats = evaluate(&make_env, policy.as_mut(), &seeds, 5)?;
         let trajectories = json!({
             "env": topo.env.id,
             "checkpoint": best.display().to_string(),

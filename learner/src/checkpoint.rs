@@ -13,9 +13,13 @@
 //!   ReLU between layers and tanh at the output.
 //! * Two-tower critics name their parts `state.l*`, `action.l*` and `head.l*`
 //!   (e.g. `critic1.state.l0.weight`); concat critics are `l*` directly (`critic.l0.weight`).
+//! * A Q-learner's online net is `q.*` and its target `q_target.*`, named as
+//!   [`shmrl_proto::layout::QNetworkLayout::tensors`] lists them (`q.conv0.weight`,
+//!   `q.bn0.running_mean`, `q.l0.weight`, `q.out.weight` or `q.value.*` / `q.advantage.*`).
 //! * The JSON is the caller's metadata object plus `"tensors"` (sorted names),
-//!   `"policy_layer_sizes"`, `"policy_prefix": "actor"`, and `"algorithm"`/`"updates"` unless
-//!   the caller set them.
+//!   `"policy_layer_sizes"`, `"policy_layout"` (the [`shmrl_proto::layout::PolicyLayout`] the
+//!   actors run, as JSON), `"policy_prefix"` (`"actor"`, or `"q"` for a Q-learner), and
+//!   `"algorithm"`/`"updates"` unless the caller set them.
 //!
 //! Both files are written to temporary names, synced, then renamed into place, so a crash never
 //! leaves a torn file under the final name. Optimiser state is not saved.
@@ -28,7 +32,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
 
-/// Prefix of the policy's tensors.
+/// Prefix of an actor–critic policy's tensors ([`Algorithm::policy_prefix`] by default).
 pub const POLICY_PREFIX: &str = "actor";
 
 fn with_ext(stem: &Path, ext: &str) -> PathBuf {
@@ -87,7 +91,14 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
         "policy_layer_sizes".into(),
         Value::from(algorithm.policy_layer_sizes()),
     );
-    json.insert("policy_prefix".into(), Value::from(POLICY_PREFIX));
+    json.insert(
+        "policy_layout".into(),
+        serde_json::to_value(algorithm.policy_layout())?,
+    );
+    json.insert(
+        "policy_prefix".into(),
+        Value::from(algorithm.policy_prefix()),
+    );
     json.entry("algorithm")
         .or_insert_with(|| Value::from(algorithm.name()));
     json.entry("updates")
@@ -255,6 +266,58 @@ mod tests {
         assert_eq!(raw["actor.l0.weight"].size(), vec![16, 5]);
         assert_eq!(raw.len(), names.len());
         assert!(!with_ext(&stem, "safetensors.tmp").exists());
+        std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn q_learner_roundtrip_keeps_batch_norm_statistics_and_layout() {
+        let stem = temp_stem("q-roundtrip");
+        let config: AlgorithmConfig = toml::from_str(
+            "name = \"dueling-dqn\"\nnetwork = \"cnn\"\nobs_shape = [7, 5]\ncnn_channels = [3, 4]\nhidden = [8]",
+        )
+        .unwrap();
+        let mut a = build(&config, 35, 4, Device::Cpu, 1);
+        // Updates move the batch-norm running statistics away from (0, 1).
+        for _ in 0..3 {
+            let mut b = crate::algorithms::test_util::random_batch(16, 35, 1);
+            b.actions = Tensor::randint(4, [16, 1], (Kind::Float, Device::Cpu));
+            a.update(&b);
+        }
+        save(a.as_ref(), &stem, &serde_json::json!({})).unwrap();
+
+        let mut b = build(&config, 35, 4, Device::Cpu, 2);
+        let obs = Tensor::randn([9, 35], (Kind::Float, Device::Cpu)) * 2.0;
+        assert_ne!(a.policy_flat(), b.policy_flat(), "different seeds differ");
+        let meta = load(b.as_mut(), &stem).unwrap();
+        b.set_updates(meta["updates"].as_u64().unwrap());
+        assert_eq!(a.policy_flat(), b.policy_flat());
+        assert!(a.act(&obs).equal(&b.act(&obs)));
+        assert_eq!(b.updates(), 3);
+        assert_eq!(meta["algorithm"], "dueling-dqn");
+        assert_eq!(meta["policy_prefix"], "q");
+        assert_eq!(meta["policy_layout"]["kind"], "q-network");
+        assert_eq!(
+            meta["policy_layout"]["conv"]["channels"],
+            serde_json::json!([3, 4])
+        );
+        assert_eq!(meta["policy_layout"]["dueling"], true);
+        let raw: HashMap<String, Tensor> = Tensor::read_safetensors(tensors_path(&stem))
+            .unwrap()
+            .into_iter()
+            .collect();
+        let mean = Vec::<f32>::try_from(&raw["q.bn0.running_mean"]).unwrap();
+        assert!(
+            mean.iter().any(|&m| m != 0.0),
+            "running mean saved: {mean:?}"
+        );
+        for name in [
+            "q_target.bn1.running_var",
+            "q.advantage.weight",
+            "q_target.value.bias",
+        ] {
+            assert!(raw.contains_key(name), "{name}");
+        }
+        assert_eq!(raw["q.conv1.weight"].size(), vec![4, 3, 3, 3]);
         std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
     }
 

@@ -8,9 +8,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
-use shmrl_actor::MlpPolicy;
+use shmrl_actor::policy::{from_layout, layout_for_env};
 use shmrl_proto::channels::{latest, RunNode};
-use shmrl_proto::spec::layout_hash;
 use shmrl_proto::wire::{LearnerStatus, SampleRequest, WeightsHeader};
 use shmrl_proto::Topology;
 use std::io::Write;
@@ -105,6 +104,18 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
     let probe = make_env().with_context(|| format!("env section (id {:?})", topo.env.id))?;
     let (obs_dim, act_dim) = (probe.observation_space().dim(), probe.action_space().dim());
+    // What the actors will run; also refuses an algorithm that does not fit the action space.
+    let layout = layout_for_env(
+        &topo.algorithm,
+        &topo.env.id,
+        obs_dim,
+        &probe.action_space(),
+    )?;
+    // The network's outputs: the action dimension, or the number of discrete actions.
+    let policy_outputs = match &layout {
+        shmrl_proto::layout::PolicyLayout::QNetwork(q) => q.actions,
+        _ => act_dim,
+    };
     drop(probe);
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
@@ -112,12 +123,19 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let mut algorithm: Box<dyn Algorithm> = build(
         &topo.algorithm,
         obs_dim,
-        act_dim,
+        policy_outputs,
         device,
         shmrl_proto::spec::derive_seed(topo.run.seed, "learner", 0),
     );
-    let layer_sizes = algorithm.policy_layer_sizes();
-    let layout = layout_hash(&layer_sizes);
+    if algorithm.policy_layout() != layout {
+        bail!(
+            "{} exports policy layout {}, but the actors expect {}",
+            algorithm.name(),
+            algorithm.policy_layout().describe(),
+            layout.describe()
+        );
+    }
+    let layout_hash = layout.hash();
     let checkpoints = args.run_dir.join("checkpoints");
     std::fs::create_dir_all(&checkpoints)
         .with_context(|| format!("creating {}", checkpoints.display()))?;
@@ -138,7 +156,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let weights = node
         .weights()?
         .publisher_builder()
-        .initial_max_slice_len(shmrl_actor::policy::parameter_count(&layer_sizes))
+        .initial_max_slice_len(layout.parameter_count())
         .create()
         .map_err(|e| anyhow!("weights publisher: {e:?}"))?;
     let status_publisher = node
@@ -157,6 +175,12 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         .create()
         .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
 
+    // The episode record's exploration level is ε for ε-greedy actors (CleanRL's name).
+    let exploration_metric = if topo.algorithm.q_learning().is_some() {
+        "charts/epsilon"
+    } else {
+        "charts/exploration_sigma"
+    };
     let mut version = 0u64;
     let broadcast = |algorithm: &dyn Algorithm, version: &mut u64| -> Result<()> {
         let flat = algorithm.policy_flat();
@@ -168,7 +192,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             spec_hash,
             version: *version,
             learner_step: algorithm.updates(),
-            layout_hash: layout,
+            layout_hash,
             len: flat.len() as u64,
         };
         sample
@@ -208,8 +232,8 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         })
     };
     let run_eval = |algorithm: &dyn Algorithm| -> Result<EvalStats> {
-        let mut policy = MlpPolicy::from_flat(&layer_sizes, &algorithm.policy_flat(), true)?;
-        Ok(evaluate(&make_env, &mut policy, &seeds, 0)?)
+        let mut policy = from_layout(&layout, &algorithm.policy_flat())?;
+        Ok(evaluate(&make_env, policy.as_mut(), &seeds, 0)?)
     };
     // Greedy evaluation on the fixed seeds; a new best (success, then return) is saved.
     let evaluate_and_keep_best = |algorithm: &dyn Algorithm,
@@ -395,7 +419,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             metrics.log(
                 updates,
                 total_inserted,
-                "charts/exploration_sigma",
+                exploration_metric,
                 ep.exploration_sigma as f64,
             );
         }

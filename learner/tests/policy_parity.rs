@@ -1,10 +1,12 @@
 //! The actors run the policy in nalgebra from broadcast weights; the learner trains it in tch.
 //! Both must compute the same function, and a checkpoint must carry the same policy.
 
-use shmrl_actor::{MlpPolicy, Policy};
+use shmrl_actor::{MlpPolicy, Policy, QPolicy};
 use shmrl_learner::algorithms::build;
+use shmrl_learner::algorithms::q_learning::QNets;
 use shmrl_learner::checkpoint;
 use shmrl_proto::config::AlgorithmConfig;
+use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::{Device, Kind, Tensor};
 
 fn config(text: &str) -> AlgorithmConfig {
@@ -81,5 +83,115 @@ fn checkpoint_policy_read_without_libtorch_matches() {
     assert_eq!(policy.layer_sizes(), &[9, 32, 16, 2]);
     let diff = max_difference(algorithm.as_ref(), &mut policy, 9, 2);
     assert!(diff < 1e-5, "max |tch − checkpoint policy| = {diff}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+fn q_layout(config: &AlgorithmConfig, obs_dim: usize, actions: usize) -> QNetworkLayout {
+    match PolicyLayout::for_algorithm(config, obs_dim, actions).unwrap() {
+        PolicyLayout::QNetwork(q) => q,
+        other => panic!("not a Q-network: {other:?}"),
+    }
+}
+
+/// Moves every batch-norm parameter and running statistic well away from its initial value:
+/// train-mode passes first (as training does), then random γ, β, mean and variance.
+fn perturb_batch_norm(nets: &QNets, obs_dim: usize) {
+    tch::no_grad(|| {
+        for _ in 0..5 {
+            let obs = Tensor::randn([32, obs_dim as i64], (Kind::Float, Device::Cpu)) * 2.0 + 0.5;
+            let _ = nets.online.forward_t(&obs, true);
+        }
+        for (name, mut t) in nets.online_vs.variables() {
+            let noise = t.randn_like();
+            if name.ends_with("running_var") {
+                t.copy_(&(noise.abs() * 1.5 + 0.2));
+            } else if name.ends_with("running_mean") {
+                t += noise * 0.5;
+            } else if name.starts_with("bn") && name.ends_with("weight") {
+                t.copy_(&(noise * 0.3 + 1.0));
+            } else if name.starts_with("bn") && name.ends_with("bias") {
+                t.copy_(&(noise * 0.2));
+            }
+        }
+    });
+}
+
+#[test]
+fn q_network_forward_in_rust_equals_tch_for_mlp_dueling_and_cnn() {
+    tch::manual_seed(3);
+    for (text, obs_dim, actions) in [
+        ("name = \"dqn\"", 105, 3),
+        ("name = \"dueling-dqn\"\nhidden = [64, 32]", 17, 5),
+        ("name = \"dueling-dqn\"\nhidden = []", 4, 2),
+        // The tutorial's CNN at full size: 3 blocks of 32-64-64 over 15×7, then 1024-512.
+        ("name = \"double-dqn\"\nnetwork = \"cnn\"", 105, 5),
+        ("name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [8, 16]\nhidden = [32]\nobs_shape = [6, 5]", 30, 4),
+    ] {
+        let config = config(text);
+        let layout = q_layout(&config, obs_dim, actions);
+        let nets = QNets::new(config.q_learning().unwrap(), &layout, Device::Cpu);
+        if layout.conv.is_some() {
+            perturb_batch_norm(&nets, obs_dim);
+        }
+        let batch = 64;
+        let obs = Tensor::randn([batch, obs_dim as i64], (Kind::Float, Device::Cpu)) * 3.0;
+        let expected: Vec<f32> = Vec::try_from(nets.q_values(&obs).flatten(0, -1)).unwrap();
+        let flat_obs: Vec<f32> = Vec::try_from(obs.flatten(0, -1)).unwrap();
+        let mut policy = QPolicy::from_flat(&layout, &nets.policy_flat()).unwrap();
+        let mut q = vec![0.0f32; batch as usize * actions];
+        policy.q_values(&flat_obs, batch as usize, &mut q);
+        let diff = expected
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        let scale = expected.iter().map(|v| v.abs()).fold(0.0, f32::max);
+        assert!(scale > 1e-2, "{text}: Q-values are not trivially zero ({scale})");
+        assert!(diff < 1e-4, "{text}: max |tch − Rust| Q = {diff} (max |Q| {scale})");
+        let greedy: Vec<f32> = Vec::try_from(nets.greedy(&obs).flatten(0, -1)).unwrap();
+        let mut actions_out = vec![0.0f32; batch as usize];
+        policy.act(&flat_obs, batch as usize, &mut actions_out);
+        assert_eq!(greedy, actions_out, "{text}: greedy actions");
+    }
+}
+
+#[test]
+fn q_checkpoint_policy_read_without_libtorch_matches() {
+    let config =
+        config("name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [4, 8]\nhidden = [16]");
+    let mut algorithm = build(&config, 105, 5, Device::Cpu, 4);
+    for _ in 0..4 {
+        let opts = (Kind::Float, Device::Cpu);
+        let obs = Tensor::randn([32, 105], opts);
+        let flat = [
+            obs.shallow_clone(),
+            Tensor::randint(5, [32, 1], opts),
+            Tensor::randn([32, 1], opts),
+            Tensor::randn([32, 105], opts),
+            Tensor::zeros([32, 2], opts),
+        ];
+        let rows: Vec<f32> = Vec::try_from(Tensor::cat(&flat, 1).flatten(0, -1)).unwrap();
+        let mut with_weights = rows;
+        with_weights.extend(std::iter::repeat_n(1.0, 32));
+        let batch = shmrl_learner::batch::Batch::from_flat(&with_weights, 32, 105, 1, Device::Cpu);
+        algorithm.update(&batch);
+    }
+    let dir = std::env::temp_dir().join(format!("shmrl-q-parity-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let stem = dir.join("best");
+    checkpoint::save(algorithm.as_ref(), &stem, &serde_json::json!({})).unwrap();
+    let policy = QPolicy::from_checkpoint(&stem).unwrap();
+    assert_eq!(
+        PolicyLayout::QNetwork(policy.layout().clone()),
+        algorithm.policy_layout()
+    );
+    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    tch::manual_seed(12);
+    let obs = Tensor::randn([64, 105], (Kind::Float, Device::Cpu)) * 2.0;
+    let expected: Vec<f32> = Vec::try_from(algorithm.act(&obs).flatten(0, -1)).unwrap();
+    let flat_obs: Vec<f32> = Vec::try_from(obs.flatten(0, -1)).unwrap();
+    let mut actions = vec![0.0f32; 64];
+    loaded.act(&flat_obs, 64, &mut actions);
+    assert_eq!(expected, actions);
     let _ = std::fs::remove_dir_all(dir);
 }

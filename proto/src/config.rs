@@ -81,6 +81,9 @@ pub struct EnvSection {
 pub enum AlgorithmConfig {
     Ddpg(DdpgConfig),
     Td3(Td3Config),
+    Dqn(QLearningConfig),
+    DoubleDqn(QLearningConfig),
+    DuelingDqn(QLearningConfig),
 }
 
 impl AlgorithmConfig {
@@ -88,12 +91,29 @@ impl AlgorithmConfig {
         match self {
             AlgorithmConfig::Ddpg(_) => "ddpg",
             AlgorithmConfig::Td3(_) => "td3",
+            AlgorithmConfig::Dqn(_) => "dqn",
+            AlgorithmConfig::DoubleDqn(_) => "double-dqn",
+            AlgorithmConfig::DuelingDqn(_) => "dueling-dqn",
         }
     }
+    /// Hidden sizes of the policy the actors run (a Q-learner's dense `hidden` layers).
     pub fn actor_hidden(&self) -> &[usize] {
         match self {
             AlgorithmConfig::Ddpg(c) => &c.actor_hidden,
             AlgorithmConfig::Td3(c) => &c.actor_hidden,
+            AlgorithmConfig::Dqn(c)
+            | AlgorithmConfig::DoubleDqn(c)
+            | AlgorithmConfig::DuelingDqn(c) => &c.hidden,
+        }
+    }
+    /// The Q-learning settings of a DQN-family algorithm (discrete actions); `None` for the
+    /// actor–critic algorithms (continuous actions).
+    pub fn q_learning(&self) -> Option<&QLearningConfig> {
+        match self {
+            AlgorithmConfig::Dqn(c)
+            | AlgorithmConfig::DoubleDqn(c)
+            | AlgorithmConfig::DuelingDqn(c) => Some(c),
+            _ => None,
         }
     }
 }
@@ -183,6 +203,112 @@ pub struct Td3Config {
     pub target_noise: f64,
     #[serde(default = "defaults::target_noise_clip")]
     pub target_noise_clip: f64,
+}
+
+/// The DQN family over discrete actions: `dqn` (Mnih et al. 2015), `double-dqn` (van Hasselt,
+/// Guez & Silver 2016: the online net picks the next action, the target net values it) and
+/// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
+/// DQN target as in that paper). Defaults are the intersection tutorial's (DESIGN.md, third
+/// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QLearningConfig {
+    /// "mlp": dense layers over the flat observation; "cnn": conv blocks over the observation
+    /// as a one-channel `obs_shape` image, then the dense layers.
+    #[serde(default)]
+    pub network: QNetworkKind,
+    /// Dense hidden layers (ReLU after each), after the conv blocks for "cnn".
+    #[serde(default = "defaults::q_hidden")]
+    pub hidden: Vec<usize>,
+    /// Output channels of each conv block (3×3 conv, padding 1 → batch norm → ReLU → 3×3
+    /// stride-1 max-pool). Three blocks over 15×7 leave 9×1 per channel.
+    #[serde(default = "defaults::cnn_channels")]
+    pub cnn_channels: Vec<usize>,
+    /// `[rows, cols]` of the observation for "cnn" (row-major; rows × cols = observation size,
+    /// checked when the run starts). Intersection: 15 vehicles × 7 features.
+    #[serde(default = "defaults::obs_shape")]
+    pub obs_shape: Vec<usize>,
+    #[serde(default = "defaults::lr")]
+    pub lr: f64,
+    #[serde(default = "defaults::gamma")]
+    pub gamma: f64,
+    /// Copy the online net into the target every N updates (0 = Polyak with `tau` after
+    /// every update).
+    #[serde(default = "defaults::target_update_every")]
+    pub target_update_every: u64,
+    #[serde(default = "defaults::tau")]
+    pub tau: f64,
+    /// Per-row TD loss: "mse" (δ²) or "huber" (δ²/2 within ±huber_delta, linear beyond).
+    #[serde(default)]
+    pub loss: QLoss,
+    #[serde(default = "defaults::one")]
+    pub huber_delta: f64,
+    /// Clip the global L2 norm of the gradient to this (0 = off; SB3's DQN uses 10).
+    #[serde(default = "defaults::max_grad_norm")]
+    pub max_grad_norm: f64,
+    /// ε-greedy exploration on the actors (evaluation is greedy).
+    #[serde(default)]
+    pub epsilon: EpsilonConfig,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QNetworkKind {
+    #[default]
+    Mlp,
+    Cnn,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QLoss {
+    #[default]
+    Mse,
+    Huber,
+}
+
+/// ε of the actors' ε-greedy exploration. The schedules count the fleet's env steps as each
+/// actor sees them (its own steps × `actors.count`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "schedule", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum EpsilonConfig {
+    /// ε falls linearly from `start` to `end` over `decay_steps`, then stays at `end`.
+    Linear {
+        #[serde(default = "defaults::one")]
+        start: f64,
+        #[serde(default = "defaults::epsilon_end")]
+        end: f64,
+        #[serde(default = "defaults::epsilon_decay_steps")]
+        decay_steps: u64,
+    },
+    /// ε = end + (start − end)·exp(−steps / decay_steps).
+    Exponential {
+        #[serde(default = "defaults::one")]
+        start: f64,
+        #[serde(default = "defaults::epsilon_end")]
+        end: f64,
+        #[serde(default = "defaults::epsilon_decay_steps")]
+        decay_steps: u64,
+    },
+    /// Ape-X (Horgan et al. 2018): a fixed ε per env, ε_i = base^(1 + alpha·i/(N − 1)), i over
+    /// every env of the fleet (actor a's env e is i = a·envs_per_actor + e, N = actors.count ·
+    /// envs_per_actor; N = 1 gives ε = base).
+    Apex {
+        #[serde(default = "defaults::apex_base")]
+        base: f64,
+        #[serde(default = "defaults::apex_alpha")]
+        alpha: f64,
+    },
+}
+
+impl Default for EpsilonConfig {
+    fn default() -> Self {
+        EpsilonConfig::Linear {
+            start: 1.0,
+            end: defaults::epsilon_end(),
+            decay_steps: defaults::epsilon_decay_steps(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -388,6 +514,33 @@ mod defaults {
     pub fn requests_in_flight() -> usize {
         2
     }
+    pub fn q_hidden() -> Vec<usize> {
+        vec![1024, 512]
+    }
+    pub fn cnn_channels() -> Vec<usize> {
+        vec![32, 64, 64]
+    }
+    pub fn obs_shape() -> Vec<usize> {
+        vec![15, 7]
+    }
+    pub fn target_update_every() -> u64 {
+        10
+    }
+    pub fn max_grad_norm() -> f64 {
+        10.0
+    }
+    pub fn epsilon_end() -> f64 {
+        0.05
+    }
+    pub fn epsilon_decay_steps() -> u64 {
+        10_000
+    }
+    pub fn apex_base() -> f64 {
+        0.4
+    }
+    pub fn apex_alpha() -> f64 {
+        7.0
+    }
 }
 
 impl Topology {
@@ -550,6 +703,9 @@ impl Topology {
         let l2 = match &self.algorithm {
             AlgorithmConfig::Ddpg(c) => c.actor_preactivation_l2,
             AlgorithmConfig::Td3(c) => c.actor_preactivation_l2,
+            AlgorithmConfig::Dqn(c)
+            | AlgorithmConfig::DoubleDqn(c)
+            | AlgorithmConfig::DuelingDqn(c) => return validate_q_learning(c),
         };
         if !(l2 >= 0.0 && l2.is_finite()) {
             return Err(invalid(
@@ -590,6 +746,9 @@ impl Topology {
                     c.tau,
                 )
             }
+            AlgorithmConfig::Dqn(_)
+            | AlgorithmConfig::DoubleDqn(_)
+            | AlgorithmConfig::DuelingDqn(_) => unreachable!("Q-learners are validated above"),
         };
         check_layers("algorithm.actor_hidden", actor_hidden, false)?;
         match critic {
@@ -633,6 +792,75 @@ impl Topology {
             policy_hidden: self.algorithm.actor_hidden().to_vec(),
         }
     }
+}
+
+fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
+    check_layers("algorithm.hidden", &c.hidden, false)?;
+    if c.network == QNetworkKind::Cnn {
+        check_layers("algorithm.cnn_channels", &c.cnn_channels, true)?;
+    }
+    if c.obs_shape.len() != 2 || c.obs_shape.contains(&0) {
+        return Err(invalid(
+            "algorithm.obs_shape",
+            format!("{:?}", c.obs_shape),
+            "[rows, cols], both ≥ 1",
+        ));
+    }
+    if !(c.lr > 0.0 && c.lr < 1.0) {
+        return Err(invalid("algorithm.lr", c.lr, "a learning rate in (0, 1)"));
+    }
+    if !(0.0..=1.0).contains(&c.gamma) {
+        return Err(invalid("algorithm.gamma", c.gamma, "a discount in [0, 1]"));
+    }
+    if !(c.tau > 0.0 && c.tau <= 1.0) {
+        return Err(invalid("algorithm.tau", c.tau, "a Polyak factor in (0, 1]"));
+    }
+    if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
+        return Err(invalid(
+            "algorithm.huber_delta",
+            c.huber_delta,
+            "a finite threshold > 0",
+        ));
+    }
+    if !(c.max_grad_norm >= 0.0 && c.max_grad_norm.is_finite()) {
+        return Err(invalid(
+            "algorithm.max_grad_norm",
+            c.max_grad_norm,
+            "a finite norm ≥ 0 (0 = no clipping)",
+        ));
+    }
+    let probability = |field: &str, p: f64| {
+        if (0.0..=1.0).contains(&p) {
+            Ok(())
+        } else {
+            Err(invalid(field, p, "a probability in [0, 1]"))
+        }
+    };
+    match &c.epsilon {
+        EpsilonConfig::Linear {
+            start,
+            end,
+            decay_steps,
+        }
+        | EpsilonConfig::Exponential {
+            start,
+            end,
+            decay_steps,
+        } => {
+            probability("algorithm.epsilon.start", *start)?;
+            probability("algorithm.epsilon.end", *end)?;
+            if *decay_steps == 0 {
+                return Err(invalid("algorithm.epsilon.decay_steps", 0, "≥ 1"));
+            }
+        }
+        EpsilonConfig::Apex { base, alpha } => {
+            probability("algorithm.epsilon.base", *base)?;
+            if !(*alpha >= 0.0 && alpha.is_finite()) {
+                return Err(invalid("algorithm.epsilon.alpha", alpha, "a finite α ≥ 0"));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn check_layers(field: &str, layers: &[usize], nonempty: bool) -> Result<(), ConfigError> {
@@ -744,6 +972,121 @@ mod tests {
             err.contains("algorithm.gamma") && err.contains("1.5"),
             "{err}"
         );
+    }
+
+    const DQN: &str = r#"
+        [run]
+        name = "t"
+        learner_updates = 10
+        [env]
+        id = "intersection"
+        [algorithm]
+        name = "double-dqn"
+    "#;
+
+    #[test]
+    fn dqn_family_takes_the_tutorial_defaults() {
+        let t = Topology::parse(DQN, "test", &[]).unwrap();
+        assert_eq!(t.algorithm.name(), "double-dqn");
+        let q = t.algorithm.q_learning().unwrap();
+        assert_eq!(q.network, QNetworkKind::Mlp);
+        assert_eq!(q.hidden, vec![1024, 512]);
+        assert_eq!(q.cnn_channels, vec![32, 64, 64]);
+        assert_eq!(q.obs_shape, vec![15, 7]);
+        assert_eq!((q.lr, q.gamma), (1e-3, 0.99));
+        assert_eq!(q.target_update_every, 10);
+        assert_eq!(q.loss, QLoss::Mse);
+        assert_eq!(q.epsilon, EpsilonConfig::default());
+        assert_eq!(t.algorithm.actor_hidden(), &[1024, 512]);
+        assert!(Topology::parse(MINIMAL, "test", &[])
+            .unwrap()
+            .algorithm
+            .q_learning()
+            .is_none());
+
+        let t = Topology::parse(
+            DQN,
+            "test",
+            &[
+                "algorithm.name=\"dueling-dqn\"".into(),
+                "algorithm.network=\"cnn\"".into(),
+                "algorithm.loss=\"huber\"".into(),
+                "algorithm.epsilon={ schedule = \"apex\" }".into(),
+            ],
+        )
+        .unwrap();
+        let q = t.algorithm.q_learning().unwrap();
+        assert_eq!(t.algorithm.name(), "dueling-dqn");
+        assert_eq!((q.network, q.loss), (QNetworkKind::Cnn, QLoss::Huber));
+        assert_eq!(
+            q.epsilon,
+            EpsilonConfig::Apex {
+                base: 0.4,
+                alpha: 7.0
+            }
+        );
+    }
+
+    #[test]
+    fn intersection_topology_has_the_tutorial_settings() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/topologies/intersection-double-dqn.toml");
+        let t = Topology::load(&path, &[]).unwrap();
+        assert_eq!(
+            (t.env.id.as_str(), t.algorithm.name()),
+            ("intersection", "double-dqn")
+        );
+        let q = t.algorithm.q_learning().unwrap();
+        assert_eq!(q.hidden, vec![1024, 512]);
+        assert_eq!((q.lr, q.gamma, q.target_update_every), (1e-3, 0.99, 10));
+        assert_eq!(t.learner.batch_size, 64);
+    }
+
+    #[test]
+    fn dqn_family_errors_name_field_value_and_expectation() {
+        let cases = [
+            (
+                "algorithm.network=\"rnn\"",
+                "rnn",
+            ),
+            (
+                "algorithm.obs_shape=[15]",
+                "field `algorithm.obs_shape`: value [15], expected [rows, cols], both ≥ 1",
+            ),
+            (
+                "algorithm.max_grad_norm=-1.0",
+                "field `algorithm.max_grad_norm`: value -1, expected a finite norm ≥ 0 (0 = no clipping)",
+            ),
+            (
+                "algorithm.epsilon={ schedule = \"linear\", end = 1.5 }",
+                "field `algorithm.epsilon.end`: value 1.5, expected a probability in [0, 1]",
+            ),
+            (
+                "algorithm.epsilon={ schedule = \"exponential\", decay_steps = 0 }",
+                "field `algorithm.epsilon.decay_steps`: value 0, expected ≥ 1",
+            ),
+            (
+                "algorithm.epsilon={ schedule = \"apex\", alpha = -7.0 }",
+                "field `algorithm.epsilon.alpha`: value -7, expected a finite α ≥ 0",
+            ),
+            (
+                "algorithm.huber_delta=0.0",
+                "field `algorithm.huber_delta`: value 0, expected a finite threshold > 0",
+            ),
+            (
+                "algorithm.cnn_channels=[]",
+                "field `algorithm.cnn_channels`: value [], expected at least one layer",
+            ),
+            ("algorithm.actor_hidden=[64]", "actor_hidden"),
+        ];
+        for (assignment, expected) in cases {
+            let mut sets = vec![assignment.to_string()];
+            if assignment.contains("cnn_channels") {
+                sets.push("algorithm.network=\"cnn\"".into());
+            }
+            let err = Topology::parse(DQN, "test", &sets).unwrap_err().to_string();
+            assert!(err.contains(expected), "{assignment}: {err}");
+        }
     }
 
     #[test]

@@ -3,6 +3,7 @@
 
 pub mod channels;
 pub mod config;
+pub mod layout;
 pub mod process;
 pub mod spec;
 pub mod wire;

@@ -2,10 +2,15 @@
 //! line in [`build`].
 
 pub mod ddpg;
+pub mod double_dqn;
+pub mod dqn;
+pub mod dueling_dqn;
+pub mod q_learning;
 pub mod td3;
 
 use crate::batch::Batch;
 use shmrl_proto::config::AlgorithmConfig;
+use shmrl_proto::layout::PolicyLayout;
 use tch::nn;
 use tch::{Device, Tensor};
 
@@ -29,20 +34,33 @@ impl UpdateOut {
     }
 }
 
-/// An off-policy actor–critic learner.
+/// An off-policy learner: actor–critic (continuous actions) or Q-learning (discrete actions).
 pub trait Algorithm: Send {
     fn name(&self) -> &'static str;
     /// One gradient update on `batch` (tensors on the algorithm's device).
     fn update(&mut self, batch: &Batch) -> UpdateOut;
     /// Updates done so far.
     fn updates(&self) -> u64;
-    /// Greedy actions in [−1, 1] for `obs` `[B, obs_dim]` (no noise, no grad), on the
-    /// algorithm's device.
+    /// Greedy actions for `obs` `[B, obs_dim]` (no noise, no grad), on the algorithm's
+    /// device: `[B, action_dim]` in [−1, 1] for an actor–critic; `[B, 1]` holding the index of
+    /// the best action as a float for a Q-learner.
     fn act(&self, obs: &Tensor) -> Tensor;
-    /// [`crate::nets::export_flat`] of the online actor.
+    /// The online policy's flat weights in the order [`Algorithm::policy_layout`] describes
+    /// ([`crate::nets::export_flat`] of the actor; the Q-network's tensors for a Q-learner).
     fn policy_flat(&self) -> Vec<f32>;
-    /// `[obs_dim, hidden..., action_dim]` of the online actor.
+    /// `[obs_dim, hidden..., action_dim]` of the online actor (a Q-learner:
+    /// `[obs_dim, hidden..., actions]`, a summary; its layout is the full description).
     fn policy_layer_sizes(&self) -> Vec<usize>;
+    /// What the actors need to run [`Algorithm::policy_flat`]; a tanh MLP unless overridden.
+    fn policy_layout(&self) -> PolicyLayout {
+        PolicyLayout::TanhMlp {
+            layer_sizes: self.policy_layer_sizes(),
+        }
+    }
+    /// Name prefix of the policy's tensors in a checkpoint ("actor"; "q" for Q-learners).
+    fn policy_prefix(&self) -> &'static str {
+        "actor"
+    }
     /// Every VarStore to save (online and target nets; no optimiser state), each with the
     /// name prefix of its tensors in a checkpoint ("actor", "actor_target", "critic", ...).
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
@@ -54,6 +72,11 @@ pub trait Algorithm: Send {
 
 /// Builds the configured algorithm. Seeds libtorch's global RNG with `seed` first, so the
 /// initial weights (and TD3's target noise stream) are reproducible.
+///
+/// `action_dim` is the action vector's length for an actor–critic and the number of discrete
+/// actions for a Q-learner (whose batches still carry one action float). Panics when a
+/// Q-network's shape does not fit `obs_dim`; [`PolicyLayout::for_algorithm`] gives that
+/// error as a value, so callers check it first.
 pub fn build(
     config: &AlgorithmConfig,
     obs_dim: usize,
@@ -65,10 +88,22 @@ pub fn build(
     match config {
         AlgorithmConfig::Ddpg(c) => Box::new(ddpg::Ddpg::new(c, obs_dim, action_dim, device)),
         AlgorithmConfig::Td3(c) => Box::new(td3::Td3::new(c, obs_dim, action_dim, device)),
+        AlgorithmConfig::Dqn(c) => {
+            let layout = q_learning::layout_for(config, obs_dim, action_dim);
+            Box::new(dqn::Dqn::new(c, &layout, device))
+        }
+        AlgorithmConfig::DoubleDqn(c) => {
+            let layout = q_learning::layout_for(config, obs_dim, action_dim);
+            Box::new(double_dqn::DoubleDqn::new(c, &layout, device))
+        }
+        AlgorithmConfig::DuelingDqn(c) => {
+            let layout = q_learning::layout_for(config, obs_dim, action_dim);
+            Box::new(dueling_dqn::DuelingDqn::new(c, &layout, device))
+        }
     }
 }
 
-/// Target-network schedule shared by DDPG and TD3: Polyak τ on every eligible update, or an
+/// Target-network schedule shared by every algorithm: Polyak τ on every eligible update, or an
 /// exact copy every `hard_every` updates when that is > 0.
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum TargetUpdate {
@@ -96,7 +131,24 @@ pub(crate) mod test_util {
     //! Helpers for hand-checked tests: set parameters to known values, make tiny batches.
     use crate::batch::Batch;
     use crate::nets::Mlp;
-    use tch::{Device, Tensor};
+    use shmrl_proto::config::{AlgorithmConfig, QLearningConfig};
+    use tch::{nn, Device, Tensor};
+
+    /// The Q-learning settings of an `[algorithm]` TOML text (a DQN-family name).
+    pub fn q_config(text: &str) -> QLearningConfig {
+        let config: AlgorithmConfig = toml::from_str(text).expect("algorithm TOML");
+        config.q_learning().expect("a DQN-family algorithm").clone()
+    }
+
+    /// Sets variable `name` of `vs` to `values` (row-major in its shape).
+    pub fn set_var(vs: &nn::VarStore, name: &str, values: &[f32]) {
+        let t = vs.variables()[name].shallow_clone();
+        tch::no_grad(|| {
+            let mut t = t;
+            let shape = t.size();
+            t.copy_(&Tensor::from_slice(values).view(shape.as_slice()));
+        });
+    }
 
     /// Sets layer `i` of `mlp` to `weight` (row-major `[out][in]`) and `bias`.
     pub fn set_layer(mlp: &Mlp, i: usize, weight: &[f32], bias: &[f32]) {

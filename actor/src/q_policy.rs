@@ -1,0 +1,408 @@
+//! The greedy Q-network policy of the DQN family, in pure Rust: the MLP, the dueling head and
+//! the CNN torso of a [`QNetworkLayout`], run from the learner's flat weights (or a
+//! checkpoint). A learner test holds its Q-values equal to tch's.
+//!
+//! The convolutions run as one matrix product per block over an im2col matrix of the whole
+//! batch (nalgebra's matrix product is far faster than nested loops); batch norm in eval mode is
+//! folded into a per-channel scale and shift when the weights are loaded.
+
+use crate::policy::{f32s, Policy, PolicyError};
+use nalgebra::{DMatrix, DVector};
+use shmrl_proto::layout::{PolicyLayout, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL};
+use std::path::Path;
+
+/// Conv (no bias) → batch norm folded to `scale`·x + `shift` → ReLU → max-pool.
+#[derive(Debug, Clone)]
+struct ConvBlock {
+    /// `[out_channels × in_channels·3·3]`, torch's weight layout read row-major.
+    weight: DMatrix<f32>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+    in_channels: usize,
+}
+
+#[derive(Debug, Clone)]
+enum Head {
+    Plain((DMatrix<f32>, DVector<f32>)),
+    Dueling {
+        value: (DMatrix<f32>, DVector<f32>),
+        advantage: (DMatrix<f32>, DVector<f32>),
+    },
+}
+
+/// Greedy policy over a Q-network: the action is argmax_a Q(s, a) (the first of equal
+/// maxima, as torch's `argmax`), written as one float.
+#[derive(Debug, Clone)]
+pub struct QPolicy {
+    layout: QNetworkLayout,
+    blocks: Vec<ConvBlock>,
+    hidden: Vec<(DMatrix<f32>, DVector<f32>)>,
+    head: Head,
+    q: Vec<f32>,
+}
+
+impl QPolicy {
+    /// `flat` holds the tensors of `layout.tensors()` in order, each row-major.
+    pub fn from_flat(layout: &QNetworkLayout, flat: &[f32]) -> Result<QPolicy, PolicyError> {
+        let tensors = layout.tensors();
+        let expected: usize = tensors
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum();
+        if flat.len() != expected {
+            return Err(PolicyError::QLength {
+                len: flat.len(),
+                expected,
+                layout: PolicyLayout::QNetwork(layout.clone()).describe(),
+            });
+        }
+        let mut at = 0;
+        let mut parts = tensors.iter().map(|(_, shape)| {
+            let n: usize = shape.iter().product();
+            at += n;
+            (shape.as_slice(), &flat[at - n..at])
+        });
+        let mut blocks = Vec::new();
+        if let Some(conv) = &layout.conv {
+            let mut in_channels = 1;
+            for _ in &conv.channels {
+                let (shape, w) = parts.next().expect("conv weight");
+                let [gamma, beta, mean, var] =
+                    std::array::from_fn(|_| parts.next().expect("batch norm").1);
+                let scale: Vec<f32> = gamma
+                    .iter()
+                    .zip(var)
+                    .map(|(g, v)| g / (v + BATCH_NORM_EPS as f32).sqrt())
+                    .collect();
+                let shift = beta
+                    .iter()
+                    .zip(mean)
+                    .zip(&scale)
+                    .map(|((b, m), s)| b - m * s)
+                    .collect();
+                blocks.push(ConvBlock {
+                    weight: DMatrix::from_row_slice(
+                        shape[0],
+                        shape[1] * CONV_KERNEL * CONV_KERNEL,
+                        w,
+                    ),
+                    scale,
+                    shift,
+                    in_channels,
+                });
+                in_channels = shape[0];
+            }
+        }
+        let mut dense = || {
+            let (shape, w) = parts.next().expect("dense weight");
+            let (_, b) = parts.next().expect("dense bias");
+            (
+                DMatrix::from_row_slice(shape[0], shape[1], w),
+                DVector::from_column_slice(b),
+            )
+        };
+        let hidden = layout.hidden.iter().map(|_| dense()).collect();
+        let head = if layout.dueling {
+            let value = dense();
+            Head::Dueling {
+                value,
+                advantage: dense(),
+            }
+        } else {
+            Head::Plain(dense())
+        };
+        Ok(QPolicy {
+            layout: layout.clone(),
+            blocks,
+            hidden,
+            head,
+            q: Vec::new(),
+        })
+    }
+
+    /// Reads the Q-network of a checkpoint written by the learner: the layout from
+    /// `<stem>.json` (`policy_layout`, `policy_prefix`), the tensors from `<stem>.safetensors`.
+    pub fn from_checkpoint(stem: &Path) -> Result<QPolicy, PolicyError> {
+        let json_path = stem.with_extension("json");
+        let err = |path: &Path, message: String| PolicyError::Checkpoint {
+            path: path.display().to_string(),
+            message,
+        };
+        let text =
+            std::fs::read_to_string(&json_path).map_err(|e| err(&json_path, e.to_string()))?;
+        let meta: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| err(&json_path, e.to_string()))?;
+        let layout = match serde_json::from_value(meta["policy_layout"].clone()) {
+            Ok(PolicyLayout::QNetwork(q)) => q,
+            Ok(other) => {
+                return Err(err(
+                    &json_path,
+                    format!("policy_layout {}, expected a q-network", other.describe()),
+                ))
+            }
+            Err(e) => return Err(err(&json_path, format!("policy_layout: {e}"))),
+        };
+        let prefix = meta["policy_prefix"].as_str().unwrap_or("q");
+        let path = stem.with_extension("safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| err(&path, e.to_string()))?;
+        let stored =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(&path, e.to_string()))?;
+        let mut flat = Vec::new();
+        for (name, shape) in layout.tensors() {
+            let full = format!("{prefix}.{name}");
+            let t = stored
+                .tensor(&full)
+                .map_err(|e| err(&path, format!("{full}: {e}")))?;
+            if t.shape() != shape.as_slice() || t.dtype() != safetensors::Dtype::F32 {
+                return Err(err(
+                    &path,
+                    format!(
+                        "{full}: shape {:?} {:?}, expected {shape:?} f32",
+                        t.shape(),
+                        t.dtype()
+                    ),
+                ));
+            }
+            flat.extend(f32s(t.data()));
+        }
+        QPolicy::from_flat(&layout, &flat)
+    }
+
+    pub fn layout(&self) -> &QNetworkLayout {
+        &self.layout
+    }
+
+    pub fn actions(&self) -> usize {
+        self.layout.actions
+    }
+
+    /// Q(s, ·) for `batch` observations: `q` receives `batch` rows of `actions` values.
+    pub fn q_values(&self, obs: &[f32], batch: usize, q: &mut [f32]) {
+        assert_eq!(
+            obs.len(),
+            batch * self.layout.obs_dim,
+            "observation batch size"
+        );
+        assert_eq!(q.len(), batch * self.layout.actions, "Q-value batch size");
+        // Activations are kept sample by sample (`[C][rows][cols]` each), which is also the
+        // column-major `[features × batch]` matrix the dense layers take.
+        let mut x = obs.to_vec();
+        if let Some(conv) = &self.layout.conv {
+            let (mut rows, mut cols) = (conv.rows, conv.cols);
+            for block in &self.blocks {
+                x = block.forward(&x, batch, rows, cols);
+                rows -= POOL_KERNEL - 1;
+                cols -= POOL_KERNEL - 1;
+            }
+        }
+        let mut h = DMatrix::from_vec(self.layout.features(), batch, x);
+        for (w, b) in &self.hidden {
+            h = affine(w, b, &h);
+            h.apply(|v| *v = v.max(0.0));
+        }
+        let out = match &self.head {
+            Head::Plain((w, b)) => affine(w, b, &h),
+            Head::Dueling { value, advantage } => {
+                let v = affine(&value.0, &value.1, &h);
+                let mut a = affine(&advantage.0, &advantage.1, &h);
+                for (j, mut column) in a.column_iter_mut().enumerate() {
+                    let mean = column.mean();
+                    column.apply(|x| *x += v[(0, j)] - mean);
+                }
+                a
+            }
+        };
+        q.copy_from_slice(out.as_slice());
+    }
+}
+
+/// W·x + b for every column of `x`.
+fn affine(w: &DMatrix<f32>, b: &DVector<f32>, x: &DMatrix<f32>) -> DMatrix<f32> {
+    let mut out = w * x;
+    for mut column in out.column_iter_mut() {
+        column += b;
+    }
+    out
+}
+
+impl ConvBlock {
+    /// `x`: `batch` samples of `[in_channels][rows][cols]` → `batch` samples of
+    /// `[out_channels][rows − 2][cols − 2]`.
+    fn forward(&self, x: &[f32], batch: usize, rows: usize, cols: usize) -> Vec<f32> {
+        let (c_in, k, pad) = (self.in_channels, CONV_KERNEL, CONV_KERNEL / 2);
+        let pixels = rows * cols;
+        // im2col: one column per (sample, pixel), one row per (channel, ky, kx); zero padding.
+        let mut patches = DMatrix::<f32>::zeros(c_in * k * k, batch * pixels);
+        for s in 0..batch {
+            let sample = &x[s * c_in * pixels..(s + 1) * c_in * pixels];
+            for y in 0..rows {
+                for xx in 0..cols {
+                    let mut column = patches.column_mut(s * pixels + y * cols + xx);
+                    for c in 0..c_in {
+                        for ky in 0..k {
+                            let Some(sy) = (y + ky).checked_sub(pad).filter(|&v| v < rows) else {
+                                continue;
+                            };
+                            for kx in 0..k {
+                                let Some(sx) = (xx + kx).checked_sub(pad).filter(|&v| v < cols)
+                                else {
+                                    continue;
+                                };
+                                column[(c * k + ky) * k + kx] = sample[c * pixels + sy * cols + sx];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let conv = &self.weight * patches; // [out_channels × batch·pixels]
+        let c_out = self.weight.nrows();
+        let (out_rows, out_cols) = (rows - (POOL_KERNEL - 1), cols - (POOL_KERNEL - 1));
+        let mut out = vec![0f32; batch * c_out * out_rows * out_cols];
+        let mut activated = vec![0f32; pixels];
+        for s in 0..batch {
+            for c in 0..c_out {
+                let (scale, shift) = (self.scale[c], self.shift[c]);
+                for (p, a) in activated.iter_mut().enumerate() {
+                    *a = (conv[(c, s * pixels + p)] * scale + shift).max(0.0);
+                }
+                let base = (s * c_out + c) * out_rows * out_cols;
+                for y in 0..out_rows {
+                    for xx in 0..out_cols {
+                        let mut m = f32::NEG_INFINITY;
+                        for dy in 0..POOL_KERNEL {
+                            for dx in 0..POOL_KERNEL {
+                                m = m.max(activated[(y + dy) * cols + xx + dx]);
+                            }
+                        }
+                        out[base + y * out_cols + xx] = m;
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+impl Policy for QPolicy {
+    fn act(&mut self, obs: &[f32], batch: usize, actions: &mut [f32]) {
+        assert_eq!(actions.len(), batch, "one action index per observation");
+        let n = self.layout.actions;
+        let mut q = std::mem::take(&mut self.q);
+        q.resize(batch * n, 0.0);
+        self.q_values(obs, batch, &mut q);
+        for (row, action) in q.chunks_exact(n).zip(actions.iter_mut()) {
+            *action = argmax(row) as f32;
+        }
+        self.q = q;
+    }
+}
+
+/// Index of the first maximum.
+pub fn argmax(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in values.iter().enumerate() {
+        if v > values[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shmrl_proto::layout::ConvTorso;
+
+    fn layout(conv: Option<ConvTorso>, hidden: Vec<usize>, dueling: bool) -> QNetworkLayout {
+        QNetworkLayout {
+            obs_dim: 2,
+            conv,
+            hidden,
+            dueling,
+            actions: 3,
+        }
+    }
+
+    #[test]
+    fn mlp_q_values_and_greedy_action_by_hand() {
+        // 2 → 2 (ReLU) → 3: W0 = [[1, -1], [0.5, 2]], b0 = [0, -1]; out rows [1, 0], [0, 1],
+        // [1, 1], b = [0, 0.5, -4].
+        let flat = [
+            1.0, -1.0, 0.5, 2.0, 0.0, -1.0, // l0
+            1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.5, -4.0, // out
+        ];
+        let mut p = QPolicy::from_flat(&layout(None, vec![2], false), &flat).unwrap();
+        let obs = [1.0, 2.0, 3.0, -1.0];
+        let mut q = [0.0; 6];
+        p.q_values(&obs, 2, &mut q);
+        // row 0: h = relu([-1, 3.5]) = [0, 3.5] → q = [0, 4, -0.5]
+        // row 1: h = relu([4, -1.5]) = [4, 0] → q = [4, 0.5, 0]
+        assert_eq!(q, [0.0, 4.0, -0.5, 4.0, 0.5, 0.0]);
+        let mut actions = [0.0; 2];
+        p.act(&obs, 2, &mut actions);
+        assert_eq!(actions, [1.0, 0.0]);
+    }
+
+    #[test]
+    fn dueling_head_subtracts_the_mean_advantage() {
+        // No hidden layers: V = x0 + x1, A = [x0, 2·x0, 0] + [0, 0, 3].
+        let flat = [
+            1.0, 1.0, 0.0, // value
+            1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, // advantage
+        ];
+        let p = QPolicy::from_flat(&layout(None, vec![], true), &flat).unwrap();
+        let mut q = [0.0; 3];
+        p.q_values(&[1.0, 2.0], 1, &mut q);
+        // V = 3, A = [1, 2, 3], mean 2 → Q = [2, 3, 4].
+        assert_eq!(q, [2.0, 3.0, 4.0]);
+    }
+
+    #[test]
+    fn conv_block_by_hand() {
+        // 3×3 image, one conv channel with the centre tap only (identity), γ = 2, β = 1,
+        // mean 0.5, var 3 (so scale = 2/√(3+ε), shift = 1 − 0.5·scale), then a 3×3 pool → 1 pixel.
+        let torso = ConvTorso {
+            rows: 3,
+            cols: 3,
+            channels: vec![1],
+        };
+        let mut l = layout(Some(torso), vec![], false);
+        l.obs_dim = 9;
+        l.actions = 1;
+        let mut flat = vec![0.0; 9];
+        flat[4] = 1.0;
+        flat.extend([2.0, 1.0, 0.5, 3.0]); // bn γ, β, mean, var
+        flat.extend([1.0, 0.0]); // out: Q = feature
+        let p = QPolicy::from_flat(&l, &flat).unwrap();
+        let obs = [0.1, -4.0, 0.3, 0.9, 0.2, -0.5, 0.0, 0.7, -1.0];
+        let mut q = [0.0];
+        p.q_values(&obs, 1, &mut q);
+        let scale = 2.0 / (3.0f64 + 1e-5).sqrt();
+        let expected = obs
+            .iter()
+            .map(|&v| (v as f64 * scale + 1.0 - 0.5 * scale).max(0.0))
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert!(
+            (q[0] as f64 - expected).abs() < 1e-6,
+            "{} vs {expected}",
+            q[0]
+        );
+    }
+
+    #[test]
+    fn ties_pick_the_first_maximum() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0, -1.0]), 1);
+        assert_eq!(argmax(&[0.0]), 0);
+    }
+
+    #[test]
+    fn wrong_length_names_the_layout() {
+        let err = QPolicy::from_flat(&layout(None, vec![2], false), &[0.0; 4]).unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.starts_with("Q-network weights: 4 values, expected 15 for layout"),
+            "{text}"
+        );
+    }
+}

@@ -1,0 +1,219 @@
+//! DQN — Deep Q-Network (Mnih et al. 2015, "Human-level control through deep reinforcement
+//! learning", Nature 518), in the CleanRL style: one file, read top to bottom.
+//!
+//! A Q-network Q(s, ·) over discrete actions and a target copy Q'. One update:
+//! 1. target  y = r + γ·(1 − terminated)·max_a Q'(s', a)  — truncated transitions bootstrap
+//!    (Gymnasium: a time limit is not the end of the MDP);
+//! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
+//!    uniform replay); one Adam step with the gradient's global norm clipped;
+//! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
+//!
+//! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy.
+
+pub use shmrl_proto::config::QLearningConfig as Config;
+
+use super::q_learning::{max_next_value, td_target, QNets};
+use super::{Algorithm, UpdateOut};
+use crate::batch::Batch;
+use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
+use tch::nn;
+use tch::{Device, Tensor};
+
+pub struct Dqn {
+    nets: QNets,
+    updates: u64,
+}
+
+impl Dqn {
+    /// Builds Q and Q' (an exact copy) from `layout` and the Adam optimiser. Seed libtorch
+    /// first (see [`super::build`]) for reproducible weights.
+    pub fn new(config: &Config, layout: &QNetworkLayout, device: Device) -> Dqn {
+        Dqn {
+            nets: QNets::new(config, layout, device),
+            updates: 0,
+        }
+    }
+
+    /// y = r + γ·(1 − terminated)·max_a Q'(s', a), `[B]`, without grad.
+    pub fn td_target(&self, batch: &Batch) -> Tensor {
+        let next_value = max_next_value(&self.nets.target, &batch.next_obs);
+        tch::no_grad(|| td_target(batch, &next_value, self.nets.gamma))
+    }
+
+    /// Q(s, ·) of the online net (batch norm with running statistics), without grad.
+    pub fn q_values(&self, obs: &Tensor) -> Tensor {
+        self.nets.q_values(obs)
+    }
+}
+
+impl Algorithm for Dqn {
+    fn name(&self) -> &'static str {
+        "dqn"
+    }
+
+    fn update(&mut self, batch: &Batch) -> UpdateOut {
+        self.updates += 1;
+
+        // 1. Compute targets from the target net's best next action value (no grad).
+        let y = self.td_target(batch);
+
+        // 2. Regress Q(s, a) of the stored actions towards y; one clipped Adam step.
+        let q = self.nets.taken_q(batch);
+        let (loss, td) = self.nets.td_loss(&q, &y, &batch.weights);
+        let grad_norm = self.nets.step(&loss);
+
+        // 3. Update the target net (hard sync every N updates, or Polyak).
+        self.nets.update_target(self.updates);
+
+        // 4. Metrics and |TD| per row for prioritized replay.
+        self.nets.report(&loss, &q, &td, grad_norm)
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn act(&self, obs: &Tensor) -> Tensor {
+        self.nets.greedy(obs)
+    }
+
+    fn policy_flat(&self) -> Vec<f32> {
+        self.nets.policy_flat()
+    }
+
+    fn policy_layer_sizes(&self) -> Vec<usize> {
+        self.nets.layer_sizes()
+    }
+
+    fn policy_layout(&self) -> PolicyLayout {
+        PolicyLayout::QNetwork(self.nets.online.layout().clone())
+    }
+
+    fn policy_prefix(&self) -> &'static str {
+        "q"
+    }
+
+    fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        self.nets.var_stores()
+    }
+
+    fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
+        self.nets.var_stores_mut()
+    }
+
+    fn set_updates(&mut self, n: u64) {
+        self.updates = n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algorithms::test_util::{batch, q_config, set_var};
+    use tch::Kind;
+
+    fn linear(obs_dim: usize, actions: usize) -> QNetworkLayout {
+        QNetworkLayout {
+            obs_dim,
+            conv: None,
+            hidden: vec![],
+            dueling: false,
+            actions,
+        }
+    }
+
+    #[test]
+    fn td_target_by_hand_is_the_target_nets_max() {
+        let dqn = Dqn::new(
+            &q_config("name = \"dqn\"\ngamma = 0.9"),
+            &linear(2, 3),
+            Device::Cpu,
+        );
+        // Q'(s') = W·s' + b with W = [[1, 0], [0, 1], [1, 1]], b = [0, 0.5, −1]; the online
+        // net is zero and must not matter.
+        set_var(
+            &dqn.nets.target_vs,
+            "out.weight",
+            &[1.0, 0.0, 0.0, 1.0, 1.0, 1.0],
+        );
+        set_var(&dqn.nets.target_vs, "out.bias", &[0.0, 0.5, -1.0]);
+        set_var(&dqn.nets.online_vs, "out.weight", &[0.0; 6]);
+        set_var(&dqn.nets.online_vs, "out.bias", &[0.0, 0.0, 9.0]);
+        // Rows: terminated; truncated (must bootstrap); neither.
+        let b = batch(&[
+            (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
+            (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
+            (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
+        ]);
+        // Q'(s'): [1, 2.5, 2]; [3, −0.5, 1] → max 3; [−2, 2, −1.5] → max 2.
+        let y = Vec::<f32>::try_from(&dqn.td_target(&b)).unwrap();
+        let expected = [1.5, -0.5 + 0.9 * 3.0, 2.0 + 0.9 * 2.0];
+        for (got, want) in y.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{y:?} vs {expected:?}");
+        }
+    }
+
+    #[test]
+    fn update_reports_loss_q_values_and_td_errors() {
+        let layout = QNetworkLayout {
+            hidden: vec![8],
+            ..linear(3, 4)
+        };
+        let mut dqn = Dqn::new(&q_config("name = \"dqn\""), &layout, Device::Cpu);
+        let b = batch(&[
+            (&[0.1, 0.2, 0.3], &[3.0], 1.0, &[0.0, 0.1, 0.2], 0.0, 0.0),
+            (&[-0.1, 0.5, 0.0], &[0.0], -1.0, &[0.3, 0.1, 0.2], 1.0, 0.0),
+        ]);
+        let q_before = dqn.q_values(&b.obs);
+        let y = dqn.td_target(&b);
+        let taken = [
+            q_before.double_value(&[0, 3]),
+            q_before.double_value(&[1, 0]),
+        ];
+        let out = dqn.update(&b);
+        let td = out.td_errors.as_ref().unwrap();
+        for i in 0..2 {
+            let want = (taken[i] - y.double_value(&[i as i64])).abs();
+            assert!(
+                (td[i] as f64 - want).abs() < 1e-5,
+                "row {i}: {} vs {want}",
+                td[i]
+            );
+        }
+        for name in ["losses/td_loss", "losses/q_values", "losses/grad_norm"] {
+            assert!(out.metric(name).unwrap().is_finite(), "{name}");
+        }
+        assert_eq!(dqn.updates(), 1);
+        assert_eq!(dqn.act(&b.obs).size(), [2, 1]);
+        assert_eq!(dqn.policy_layer_sizes(), [3, 8, 4]);
+    }
+
+    #[test]
+    fn learns_a_contextual_bandit() {
+        // obs x ~ U(−1, 1); action 1 pays 1 when x > 0, action 0 pays 1 when x ≤ 0; every
+        // transition terminates, so Q(s, a) regresses to the expected reward.
+        tch::manual_seed(0);
+        let mut c = q_config("name = \"dqn\"\nhidden = [32]\ntarget_update_every = 10");
+        c.lr = 1e-2;
+        let mut dqn = Dqn::new(&c, &linear(1, 2), Device::Cpu);
+        let opts = (Kind::Float, Device::Cpu);
+        for _ in 0..400 {
+            let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
+            let actions = Tensor::randint(2, [64, 1], opts);
+            let right = obs.gt(0.0).to_kind(Kind::Float);
+            let rewards = (&actions - right).abs().neg().squeeze_dim(-1) + 1.0;
+            dqn.update(&Batch {
+                next_obs: obs.shallow_clone(),
+                obs,
+                actions,
+                rewards,
+                terminated: Tensor::ones([64], opts),
+                truncated: Tensor::zeros([64], opts),
+                weights: Tensor::ones([64], opts),
+            });
+        }
+        let probe = Tensor::from_slice(&[-0.8f32, -0.3, 0.3, 0.8]).view([4, 1]);
+        let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
+        assert_eq!(greedy, [0.0, 0.0, 1.0, 1.0]);
+    }
+}

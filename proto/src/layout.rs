@@ -1,0 +1,343 @@
+//! The policy network the actors run, described well enough to rebuild its forward pass from
+//! the flat weights the learner broadcasts or from a checkpoint. The learner builds its tch
+//! network from this same description, so the two sides agree by construction; the layout hash
+//! in every weights header makes an actor refuse weights of another layout.
+//!
+//! # Flat weights
+//!
+//! * [`PolicyLayout::TanhMlp`]: layer by layer, weight row-major `[out][in]` (torch's Linear),
+//!   then bias `[out]`.
+//! * [`PolicyLayout::QNetwork`]: the tensors of [`QNetworkLayout::tensors`], in that order, each
+//!   row-major in torch's layout (a convolution weight is `[out_channels, in_channels, 3, 3]`).
+
+use crate::config::{AlgorithmConfig, ConfigError, QNetworkKind};
+use crate::spec::{fnv1a, layout_hash};
+use serde::{Deserialize, Serialize};
+
+/// Side of the square convolution kernel; padding 1 keeps rows × cols.
+pub const CONV_KERNEL: usize = 3;
+/// Side of the max-pool window (stride 1, no padding): each block trims 2 rows and 2 columns.
+pub const POOL_KERNEL: usize = 3;
+/// Batch-norm ε (torch's default).
+pub const BATCH_NORM_EPS: f64 = 1e-5;
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum PolicyLayout {
+    /// Deterministic actor μ(s): Linear layers `[obs, hidden..., action]`, ReLU between them,
+    /// tanh after the last.
+    TanhMlp { layer_sizes: Vec<usize> },
+    /// Q(s, ·) over discrete actions; the actors act greedily on it (plus ε).
+    QNetwork(QNetworkLayout),
+}
+
+/// A Q-network: an optional convolutional torso, dense hidden layers, a plain or dueling head.
+///
+/// Forward pass: the observation `[obs_dim]`; with `conv`, read as a one-channel `rows × cols`
+/// image (row-major) through blocks of conv 3×3 (padding 1, no bias) → batch norm (running
+/// statistics) → ReLU → max-pool 3×3 stride 1, flattened channel-major (torch's `flatten`);
+/// then each `hidden` Linear followed by ReLU; then the head: `out` (Q = Linear), or
+/// `value` and `advantage` with Q = V + A − mean(A).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QNetworkLayout {
+    pub obs_dim: usize,
+    pub conv: Option<ConvTorso>,
+    pub hidden: Vec<usize>,
+    pub dueling: bool,
+    pub actions: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConvTorso {
+    pub rows: usize,
+    pub cols: usize,
+    /// Output channels of each block (the input has one channel).
+    pub channels: Vec<usize>,
+}
+
+impl ConvTorso {
+    /// `(channels, rows, cols)` after the last block.
+    pub fn output_shape(&self) -> (usize, usize, usize) {
+        let trim = (POOL_KERNEL - 1) * self.channels.len();
+        (
+            *self.channels.last().expect("a conv torso has blocks"),
+            self.rows - trim,
+            self.cols - trim,
+        )
+    }
+}
+
+impl QNetworkLayout {
+    /// Inputs of the first dense layer (or of the head when `hidden` is empty).
+    pub fn features(&self) -> usize {
+        match &self.conv {
+            None => self.obs_dim,
+            Some(c) => {
+                let (ch, r, w) = c.output_shape();
+                ch * r * w
+            }
+        }
+    }
+
+    /// Every tensor of the network, in the order of the flat weights, with its shape. Names are
+    /// those of the tch variables (and, under the prefix `q.`, of a checkpoint).
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>)> {
+        let mut out = Vec::new();
+        if let Some(conv) = &self.conv {
+            let mut in_channels = 1;
+            for (i, &c) in conv.channels.iter().enumerate() {
+                out.push((
+                    format!("conv{i}.weight"),
+                    vec![c, in_channels, CONV_KERNEL, CONV_KERNEL],
+                ));
+                for part in ["weight", "bias", "running_mean", "running_var"] {
+                    out.push((format!("bn{i}.{part}"), vec![c]));
+                }
+                in_channels = c;
+            }
+        }
+        let mut inputs = self.features();
+        for (i, &h) in self.hidden.iter().enumerate() {
+            out.push((format!("l{i}.weight"), vec![h, inputs]));
+            out.push((format!("l{i}.bias"), vec![h]));
+            inputs = h;
+        }
+        let heads: &[(&str, usize)] = if self.dueling {
+            &[("value", 1), ("advantage", self.actions)]
+        } else {
+            &[("out", self.actions)]
+        };
+        for &(name, n) in heads {
+            out.push((format!("{name}.weight"), vec![n, inputs]));
+            out.push((format!("{name}.bias"), vec![n]));
+        }
+        out
+    }
+}
+
+impl PolicyLayout {
+    /// The layout of the policy that `config` trains for an env with `obs_dim` observations and
+    /// `outputs` = the action dimension (actor–critic) or the number of discrete actions
+    /// (Q-learning). Refuses a CNN whose `obs_shape` does not match the observation or that
+    /// trims the image to nothing.
+    pub fn for_algorithm(
+        config: &AlgorithmConfig,
+        obs_dim: usize,
+        outputs: usize,
+    ) -> Result<PolicyLayout, ConfigError> {
+        let Some(q) = config.q_learning() else {
+            let layer_sizes = [&[obs_dim][..], config.actor_hidden(), &[outputs]].concat();
+            return Ok(PolicyLayout::TanhMlp { layer_sizes });
+        };
+        let conv = match q.network {
+            QNetworkKind::Mlp => None,
+            QNetworkKind::Cnn => {
+                let (rows, cols) = (q.obs_shape[0], q.obs_shape[1]);
+                if rows * cols != obs_dim {
+                    return Err(ConfigError::Invalid {
+                        field: "algorithm.obs_shape".into(),
+                        value: format!("{:?} ({} values)", q.obs_shape, rows * cols),
+                        expected: format!("rows × cols = the env's observation size {obs_dim}"),
+                    });
+                }
+                let trim = (POOL_KERNEL - 1) * q.cnn_channels.len();
+                if rows <= trim || cols <= trim {
+                    return Err(ConfigError::Invalid {
+                        field: "algorithm.cnn_channels".into(),
+                        value: format!("{:?} ({} blocks)", q.cnn_channels, q.cnn_channels.len()),
+                        expected: format!(
+                            "at most {} blocks for obs_shape {:?} (each 3×3 stride-1 max-pool \
+                             trims 2 rows and 2 columns)",
+                            (rows.min(cols) - 1) / (POOL_KERNEL - 1),
+                            q.obs_shape
+                        ),
+                    });
+                }
+                Some(ConvTorso {
+                    rows,
+                    cols,
+                    channels: q.cnn_channels.clone(),
+                })
+            }
+        };
+        Ok(PolicyLayout::QNetwork(QNetworkLayout {
+            obs_dim,
+            conv,
+            hidden: q.hidden.clone(),
+            dueling: matches!(config, AlgorithmConfig::DuelingDqn(_)),
+            actions: outputs,
+        }))
+    }
+
+    /// Stamped into every weights header. For a tanh MLP it is [`layout_hash`] of the layer
+    /// sizes; a Q-network hashes its canonical JSON, so any change of shape, torso or head
+    /// changes it.
+    pub fn hash(&self) -> u64 {
+        match self {
+            PolicyLayout::TanhMlp { layer_sizes } => layout_hash(layer_sizes),
+            PolicyLayout::QNetwork(q) => {
+                let text = serde_json::to_string(q).expect("layout serialises");
+                fnv1a(format!("q-network {text}").as_bytes())
+            }
+        }
+    }
+
+    /// Floats of the flat weights.
+    pub fn parameter_count(&self) -> usize {
+        match self {
+            PolicyLayout::TanhMlp { layer_sizes } => {
+                layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+            }
+            PolicyLayout::QNetwork(q) => q
+                .tensors()
+                .iter()
+                .map(|(_, shape)| shape.iter().product::<usize>())
+                .sum(),
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        match self {
+            PolicyLayout::TanhMlp { layer_sizes } => layer_sizes[0],
+            PolicyLayout::QNetwork(q) => q.obs_dim,
+        }
+    }
+
+    /// Floats of one action the policy emits: the action dimension, or 1 (the action index).
+    pub fn action_floats(&self) -> usize {
+        match self {
+            PolicyLayout::TanhMlp { layer_sizes } => *layer_sizes.last().unwrap(),
+            PolicyLayout::QNetwork(_) => 1,
+        }
+    }
+
+    /// A one-line description for error messages.
+    pub fn describe(&self) -> String {
+        serde_json::to_string(self).expect("layout serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(text: &str) -> AlgorithmConfig {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn tanh_mlp_keeps_the_layer_size_hash() {
+        let layout = PolicyLayout::for_algorithm(&config("name = \"td3\""), 9, 2).unwrap();
+        assert_eq!(
+            layout,
+            PolicyLayout::TanhMlp {
+                layer_sizes: vec![9, 256, 256, 2]
+            }
+        );
+        assert_eq!(layout.hash(), layout_hash(&[9, 256, 256, 2]));
+        assert_eq!(
+            layout.parameter_count(),
+            9 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2
+        );
+    }
+
+    #[test]
+    fn cnn_tensors_shapes_and_count() {
+        let text =
+            "name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [4, 8]\nhidden = [16]";
+        let layout = PolicyLayout::for_algorithm(&config(text), 105, 3).unwrap();
+        let PolicyLayout::QNetwork(q) = &layout else {
+            panic!("q-network")
+        };
+        // 15×7 → (conv keeps, pool −2) 13×5 → 11×3, 8 channels.
+        assert_eq!(q.features(), 8 * 11 * 3);
+        let tensors = q.tensors();
+        let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "conv0.weight",
+                "bn0.weight",
+                "bn0.bias",
+                "bn0.running_mean",
+                "bn0.running_var",
+                "conv1.weight",
+                "bn1.weight",
+                "bn1.bias",
+                "bn1.running_mean",
+                "bn1.running_var",
+                "l0.weight",
+                "l0.bias",
+                "value.weight",
+                "value.bias",
+                "advantage.weight",
+                "advantage.bias"
+            ]
+        );
+        assert_eq!(tensors[5].1, vec![8, 4, 3, 3]);
+        assert_eq!(tensors[10].1, vec![16, 264]);
+        assert_eq!(tensors[14].1, vec![3, 16]);
+        let expected = 4 * 9 + 4 * 4 + 8 * 4 * 9 + 8 * 4 + 16 * 264 + 16 + 16 + 1 + 3 * 16 + 3;
+        assert_eq!(layout.parameter_count(), expected);
+        assert_eq!(layout.action_floats(), 1);
+    }
+
+    #[test]
+    fn hash_separates_torso_and_head() {
+        let hashes: Vec<u64> = [
+            "name = \"dqn\"",
+            "name = \"dueling-dqn\"",
+            "name = \"dqn\"\nnetwork = \"cnn\"",
+            "name = \"dqn\"\nnetwork = \"cnn\"\ncnn_channels = [32, 64]",
+            "name = \"dqn\"\nhidden = [64]",
+        ]
+        .iter()
+        .map(|t| {
+            PolicyLayout::for_algorithm(&config(t), 105, 5)
+                .unwrap()
+                .hash()
+        })
+        .collect();
+        for i in 0..hashes.len() {
+            for j in 0..i {
+                assert_ne!(hashes[i], hashes[j], "layouts {i} and {j}");
+            }
+        }
+        // Double DQN trains the same network as DQN: same layout, same hash.
+        let dqn = PolicyLayout::for_algorithm(&config("name = \"dqn\""), 105, 5).unwrap();
+        let double = PolicyLayout::for_algorithm(&config("name = \"double-dqn\""), 105, 5).unwrap();
+        assert_eq!(dqn, double);
+    }
+
+    #[test]
+    fn cnn_shape_errors_name_the_field() {
+        let err = PolicyLayout::for_algorithm(&config("name = \"dqn\"\nnetwork = \"cnn\""), 9, 3)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            err,
+            "field `algorithm.obs_shape`: value [15, 7] (105 values), expected rows × cols = \
+             the env's observation size 9"
+        );
+        let text = "name = \"dqn\"\nnetwork = \"cnn\"\ncnn_channels = [8, 8, 8, 8]";
+        let err = PolicyLayout::for_algorithm(&config(text), 105, 3)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("field `algorithm.cnn_channels`: value [8, 8, 8, 8] (4 blocks), expected at most 3 blocks"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn layout_round_trips_through_json() {
+        let text = "name = \"dueling-dqn\"\nnetwork = \"cnn\"";
+        let layout = PolicyLayout::for_algorithm(&config(text), 105, 5).unwrap();
+        let json = serde_json::to_value(&layout).unwrap();
+        assert_eq!(json["kind"], "q-network");
+        let back: PolicyLayout = serde_json::from_value(json).unwrap();
+        assert_eq!(back, layout);
+    }
+}

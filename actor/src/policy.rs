@@ -327,6 +327,48 @@ mod tests {
     }
 
     #[test]
+    fn layout_for_env_refuses_an_algorithm_of_the_other_action_kind() {
+        let dqn: AlgorithmConfig = toml::from_str("name = \"dqn\"").unwrap();
+        let td3: AlgorithmConfig = toml::from_str("name = \"td3\"").unwrap();
+        let boxed = Space::Box {
+            low: vec![-1.0; 2],
+            high: vec![1.0; 2],
+        };
+        let err = layout_for_env(&dqn, "quadrotor", 9, &boxed).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "algorithm dqn needs discrete actions; env quadrotor has Box(2)"
+        );
+        let err = layout_for_env(&td3, "intersection", 105, &Space::Discrete(3)).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "algorithm td3 needs continuous (Box) actions; env intersection has Discrete(3)"
+        );
+        match layout_for_env(&dqn, "intersection", 105, &Space::Discrete(3)).unwrap() {
+            PolicyLayout::QNetwork(q) => assert_eq!((q.obs_dim, q.actions), (105, 3)),
+            other => panic!("{other:?}"),
+        }
+        let cnn: AlgorithmConfig = toml::from_str("name = \"dqn\"\nnetwork = \"cnn\"").unwrap();
+        let err = layout_for_env(&cnn, "other", 12, &Space::Discrete(3)).unwrap_err();
+        assert!(err.to_string().contains("algorithm.obs_shape"), "{err}");
+    }
+
+    #[test]
+    fn discrete_random_policy_draws_every_index_uniformly() {
+        use rand::SeedableRng;
+        let mut p = DiscreteRandomPolicy {
+            n: 3,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        };
+        let mut actions = vec![0.0f32; 30_000];
+        p.act(&[], 30_000, &mut actions);
+        for i in 0..3 {
+            let share = actions.iter().filter(|&&a| a == i as f32).count() as f64 / 30_000.0;
+            assert!((share - 1.0 / 3.0).abs() < 0.01, "action {i}: {share}");
+        }
+    }
+
+    #[test]
     fn wrong_length_is_refused_with_sizes() {
         let err = MlpPolicy::from_flat(&[2, 2, 1], &[0.0; 8], true).unwrap_err();
         assert_eq!(

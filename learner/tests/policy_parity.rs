@@ -83,6 +83,13 @@ fn checkpoint_policy_read_without_libtorch_matches() {
     assert_eq!(policy.layer_sizes(), &[9, 32, 16, 2]);
     let diff = max_difference(algorithm.as_ref(), &mut policy, 9, 2);
     assert!(diff < 1e-5, "max |tch − checkpoint policy| = {diff}");
+    // The generic loader reads the same actor (its JSON records a tanh-MLP layout).
+    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    let obs = vec![0.3f32; 9 * 4];
+    let (mut a, mut b) = (vec![0.0f32; 8], vec![0.0f32; 8]);
+    policy.act(&obs, 4, &mut a);
+    loaded.act(&obs, 4, &mut b);
+    assert_eq!(a, b);
     let _ = std::fs::remove_dir_all(dir);
 }
 

@@ -575,10 +575,8 @@ mod tests {
         let mut names: Vec<String> = nets.online_vs.variables().into_keys().collect();
         names.sort();
         assert!(names.contains(&"bn1.running_var".to_string()), "{names:?}");
-        assert_eq!(
-            nets.online_vs.variables()["l0.weight"].size(),
-            [6, 4 * 3 * 1]
-        );
+        // 7×5 → 5×3 → 3×1 after two blocks, 4 channels: 12 features.
+        assert_eq!(nets.online_vs.variables()["l0.weight"].size(), [6, 12]);
         let obs = Tensor::randn([9, 35], (Kind::Float, Device::Cpu)) * 3.0 + 1.0;
         let mean = || vec(&nets.online_vs.variables()["bn0.running_mean"]);
         assert_eq!(nets.q_values(&obs).size(), [9, 5]);

@@ -9,9 +9,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
-use shmrl_actor::MlpPolicy;
+use shmrl_actor::policy::{from_layout, layout_for_env};
 use shmrl_proto::channels::{latest, RunNode};
-use shmrl_proto::spec::layout_hash;
 use shmrl_proto::wire::{
     batch_payload_len, read_sampled_slots, EpisodeRecord, LearnerStatus, PrioritiesHeader,
     PriorityUpdate, SampleRequest, WeightsHeader,
@@ -55,7 +54,14 @@ pub struct LearnerReport {
     pub priorities_acknowledged: bool,
 }
 
-fn log_episode(metrics: &mut Metrics, updates: u64, env_steps: u64, ep: &EpisodeRecord) {
+/// `exploration_metric` names the record's exploration value: σ or ε.
+fn log_episode(
+    metrics: &mut Metrics,
+    updates: u64,
+    env_steps: u64,
+    ep: &EpisodeRecord,
+    exploration_metric: &str,
+) {
     metrics.log(
         updates,
         env_steps,
@@ -72,7 +78,7 @@ fn log_episode(metrics: &mut Metrics, updates: u64, env_steps: u64, ep: &Episode
     metrics.log(
         updates,
         env_steps,
-        "charts/exploration_sigma",
+        exploration_metric,
         ep.exploration_sigma as f64,
     );
 }
@@ -136,6 +142,18 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
     let probe = make_env().with_context(|| format!("env section (id {:?})", topo.env.id))?;
     let (obs_dim, act_dim) = (probe.observation_space().dim(), probe.action_space().dim());
+    // What the actors will run; also refuses an algorithm that does not fit the action space.
+    let layout = layout_for_env(
+        &topo.algorithm,
+        &topo.env.id,
+        obs_dim,
+        &probe.action_space(),
+    )?;
+    // The network's outputs: the action dimension, or the number of discrete actions.
+    let policy_outputs = match &layout {
+        shmrl_proto::layout::PolicyLayout::QNetwork(q) => q.actions,
+        _ => act_dim,
+    };
     drop(probe);
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
@@ -143,12 +161,19 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let mut algorithm: Box<dyn Algorithm> = build(
         &topo.algorithm,
         obs_dim,
-        act_dim,
+        policy_outputs,
         device,
         shmrl_proto::spec::derive_seed(topo.run.seed, "learner", 0),
     );
-    let layer_sizes = algorithm.policy_layer_sizes();
-    let layout = layout_hash(&layer_sizes);
+    if algorithm.policy_layout() != layout {
+        bail!(
+            "{} exports policy layout {}, but the actors expect {}",
+            algorithm.name(),
+            algorithm.policy_layout().describe(),
+            layout.describe()
+        );
+    }
+    let layout_hash = layout.hash();
     let checkpoints = args.run_dir.join("checkpoints");
     std::fs::create_dir_all(&checkpoints)
         .with_context(|| format!("creating {}", checkpoints.display()))?;
@@ -169,7 +194,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let weights = node
         .weights()?
         .publisher_builder()
-        .initial_max_slice_len(shmrl_actor::policy::parameter_count(&layer_sizes))
+        .initial_max_slice_len(layout.parameter_count())
         .create()
         .map_err(|e| anyhow!("weights publisher: {e:?}"))?;
     let status_publisher = node
@@ -201,6 +226,12 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         None
     };
 
+    // The episode record's exploration level is ε for ε-greedy actors (CleanRL's name).
+    let exploration_metric = if topo.algorithm.q_learning().is_some() {
+        "charts/epsilon"
+    } else {
+        "charts/exploration_sigma"
+    };
     let mut version = 0u64;
     let broadcast = |algorithm: &dyn Algorithm, version: &mut u64| -> Result<()> {
         let flat = algorithm.policy_flat();
@@ -212,7 +243,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             spec_hash,
             version: *version,
             learner_step: algorithm.updates(),
-            layout_hash: layout,
+            layout_hash,
             len: flat.len() as u64,
         };
         sample
@@ -252,8 +283,8 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         })
     };
     let run_eval = |algorithm: &dyn Algorithm| -> Result<EvalStats> {
-        let mut policy = MlpPolicy::from_flat(&layer_sizes, &algorithm.policy_flat(), true)?;
-        Ok(evaluate(&make_env, &mut policy, &seeds, 0)?)
+        let mut policy = from_layout(&layout, &algorithm.policy_flat())?;
+        Ok(evaluate(&make_env, policy.as_mut(), &seeds, 0)?)
     };
     // Greedy evaluation on the fixed seeds; a new best (success, then return) is saved.
     let evaluate_and_keep_best = |algorithm: &dyn Algorithm,
@@ -483,6 +514,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
                 algorithm.updates(),
                 total_inserted,
                 ep.payload(),
+                exploration_metric,
             );
         }
         if last_status.elapsed() >= Duration::from_millis(100) {
@@ -513,6 +545,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             algorithm.updates(),
             total_inserted,
             ep.payload(),
+            exploration_metric,
         );
     }
 

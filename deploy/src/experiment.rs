@@ -150,6 +150,15 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
             if reason.starts_with("failed") {
                 bail!("run {} {reason}", outcome.run_dir.display());
             }
+            // Ctrl-C stops the whole experiment, not just the run in progress
+            if reason.contains("interrupted") {
+                bail!(
+                    "interrupted during run {} of {} ({}); no table written",
+                    i + 1,
+                    opts.runs,
+                    outcome.run_dir.display()
+                );
+            }
         }
         // The report's test: the final policy, deterministic, on seeds no run trained on.
         let last = outcome.run_dir.join("checkpoints").join("last");

@@ -10,7 +10,7 @@ use crate::launch::{self, LaunchOptions};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
 use shmrl_actor::eval::{eval_seeds, evaluate};
-use shmrl_actor::MlpPolicy;
+use shmrl_actor::policy::load_checkpoint;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -22,6 +22,9 @@ pub struct ExperimentOptions {
     /// Training episodes per run (absent: the topology's own budget).
     pub episodes: Option<u64>,
     pub test_episodes: usize,
+    /// A baseline policy (`envtools::make_policy` spec, e.g. `idle`, `random`, `zero`) evaluated
+    /// on the first run's test seeds and tabled beside the runs.
+    pub baseline: Option<String>,
     pub overrides: Vec<String>,
     pub runs_dir: PathBuf,
     pub out_dir: PathBuf,
@@ -162,10 +165,10 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         }
         // The report's test: the final policy, deterministic, on seeds no run trained on.
         let last = outcome.run_dir.join("checkpoints").join("last");
-        let mut policy = MlpPolicy::from_checkpoint(&last)?;
+        let mut policy = load_checkpoint(&last)?;
         let seeds = eval_seeds(seed, "experiment-test", opts.test_episodes);
         let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
-        let stats = evaluate(&make_env, &mut policy, &seeds, 0)?;
+        let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
         let test = crate::envtools::stats_json(&stats);
         results.push(RunResult {
             seed,
@@ -177,6 +180,30 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
             best_eval: summary["eval"].clone(),
         });
     }
+
+    let baseline = match &opts.baseline {
+        None => Value::Null,
+        Some(spec) => {
+            let seed = topology.run.seed;
+            let seeds = eval_seeds(seed, "experiment-test", opts.test_episodes);
+            let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
+            let env = make_env()?;
+            let mut policy = crate::envtools::make_policy(spec, env.as_ref(), seed)?;
+            let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
+            let mut v = crate::envtools::stats_json(&stats);
+            v["policy"] = json!(spec);
+            v
+        }
+    };
+    let mean_of = |key: &str| {
+        mean_std(
+            &results
+                .iter()
+                .map(|r| num(&r.test, key))
+                .collect::<Vec<_>>(),
+        )
+        .0
+    };
 
     let end: Vec<f64> = results
         .iter()
@@ -203,6 +230,9 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         "end_performance_mean": end_mean,
         "end_performance_std": end_std,
         "best_checkpoint_return_mean": best_mean,
+        "end_success_rate_mean": mean_of("success_rate"),
+        "end_crash_rate_mean": mean_of("crash_rate"),
+        "baseline": baseline,
         "training_seconds_mean": train_mean,
         "total_seconds_mean": total_mean,
         "per_run": results.iter().map(|r| json!({
@@ -231,17 +261,19 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
     );
     let _ = writeln!(
         md,
-        "| run | seed | average end performance (test return) | best-checkpoint return | training time (s) | total time (s) |"
+        "| run | seed | average end performance (test return) | test success rate | test crash rate | best-checkpoint return | training time (s) | total time (s) |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
     for (i, r) in results.iter().enumerate() {
         let _ = writeln!(
             md,
-            "| {} | {} | {:.1} ± {:.1} | {:.1} | {:.0} | {:.0} |",
+            "| {} | {} | {:.2} ± {:.2} | {:.3} | {:.3} | {:.2} | {:.0} | {:.0} |",
             i + 1,
             r.seed,
             num(&r.test, "mean_return"),
             num(&r.test, "std_return"),
+            num(&r.test, "success_rate"),
+            num(&r.test, "crash_rate"),
             num(&r.best_eval, "mean_return"),
             r.train_seconds,
             r.total_seconds
@@ -249,8 +281,22 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
     }
     let _ = writeln!(
         md,
-        "| **mean** | | **{end_mean:.1}** (± {end_std:.1} over runs) | {best_mean:.1} | {train_mean:.0} | {total_mean:.0} |"
+        "| **mean** | | **{end_mean:.2}** (± {end_std:.2} over runs) | {:.3} | {:.3} | {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
+        mean_of("success_rate"),
+        mean_of("crash_rate"),
     );
+    if !baseline.is_null() {
+        let _ = writeln!(
+            md,
+            "| baseline `{}` | {} | {:.2} ± {:.2} | {:.3} | {:.3} | | | |",
+            baseline["policy"].as_str().unwrap_or("?"),
+            topology.run.seed,
+            num(&baseline, "mean_return"),
+            num(&baseline, "std_return"),
+            num(&baseline, "success_rate"),
+            num(&baseline, "crash_rate"),
+        );
+    }
     std::fs::write(out.join("results.md"), &md)?;
 
     let mut csv = String::from("run,seed,episode,return\n");

@@ -59,6 +59,9 @@ enum Cmd {
         /// Deterministic test episodes of each run's final policy.
         #[arg(long, default_value_t = 100)]
         test_episodes: usize,
+        /// A baseline policy (e.g. idle, random, zero) evaluated on the same test seeds.
+        #[arg(long)]
+        baseline: Option<String>,
         /// key=value overrides of the topology.
         #[arg(long = "set")]
         overrides: Vec<String>,
@@ -174,6 +177,7 @@ fn main() -> Result<()> {
             runs,
             episodes,
             test_episodes,
+            baseline,
             overrides,
             runs_dir,
             out_dir,
@@ -184,6 +188,7 @@ fn main() -> Result<()> {
                 runs,
                 episodes,
                 test_episodes,
+                baseline,
                 overrides,
                 runs_dir,
                 out_dir,

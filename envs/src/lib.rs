@@ -4,6 +4,7 @@
 //!
 //! Env ids: see [`env_ids`]; build one with [`make`].
 
+pub mod intersection;
 pub mod quadrotor;
 
 /// An observation or action space.
@@ -83,11 +84,20 @@ pub trait Env: Send {
     fn set_state(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
     /// Episode step limit (truncation), for statistics.
     fn max_episode_steps(&self) -> u32;
+    /// Names of the discrete actions by index (e.g. `["SLOWER", "IDLE", "FASTER"]`); empty for
+    /// continuous actions.
+    fn action_names(&self) -> &'static [&'static str] {
+        &[]
+    }
 }
 
-const ENV_IDS: &[&str] = &[quadrotor::QUADROTOR_ID, quadrotor::QUADROTOR_LQR_ID];
+const ENV_IDS: &[&str] = &[
+    quadrotor::QUADROTOR_ID,
+    quadrotor::QUADROTOR_LQR_ID,
+    intersection::INTERSECTION_ID,
+];
 
-/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr"]`.
+/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr", "intersection"]`.
 pub fn env_ids() -> &'static [&'static str] {
     ENV_IDS
 }
@@ -104,6 +114,9 @@ pub fn make(id: &str, params: &toml::Table) -> Result<Box<dyn Env>, EnvError> {
         quadrotor::QUADROTOR_LQR_ID => {
             let config = quadrotor::QuadrotorConfig::lqr_from_table(params)?;
             Ok(Box::new(quadrotor::QuadrotorLqr::new(config)?))
+        }
+        intersection::INTERSECTION_ID => {
+            Ok(Box::new(intersection::Intersection::from_table(params)?))
         }
         _ => Err(EnvError::UnknownEnv(
             id.to_string(),
@@ -136,10 +149,10 @@ mod tests {
     }
 
     #[test]
-    fn make_builds_every_id() {
-        for id in env_ids() {
+    fn make_builds_every_quadrotor_id() {
+        for id in [quadrotor::QUADROTOR_ID, quadrotor::QUADROTOR_LQR_ID] {
             let env = make(id, &toml::Table::new()).unwrap();
-            assert_eq!(env.id(), *id);
+            assert_eq!(env.id(), id);
             assert_eq!(env.observation_space().dim(), 9);
             assert_eq!(env.max_episode_steps(), 500);
         }

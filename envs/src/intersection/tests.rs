@@ -1,0 +1,349 @@
+//! References: reference/intersection.md and its deterministic trace
+//! intersection_ego_alone_trace.json (highway-env 1.12.1), and values computed by hand.
+
+use std::f64::consts::PI;
+
+use super::road::*;
+use super::vehicle::*;
+use super::*;
+
+fn table(text: &str) -> toml::Table {
+    text.parse().unwrap()
+}
+
+fn env_with(text: &str) -> Intersection {
+    Intersection::from_table(&table(text)).unwrap()
+}
+
+fn obs_for(env: &Intersection) -> Vec<f32> {
+    vec![0.0; env.observation_space().dim()]
+}
+
+fn value(info: &Info, name: &str) -> f64 {
+    info.values
+        .iter()
+        .find(|(n, _)| *n == name)
+        .unwrap_or_else(|| panic!("no info value {name}"))
+        .1
+}
+
+// ---------------------------------------------------------------------------------------------
+// trace A: the ego alone (reference/intersection_ego_alone_trace.json)
+
+/// `framesA`: per frame `[x, y, heading, speed, steering, acceleration]`, 180 frames.
+fn trace_a() -> (Vec<[f64; 6]>, Vec<serde_json::Value>) {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/intersection_ego_alone_trace.json");
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let frames = json["framesA"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let f = f.as_array().unwrap();
+            std::array::from_fn(|i| f[i].as_f64().unwrap())
+        })
+        .collect();
+    (frames, json["stepsA"].as_array().unwrap().clone())
+}
+
+#[test]
+fn trace_a_ego_alone_matches_highway_env_frame_by_frame() {
+    let (frames, steps) = trace_a();
+    assert_eq!(frames.len(), 180);
+    assert_eq!(steps.len(), 12);
+    let mut env = env_with("spawn_probability = 0\ninitial_vehicle_count = 0");
+    let mut obs = obs_for(&env);
+    env.set_state(&[60.0, 10.0, 9.0], &mut obs).unwrap();
+    assert_eq!(env.vehicles().len(), 1);
+    let mut recorded: Vec<[f64; 6]> = Vec::new();
+    let mut outcomes = Vec::new();
+    for step in &steps {
+        let action = step["action"].as_f64().unwrap() as f32;
+        let out = env
+            .step_with_frames(&[action], &mut obs, |e| {
+                let v = e.ego();
+                recorded.push([v.position[0], v.position[1], v.heading, v.speed, v.steering, v.acceleration]);
+            })
+            .unwrap();
+        outcomes.push(out);
+        if outcomes.last().unwrap().terminated {
+            break;
+        }
+    }
+    assert_eq!(recorded.len(), frames.len(), "frames until arrival");
+    let names = ["x", "y", "heading", "speed", "steering", "acceleration"];
+    for (k, (got, want)) in recorded.iter().zip(&frames).enumerate() {
+        for i in 0..6 {
+            assert!((got[i] - want[i]).abs() < 1e-3, "frame {k} {}: {} vs reference {}", names[i], got[i], want[i]);
+        }
+    }
+    for (k, (out, step)) in outcomes.iter().zip(&steps).enumerate() {
+        let want = step["reward"].as_f64().unwrap();
+        assert!((out.reward - want).abs() < 1e-3, "step {} reward {} vs {want}", k + 1, out.reward);
+        assert_eq!(out.terminated, step["term"].as_bool().unwrap(), "step {} terminated", k + 1);
+        assert_eq!(out.truncated, step["trunc"].as_bool().unwrap(), "step {} truncated", k + 1);
+        assert_eq!(out.info.success, step["arrived"].as_bool().unwrap(), "step {} arrived", k + 1);
+        assert!(!out.info.crashed);
+        let speed = step["speed"].as_f64().unwrap();
+        assert!((value(&out.info, "speed") - speed).abs() < 1e-3, "step {} speed", k + 1);
+    }
+    // arrives at step 12 at (-41.745, -1.996), on (il1, o1)
+    let ego = env.ego();
+    assert!((ego.position[0] + 41.745).abs() < 1e-3 && (ego.position[1] + 1.996).abs() < 1e-3);
+    assert_eq!(env.network().lane_name(ego.lane), "(il1, o1)");
+    assert_eq!(value(&outcomes[11].info, "arrived_reward"), 1.0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// IDM spot checks (reference "Trace B", δ = 4)
+
+fn idm_car(speed: f64, target: f64, s: f64) -> Vehicle {
+    let net = Network::new();
+    let lane = net.lane(Network::access_lane(0));
+    let mut v = Vehicle::new(&net, lane.position(s, 0.0), lane.heading_at(s), speed, Driver::Idm { delta: 4.0, yielding: false });
+    v.target_speed = target;
+    v
+}
+
+#[test]
+fn idm_spot_checks_match_the_reference() {
+    let net = Network::new();
+    let free = |v: f64, target: f64| idm_car(v, target, 20.0).idm_acceleration(&net, None);
+    assert!(free(8.0, 8.0).abs() < 1e-9);
+    assert!((free(5.0, 8.0) - 5.0845).abs() < 1e-4, "{}", free(5.0, 8.0));
+    assert!((free(8.0, 12.0) - 3.5424).abs() < 1e-4, "{}", free(8.0, 12.0));
+    let behind = |v: f64, gap: f64, v_front: f64, target: f64| {
+        let me = idm_car(v, target, 20.0);
+        let front = idm_car(v_front, v_front, 20.0 + gap);
+        me.idm_acceleration(&net, Some(&front))
+    };
+    assert!((behind(8.0, 20.0, 8.0, 8.0) + 5.415).abs() < 1e-3, "{}", behind(8.0, 20.0, 8.0, 8.0));
+    let raw = behind(8.0, 20.0, 4.0, 8.0);
+    assert!((raw + 7.778).abs() < 1e-3, "{raw}");
+    // target 8, the spawn speed
+    assert!((behind(3.0, 30.0, 6.0, 8.0) - 5.1548).abs() < 1e-3, "{}", behind(3.0, 30.0, 6.0, 8.0));
+
+    // in act(), the clip to ±6 and the front-vehicle search: a car 20 m ahead on the same lane
+    let mut cars = vec![idm_car(8.0, 8.0, 20.0), idm_car(4.0, 4.0, 40.0)];
+    let mut me = cars[0];
+    me.act_idm(&net, &cars, 0, false);
+    assert_eq!(me.acceleration, -6.0);
+    // a yielding car (target 0) brakes at −6
+    cars[0].target_speed = 0.0;
+    cars[1].position = [500.0, 500.0];
+    let mut me = cars[0];
+    me.act_idm(&net, &cars, 0, false);
+    assert_eq!(me.acceleration, -6.0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// lane geometry
+
+#[test]
+fn lanes_have_the_reference_lengths_headings_and_priorities() {
+    let net = Network::new();
+    let expect = |name: &str, length: f64, priority: i32| {
+        let id = (0..LANE_COUNT as LaneId).find(|&l| net.lane_name(l) == name).unwrap_or_else(|| panic!("no lane {name}"));
+        let lane = net.lane(id);
+        assert!((lane.length - length).abs() < 1e-3, "{name}: length {}", lane.length);
+        assert_eq!(lane.priority, priority, "{name}");
+        lane
+    };
+    let access = expect("(o0, ir0)", 100.0, 1);
+    assert!((access.heading_at(0.0) + PI / 2.0).abs() < 1e-12);
+    let p = access.position(0.0, 0.0);
+    assert!((p[0] - 2.0).abs() < 1e-12 && (p[1] - 111.0).abs() < 1e-12);
+    let right = expect("(ir0, il3)", 9.0 * PI / 2.0, 1);
+    let left = expect("(ir0, il1)", 13.0 * PI / 2.0, 0);
+    assert!((right.length - 14.137).abs() < 1e-3 && (left.length - 20.420).abs() < 1e-3);
+    expect("(ir0, il2)", 22.0, 1);
+    let exit = expect("(il3, o3)", 100.0, 1);
+    assert!(exit.heading_at(50.0).abs() < 1e-12);
+    // horizontal approaches have priority 3, their left turns 2
+    expect("(o1, ir1)", 100.0, 3);
+    expect("(ir1, il2)", 13.0 * PI / 2.0, 2);
+    expect("(ir3, il0)", 13.0 * PI / 2.0, 2);
+    expect("(il0, o0)", 100.0, 3);
+
+    // the left turn starts where the access lane ends, heading south, and ends heading west
+    let start = left.position(0.0, 0.0);
+    assert!((start[0] - 2.0).abs() < 1e-9 && (start[1] - 11.0).abs() < 1e-9);
+    assert!((wrap_to_pi(left.heading_at(0.0)) + PI / 2.0).abs() < 1e-12);
+    let end = left.position(left.length, 0.0);
+    assert!((end[0] + 11.0).abs() < 1e-9 && (end[1] + 2.0).abs() < 1e-9, "{end:?}");
+    assert!((wrap_to_pi(left.heading_at(left.length)).abs() - PI).abs() < 1e-9);
+    // local coordinates invert position on both kinds
+    for lane in [access, right, left] {
+        let p = lane.position(5.0, 0.7);
+        let (s, r) = lane.local_coordinates(p);
+        assert!((s - 5.0).abs() < 1e-9 && (r - 0.7).abs() < 1e-9, "{s} {r}");
+    }
+    // the right turn's centre is (11, 11), radius 9, clockwise
+    let mid = right.position(right.length / 2.0, 0.0);
+    let d = ((mid[0] - 11.0).powi(2) + (mid[1] - 11.0).powi(2)).sqrt();
+    assert!((d - 9.0).abs() < 1e-9);
+}
+
+#[test]
+fn closest_lane_with_pruning_equals_the_plain_argmin() {
+    let net = Network::new();
+    let plain = |p: [f64; 2], h: f64| {
+        let mut best = (f64::INFINITY, 0);
+        for id in 0..LANE_COUNT as LaneId {
+            let lane = net.lane(id);
+            let (s, r) = lane.local_coordinates(p);
+            let d = r.abs() + (s - lane.length).max(0.0) + (-s).max(0.0) + wrap_to_pi(h - lane.heading_at(s)).abs();
+            if d < best.0 {
+                best = (d, id);
+            }
+        }
+        best.1
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..20_000 {
+        let p = [rng.gen_range(-120.0..120.0), rng.gen_range(-120.0..120.0)];
+        let h = rng.gen_range(-4.0..4.0);
+        let hint = rng.gen_range(0..LANE_COUNT as LaneId);
+        assert_eq!(net.closest_lane(p, h, hint), plain(p, h), "at {p:?}, heading {h}, hint {hint}");
+    }
+}
+
+#[test]
+fn routes_follow_the_shortest_paths() {
+    let net = Network::new();
+    let names = |lanes: &[LaneId]| lanes.iter().map(|&l| net.lane_name(l)).collect::<Vec<_>>();
+    // the ego: o0 → ir0 → il1 → o1
+    let path = net.shortest_path(inner_entry(0), outer(1)).unwrap();
+    assert_eq!(names(&path), ["(ir0, il1)", "(il1, o1)"]);
+    // back to its own arm: a U-turn over the far end of the west road
+    let path = net.shortest_path(inner_entry(0), outer(0)).unwrap();
+    assert_eq!(path.len(), 5, "{:?}", names(&path));
+    assert_eq!(names(&path)[..2], ["(ir0, il1)", "(il1, o1)"]);
+}
+
+// ---------------------------------------------------------------------------------------------
+// observation
+
+#[test]
+fn ego_row_is_normalised_like_the_seed_0_example() {
+    // reference: ego at (2, 39.27), heading −π/2, 10 m/s → [1, 0.02, 0.3927, 0, −0.5, 0, −1]
+    let mut env = env_with("spawn_probability = 0\ninitial_vehicle_count = 0");
+    let mut obs = obs_for(&env);
+    env.set_state(&[111.0 - 39.27, 10.0, 9.0], &mut obs).unwrap();
+    let want = [1.0, 0.02, 0.3927, 0.0, -0.5, 0.0, -1.0];
+    for (i, w) in want.iter().enumerate() {
+        assert!((obs[i] as f64 - w).abs() < 1e-5, "column {i}: {} vs {w}", obs[i]);
+    }
+    assert!(obs[7..].iter().all(|&v| v == 0.0), "no other rows");
+    assert_eq!(obs.len(), 105);
+}
+
+#[test]
+fn observation_sorts_by_lane_distance_and_drops_cars_behind() {
+    let mut env = env_with("spawn_probability = 0\ninitial_vehicle_count = 0");
+    let mut obs = obs_for(&env);
+    env.set_state(&[50.0, 9.0, 9.0], &mut obs).unwrap();
+    let mut state = env.state();
+    let ego = state[STATE_HEADER_LEN..].to_vec();
+    // cars 30 m ahead on the ego's lane, 9 m behind, 11 m behind (dropped), and one on the exit
+    // lane beside it, 25 m ahead when projected on the ego's lane
+    let net = Network::new();
+    let lane = net.lane(Network::access_lane(0));
+    let mut add = |position: [f64; 2], heading: f64| {
+        let mut car = ego.clone();
+        car[0] = position[0];
+        car[1] = position[1];
+        car[2] = heading;
+        car[11] = 1.0;
+        car[12] = 4.0;
+        state.extend(car);
+        state[1] += 1.0;
+    };
+    add(lane.position(80.0, 0.0), lane.heading_at(80.0));
+    add(lane.position(41.0, 0.0), lane.heading_at(41.0));
+    add(lane.position(39.0, 0.0), lane.heading_at(39.0));
+    let exit = net.lane((0..LANE_COUNT as LaneId).find(|&l| net.lane_name(l) == "(il0, o0)").unwrap());
+    let beside = exit.position(100.0 - 75.0, 0.0); // (−2, 36): lane distance 75 − 50 = 25
+    add(beside, exit.heading_at(25.0));
+    env.set_state(&state, &mut obs).unwrap();
+    let row = |r: usize| &obs[r * 7..(r + 1) * 7];
+    // ego s 50 (y 61); sorted by |Δs|: 9 (y 70), 25 (the exit-lane car at (−2, 36), whose s on
+    // the ego's lane is 111 − 36 = 75), 30 (y 31)
+    assert!((row(1)[2] as f64 - 0.70).abs() < 1e-6, "{:?}", row(1));
+    assert!((row(2)[2] as f64 - 0.36).abs() < 1e-6 && (row(2)[1] as f64 + 0.02).abs() < 1e-6, "{:?}", row(2));
+    assert!((row(3)[2] as f64 - 0.31).abs() < 1e-6, "{:?}", row(3));
+    assert!(row(4).iter().all(|&v| v == 0.0), "the car 11 m behind is not observed");
+}
+
+// ---------------------------------------------------------------------------------------------
+// config
+
+#[test]
+fn config_errors_name_the_field() {
+    let err = |text: &str| Intersection::from_table(&table(text)).err().unwrap().to_string();
+    let e = err("spawn_probability = 1.5");
+    assert!(e.contains("`spawn_probability`") && e.contains("1.5"), "{e}");
+    let e = err("duraton = 3");
+    assert!(e.contains("`duraton`") && e.contains("known field"), "{e}");
+    let e = err("[observation]\nvehicles_count = 0");
+    assert!(e.contains("`observation.vehicles_count`") && e.contains('0'), "{e}");
+    let e = err("[observation]\nfeatures = [\"x\", \"speed\"]");
+    assert!(e.contains("`observation.features`") && e.contains("speed"), "{e}");
+    let e = err("[action]\ntarget_speeds = [9, 4.5]");
+    assert!(e.contains("`action.target_speeds`"), "{e}");
+    let e = err("[action]\ntype = \"ContinuousAction\"");
+    assert!(e.contains("`action.type`") && e.contains("ContinuousAction"), "{e}");
+    let e = err("reward_speed_range = [9, 7]");
+    assert!(e.contains("`reward_speed_range`"), "{e}");
+    let e = err("duration = \"long\"");
+    assert!(e.contains("`duration`") && e.contains("long"), "{e}");
+    let e = err("preset = \"hard\"");
+    assert!(e.contains("`preset`") && e.contains("hard"), "{e}");
+    let e = err("controlled_vehicles = 2");
+    assert!(e.contains("`controlled_vehicles`"), "{e}");
+    let e = err("destination = \"o7\"");
+    assert!(e.contains("`destination`") && e.contains("o7"), "{e}");
+    let e = err("[observation]\nsee_behind = 1");
+    assert!(e.contains("`observation.see_behind`"), "{e}");
+}
+
+#[test]
+fn presets_and_keys() {
+    let five = env_with("preset = \"five-action\"");
+    assert_eq!(five.action_space(), Space::Discrete(5));
+    assert_eq!(five.action_names(), ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]);
+    let c = five.config();
+    assert_eq!((c.collision_reward, c.high_speed_reward, c.arrived_reward), (-10.0, 2.0, 5.0));
+    assert_eq!(c.reward_speed_range, [7.0, 9.0]);
+    // keys override the preset
+    let five = env_with("preset = \"five-action\"\narrived_reward = 3");
+    assert_eq!(five.config().arrived_reward, 3.0);
+    // the tutorial's values as keys
+    let t = env_with("duration = 13\ninitial_vehicle_count = 10\nspawn_probability = 0.6\nreward_speed_range = [7, 10]\narrived_reward = 2");
+    assert_eq!(t.config(), env_with("preset = \"tutorial\"").config());
+    let d = Intersection::default();
+    assert_eq!(d.action_space(), Space::Discrete(3));
+    assert_eq!(d.action_names(), ["SLOWER", "IDLE", "FASTER"]);
+    assert_eq!(d.observation_space().dim(), 105);
+    assert_eq!(d.max_episode_steps(), 13);
+    let built = crate::make("intersection", &toml::Table::new()).unwrap();
+    assert_eq!(built.id(), "intersection");
+    let small = env_with("[observation]\nvehicles_count = 5\nfeatures = [\"presence\", \"x\", \"y\"]");
+    assert_eq!(small.observation_space().dim(), 15);
+}
+
+#[test]
+fn actions_must_be_integers_in_range() {
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    for bad in [[3.0f32], [-1.0], [1.5], [f32::NAN]] {
+        let e = env.step(&bad, &mut obs).err().unwrap().to_string();
+        assert!(e.contains("expected"), "{e}");
+    }
+    let e = env.step(&[2.5], &mut obs).err().unwrap().to_string();
+    assert!(e.contains("2.5") && e.contains("0..=2") && e.contains("FASTER"), "{e}");
+    let e = env.step(&[1.0, 1.0], &mut obs).err().unwrap().to_string();
+    assert!(e.contains("length 2"), "{e}");
+    assert!(env.step(&[2.0], &mut obs).is_ok());
+}

@@ -15,7 +15,7 @@ fn diagonal_m() -> f64 {
 /// The four corners of a vehicle's rectangle, in highway-env's `polygon()` order.
 pub fn polygon(v: &Vehicle) -> [[f64; 2]; 4] {
     let (hl, hw) = (LENGTH_M / 2.0, WIDTH_M / 2.0);
-    let (s, c) = v.heading.sin_cos();
+    let [c, s] = v.direction();
     let [x, y] = v.position;
     [(-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw)].map(|(px, py)| [c * px - s * py + x, s * px + c * py + y])
 }
@@ -34,7 +34,10 @@ pub struct Contact {
 pub fn is_colliding(a: &Vehicle, b: &Vehicle, dt: f64) -> Option<Contact> {
     let (dx, dy) = (b.position[0] - a.position[0], b.position[1] - a.position[1]);
     let diagonal = diagonal_m();
-    if (dx * dx + dy * dy).sqrt() > (diagonal + diagonal) / 2.0 + a.speed * dt {
+    let reach = (diagonal + diagonal) / 2.0 + a.speed * dt;
+    let d2 = dx * dx + dy * dy;
+    // the square root only near the threshold, where rounding could decide
+    if reach < 0.0 || d2 > reach * reach * (1.0 + 1e-9) || d2.sqrt() > reach {
         return None;
     }
     let (va, vb) = (a.velocity(), b.velocity());

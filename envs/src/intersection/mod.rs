@@ -52,7 +52,7 @@ use rand_distr::StandardNormal;
 
 pub use config::IntersectionConfig;
 use observation::Observer;
-use regulation::{Pose, PREDICTION_POINTS};
+use regulation::Prediction;
 use road::{LaneId, Network, LANE_COUNT, MAX_ROUTE_LEN};
 use vehicle::{Driver, MetaAction, Route, Vehicle, LENGTH_M};
 
@@ -111,7 +111,7 @@ pub struct Intersection {
     dt: f64,
     frames: u32,
     regulation_period: u64,
-    predictions: Vec<[Pose; PREDICTION_POINTS]>,
+    predictions: Vec<Prediction>,
     others_after_reset: usize,
     ego_start_s: f64,
 }
@@ -470,7 +470,7 @@ impl Intersection {
             let position = [r[0], r[1]];
             let mut v = Vehicle::new(&self.net, position, r[2], r[3], driver);
             v.target_speed = r[4];
-            v.steering = r[5];
+            v.set_steering(r[5]);
             v.acceleration = r[6];
             v.crashed = flag(7, "crashed")?;
             v.impact = flag(8, "has impact")?.then_some([r[9], r[10]]);
@@ -555,10 +555,10 @@ impl Env for Intersection {
             s.extend([
                 v.position[0],
                 v.position[1],
-                v.heading,
+                v.heading(),
                 v.speed,
                 v.target_speed,
-                v.steering,
+                v.steering(),
                 v.acceleration,
                 flag(v.crashed),
                 flag(v.impact.is_some()),

@@ -154,7 +154,7 @@ impl Observer {
                 Feature::Y => v.position[1] - origin_kinematics.map_or(0.0, |o| o.0[1]),
                 Feature::Vx => velocity[0] - origin_kinematics.map_or(0.0, |o| o.1[0]),
                 Feature::Vy => velocity[1] - origin_kinematics.map_or(0.0, |o| o.1[1]),
-                Feature::Heading => v.heading,
+                Feature::Heading => v.heading(),
                 Feature::CosH => direction[0],
                 Feature::SinH => direction[1],
                 Feature::CosD | Feature::SinD => {
@@ -175,7 +175,7 @@ impl Observer {
                     match f {
                         Feature::LongOff => s,
                         Feature::LatOff => lat,
-                        _ => wrap_to_pi(v.heading - lane.heading_at(s)),
+                        _ => wrap_to_pi(v.heading() - lane.heading_at(s)),
                     }
                 }
             };

@@ -32,11 +32,37 @@ pub fn predict(net: &Network, v: &Vehicle, out: &mut [Pose; PREDICTION_POINTS]) 
     }
 }
 
+/// A vehicle's predicted poses and their bounding box.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Prediction {
+    poses: [Pose; PREDICTION_POINTS],
+    min: [f64; 2],
+    max: [f64; 2],
+}
+
+impl Prediction {
+    fn update_bounds(&mut self) {
+        self.min = [f64::INFINITY; 2];
+        self.max = [f64::NEG_INFINITY; 2];
+        for (p, _) in &self.poses {
+            for k in 0..2 {
+                self.min[k] = self.min[k].min(p[k]);
+                self.max[k] = self.max[k].max(p[k]);
+            }
+        }
+    }
+
+    /// Whether the boxes come within `margin` of each other (else no two points can).
+    fn bounds_within(&self, other: &Prediction, margin: f64) -> bool {
+        (0..2).all(|k| self.min[k] - margin <= other.max[k] && other.min[k] - margin <= self.max[k])
+    }
+}
+
 /// Releases the yielding cars, then assigns new yielders. `predictions` is scratch space.
 pub fn enforce_road_rules(
     net: &Network,
     vehicles: &mut [Vehicle],
-    predictions: &mut Vec<[Pose; PREDICTION_POINTS]>,
+    predictions: &mut Vec<Prediction>,
 ) {
     for v in vehicles.iter_mut() {
         if let Driver::Idm { yielding, .. } = &mut v.driver {
@@ -47,14 +73,17 @@ pub fn enforce_road_rules(
         }
     }
     // the predictions depend on position, speed, lane and route, none of which change here
-    predictions.resize(vehicles.len(), [([0.0; 2], 0.0); PREDICTION_POINTS]);
+    predictions.resize(vehicles.len(), Prediction::default());
     for (v, p) in vehicles.iter().zip(predictions.iter_mut()) {
-        predict(net, v, p);
+        predict(net, v, &mut p.poses);
+        p.update_bounds();
     }
     let n = vehicles.len();
     for i in 0..n.saturating_sub(1) {
         for j in i + 1..n {
-            if !conflict_possible(&predictions[i], &predictions[j]) {
+            let (a, b) = (&predictions[i], &predictions[j]);
+            // no two points within one length: the per-point pre-check would skip them all
+            if !a.bounds_within(b, LENGTH_M) || !conflict_possible(&a.poses, &b.poses) {
                 continue;
             }
             let yielder = if yields_first(net, &vehicles[i], &vehicles[j]) {

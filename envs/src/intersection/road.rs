@@ -11,7 +11,7 @@ use std::f64::consts::PI;
 /// Lane width (highway-env `AbstractLane.DEFAULT_WIDTH`).
 pub const LANE_WIDTH_M: f64 = 4.0;
 /// Vehicle length used by the lane tests `on_lane` and `after_end` (`AbstractLane.VEHICLE_LENGTH`).
-const LANE_VEHICLE_LENGTH_M: f64 = 5.0;
+pub const LANE_VEHICLE_LENGTH_M: f64 = 5.0;
 /// `_make_road`: right-turn radius = width + 5, left-turn radius = that + width.
 pub const RIGHT_TURN_RADIUS_M: f64 = LANE_WIDTH_M + 5.0;
 pub const LEFT_TURN_RADIUS_M: f64 = RIGHT_TURN_RADIUS_M + LANE_WIDTH_M;
@@ -268,7 +268,7 @@ impl Lane {
 
     /// highway-env `distance_with_heading` (heading weight 1), or `None` when it is certainly
     /// ≥ `bound` (checked before the costly parts: the arc's atan2 and the heading wrap).
-    #[inline]
+    #[inline(always)]
     fn distance_with_heading_below(&self, p: [f64; 2], heading: f64, bound: f64) -> Option<f64> {
         let (s, r) = match self.geometry {
             Geometry::Straight { .. } => self.local_coordinates(p),
@@ -461,22 +461,26 @@ impl Network {
     }
 
     /// highway-env `get_closest_lane_index(position, heading)`: the first lane (graph order)
-    /// with the smallest `distance_with_heading`. `hint` (usually the previous lane) seeds the
-    /// bound so that most lanes are dismissed by a cheap lower bound; the result is the same.
+    /// with the smallest `distance_with_heading`. Only the lanes that [`LaneGrid`] lists for
+    /// the position's cell can win; `hint` (usually the previous lane) seeds the bound so that
+    /// most of those are dismissed by a cheap lower bound. The result is the plain argmin's.
     pub fn closest_lane(&self, p: [f64; 2], heading: f64, hint: LaneId) -> LaneId {
+        let grid = LaneGrid::get();
+        let all: [LaneId; LANE_COUNT] = std::array::from_fn(|i| i as LaneId);
+        let candidates = grid.candidates(p).unwrap_or(&all);
+        let hint = if candidates.contains(&hint) { hint } else { candidates[0] };
         let mut best_id = hint;
         let mut best = self
             .lane(hint)
             .distance_with_heading_below(p, heading, f64::INFINITY)
             .expect("an infinite bound never prunes");
-        for (id, lane) in self.lanes.iter().enumerate() {
-            let id = id as LaneId;
+        for &id in candidates {
             if id == hint {
                 continue;
             }
             // a lane before the best one wins a tie, so it is pruned only when strictly worse
             let bound = if id < best_id { best } else { best.next_down() };
-            if let Some(d) = lane.distance_with_heading_below(p, heading, bound) {
+            if let Some(d) = self.lane(id).distance_with_heading_below(p, heading, bound) {
                 if d < best || (d == best && id < best_id) {
                     best = d;
                     best_id = id;
@@ -527,5 +531,96 @@ impl Network {
         }
         let lane = self.lane(route[i]);
         (lane.position(s, 0.0), lane.heading_at(s))
+    }
+}
+
+/// For each 2 m cell of the world around the crossing, the lanes that can be the closest one
+/// for some point of the cell and some heading: a lane whose position distance is certainly
+/// larger, everywhere in the cell, than another lane's position distance plus π (the largest
+/// heading term) never wins there. Bounds come from the distance at the cell centre and a
+/// Lipschitz constant (√2 on straight lanes; 1 + R/r_min on arcs, whose s changes by R/r per
+/// metre at radius r). Built once per process.
+#[derive(Debug)]
+pub struct LaneGrid {
+    /// Index of cell (i, j) → its candidate lanes, increasing.
+    offsets: Vec<u32>,
+    lanes: Vec<LaneId>,
+}
+
+const GRID_ORIGIN_M: f64 = -124.0;
+const GRID_CELL_M: f64 = 2.0;
+const GRID_CELLS: usize = 124;
+
+impl LaneGrid {
+    pub fn get() -> &'static LaneGrid {
+        static GRID: std::sync::OnceLock<LaneGrid> = std::sync::OnceLock::new();
+        GRID.get_or_init(|| LaneGrid::build(&Network::new()))
+    }
+
+    fn build(net: &Network) -> LaneGrid {
+        let half_diagonal = GRID_CELL_M * std::f64::consts::SQRT_2 / 2.0;
+        // rounding of the bounds is far below this
+        let slack = 1e-6;
+        let mut offsets = Vec::with_capacity(GRID_CELLS * GRID_CELLS + 1);
+        let mut lanes = Vec::new();
+        offsets.push(0);
+        for i in 0..GRID_CELLS {
+            for j in 0..GRID_CELLS {
+                let centre = [
+                    GRID_ORIGIN_M + (i as f64 + 0.5) * GRID_CELL_M,
+                    GRID_ORIGIN_M + (j as f64 + 0.5) * GRID_CELL_M,
+                ];
+                let bounds: Vec<(f64, f64)> = net
+                    .lanes
+                    .iter()
+                    .map(|lane| {
+                        let lipschitz = match lane.geometry {
+                            Geometry::Straight { .. } => std::f64::consts::SQRT_2,
+                            Geometry::Circular { center, radius, .. } => {
+                                let r = ((centre[0] - center[0]).powi(2) + (centre[1] - center[1]).powi(2)).sqrt();
+                                let r_min = r - half_diagonal;
+                                if r_min <= 0.1 {
+                                    f64::INFINITY
+                                } else {
+                                    1.0 + radius / r_min
+                                }
+                            }
+                        };
+                        let d = lane.distance(centre);
+                        let spread = lipschitz * half_diagonal;
+                        ((d - spread - slack).max(0.0), d + spread + slack)
+                    })
+                    .collect();
+                let best_upper = bounds
+                    .iter()
+                    .map(|&(_, hi)| hi + PI + slack)
+                    .fold(f64::INFINITY, f64::min);
+                for (id, &(lo, _)) in bounds.iter().enumerate() {
+                    if lo <= best_upper {
+                        lanes.push(id as LaneId);
+                    }
+                }
+                offsets.push(lanes.len() as u32);
+            }
+        }
+        LaneGrid { offsets, lanes }
+    }
+
+    /// The candidate lanes of the cell holding `p`, or `None` outside the grid.
+    #[inline]
+    pub fn candidates(&self, p: [f64; 2]) -> Option<&[LaneId]> {
+        let fi = (p[0] - GRID_ORIGIN_M) / GRID_CELL_M;
+        let fj = (p[1] - GRID_ORIGIN_M) / GRID_CELL_M;
+        let n = GRID_CELLS as f64;
+        if !(fi >= 0.0 && fi < n && fj >= 0.0 && fj < n) {
+            return None;
+        }
+        let k = fi as usize * GRID_CELLS + fj as usize;
+        Some(&self.lanes[self.offsets[k] as usize..self.offsets[k + 1] as usize])
+    }
+
+    /// Mean number of candidates per cell (for tests and tuning).
+    pub fn mean_candidates(&self) -> f64 {
+        self.lanes.len() as f64 / (GRID_CELLS * GRID_CELLS) as f64
     }
 }

@@ -63,7 +63,7 @@ fn trace_a_ego_alone_matches_highway_env_frame_by_frame() {
         let out = env
             .step_with_frames(&[action], &mut obs, |e| {
                 let v = e.ego();
-                recorded.push([v.position[0], v.position[1], v.heading, v.speed, v.steering, v.acceleration]);
+                recorded.push([v.position[0], v.position[1], v.heading(), v.speed, v.steering(), v.acceleration]);
             })
             .unwrap();
         outcomes.push(out);
@@ -200,9 +200,17 @@ fn closest_lane_with_pruning_equals_the_plain_argmin() {
         }
         best.1
     };
+    let grid = LaneGrid::get();
+    assert!(grid.mean_candidates() < 6.0, "{}", grid.mean_candidates());
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for _ in 0..20_000 {
-        let p = [rng.gen_range(-120.0..120.0), rng.gen_range(-120.0..120.0)];
+    for k in 0..200_000 {
+        // half the points near the lanes, where the candidates compete
+        let p = if k % 2 == 0 {
+            let lane = net.lane(rng.gen_range(0..LANE_COUNT as LaneId));
+            lane.position(rng.gen_range(-8.0..lane.length + 8.0), rng.gen_range(-6.0..6.0))
+        } else {
+            [rng.gen_range(-130.0..130.0), rng.gen_range(-130.0..130.0)]
+        };
         let h = rng.gen_range(-4.0..4.0);
         let hint = rng.gen_range(0..LANE_COUNT as LaneId);
         assert_eq!(net.closest_lane(p, h, hint), plain(p, h), "at {p:?}, heading {h}, hint {hint}");
@@ -346,4 +354,99 @@ fn actions_must_be_integers_in_range() {
     let e = env.step(&[1.0, 1.0], &mut obs).err().unwrap().to_string();
     assert!(e.contains("length 2"), "{e}");
     assert!(env.step(&[2.0], &mut obs).is_ok());
+}
+
+// ---------------------------------------------------------------------------------------------
+// statistics against highway-env (reference table, default config)
+
+#[derive(Debug, Default)]
+struct Stats {
+    episodes: usize,
+    mean_return: f64,
+    std_return: f64,
+    mean_length: f64,
+    crash: f64,
+    arrived: f64,
+    timeout: f64,
+    others_after_reset: f64,
+    ego_start_s: f64,
+}
+
+/// Episodes seeded `first_seed..`; `policy(step, rng)` picks the action.
+fn run_episodes(config: &str, episodes: usize, first_seed: u64, mut policy: impl FnMut(&mut ChaCha8Rng) -> f32) -> Stats {
+    let mut env = env_with(config);
+    let mut obs = obs_for(&env);
+    let mut returns = Vec::with_capacity(episodes);
+    let (mut length, mut crash, mut arrived, mut timeout, mut others, mut start_s) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for k in 0..episodes {
+        let seed = first_seed + k as u64;
+        let info = env.reset(Some(seed), &mut obs);
+        others += value(&info, "others_after_reset");
+        start_s += value(&info, "ego_start_s");
+        let mut policy_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let mut ret = 0.0;
+        loop {
+            let out = env.step(&[policy(&mut policy_rng)], &mut obs).unwrap();
+            ret += out.reward;
+            length += 1.0;
+            if out.terminated || out.truncated {
+                crash += f64::from(u8::from(out.info.crashed));
+                arrived += f64::from(u8::from(out.info.success));
+                timeout += f64::from(u8::from(out.truncated && !out.terminated));
+                break;
+            }
+        }
+        returns.push(ret);
+    }
+    let n = episodes as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    Stats {
+        episodes,
+        mean_return: mean,
+        std_return: var.sqrt(),
+        mean_length: length / n,
+        crash: crash / n,
+        arrived: arrived / n,
+        timeout: timeout / n,
+        others_after_reset: others / n,
+        ego_start_s: start_s / n,
+    }
+}
+
+#[test]
+#[ignore]
+fn print_statistics() {
+    let t0 = std::time::Instant::now();
+    let random = run_episodes("", 2000, 0, |rng| rng.gen_range(0..3) as f32);
+    let idle = run_episodes("", 2000, 0, |_| 1.0);
+    eprintln!("random {random:?}\nidle {idle:?}\n{:?}", t0.elapsed());
+}
+
+#[test]
+#[ignore]
+fn print_speed() {
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    let t0 = std::time::Instant::now();
+    for s in 0..3000 {
+        env.reset(Some(s), &mut obs);
+    }
+    let reset = t0.elapsed().as_secs_f64() / 3000.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (mut steps, mut vehicles) = (0u64, 0usize);
+    let t0 = std::time::Instant::now();
+    env.reset(Some(0), &mut obs);
+    let mut ep = 0;
+    while steps < 60_000 {
+        let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
+        steps += 1;
+        vehicles += env.vehicles().len();
+        if out.terminated || out.truncated {
+            ep += 1;
+            env.reset(Some(ep), &mut obs);
+        }
+    }
+    let per_step = t0.elapsed().as_secs_f64() / steps as f64;
+    eprintln!("reset {:.1} us, step incl. resets {:.1} us ({:.0} steps/s), mean vehicles {:.1}", reset * 1e6, per_step * 1e6, 1.0 / per_step, vehicles as f64 / steps as f64);
 }

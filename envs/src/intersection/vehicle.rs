@@ -5,7 +5,7 @@
 
 use std::f64::consts::PI;
 
-use super::road::{not_zero, wrap_to_pi, LaneId, Network, NodeId, MAX_ROUTE_LEN};
+use super::road::{not_zero, wrap_to_pi, LaneId, Network, NodeId, LANE_VEHICLE_LENGTH_M, MAX_ROUTE_LEN};
 
 /// highway-env `Vehicle.LENGTH`, `Vehicle.WIDTH`.
 pub const LENGTH_M: f64 = 5.0;
@@ -22,6 +22,8 @@ const KP_LATERAL: f64 = 1.0 / 0.6;
 const TAU_PURSUIT_S: f64 = 0.5 * 0.2;
 /// ControlledVehicle.MAX_STEERING_ANGLE.
 pub const MAX_STEERING_RAD: f64 = PI / 3.0;
+/// tan(π/3) as f64 evaluates it (`math.tan(math.pi / 3)`).
+const TAN_MAX_STEERING: f64 = 1.732_050_807_568_876_7;
 
 // IDMVehicle after IntersectionEnv._make_vehicles: COMFORT_ACC_MAX 6, COMFORT_ACC_MIN −3,
 // DISTANCE_WANTED 7 (the library's defaults 3, −5 and 10 are overwritten at every reset);
@@ -95,10 +97,16 @@ impl MetaAction {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Vehicle {
     pub position: [f64; 2],
-    pub heading: f64,
+    /// Set through [`Vehicle::set_heading`], which keeps `direction` in step.
+    heading: f64,
+    /// `(cos h, sin h)`, computed once per heading change.
+    direction: [f64; 2],
     pub speed: f64,
-    /// The action applied by the next kinematic step (highway-env `vehicle.action`).
-    pub steering: f64,
+    /// The steering of the next kinematic step (highway-env `vehicle.action["steering"]`), kept
+    /// as tan δ: the bicycle model only uses tan δ, and the controller yields it without a
+    /// tan/atan pair. [`Vehicle::steering`] gives the angle.
+    pub tan_steering: f64,
+    /// The acceleration of the next kinematic step.
     pub acceleration: f64,
     pub target_speed: f64,
     /// The closest lane, recomputed after every kinematic step.
@@ -118,11 +126,13 @@ impl Vehicle {
     /// (`ControlledVehicle.__init__`) and a route of that lane alone.
     pub fn new(net: &Network, position: [f64; 2], heading: f64, speed: f64, driver: Driver) -> Vehicle {
         let lane = net.closest_lane(position, heading, 0);
+        let (sin, cos) = heading.sin_cos();
         Vehicle {
             position,
             heading,
+            direction: [cos, sin],
             speed,
-            steering: 0.0,
+            tan_steering: 0.0,
             acceleration: 0.0,
             target_speed: speed,
             lane,
@@ -139,9 +149,28 @@ impl Vehicle {
     }
 
     #[inline]
+    pub fn heading(&self) -> f64 {
+        self.heading
+    }
+
+    pub fn set_heading(&mut self, heading: f64) {
+        self.heading = heading;
+        let (sin, cos) = heading.sin_cos();
+        self.direction = [cos, sin];
+    }
+
+    #[inline]
     pub fn direction(&self) -> [f64; 2] {
-        let (s, c) = self.heading.sin_cos();
-        [c, s]
+        self.direction
+    }
+
+    /// The steering angle δ (rad).
+    pub fn steering(&self) -> f64 {
+        self.tan_steering.atan()
+    }
+
+    pub fn set_steering(&mut self, steering: f64) {
+        self.tan_steering = steering.tan();
     }
 
     /// `speed · (cos h, sin h)`: highway-env's velocity has no slip angle.
@@ -160,11 +189,16 @@ impl Vehicle {
         self.route = Route::new(&lanes);
     }
 
-    /// highway-env `follow_road`: past the end of the target lane, take the next one.
-    fn follow_road(&mut self, net: &Network) {
-        if net.lane(self.target_lane).after_end(self.position) {
+    /// highway-env `follow_road`: past the end of the target lane (s > length − 2.5), take the
+    /// next one. Returns the position's (s, lateral) on the target lane, for the steering.
+    fn follow_road(&mut self, net: &Network) -> (f64, f64) {
+        let lane = net.lane(self.target_lane);
+        let coordinates = lane.local_coordinates(self.position);
+        if coordinates.0 > lane.length - LANE_VEHICLE_LENGTH_M / 2.0 {
             self.target_lane = self.next_lane(net);
+            return net.lane(self.target_lane).local_coordinates(self.position);
         }
+        coordinates
     }
 
     /// highway-env `RoadNetwork.next_lane` for single-lane roads: the route's next lane if it
@@ -194,11 +228,11 @@ impl Vehicle {
         best.map_or(self.target_lane, |(_, l)| l)
     }
 
-    /// highway-env `steering_control`: lateral P-control → heading reference → heading rate →
-    /// steering angle, clipped to ±π/3.
-    fn steering_control(&self, net: &Network) -> f64 {
+    /// highway-env `steering_control` from the (s, lateral) on the target lane: lateral
+    /// P-control → heading reference → heading rate → slip angle β → steering δ =
+    /// atan(2·tan β), clipped to ±π/3. Returns tan δ (= 2·sin β / cos β unclipped).
+    fn steering_control(&self, net: &Network, (s, lateral): (f64, f64)) -> f64 {
         let lane = net.lane(self.target_lane);
-        let (s, lateral) = lane.local_coordinates(self.position);
         let future_heading = lane.heading_at(s + self.speed * TAU_PURSUIT_S);
         let lateral_speed_command = -KP_LATERAL * lateral;
         let heading_command = (lateral_speed_command / not_zero(self.speed))
@@ -206,12 +240,9 @@ impl Vehicle {
             .asin();
         let heading_ref = future_heading + heading_command.clamp(-PI / 4.0, PI / 4.0);
         let heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - self.heading);
-        let slip_angle = (LENGTH_M / 2.0 / not_zero(self.speed) * heading_rate_command)
-            .clamp(-1.0, 1.0)
-            .asin();
-        (2.0 * slip_angle.tan())
-            .atan()
-            .clamp(-MAX_STEERING_RAD, MAX_STEERING_RAD)
+        let sin_slip = (LENGTH_M / 2.0 / not_zero(self.speed) * heading_rate_command).clamp(-1.0, 1.0);
+        let tan_steering = 2.0 * sin_slip / (1.0 - sin_slip * sin_slip).sqrt();
+        tan_steering.clamp(-TAN_MAX_STEERING, TAN_MAX_STEERING)
     }
 
     /// `MDPVehicle.act` then `ControlledVehicle.act`: FASTER/SLOWER move the target one index
@@ -231,8 +262,8 @@ impl Vehicle {
                 self.target_speed = target_speeds[*speed_index];
             }
         }
-        self.follow_road(net);
-        self.steering = self.steering_control(net);
+        let coordinates = self.follow_road(net);
+        self.tan_steering = self.steering_control(net, coordinates);
         self.acceleration = KP_A * (self.target_speed - self.speed);
     }
 
@@ -244,34 +275,44 @@ impl Vehicle {
         if self.crashed {
             return;
         }
-        self.follow_road(net);
-        self.steering = self.steering_control(net);
+        let coordinates = self.follow_road(net);
+        self.tan_steering = self.steering_control(net, coordinates);
+        let free = self.idm_free_road(net);
         let front = front_vehicle(net, others, me, self.position, self.lane, connected);
-        let mut a = self.idm_acceleration(net, front.map(|j| &others[j]));
+        let mut a = free - self.idm_interaction(net, front.map(|j| &others[j]));
         if self.lane != self.target_lane {
-            let front = front_vehicle(net, others, me, self.position, self.target_lane, connected);
-            a = a.min(self.idm_acceleration(net, front.map(|j| &others[j])));
+            let target_front = front_vehicle(net, others, me, self.position, self.target_lane, connected);
+            if target_front != front {
+                a = a.min(free - self.idm_interaction(net, target_front.map(|j| &others[j])));
+            }
         }
         self.acceleration = a.clamp(-IDM_ACC_MAX, IDM_ACC_MAX);
     }
 
-    /// highway-env `IDMVehicle.acceleration`, the distance measured centre to centre along the
-    /// current lane and the target speed clipped to [0, speed limit].
+    /// highway-env `IDMVehicle.acceleration` (before act's clip): the free-road term minus the
+    /// interaction with `front`.
     pub fn idm_acceleration(&self, net: &Network, front: Option<&Vehicle>) -> f64 {
+        self.idm_free_road(net) - self.idm_interaction(net, front)
+    }
+
+    /// `A·[1 − (max(v, 0)/v0)^δ]`, v0 the target speed clipped to [0, the lane's speed limit].
+    fn idm_free_road(&self, net: &Network) -> f64 {
         let delta = match self.driver {
             Driver::Idm { delta, .. } => delta,
             Driver::Ego { .. } => 4.0,
         };
+        let target = self.target_speed.clamp(0.0, net.lane(self.lane).speed_limit);
+        IDM_COMFORT_ACC_MAX * (1.0 - (self.speed.max(0.0) / not_zero(target).abs()).powf(delta))
+    }
+
+    /// `A·(d*/d)²`, the distance d measured centre to centre along the current lane.
+    fn idm_interaction(&self, net: &Network, front: Option<&Vehicle>) -> f64 {
+        let Some(front) = front else {
+            return 0.0;
+        };
         let lane = net.lane(self.lane);
-        let target = self.target_speed.clamp(0.0, lane.speed_limit);
-        let mut a = IDM_COMFORT_ACC_MAX
-            * (1.0 - (self.speed.max(0.0) / not_zero(target).abs()).powf(delta));
-        if let Some(front) = front {
-            let d = lane.local_coordinates(front.position).0 - lane.local_coordinates(self.position).0;
-            let gap = self.desired_gap(front);
-            a -= IDM_COMFORT_ACC_MAX * (gap / not_zero(d)).powi(2);
-        }
-        a
+        let d = lane.local_coordinates(front.position).0 - lane.local_coordinates(self.position).0;
+        IDM_COMFORT_ACC_MAX * (self.desired_gap(front) / not_zero(d)).powi(2)
     }
 
     /// highway-env `desired_gap` (projected): d0 + v·T + v·Δv / (2·√(a·b)).
@@ -284,10 +325,10 @@ impl Vehicle {
 
     /// highway-env `Vehicle.step`: crashed vehicles steer 0 and brake with −v; the acceleration
     /// keeps the speed within ±40; then the bicycle model (each update from the values before the
-    /// frame), a pending impact, and the new closest lane.
+    /// frame, β = atan(tan δ / 2)), a pending impact, and the new closest lane.
     pub fn step(&mut self, net: &Network, dt: f64) {
         if self.crashed {
-            self.steering = 0.0;
+            self.tan_steering = 0.0;
             self.acceleration = -self.speed;
         }
         if self.speed > MAX_SPEED_M_S {
@@ -295,16 +336,24 @@ impl Vehicle {
         } else if self.speed < MIN_SPEED_M_S {
             self.acceleration = self.acceleration.max(MIN_SPEED_M_S - self.speed);
         }
-        let beta = (0.5 * self.steering.tan()).atan();
-        let (sin, cos) = (self.heading + beta).sin_cos();
-        self.position[0] += self.speed * cos * dt;
-        self.position[1] += self.speed * sin * dt;
+        // cos β and sin β from tan β = tan δ / 2, and the direction of h + β by rotation
+        let tan_beta = 0.5 * self.tan_steering;
+        let cos_beta = 1.0 / (1.0 + tan_beta * tan_beta).sqrt();
+        let sin_beta = tan_beta * cos_beta;
+        let [c, s] = self.direction;
+        let (cos_hb, sin_hb) = (c * cos_beta - s * sin_beta, s * cos_beta + c * sin_beta);
+        self.position[0] += self.speed * cos_hb * dt;
+        self.position[1] += self.speed * sin_hb * dt;
         if let Some(impact) = self.impact.take() {
             self.position[0] += impact[0];
             self.position[1] += impact[1];
             self.crashed = true;
         }
-        self.heading += self.speed * beta.sin() / (LENGTH_M / 2.0) * dt;
+        let heading = self.heading + self.speed * sin_beta / (LENGTH_M / 2.0) * dt;
+        // stopped, crashed or straight-steered vehicles keep their direction as it is
+        if heading != self.heading {
+            self.set_heading(heading);
+        }
         self.speed += self.acceleration * dt;
         self.lane = net.closest_lane(self.position, self.heading, self.lane);
     }

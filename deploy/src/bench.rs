@@ -6,6 +6,8 @@
 //!   reset on episode end) against the same step written in numpy
 //!   (`deploy/benchmarks/quadrotor_numpy.py`, which rebuilds the LQR matrices every step as the
 //!   notebook does). Both sides step in rounds of the same number of steps.
+//! - **env_intersection**: `intersection` steps per CPU-second against highway-env 1.12.1's
+//!   `intersection-v0` (`bench_intersection.rs`).
 //! - **transport**: transitions/s from 1 and 2 synthetic publisher processes (`shmrl bench
 //!   publish`, the actor's publishing path with pre-filled chunks) to a real `replay-server`
 //!   over iceoryx2 shared memory, against an in-process copy of the same chunks into a ring of
@@ -287,6 +289,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                     fmt_ratio(x)
                 )
             }),
+            intersection::STAGE => intersection::goal_line(r),
             s if s.starts_with("transport_") => Some(format!(
                 "{}: ≥ 5 M transitions/s — {} ({} /s)",
                 r.stage,
@@ -781,8 +784,11 @@ fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             baseline_figure,
         ));
     }
-    Ok(())
+    intersection::env_stage(ctx, report, &mut procs)
 }
+
+#[path = "bench_intersection.rs"]
+mod intersection;
 
 // ---------------------------------------------------------------------------------------------
 // transport stage

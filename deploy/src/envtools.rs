@@ -1,5 +1,5 @@
-//! `shmrl env trace`, `shmrl env rollout` and `shmrl eval`: check an env against a reference
-//! and measure baselines or trained policies, all printing JSON.
+//! `shmrl env trace`, `shmrl env rollout`, `shmrl env render` and `shmrl eval`: check an env
+//! against a reference, measure baselines or trained policies (JSON), draw an episode.
 
 use anyhow::{anyhow, bail, Context, Result};
 use rand::SeedableRng;
@@ -97,6 +97,21 @@ pub fn trace(env_id: &str, params: &toml::Table, init: &Path, actions: &Path) ->
     Ok(Value::Array(out))
 }
 
+/// Uniform random discrete actions, as integer-valued floats.
+pub struct DiscreteRandomPolicy {
+    pub actions: usize,
+    pub rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Policy for DiscreteRandomPolicy {
+    fn act(&mut self, _obs: &[f32], batch: usize, actions: &mut [f32]) {
+        use rand::Rng;
+        for a in actions.iter_mut().take(batch) {
+            *a = self.rng.gen_range(0..self.actions) as f32;
+        }
+    }
+}
+
 pub fn stats_json(stats: &EvalStats) -> Value {
     json!({
         "episodes": stats.episodes,
@@ -109,13 +124,30 @@ pub fn stats_json(stats: &EvalStats) -> Value {
     })
 }
 
-/// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…` or a checkpoint.
+/// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…`, the name of a
+/// discrete action (`idle`, `slower`, `faster`, `lane_left`, … as the env names them: always that
+/// action), or a checkpoint.
 pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Policy>> {
     let space = env.action_space();
     let (low, high) = match &space {
         Space::Box { low, high } => (low.clone(), high.clone()),
         Space::Discrete(n) => (vec![0.0], vec![(*n - 1) as f32]),
     };
+    if let Space::Discrete(n) = space {
+        if spec == "random" {
+            return Ok(Box::new(DiscreteRandomPolicy {
+                actions: n,
+                rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+            }));
+        }
+        if let Some(index) = env
+            .action_names()
+            .iter()
+            .position(|name| name.eq_ignore_ascii_case(spec))
+        {
+            return Ok(Box::new(ConstantPolicy(vec![index as f32])));
+        }
+    }
     match spec {
         "random" => Ok(Box::new(RandomPolicy {
             low,
@@ -138,7 +170,7 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
             Ok(Box::new(ConstantPolicy(values)))
         }
         path => {
-            let stem = checkpoint_stem(Path::new(path))?;
+            let stem = checkpoint_stem_for(Path::new(path), env.action_names())?;
             let policy = MlpPolicy::from_checkpoint(&stem)?;
             let obs_dim = env.observation_space().dim();
             if policy.input_dim() != obs_dim || policy.output_dim() != space.dim() {
@@ -157,6 +189,11 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
 
 /// A run folder (its best checkpoint), a checkpoint stem, or a `.safetensors`/`.json` file.
 pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
+    checkpoint_stem_for(path, &[])
+}
+
+/// As [`checkpoint_stem`]; `action_names` lists the env's named actions for the error message.
+fn checkpoint_stem_for(path: &Path, action_names: &[&str]) -> Result<PathBuf> {
     if path.is_dir() {
         let best = path.join("checkpoints").join("best");
         if best.with_extension("safetensors").exists() {
@@ -172,8 +209,14 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
         _ => path.to_path_buf(),
     };
     if !stem.with_extension("safetensors").exists() {
+        let names: Vec<String> = action_names.iter().map(|n| n.to_lowercase()).collect();
+        let named = if names.is_empty() {
+            String::new()
+        } else {
+            format!(", an action name ({})", names.join(", "))
+        };
         bail!(
-            "--policy {}: not random, zero, constant:…, a run folder or a checkpoint",
+            "--policy {}: not random, zero, constant:…{named}, a run folder or a checkpoint",
             path.display()
         );
     }
@@ -183,19 +226,119 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
 pub fn rollout(
     env_id: &str,
     params: &toml::Table,
-    policy: &str,
+    policy_spec: &str,
     episodes: usize,
     seed: u64,
 ) -> Result<Value> {
     let make_env = || shmrl_envs::make(env_id, params);
     let probe = make_env()?;
-    let mut policy = make_policy(policy, probe.as_ref(), seed)?;
+    let mut policy = make_policy(policy_spec, probe.as_ref(), seed)?;
     let seeds = eval_seeds(seed, "rollout", episodes);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
     let mut out = stats_json(&stats);
+    if env_id == shmrl_envs::intersection::INTERSECTION_ID {
+        out["arrived_rate"] = json!(stats.success_rate);
+        // what the resets drew, averaged: the same seeds give the same starts as above
+        let mut env = make_env()?;
+        let mut obs = vec![0.0f32; env.observation_space().dim()];
+        let mut sums = [0.0; shmrl_envs::intersection::RESET_VALUES.len()];
+        for &s in &seeds {
+            let info = env.reset(Some(s), &mut obs);
+            for (sum, name) in sums.iter_mut().zip(shmrl_envs::intersection::RESET_VALUES) {
+                *sum += info.values.iter().find(|(n, _)| *n == name).map_or(0.0, |v| v.1);
+            }
+        }
+        for (sum, name) in sums.iter().zip(shmrl_envs::intersection::RESET_VALUES) {
+            out[format!("{name}_mean")] = json!(sum / seeds.len().max(1) as f64);
+        }
+    }
     out["env"] = json!(env_id);
+    out["policy"] = json!(policy_spec);
     out["seed"] = json!(seed);
     Ok(out)
+}
+
+/// `shmrl env render`: one episode of the intersection from `seed` under `policy`, one image per
+/// simulation frame (the reset's first, then `simulation_frequency / policy_frequency` per step)
+/// as `DIR/frame_NNNN.png`, and all of them as `DIR/episode.gif` at the simulation's rate.
+/// Returns a JSON summary (frames, steps, return, outcome, files).
+pub fn render(env_id: &str, params: &toml::Table, policy_spec: &str, seed: u64, out_dir: &Path) -> Result<Value> {
+    use shmrl_envs::intersection::{render as raster, Intersection, INTERSECTION_ID};
+    if env_id != INTERSECTION_ID {
+        bail!("--env {env_id:?}: render draws {INTERSECTION_ID:?} only");
+    }
+    let mut env = Intersection::from_table(params)?;
+    let mut policy = make_policy(policy_spec, &env, seed)?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut obs = vec![0.0f32; env.observation_space().dim()];
+    env.reset(Some(seed), &mut obs);
+    let renderer = raster::Renderer::new(&env);
+    let (width, height) = (renderer.width(), renderer.height());
+    let palette: Vec<u8> = raster::PALETTE.iter().flatten().copied().collect();
+    let gif_path = out_dir.join("episode.gif");
+    let gif_file = std::fs::File::create(&gif_path).with_context(|| format!("creating {}", gif_path.display()))?;
+    let mut gif = gif::Encoder::new(std::io::BufWriter::new(gif_file), width as u16, height as u16, &palette)?;
+    gif.set_repeat(gif::Repeat::Infinite)?;
+    // GIF delays are in 1/100 s
+    let delay = (100.0 / env.config().simulation_frequency as f64).round() as u16;
+    let mut pixels = Vec::new();
+    let mut frames = 0usize;
+    let mut write_frame = |env: &Intersection, frames: &mut usize| -> Result<()> {
+        renderer.render(env, &mut pixels);
+        let path = out_dir.join(format!("frame_{:04}.png", *frames));
+        let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut png = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
+        png.set_color(png::ColorType::Rgb);
+        png.set_depth(png::BitDepth::Eight);
+        png.write_header()?.write_image_data(&raster::to_rgb(&pixels))?;
+        let mut frame = gif::Frame::from_indexed_pixels(width as u16, height as u16, pixels.clone(), None);
+        frame.delay = delay;
+        gif.write_frame(&frame)?;
+        *frames += 1;
+        Ok(())
+    };
+    write_frame(&env, &mut frames)?;
+    let act_dim = env.action_space().dim();
+    let mut action = vec![0.0f32; act_dim];
+    let (mut steps, mut ret) = (0usize, 0.0);
+    let mut failure = None;
+    let outcome = loop {
+        policy.act(&obs, 1, &mut action);
+        let step = env.step_with_frames(&action, &mut obs, |e| {
+            if failure.is_none() {
+                if let Err(e) = write_frame(e, &mut frames) {
+                    failure = Some(e);
+                }
+            }
+        })?;
+        if let Some(e) = failure.take() {
+            return Err(e);
+        }
+        steps += 1;
+        ret += step.reward;
+        if step.terminated || step.truncated {
+            break if step.info.crashed {
+                "crashed"
+            } else if step.info.success {
+                "arrived"
+            } else {
+                "timeout"
+            };
+        }
+    };
+    drop(gif);
+    Ok(json!({
+        "env": env_id,
+        "policy": policy_spec,
+        "seed": seed,
+        "steps": steps,
+        "frames": frames,
+        "frame_size": [width, height],
+        "return": ret,
+        "outcome": outcome,
+        "gif": gif_path.display().to_string(),
+        "pngs": out_dir.join("frame_NNNN.png").display().to_string(),
+    }))
 }
 
 /// Greedy evaluation of a run's best checkpoint (or a given checkpoint) on its own env config.

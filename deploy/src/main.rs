@@ -72,7 +72,8 @@ enum EnvCmd {
         #[arg(long = "set")]
         params: Vec<String>,
     },
-    /// Baseline policies (random, zero, constant:a,b, a checkpoint): JSON statistics.
+    /// Baseline policies (random, zero, constant:a,b, an action name such as idle, a
+    /// checkpoint): JSON statistics.
     Rollout {
         #[arg(long)]
         env: String,
@@ -82,6 +83,21 @@ enum EnvCmd {
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[arg(long = "set")]
+        params: Vec<String>,
+    },
+    /// Draw one intersection episode: DIR/frame_NNNN.png per simulation frame and DIR/episode.gif.
+    Render {
+        #[arg(long, default_value = "intersection")]
+        env: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// random, zero, constant:a, an action name (idle, slower, faster, …) or a checkpoint.
+        #[arg(long, default_value = "idle")]
+        policy: String,
         #[arg(long = "set")]
         params: Vec<String>,
     },
@@ -166,6 +182,17 @@ fn main() -> Result<()> {
                     seed,
                 )?;
                 println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+            EnvCmd::Render {
+                env,
+                seed,
+                out,
+                policy,
+                params,
+            } => {
+                let summary =
+                    envtools::render(&env, &envtools::env_params(&params)?, &policy, seed, &out)?;
+                println!("{}", serde_json::to_string_pretty(&summary)?);
             }
         },
     }

@@ -43,6 +43,7 @@ pub mod collision;
 pub mod config;
 pub mod observation;
 pub mod regulation;
+pub mod render;
 pub mod road;
 pub mod vehicle;
 
@@ -79,6 +80,9 @@ const EGO_CLEARANCE_M: f64 = 20.0;
 const ARRIVED_S_M: f64 = 25.0;
 /// `_clear_vehicles`: cars past `length − 4·LENGTH` on an exit lane leave.
 const CLEAR_BEFORE_END_M: f64 = 4.0 * LENGTH_M;
+
+/// The info values only a reset reports.
+pub const RESET_VALUES: [&str; 2] = ["others_after_reset", "ego_start_s"];
 
 /// Values per vehicle in [`Env::state`].
 pub const VEHICLE_STATE_LEN: usize = 17 + MAX_ROUTE_LEN;
@@ -391,8 +395,8 @@ impl Intersection {
     fn reset_info(&self) -> Info {
         let mut info = self.info(&self.reward_terms());
         info.success = false;
-        info.values.push(("others_after_reset", self.others_after_reset as f64));
-        info.values.push(("ego_start_s", self.ego_start_s));
+        info.values.push((RESET_VALUES[0], self.others_after_reset as f64));
+        info.values.push((RESET_VALUES[1], self.ego_start_s));
         info
     }
 

@@ -450,3 +450,106 @@ fn print_speed() {
     let per_step = t0.elapsed().as_secs_f64() / steps as f64;
     eprintln!("reset {:.1} us, step incl. resets {:.1} us ({:.0} steps/s), mean vehicles {:.1}", reset * 1e6, per_step * 1e6, 1.0 / per_step, vehicles as f64 / steps as f64);
 }
+
+// ---------------------------------------------------------------------------------------------
+// rendering
+
+#[test]
+fn render_draws_road_and_vehicles_in_the_palette() {
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    env.reset(Some(4), &mut obs);
+    let renderer = render::Renderer::new(&env);
+    let mut frame = Vec::new();
+    renderer.render(&env, &mut frame);
+    assert_eq!(frame.len(), 600 * 600);
+    assert!(frame.iter().all(|&c| (c as usize) < render::PALETTE.len()));
+    let count = |colour: u8| frame.iter().filter(|&&c| c == colour).count();
+    // the ego (5 × 2 m at 7.15 px/m ≈ 511 px, partly its darker front) sits at (300, 360)
+    let ego_pixels = count(3) + count(8);
+    assert!((350..700).contains(&ego_pixels), "{ego_pixels}");
+    assert_eq!(frame[360 * 600 + 300], 3, "ego body at the centring position");
+    assert!(count(1) > 20_000 && count(2) > 1_000, "road and lines drawn");
+    // a crashed ego turns red
+    let mut state = env.state();
+    state[STATE_HEADER_LEN + env.ego_index() * VEHICLE_STATE_LEN + 7] = 1.0;
+    env.set_state(&state, &mut obs).unwrap();
+    renderer.render(&env, &mut frame);
+    assert!(frame.iter().filter(|&&c| c == 6).count() > 250);
+    assert_eq!(render::to_rgb(&frame[..2]).len(), 6);
+}
+
+#[test]
+#[ignore]
+fn print_random_histogram() {
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    let mut hist = std::collections::BTreeMap::new();
+    for seed in 0..3000u64 {
+        env.reset(Some(seed), &mut obs);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let mut len = 0;
+        loop {
+            let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
+            len += 1;
+            if out.terminated || out.truncated {
+                let kind = if out.info.crashed { "crash" } else if out.info.success { "arrive" } else { "timeout" };
+                *hist.entry((kind, len)).or_insert(0) += 1;
+                break;
+            }
+        }
+    }
+    eprintln!("{hist:?}");
+}
+
+#[test]
+#[ignore]
+fn compare_trace_b() {
+    let text = std::fs::read_to_string("/tmp/hwref/traceB.json").unwrap();
+    let episodes: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    let mut diverged = 0;
+    for ep in &episodes {
+        let seed = ep["seed"].as_u64().unwrap();
+        let state: Vec<f64> = ep["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let mut env = env_with("spawn_probability = 0");
+        let mut obs = obs_for(&env);
+        env.set_state(&state, &mut obs).unwrap();
+        let frames = ep["frames"].as_array().unwrap();
+        let mut k = 0;
+        let mut first: Option<String> = None;
+        for a in ep["actions"].as_array().unwrap() {
+            let a = a.as_f64().unwrap() as f32;
+            let out = env
+                .step_with_frames(&[a], &mut obs, |e| {
+                    if first.is_some() || k >= frames.len() {
+                        k += 1;
+                        return;
+                    }
+                    let want = frames[k].as_array().unwrap();
+                    if want.len() != e.vehicles().len() {
+                        first = Some(format!("frame {k}: {} vehicles vs {}", e.vehicles().len(), want.len()));
+                    }
+                    for (i, (v, w)) in e.vehicles().iter().zip(want).enumerate() {
+                        let w: Vec<f64> = w.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+                        let err = (v.position[0] - w[0]).abs().max((v.position[1] - w[1]).abs()).max((v.speed - w[3]).abs());
+                        if first.is_none() && (err > 1e-2 || (v.crashed as u8 as f64) != w[4]) {
+                            first = Some(format!(
+                                "frame {k} vehicle {i} (ego {}): rust ({:.5}, {:.5}, h {:.5}, v {:.5}, crashed {}, lane {}, target {}, yielding {:?}) vs python ({:.5}, {:.5}, h {:.5}, v {:.5}, crashed {})",
+                                e.ego_index(), v.position[0], v.position[1], v.heading(), v.speed, v.crashed, e.network().lane_name(v.lane), e.network().lane_name(v.target_lane), v.driver, w[0], w[1], w[2], w[3], w[4]
+                            ));
+                        }
+                    }
+                    k += 1;
+                })
+                .unwrap();
+            if out.terminated || out.truncated {
+                break;
+            }
+        }
+        if let Some(f) = first {
+            diverged += 1;
+            eprintln!("seed {seed}: {f}");
+        }
+    }
+    eprintln!("{diverged} of {} episodes diverge", episodes.len());
+}

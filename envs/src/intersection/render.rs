@@ -200,10 +200,9 @@ impl Renderer {
 
 /// The colour of the road map at world point `p`.
 fn road_pixel(net: &Network, grid: &LaneGrid, p: [f64; 2]) -> u8 {
-    let all: [u8; LANE_COUNT] = std::array::from_fn(|i| i as u8);
-    let candidates = grid.candidates(p).unwrap_or(&all);
     let mut colour = GRASS;
-    for &id in candidates {
+    let candidates = grid.candidates(p);
+    for id in (0..LANE_COUNT as u8).filter(|&l| candidates & (1 << l) != 0) {
         let lane = net.lane(id);
         let (s, lateral) = lane.local_coordinates(p);
         if !(0.0..=lane.length).contains(&s) || lateral.abs() > LANE_WIDTH_M / 2.0 {

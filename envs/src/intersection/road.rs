@@ -465,19 +465,21 @@ impl Network {
     /// the position's cell can win; `hint` (usually the previous lane) seeds the bound so that
     /// most of those are dismissed by a cheap lower bound. The result is the plain argmin's.
     pub fn closest_lane(&self, p: [f64; 2], heading: f64, hint: LaneId) -> LaneId {
-        let grid = LaneGrid::get();
-        let all: [LaneId; LANE_COUNT] = std::array::from_fn(|i| i as LaneId);
-        let candidates = grid.candidates(p).unwrap_or(&all);
-        let hint = if candidates.contains(&hint) { hint } else { candidates[0] };
+        let candidates = LaneGrid::get().candidates(p);
+        let hint = if candidates & (1 << hint) != 0 {
+            hint
+        } else {
+            candidates.trailing_zeros() as LaneId
+        };
         let mut best_id = hint;
         let mut best = self
             .lane(hint)
             .distance_with_heading_below(p, heading, f64::INFINITY)
             .expect("an infinite bound never prunes");
-        for &id in candidates {
-            if id == hint {
-                continue;
-            }
+        let mut rest = candidates & !(1 << hint);
+        while rest != 0 {
+            let id = rest.trailing_zeros() as LaneId;
+            rest &= rest - 1;
             // a lane before the best one wins a tie, so it is pruned only when strictly worse
             let bound = if id < best_id { best } else { best.next_down() };
             if let Some(d) = self.lane(id).distance_with_heading_below(p, heading, bound) {
@@ -534,17 +536,16 @@ impl Network {
     }
 }
 
-/// For each 2 m cell of the world around the crossing, the lanes that can be the closest one
-/// for some point of the cell and some heading: a lane whose position distance is certainly
-/// larger, everywhere in the cell, than another lane's position distance plus π (the largest
-/// heading term) never wins there. Bounds come from the distance at the cell centre and a
-/// Lipschitz constant (√2 on straight lanes; 1 + R/r_min on arcs, whose s changes by R/r per
-/// metre at radius r). Built once per process.
+/// For each cell of a grid over the world around the crossing, the lanes that can be the
+/// closest one for some point of the cell and some heading: a lane whose position distance is
+/// certainly larger, everywhere in the cell, than another lane's position distance plus π (the
+/// largest heading term) never wins there. Bounds come from the distance at the cell centre and
+/// a Lipschitz constant (√2 on straight lanes; 1 + R/r_min on arcs, whose s changes by R/r per
+/// metre at radius r). Built once per process; one 20-bit mask per cell keeps it small enough
+/// to stay in cache.
 #[derive(Debug)]
 pub struct LaneGrid {
-    /// Index of cell (i, j) → its candidate lanes, increasing.
-    offsets: Vec<u32>,
-    lanes: Vec<LaneId>,
+    masks: Vec<u32>,
 }
 
 const GRID_ORIGIN_M: f64 = -124.0;
@@ -561,9 +562,7 @@ impl LaneGrid {
         let half_diagonal = GRID_CELL_M * std::f64::consts::SQRT_2 / 2.0;
         // rounding of the bounds is far below this
         let slack = 1e-6;
-        let mut offsets = Vec::with_capacity(GRID_CELLS * GRID_CELLS + 1);
-        let mut lanes = Vec::new();
-        offsets.push(0);
+        let mut masks = Vec::with_capacity(GRID_CELLS * GRID_CELLS);
         for i in 0..GRID_CELLS {
             for j in 0..GRID_CELLS {
                 let centre = [
@@ -595,32 +594,33 @@ impl LaneGrid {
                     .iter()
                     .map(|&(_, hi)| hi + PI + slack)
                     .fold(f64::INFINITY, f64::min);
+                let mut mask = 0u32;
                 for (id, &(lo, _)) in bounds.iter().enumerate() {
                     if lo <= best_upper {
-                        lanes.push(id as LaneId);
+                        mask |= 1 << id;
                     }
                 }
-                offsets.push(lanes.len() as u32);
+                masks.push(mask);
             }
         }
-        LaneGrid { offsets, lanes }
+        LaneGrid { masks }
     }
 
-    /// The candidate lanes of the cell holding `p`, or `None` outside the grid.
+    /// The candidate lanes of the cell holding `p` as a bit mask (bit i: lane i); all lanes
+    /// outside the grid.
     #[inline]
-    pub fn candidates(&self, p: [f64; 2]) -> Option<&[LaneId]> {
-        let fi = (p[0] - GRID_ORIGIN_M) / GRID_CELL_M;
-        let fj = (p[1] - GRID_ORIGIN_M) / GRID_CELL_M;
+    pub fn candidates(&self, p: [f64; 2]) -> u32 {
+        let fi = (p[0] - GRID_ORIGIN_M) * (1.0 / GRID_CELL_M);
+        let fj = (p[1] - GRID_ORIGIN_M) * (1.0 / GRID_CELL_M);
         let n = GRID_CELLS as f64;
         if !(fi >= 0.0 && fi < n && fj >= 0.0 && fj < n) {
-            return None;
+            return (1 << LANE_COUNT) - 1;
         }
-        let k = fi as usize * GRID_CELLS + fj as usize;
-        Some(&self.lanes[self.offsets[k] as usize..self.offsets[k + 1] as usize])
+        self.masks[fi as usize * GRID_CELLS + fj as usize]
     }
 
     /// Mean number of candidates per cell (for tests and tuning).
     pub fn mean_candidates(&self) -> f64 {
-        self.lanes.len() as f64 / (GRID_CELLS * GRID_CELLS) as f64
+        self.masks.iter().map(|m| m.count_ones() as f64).sum::<f64>() / self.masks.len() as f64
     }
 }

@@ -419,6 +419,8 @@ fn run_episodes(config: &str, episodes: usize, first_seed: u64, mut policy: impl
 fn print_statistics() {
     let t0 = std::time::Instant::now();
     let random = run_episodes("", 2000, 0, |rng| rng.gen_range(0..3) as f32);
+    let random_p0 = run_episodes("spawn_probability = 0", 2000, 0, |rng| rng.gen_range(0..3) as f32);
+    eprintln!("random p0 {random_p0:?}");
     let idle = run_episodes("", 2000, 0, |_| 1.0);
     eprintln!("random {random:?}\nidle {idle:?}\n{:?}", t0.elapsed());
 }
@@ -552,4 +554,71 @@ fn compare_trace_b() {
         }
     }
     eprintln!("{diverged} of {} episodes diverge", episodes.len());
+}
+
+#[test]
+#[ignore]
+fn compare_resets() {
+    let text = std::fs::read_to_string("/tmp/hwref/resets.json").unwrap();
+    let py: Vec<Vec<Vec<serde_json::Value>>> = serde_json::from_str(&text).unwrap();
+    let summarise = |resets: &[Vec<(u8, f64, f64, bool)>]| {
+        let n = resets.len() as f64;
+        let count = resets.iter().map(|r| r.len() as f64 - 1.0).sum::<f64>() / n;
+        let mut per_lane = [0.0; 20];
+        let mut s_sum = [0.0; 20];
+        let mut speed = 0.0;
+        let mut m = 0.0;
+        for r in resets {
+            for &(lane, s, v, ego) in r {
+                if ego {
+                    continue;
+                }
+                per_lane[lane as usize] += 1.0 / n;
+                s_sum[lane as usize] += s;
+                speed += v;
+                m += 1.0;
+            }
+        }
+        let s_mean: Vec<String> = (0..20).map(|l| format!("{:.1}", s_sum[l] / (per_lane[l] * n).max(1.0))).collect();
+        let lanes: Vec<String> = per_lane.iter().map(|x| format!("{x:.3}")).collect();
+        format!("others {count:.3}, mean speed {:.3}\n  per lane {}\n  mean s {}", speed / m, lanes.join(" "), s_mean.join(" "))
+    };
+    let py: Vec<Vec<(u8, f64, f64, bool)>> = py
+        .iter()
+        .map(|r| r.iter().map(|v| (v[0].as_u64().unwrap() as u8, v[1].as_f64().unwrap(), v[2].as_f64().unwrap(), v[4].as_bool().unwrap())).collect())
+        .collect();
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    let rust: Vec<Vec<(u8, f64, f64, bool)>> = (0..py.len() as u64)
+        .map(|seed| {
+            env.reset(Some(seed), &mut obs);
+            env.vehicles().iter().map(|v| (v.lane, env.network().lane(v.lane).local_coordinates(v.position).0, v.speed, v.is_ego())).collect()
+        })
+        .collect();
+    eprintln!("python {}\nrust   {}", summarise(&py), summarise(&rust));
+}
+
+#[test]
+#[ignore]
+fn random_from_python_states() {
+    let text = std::fs::read_to_string("/tmp/hwref/states.json").unwrap();
+    let states: Vec<Vec<f64>> = serde_json::from_str(&text).unwrap();
+    let mut env = env_with("spawn_probability = 0");
+    let mut obs = obs_for(&env);
+    let (mut crash, mut arrived, mut timeout) = (0.0, 0.0, 0.0);
+    for (k, s) in states.iter().enumerate() {
+        env.set_state(s, &mut obs).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(k as u64 ^ 0x5eed);
+        loop {
+            let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
+            if out.terminated || out.truncated {
+                crash += out.info.crashed as u8 as f64;
+                arrived += out.info.success as u8 as f64;
+                timeout += (out.truncated && !out.terminated) as u8 as f64;
+                break;
+            }
+        }
+    }
+    let n = states.len() as f64;
+    eprintln!("from python states: crash {:.3} arrived {:.3} timeout {:.3}", crash / n, arrived / n, timeout / n);
 }

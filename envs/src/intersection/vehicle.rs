@@ -234,13 +234,13 @@ impl Vehicle {
     fn steering_control(&self, net: &Network, (s, lateral): (f64, f64)) -> f64 {
         let lane = net.lane(self.target_lane);
         let future_heading = lane.heading_at(s + self.speed * TAU_PURSUIT_S);
+        // one division by the speed serves both conversions
+        let inverse_speed = 1.0 / not_zero(self.speed);
         let lateral_speed_command = -KP_LATERAL * lateral;
-        let heading_command = (lateral_speed_command / not_zero(self.speed))
-            .clamp(-1.0, 1.0)
-            .asin();
+        let heading_command = (lateral_speed_command * inverse_speed).clamp(-1.0, 1.0).asin();
         let heading_ref = future_heading + heading_command.clamp(-PI / 4.0, PI / 4.0);
         let heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - self.heading);
-        let sin_slip = (LENGTH_M / 2.0 / not_zero(self.speed) * heading_rate_command).clamp(-1.0, 1.0);
+        let sin_slip = (LENGTH_M / 2.0 * inverse_speed * heading_rate_command).clamp(-1.0, 1.0);
         let tan_steering = 2.0 * sin_slip / (1.0 - sin_slip * sin_slip).sqrt();
         tan_steering.clamp(-TAN_MAX_STEERING, TAN_MAX_STEERING)
     }

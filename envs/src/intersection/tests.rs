@@ -363,7 +363,6 @@ fn actions_must_be_integers_in_range() {
 struct Stats {
     episodes: usize,
     mean_return: f64,
-    std_return: f64,
     mean_length: f64,
     crash: f64,
     arrived: f64,
@@ -399,12 +398,9 @@ fn run_episodes(config: &str, episodes: usize, first_seed: u64, mut policy: impl
         returns.push(ret);
     }
     let n = episodes as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
     Stats {
         episodes,
-        mean_return: mean,
-        std_return: var.sqrt(),
+        mean_return: returns.iter().sum::<f64>() / n,
         mean_length: length / n,
         crash: crash / n,
         arrived: arrived / n,
@@ -414,43 +410,76 @@ fn run_episodes(config: &str, episodes: usize, first_seed: u64, mut policy: impl
     }
 }
 
-#[test]
-#[ignore]
-fn print_statistics() {
-    let t0 = std::time::Instant::now();
-    let random = run_episodes("", 2000, 0, |rng| rng.gen_range(0..3) as f32);
-    let random_p0 = run_episodes("spawn_probability = 0", 2000, 0, |rng| rng.gen_range(0..3) as f32);
-    eprintln!("random p0 {random_p0:?}");
-    let idle = run_episodes("", 2000, 0, |_| 1.0);
-    eprintln!("random {random:?}\nidle {idle:?}\n{:?}", t0.elapsed());
+/// A statistics target: means and standard deviations of return and length, outcome rates,
+/// and the number of episodes they were measured on.
+struct Target {
+    source: &'static str,
+    episodes: f64,
+    return_mean: f64,
+    return_std: f64,
+    length_mean: f64,
+    length_std: f64,
+    crash: f64,
+    arrived: f64,
+    timeout: f64,
+}
+
+/// reference/intersection.md "Statistical targets": highway-env 1.12.1, default config, seeds
+/// 0..99.
+const REFERENCE_RANDOM: Target = Target { source: "reference table", episodes: 100.0, return_mean: 1.027, return_std: 3.227, length_mean: 10.45, length_std: 3.13, crash: 0.40, arrived: 0.12, timeout: 0.48 };
+const REFERENCE_IDLE: Target = Target { source: "reference table", episodes: 100.0, return_mean: 4.568, return_std: 4.906, length_mean: 7.37, length_std: 2.06, crash: 0.49, arrived: 0.52, timeout: 0.00 };
+/// highway-env 1.12.1 measured the same way on seeds 0..999 (uniform random actions from
+/// `numpy.random.default_rng(12345)`), for tighter bounds than 100 episodes allow.
+const HIGHWAY_ENV_RANDOM_1000: Target = Target { source: "highway-env, 1000 episodes", episodes: 1000.0, return_mean: 1.346, return_std: 3.600, length_mean: 10.111, length_std: 3.124, crash: 0.430, arrived: 0.163, timeout: 0.407 };
+const HIGHWAY_ENV_IDLE_1000: Target = Target { source: "highway-env, 1000 episodes", episodes: 1000.0, return_mean: 4.374, return_std: 4.838, length_mean: 7.313, length_std: 2.017, crash: 0.511, arrived: 0.495, timeout: 0.0 };
+
+/// Checks `got` (n episodes) against `want`. Each bound is 3.5 σ of the difference of two
+/// independent estimates: σ² = v/n_want + v/n_got, with v = p(1 − p) for a rate (binomial, at
+/// the target's p) and the target's variance for a mean. A rate of 0 in n_want episodes gets
+/// the rule-of-three bound 3/n_want instead. With 3000 episodes of the port, against the 100 of
+/// the reference table the crash rate's bound is ±0.18 and the arrival's ±0.11; against 1000
+/// episodes of highway-env ±0.06 and ±0.05: a port off by a tenth in any rate fails.
+fn check_statistics(policy: &str, got: &Stats, want: &Target) -> Vec<String> {
+    let n = got.episodes as f64;
+    let mut failures = Vec::new();
+    let mut check = |name: &str, value: f64, target: f64, variance: f64| {
+        let sigma = (variance / want.episodes + variance / n).sqrt();
+        let bound = if variance == 0.0 { 3.0 / want.episodes } else { 3.5 * sigma };
+        let line = format!("{policy} {name}: {value:.3} vs {target:.3} ({}), bound ±{bound:.3}", want.source);
+        eprintln!("{line}");
+        if (value - target).abs() > bound {
+            failures.push(line);
+        }
+    };
+    check("return mean", got.mean_return, want.return_mean, want.return_std.powi(2));
+    check("length mean", got.mean_length, want.length_mean, want.length_std.powi(2));
+    for (name, value, p) in [("crash rate", got.crash, want.crash), ("arrived rate", got.arrived, want.arrived), ("timeout rate", got.timeout, want.timeout)] {
+        check(name, value, p, p * (1.0 - p));
+    }
+    failures
 }
 
 #[test]
-#[ignore]
-fn print_speed() {
-    let mut env = Intersection::default();
-    let mut obs = obs_for(&env);
-    let t0 = std::time::Instant::now();
-    for s in 0..3000 {
-        env.reset(Some(s), &mut obs);
+fn random_and_idle_policies_match_highway_env_statistics() {
+    let episodes = 3000;
+    let random = run_episodes("", episodes, 0, |rng| rng.gen_range(0..3) as f32);
+    let idle = run_episodes("", episodes, 0, |_| 1.0);
+    // always FASTER is always IDLE here: the ego starts at the top target speed
+    let faster = run_episodes("", 200, 0, |_| 2.0);
+    let idle_200 = run_episodes("", 200, 0, |_| 1.0);
+    assert_eq!((faster.mean_return, faster.mean_length), (idle_200.mean_return, idle_200.mean_length));
+    let mut failures = Vec::new();
+    for target in [&REFERENCE_RANDOM, &HIGHWAY_ENV_RANDOM_1000] {
+        failures.extend(check_statistics("random", &random, target));
     }
-    let reset = t0.elapsed().as_secs_f64() / 3000.0;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let (mut steps, mut vehicles) = (0u64, 0usize);
-    let t0 = std::time::Instant::now();
-    env.reset(Some(0), &mut obs);
-    let mut ep = 0;
-    while steps < 60_000 {
-        let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
-        steps += 1;
-        vehicles += env.vehicles().len();
-        if out.terminated || out.truncated {
-            ep += 1;
-            env.reset(Some(ep), &mut obs);
-        }
+    for target in [&REFERENCE_IDLE, &HIGHWAY_ENV_IDLE_1000] {
+        failures.extend(check_statistics("idle", &idle, target));
     }
-    let per_step = t0.elapsed().as_secs_f64() / steps as f64;
-    eprintln!("reset {:.1} us, step incl. resets {:.1} us ({:.0} steps/s), mean vehicles {:.1}", reset * 1e6, per_step * 1e6, 1.0 / per_step, vehicles as f64 / steps as f64);
+    assert!(failures.is_empty(), "{failures:#?}");
+    // the reset draws: 9 tries at p = 0.6 less rejections and the 20 m clearance, ego s ~ N(65, 5)
+    // (highway-env, 1000 resets: 4.614 others)
+    assert!((idle.others_after_reset - 4.614).abs() < 0.15, "{}", idle.others_after_reset);
+    assert!((idle.ego_start_s - 65.0).abs() < 3.5 * 5.0 / (episodes as f64).sqrt(), "{}", idle.ego_start_s);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -477,148 +506,202 @@ fn render_draws_road_and_vehicles_in_the_palette() {
     state[STATE_HEADER_LEN + env.ego_index() * VEHICLE_STATE_LEN + 7] = 1.0;
     env.set_state(&state, &mut obs).unwrap();
     renderer.render(&env, &mut frame);
-    assert!(frame.iter().filter(|&&c| c == 6).count() > 250);
+    let red = frame.iter().filter(|&&c| c == 6).count();
+    assert!(red > 150, "{red}");
+    assert!(frame.iter().filter(|&&c| c == 8).count() > 50, "the crashed ego keeps its front");
+    assert_eq!(frame.iter().filter(|&&c| c == 3).count(), 0);
     assert_eq!(render::to_rgb(&frame[..2]).len(), 6);
 }
 
-#[test]
-#[ignore]
-fn print_random_histogram() {
-    let mut env = Intersection::default();
-    let mut obs = obs_for(&env);
-    let mut hist = std::collections::BTreeMap::new();
-    for seed in 0..3000u64 {
-        env.reset(Some(seed), &mut obs);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-        let mut len = 0;
-        loop {
-            let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
-            len += 1;
-            if out.terminated || out.truncated {
-                let kind = if out.info.crashed { "crash" } else if out.info.success { "arrive" } else { "timeout" };
-                *hist.entry((kind, len)).or_insert(0) += 1;
-                break;
-            }
-        }
-    }
-    eprintln!("{hist:?}");
-}
-
-#[test]
-#[ignore]
-fn compare_trace_b() {
-    let text = std::fs::read_to_string("/tmp/hwref/traceB.json").unwrap();
-    let episodes: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
-    let mut diverged = 0;
-    for ep in &episodes {
-        let seed = ep["seed"].as_u64().unwrap();
-        let state: Vec<f64> = ep["state"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-        let mut env = env_with("spawn_probability = 0");
-        let mut obs = obs_for(&env);
-        env.set_state(&state, &mut obs).unwrap();
-        let frames = ep["frames"].as_array().unwrap();
-        let mut k = 0;
-        let mut first: Option<String> = None;
-        for a in ep["actions"].as_array().unwrap() {
-            let a = a.as_f64().unwrap() as f32;
-            let out = env
-                .step_with_frames(&[a], &mut obs, |e| {
-                    if first.is_some() || k >= frames.len() {
-                        k += 1;
-                        return;
-                    }
-                    let want = frames[k].as_array().unwrap();
-                    if want.len() != e.vehicles().len() {
-                        first = Some(format!("frame {k}: {} vehicles vs {}", e.vehicles().len(), want.len()));
-                    }
-                    for (i, (v, w)) in e.vehicles().iter().zip(want).enumerate() {
-                        let w: Vec<f64> = w.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-                        let err = (v.position[0] - w[0]).abs().max((v.position[1] - w[1]).abs()).max((v.speed - w[3]).abs());
-                        if first.is_none() && (err > 1e-2 || (v.crashed as u8 as f64) != w[4]) {
-                            first = Some(format!(
-                                "frame {k} vehicle {i} (ego {}): rust ({:.5}, {:.5}, h {:.5}, v {:.5}, crashed {}, lane {}, target {}, yielding {:?}) vs python ({:.5}, {:.5}, h {:.5}, v {:.5}, crashed {})",
-                                e.ego_index(), v.position[0], v.position[1], v.heading(), v.speed, v.crashed, e.network().lane_name(v.lane), e.network().lane_name(v.target_lane), v.driver, w[0], w[1], w[2], w[3], w[4]
-                            ));
-                        }
-                    }
-                    k += 1;
-                })
-                .unwrap();
-            if out.terminated || out.truncated {
-                break;
-            }
-        }
-        if let Some(f) = first {
-            diverged += 1;
-            eprintln!("seed {seed}: {f}");
-        }
-    }
-    eprintln!("{diverged} of {} episodes diverge", episodes.len());
-}
-
-#[test]
-#[ignore]
-fn compare_resets() {
-    let text = std::fs::read_to_string("/tmp/hwref/resets.json").unwrap();
-    let py: Vec<Vec<Vec<serde_json::Value>>> = serde_json::from_str(&text).unwrap();
-    let summarise = |resets: &[Vec<(u8, f64, f64, bool)>]| {
-        let n = resets.len() as f64;
-        let count = resets.iter().map(|r| r.len() as f64 - 1.0).sum::<f64>() / n;
-        let mut per_lane = [0.0; 20];
-        let mut s_sum = [0.0; 20];
-        let mut speed = 0.0;
-        let mut m = 0.0;
-        for r in resets {
-            for &(lane, s, v, ego) in r {
-                if ego {
-                    continue;
-                }
-                per_lane[lane as usize] += 1.0 / n;
-                s_sum[lane as usize] += s;
-                speed += v;
-                m += 1.0;
-            }
-        }
-        let s_mean: Vec<String> = (0..20).map(|l| format!("{:.1}", s_sum[l] / (per_lane[l] * n).max(1.0))).collect();
-        let lanes: Vec<String> = per_lane.iter().map(|x| format!("{x:.3}")).collect();
-        format!("others {count:.3}, mean speed {:.3}\n  per lane {}\n  mean s {}", speed / m, lanes.join(" "), s_mean.join(" "))
-    };
-    let py: Vec<Vec<(u8, f64, f64, bool)>> = py
-        .iter()
-        .map(|r| r.iter().map(|v| (v[0].as_u64().unwrap() as u8, v[1].as_f64().unwrap(), v[2].as_f64().unwrap(), v[4].as_bool().unwrap())).collect())
-        .collect();
-    let mut env = Intersection::default();
-    let mut obs = obs_for(&env);
-    let rust: Vec<Vec<(u8, f64, f64, bool)>> = (0..py.len() as u64)
-        .map(|seed| {
-            env.reset(Some(seed), &mut obs);
-            env.vehicles().iter().map(|v| (v.lane, env.network().lane(v.lane).local_coordinates(v.position).0, v.speed, v.is_ego())).collect()
-        })
-        .collect();
-    eprintln!("python {}\nrust   {}", summarise(&py), summarise(&rust));
-}
-
-#[test]
-#[ignore]
-fn random_from_python_states() {
-    let text = std::fs::read_to_string("/tmp/hwref/states.json").unwrap();
-    let states: Vec<Vec<f64>> = serde_json::from_str(&text).unwrap();
+/// Replays episodes of highway-env (testdata/make_trace_b.py) from their reset states and
+/// returns one line per episode that departs from it: after every step, every vehicle's
+/// position and speed (within `tolerance`), crash flag, the reward and the flags.
+fn replay_trace_b(episodes: &[serde_json::Value], tolerance: f64) -> Vec<String> {
     let mut env = env_with("spawn_probability = 0");
     let mut obs = obs_for(&env);
-    let (mut crash, mut arrived, mut timeout) = (0.0, 0.0, 0.0);
-    for (k, s) in states.iter().enumerate() {
-        env.set_state(s, &mut obs).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(k as u64 ^ 0x5eed);
-        loop {
-            let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
-            if out.terminated || out.truncated {
-                crash += out.info.crashed as u8 as f64;
-                arrived += out.info.success as u8 as f64;
-                timeout += (out.truncated && !out.terminated) as u8 as f64;
+    let mut failures = Vec::new();
+    for ep in episodes {
+        let numbers = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+        env.set_state(&numbers(&ep["state"]), &mut obs).unwrap();
+        let seed = &ep["seed"];
+        let mut failure = None;
+        for (t, (a, want)) in ep["actions"].as_array().unwrap().iter().zip(ep["steps"].as_array().unwrap()).enumerate() {
+            let mut last_frame: Vec<[f64; 5]> = Vec::new();
+            let out = env
+                .step_with_frames(&[a.as_f64().unwrap() as f32], &mut obs, |e| {
+                    last_frame = e.vehicles().iter().map(|v| [v.position[0], v.position[1], v.heading(), v.speed, f64::from(u8::from(v.crashed))]).collect();
+                })
+                .unwrap();
+            let vehicles = want["vehicles"].as_array().unwrap();
+            if vehicles.len() != last_frame.len() {
+                failure = Some(format!("step {}: {} vehicles, highway-env {}", t + 1, last_frame.len(), vehicles.len()));
+            }
+            for (i, (got, w)) in last_frame.iter().zip(vehicles).enumerate() {
+                let w = numbers(w);
+                let error = (got[0] - w[0]).abs().max((got[1] - w[1]).abs()).max((got[3] - w[3]).abs());
+                if failure.is_none() && (error > tolerance || got[4] != w[4]) {
+                    failure = Some(format!("step {} vehicle {i}: x, y, v, crashed {:?} vs highway-env {:?}", t + 1, [got[0], got[1], got[3], got[4]], [w[0], w[1], w[3], w[4]]));
+                }
+            }
+            let flags = (out.terminated, out.truncated);
+            let want_flags = (want["terminated"].as_bool().unwrap(), want["truncated"].as_bool().unwrap());
+            if failure.is_none() && ((out.reward - want["reward"].as_f64().unwrap()).abs() > 1e-3 || flags != want_flags) {
+                failure = Some(format!("step {}: reward {} {flags:?} vs highway-env {} {want_flags:?}", t + 1, out.reward, want["reward"]));
+            }
+            if failure.is_some() || out.terminated || out.truncated {
                 break;
             }
         }
+        if let Some(f) = failure {
+            failures.push(format!("seed {seed}: {f}"));
+        }
     }
-    let n = states.len() as f64;
-    eprintln!("from python states: crash {:.3} arrived {:.3} timeout {:.3}", crash / n, arrived / n, timeout / n);
+    failures
+}
+
+#[test]
+fn trace_b_with_traffic_matches_highway_env() {
+    // 12 episodes of highway-env from its own reset states (5–9 vehicles), random actions
+    let json: serde_json::Value = serde_json::from_str(include_str!("testdata/trace_b.json")).unwrap();
+    let episodes = json["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 12);
+    let failures = replay_trace_b(episodes, 1e-3);
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// A longer trace from `testdata/make_trace_b.py N > FILE`: `TRACE_B=FILE cargo test --release
+/// -p shmrl-envs compare_trace_b_file -- --ignored --nocapture`. Measured on 400 episodes:
+/// 396 within 1e-3 m for the whole episode, 399 within 0.1 m; the one that departs does so
+/// where a right-of-way tie between two head-on cars is decided by the last bit of a heading.
+#[test]
+#[ignore]
+fn compare_trace_b_file() {
+    let path = std::env::var("TRACE_B").expect("TRACE_B: a file written by testdata/make_trace_b.py");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let episodes = json["episodes"].as_array().unwrap();
+    for tolerance in [1e-3, 1e-1] {
+        let failures = replay_trace_b(episodes, tolerance);
+        eprintln!("tolerance {tolerance}: {} of {} episodes depart", failures.len(), episodes.len());
+        for f in failures.iter().take(12) {
+            eprintln!("  {f}");
+        }
+    }
+}
+
+
+// ---------------------------------------------------------------------------------------------
+// Gymnasium semantics: seeding, state, truncation, action maps
+
+#[test]
+fn same_seed_same_episode_and_seeds_differ() {
+    let run = |seed: u64| {
+        let mut env = Intersection::default();
+        let mut obs = obs_for(&env);
+        env.reset(Some(seed), &mut obs);
+        let mut trace = vec![obs.clone()];
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..13 {
+            let out = env.step(&[rng.gen_range(0..3) as f32], &mut obs).unwrap();
+            trace.push(obs.clone());
+            trace.push(vec![out.reward as f32]);
+            if out.terminated || out.truncated {
+                break;
+            }
+        }
+        trace
+    };
+    assert_eq!(run(7), run(7));
+    assert_ne!(run(7)[0], run(8)[0]);
+    // reset(None) continues the stream: a second episode differs from the first
+    let mut env = Intersection::default();
+    let mut a = obs_for(&env);
+    let mut b = obs_for(&env);
+    env.reset(Some(3), &mut a);
+    env.reset(None, &mut b);
+    assert_ne!(a, b);
+}
+
+#[test]
+fn state_round_trip_continues_the_same_simulation() {
+    let mut env = env_with("spawn_probability = 0");
+    let mut obs = obs_for(&env);
+    env.reset(Some(11), &mut obs);
+    for _ in 0..2 {
+        env.step(&[1.0], &mut obs).unwrap();
+    }
+    let state = env.state();
+    assert_eq!(state.len(), STATE_HEADER_LEN + env.vehicles().len() * VEHICLE_STATE_LEN);
+    let mut copy = env_with("spawn_probability = 0");
+    let mut copy_obs = obs_for(&copy);
+    copy.set_state(&state, &mut copy_obs).unwrap();
+    assert_eq!(copy_obs, obs);
+    assert_eq!(copy.time(), 0, "set_state restarts the step counter");
+    for a in [0.0, 2.0, 1.0] {
+        let x = env.step(&[a], &mut obs).unwrap();
+        let y = copy.step(&[a], &mut copy_obs).unwrap();
+        for (p, q) in obs.iter().zip(&copy_obs) {
+            assert!((p - q).abs() < 1e-6, "{p} vs {q}");
+        }
+        assert!((x.reward - y.reward).abs() < 1e-9);
+    }
+    let e = copy.set_state(&state[..10], &mut copy_obs).err().unwrap().to_string();
+    assert!(e.contains("length 10"), "{e}");
+    let mut bad = state.clone();
+    bad[STATE_HEADER_LEN + 14] = 25.0;
+    let e = copy.set_state(&bad, &mut copy_obs).err().unwrap().to_string();
+    assert!(e.contains("target lane") && e.contains("25"), "{e}");
+}
+
+#[test]
+fn stopping_alone_truncates_at_the_duration() {
+    let mut env = env_with("spawn_probability = 0");
+    let mut obs = obs_for(&env);
+    env.set_state(&[20.0, 10.0, 9.0], &mut obs).unwrap();
+    for t in 1..=13 {
+        let out = env.step(&[0.0], &mut obs).unwrap();
+        assert!(!out.terminated && !out.info.crashed, "step {t}");
+        assert_eq!(out.truncated, t == 13, "step {t}");
+        if t >= 4 {
+            // stopped below the reward's speed range
+            assert_eq!(out.reward, 0.0);
+            assert!(value(&out.info, "speed") < 1.0);
+        }
+    }
+}
+
+#[test]
+fn five_action_map_moves_the_target_speed_by_name() {
+    let mut env = env_with("preset = \"five-action\"\nspawn_probability = 0");
+    let mut obs = obs_for(&env);
+    // 0 LANE_LEFT, 2 LANE_RIGHT and 3 FASTER act as IDLE at the top speed
+    let mut targets = Vec::new();
+    env.set_state(&[20.0, 10.0, 9.0], &mut obs).unwrap();
+    for a in [0.0, 2.0, 3.0, 1.0, 4.0, 4.0, 3.0] {
+        env.step(&[a], &mut obs).unwrap();
+        targets.push(env.ego().target_speed);
+    }
+    assert_eq!(targets, [9.0, 9.0, 9.0, 9.0, 4.5, 0.0, 4.5]);
+    let e = env.step(&[5.0], &mut obs).err().unwrap().to_string();
+    assert!(e.contains("0..=4") && e.contains("4 SLOWER"), "{e}");
+}
+
+#[test]
+fn reset_info_reports_the_start() {
+    let mut env = Intersection::default();
+    let mut obs = obs_for(&env);
+    let info = env.reset(Some(0), &mut obs);
+    assert_eq!(value(&info, "others_after_reset"), (env.vehicles().len() - 1) as f64);
+    let s = value(&info, "ego_start_s");
+    let lane = env.network().lane(Network::access_lane(0));
+    let (s_now, _) = lane.local_coordinates(env.ego().position);
+    assert!((s - s_now).abs() < 1e-9);
+    assert_eq!(value(&info, "speed"), 10.0);
+    assert!(!info.success && !info.crashed);
+    // nobody starts within 20 m of the ego
+    for (i, v) in env.vehicles().iter().enumerate() {
+        if i != env.ego_index() {
+            let d = ((v.position[0] - env.ego().position[0]).powi(2) + (v.position[1] - env.ego().position[1]).powi(2)).sqrt();
+            assert!(d >= 20.0, "vehicle {i} at {d} m");
+        }
+    }
 }

@@ -72,7 +72,9 @@ pub fn env_stage(ctx: &Ctx, report: &mut Report, procs: &mut Procs) -> Result<()
             Some(num(v, "steps_per_cpu_s")?),
             format!(
                 "{} intersection-v0 step",
-                v.get("impl").and_then(|s| s.as_str()).unwrap_or("highway-env")
+                v.get("impl")
+                    .and_then(|s| s.as_str())
+                    .unwrap_or("highway-env")
             ),
         ),
         Err(e) => {
@@ -99,7 +101,13 @@ pub fn env_stage(ctx: &Ctx, report: &mut Report, procs: &mut Procs) -> Result<()
             Err(_) => String::new(),
         }
     ));
-    report.push(Row::new(STAGE, rust_rate, "steps/CPU-s", &baseline, baseline_figure));
+    report.push(Row::new(
+        STAGE,
+        rust_rate,
+        "steps/CPU-s",
+        &baseline,
+        baseline_figure,
+    ));
     Ok(())
 }
 

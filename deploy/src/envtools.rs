@@ -245,7 +245,11 @@ pub fn rollout(
         for &s in &seeds {
             let info = env.reset(Some(s), &mut obs);
             for (sum, name) in sums.iter_mut().zip(shmrl_envs::intersection::RESET_VALUES) {
-                *sum += info.values.iter().find(|(n, _)| *n == name).map_or(0.0, |v| v.1);
+                *sum += info
+                    .values
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .map_or(0.0, |v| v.1);
             }
         }
         for (sum, name) in sums.iter().zip(shmrl_envs::intersection::RESET_VALUES) {
@@ -262,7 +266,13 @@ pub fn rollout(
 /// simulation frame (the reset's first, then `simulation_frequency / policy_frequency` per step)
 /// as `DIR/frame_NNNN.png`, and all of them as `DIR/episode.gif` at the simulation's rate.
 /// Returns a JSON summary (frames, steps, return, outcome, files).
-pub fn render(env_id: &str, params: &toml::Table, policy_spec: &str, seed: u64, out_dir: &Path) -> Result<Value> {
+pub fn render(
+    env_id: &str,
+    params: &toml::Table,
+    policy_spec: &str,
+    seed: u64,
+    out_dir: &Path,
+) -> Result<Value> {
     use shmrl_envs::intersection::{render as raster, Intersection, INTERSECTION_ID};
     if env_id != INTERSECTION_ID {
         bail!("--env {env_id:?}: render draws {INTERSECTION_ID:?} only");
@@ -276,8 +286,14 @@ pub fn render(env_id: &str, params: &toml::Table, policy_spec: &str, seed: u64, 
     let (width, height) = (renderer.width(), renderer.height());
     let palette: Vec<u8> = raster::PALETTE.iter().flatten().copied().collect();
     let gif_path = out_dir.join("episode.gif");
-    let gif_file = std::fs::File::create(&gif_path).with_context(|| format!("creating {}", gif_path.display()))?;
-    let mut gif = gif::Encoder::new(std::io::BufWriter::new(gif_file), width as u16, height as u16, &palette)?;
+    let gif_file = std::fs::File::create(&gif_path)
+        .with_context(|| format!("creating {}", gif_path.display()))?;
+    let mut gif = gif::Encoder::new(
+        std::io::BufWriter::new(gif_file),
+        width as u16,
+        height as u16,
+        &palette,
+    )?;
     gif.set_repeat(gif::Repeat::Infinite)?;
     // GIF delays are in 1/100 s
     let delay = (100.0 / env.config().simulation_frequency as f64).round() as u16;
@@ -286,12 +302,15 @@ pub fn render(env_id: &str, params: &toml::Table, policy_spec: &str, seed: u64, 
     let mut write_frame = |env: &Intersection, frames: &mut usize| -> Result<()> {
         renderer.render(env, &mut pixels);
         let path = out_dir.join(format!("frame_{:04}.png", *frames));
-        let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let file =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut png = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
         png.set_color(png::ColorType::Rgb);
         png.set_depth(png::BitDepth::Eight);
-        png.write_header()?.write_image_data(&raster::to_rgb(&pixels))?;
-        let mut frame = gif::Frame::from_indexed_pixels(width as u16, height as u16, pixels.clone(), None);
+        png.write_header()?
+            .write_image_data(&raster::to_rgb(&pixels))?;
+        let mut frame =
+            gif::Frame::from_indexed_pixels(width as u16, height as u16, pixels.clone(), None);
         frame.delay = delay;
         gif.write_frame(&frame)?;
         *frames += 1;
@@ -358,4 +377,143 @@ pub fn eval(target: &Path, episodes: usize, seed: Option<u64>) -> Result<Value> 
     out["env"] = json!(topology.env.id);
     out["updates"] = meta["updates"].clone();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(assignments: &[&str]) -> toml::Table {
+        env_params(
+            &assignments
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn render_writes_decodable_pngs_and_a_gif_with_one_frame_per_simulation_frame() {
+        let dir = std::env::temp_dir().join(format!("shmrl-render-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = params(&[
+            "duration=2",
+            "screen_width=160",
+            "screen_height=120",
+            "scaling=3",
+        ]);
+        let summary = render("intersection", &p, "idle", 5, &dir).unwrap();
+        let steps = summary["steps"].as_u64().unwrap() as usize;
+        let frames = summary["frames"].as_u64().unwrap() as usize;
+        assert!((1..=2).contains(&steps), "{summary}");
+        // the reset's frame, then 15 per step
+        assert_eq!(frames, 1 + 15 * steps);
+        let pngs: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".png"))
+            .collect();
+        assert_eq!(pngs.len(), frames);
+        for k in [0, frames - 1] {
+            let file = std::fs::File::open(dir.join(format!("frame_{k:04}.png"))).unwrap();
+            let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+                .read_info()
+                .unwrap();
+            let mut buf = vec![0; reader.output_buffer_size()];
+            let info = reader.next_frame(&mut buf).unwrap();
+            assert_eq!((info.width, info.height), (160, 120));
+            assert_eq!(info.color_type, png::ColorType::Rgb);
+            // the ego's green (palette entry 3) is in the picture
+            let rgb = &buf[..info.buffer_size()];
+            assert!(
+                rgb.chunks(3).any(|p| p == [50, 200, 0]),
+                "frame {k}: no ego pixel"
+            );
+        }
+        let mut options = gif::DecodeOptions::new();
+        options.set_color_output(gif::ColorOutput::Indexed);
+        let mut decoder = options
+            .read_info(std::fs::File::open(dir.join("episode.gif")).unwrap())
+            .unwrap();
+        assert_eq!((decoder.width(), decoder.height()), (160, 120));
+        let mut gif_frames = 0;
+        while let Some(frame) = decoder.read_next_frame().unwrap() {
+            assert_eq!(frame.delay, 7);
+            gif_frames += 1;
+        }
+        assert_eq!(gif_frames, frames);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn rollout_reports_the_intersection_rates() {
+        let out = rollout("intersection", &toml::Table::new(), "idle", 40, 0).unwrap();
+        for key in [
+            "episodes",
+            "mean_return",
+            "std_return",
+            "mean_length",
+            "success_rate",
+            "crash_rate",
+            "arrived_rate",
+            "timeout_rate",
+            "others_after_reset_mean",
+            "ego_start_s_mean",
+        ] {
+            assert!(out[key].is_number(), "{key} missing in {out}");
+        }
+        let rate = |k: &str| out[k].as_f64().unwrap();
+        assert_eq!(rate("arrived_rate"), rate("success_rate"));
+        // IDLE never times out: the ego arrives or crashes within 13 s
+        assert_eq!(rate("timeout_rate"), 0.0);
+        assert!(rate("crash_rate") + rate("arrived_rate") >= 1.0);
+        assert!((rate("ego_start_s_mean") - 65.0).abs() < 3.0);
+    }
+
+    #[test]
+    fn named_actions_follow_the_action_map() {
+        let three = shmrl_envs::make("intersection", &toml::Table::new()).unwrap();
+        let five = shmrl_envs::make("intersection", &params(&["preset=five-action"])).unwrap();
+        let act = |spec: &str, env: &dyn Env| {
+            let mut policy = make_policy(spec, env, 0).unwrap();
+            let mut a = [0.0f32];
+            policy.act(&[0.0; 105], 1, &mut a);
+            a[0]
+        };
+        assert_eq!(
+            [
+                act("slower", three.as_ref()),
+                act("idle", three.as_ref()),
+                act("faster", three.as_ref())
+            ],
+            [0.0, 1.0, 2.0]
+        );
+        assert_eq!(
+            [
+                act("slower", five.as_ref()),
+                act("idle", five.as_ref()),
+                act("faster", five.as_ref())
+            ],
+            [4.0, 1.0, 3.0]
+        );
+        // random discrete actions are integers in range, all of them drawn
+        let mut policy = make_policy("random", five.as_ref(), 1).unwrap();
+        let mut actions = [0.0f32; 200];
+        policy.act(&[0.0; 200 * 105], 200, &mut actions);
+        assert!(actions
+            .iter()
+            .all(|a| a.fract() == 0.0 && (0.0..5.0).contains(a)));
+        for k in 0..5 {
+            assert!(actions.contains(&(k as f32)));
+        }
+        let e = make_policy("idel", three.as_ref(), 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("slower, idle, faster"), "{e}");
+        // continuous envs have no named actions
+        let quad = shmrl_envs::make("quadrotor", &toml::Table::new()).unwrap();
+        assert!(make_policy("idle", quad.as_ref(), 0).is_err());
+    }
 }

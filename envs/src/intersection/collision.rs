@@ -17,7 +17,8 @@ pub fn polygon(v: &Vehicle) -> [[f64; 2]; 4] {
     let (hl, hw) = (LENGTH_M / 2.0, WIDTH_M / 2.0);
     let [c, s] = v.direction();
     let [x, y] = v.position;
-    [(-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw)].map(|(px, py)| [c * px - s * py + x, s * px + c * py + y])
+    [(-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw)]
+        .map(|(px, py)| [c * px - s * py + x, s * px + c * py + y])
 }
 
 /// The outcome of one pair's test.

@@ -236,7 +236,11 @@ impl Default for IntersectionConfig {
     }
 }
 
-fn config_error(field: &str, value: impl std::fmt::Display, expected: impl Into<String>) -> EnvError {
+fn config_error(
+    field: &str,
+    value: impl std::fmt::Display,
+    expected: impl Into<String>,
+) -> EnvError {
     EnvError::Config {
         field: field.to_string(),
         value: value.to_string(),
@@ -280,7 +284,13 @@ impl IntersectionConfig {
         let preset = match params.get("preset") {
             None => "default",
             Some(toml::Value::String(s)) => s.as_str(),
-            Some(v) => return Err(config_error("preset", v, format!("a string, one of {PRESETS:?}"))),
+            Some(v) => {
+                return Err(config_error(
+                    "preset",
+                    v,
+                    format!("a string, one of {PRESETS:?}"),
+                ))
+            }
         };
         let base = Self::preset(preset)?;
         let mut overrides = params.clone();
@@ -334,83 +344,188 @@ impl IntersectionConfig {
     pub fn validate(&self) -> Result<(), EnvError> {
         let o = &self.observation;
         if o.kind != "Kinematics" {
-            return Err(config_error("observation.type", format!("{:?}", o.kind), "\"Kinematics\" (the only observation ported)"));
+            return Err(config_error(
+                "observation.type",
+                format!("{:?}", o.kind),
+                "\"Kinematics\" (the only observation ported)",
+            ));
         }
         if !(1..=256).contains(&o.vehicles_count) {
-            return Err(config_error("observation.vehicles_count", o.vehicles_count, "an integer in 1..=256"));
+            return Err(config_error(
+                "observation.vehicles_count",
+                o.vehicles_count,
+                "an integer in 1..=256",
+            ));
         }
         if o.features.is_empty() {
-            return Err(config_error("observation.features", "[]", format!("a non-empty list of {}", Feature::names())));
+            return Err(config_error(
+                "observation.features",
+                "[]",
+                format!("a non-empty list of {}", Feature::names()),
+            ));
         }
         for (i, name) in o.features.iter().enumerate() {
             if Feature::from_name(name).is_none() {
-                return Err(config_error("observation.features", format!("{name:?}"), format!("one of {}", Feature::names())));
+                return Err(config_error(
+                    "observation.features",
+                    format!("{name:?}"),
+                    format!("one of {}", Feature::names()),
+                ));
             }
             if o.features[..i].contains(name) {
-                return Err(config_error("observation.features", format!("{name:?}"), "each feature at most once"));
+                return Err(config_error(
+                    "observation.features",
+                    format!("{name:?}"),
+                    "each feature at most once",
+                ));
             }
         }
         for (name, [lo, hi]) in &o.features_range {
             let field = format!("observation.features_range.{name}");
             if Feature::from_name(name).is_none() {
-                return Err(config_error(&field, format!("{name:?}"), format!("a feature name, one of {}", Feature::names())));
+                return Err(config_error(
+                    &field,
+                    format!("{name:?}"),
+                    format!("a feature name, one of {}", Feature::names()),
+                ));
             }
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                return Err(config_error(&field, format!("[{lo}, {hi}]"), "[lo, hi], finite, lo < hi"));
+                return Err(config_error(
+                    &field,
+                    format!("[{lo}, {hi}]"),
+                    "[lo, hi], finite, lo < hi",
+                ));
             }
         }
         if o.order != "sorted" && o.order != "shuffled" {
-            return Err(config_error("observation.order", format!("{:?}", o.order), "\"sorted\" or \"shuffled\""));
+            return Err(config_error(
+                "observation.order",
+                format!("{:?}", o.order),
+                "\"sorted\" or \"shuffled\"",
+            ));
         }
         let a = &self.action;
         if a.kind != "DiscreteMetaAction" {
-            return Err(config_error("action.type", format!("{:?}", a.kind), "\"DiscreteMetaAction\" (the only action type ported)"));
+            return Err(config_error(
+                "action.type",
+                format!("{:?}", a.kind),
+                "\"DiscreteMetaAction\" (the only action type ported)",
+            ));
         }
         if !a.longitudinal && !a.lateral {
-            return Err(config_error("action.longitudinal", false, "true, or action.lateral = true (at least one kind of action)"));
+            return Err(config_error(
+                "action.longitudinal",
+                false,
+                "true, or action.lateral = true (at least one kind of action)",
+            ));
         }
         let increasing = a.target_speeds.windows(2).all(|w| w[0] < w[1]);
-        if a.target_speeds.len() < 2 || !increasing || a.target_speeds.iter().any(|v| !v.is_finite()) {
-            return Err(config_error("action.target_speeds", format!("{:?}", a.target_speeds), "at least 2 finite, increasing speeds"));
+        if a.target_speeds.len() < 2
+            || !increasing
+            || a.target_speeds.iter().any(|v| !v.is_finite())
+        {
+            return Err(config_error(
+                "action.target_speeds",
+                format!("{:?}", a.target_speeds),
+                "at least 2 finite, increasing speeds",
+            ));
         }
         if !(2..=1000).contains(&self.simulation_frequency) {
-            return Err(config_error("simulation_frequency", self.simulation_frequency, "an integer in 2..=1000"));
+            return Err(config_error(
+                "simulation_frequency",
+                self.simulation_frequency,
+                "an integer in 2..=1000",
+            ));
         }
         if self.policy_frequency < 1 || self.policy_frequency > self.simulation_frequency {
-            return Err(config_error("policy_frequency", self.policy_frequency, format!("an integer in 1..={} (simulation_frequency)", self.simulation_frequency)));
+            return Err(config_error(
+                "policy_frequency",
+                self.policy_frequency,
+                format!(
+                    "an integer in 1..={} (simulation_frequency)",
+                    self.simulation_frequency
+                ),
+            ));
         }
         if self.other_vehicles_type != IDM_VEHICLE_TYPE {
-            return Err(config_error("other_vehicles_type", format!("{:?}", self.other_vehicles_type), format!("{IDM_VEHICLE_TYPE:?} (the only model ported)")));
+            return Err(config_error(
+                "other_vehicles_type",
+                format!("{:?}", self.other_vehicles_type),
+                format!("{IDM_VEHICLE_TYPE:?} (the only model ported)"),
+            ));
         }
         if !(16..=4096).contains(&self.screen_width) {
-            return Err(config_error("screen_width", self.screen_width, "an integer in 16..=4096 (px)"));
+            return Err(config_error(
+                "screen_width",
+                self.screen_width,
+                "an integer in 16..=4096 (px)",
+            ));
         }
         if !(16..=4096).contains(&self.screen_height) {
-            return Err(config_error("screen_height", self.screen_height, "an integer in 16..=4096 (px)"));
+            return Err(config_error(
+                "screen_height",
+                self.screen_height,
+                "an integer in 16..=4096 (px)",
+            ));
         }
         if self.centering_position.iter().any(|v| !v.is_finite()) {
-            return Err(config_error("centering_position", format!("{:?}", self.centering_position), "two finite fractions of the image"));
+            return Err(config_error(
+                "centering_position",
+                format!("{:?}", self.centering_position),
+                "two finite fractions of the image",
+            ));
         }
         if !(self.scaling.is_finite() && self.scaling > 0.0) {
-            return Err(config_error("scaling", self.scaling, "a finite number > 0 (px per m)"));
+            return Err(config_error(
+                "scaling",
+                self.scaling,
+                "a finite number > 0 (px per m)",
+            ));
         }
         if self.manual_control {
-            return Err(config_error("manual_control", true, "false (no manual control here)"));
+            return Err(config_error(
+                "manual_control",
+                true,
+                "false (no manual control here)",
+            ));
         }
         if self.duration < 1 {
-            return Err(config_error("duration", self.duration, "an integer ≥ 1 (policy steps)"));
+            return Err(config_error(
+                "duration",
+                self.duration,
+                "an integer ≥ 1 (policy steps)",
+            ));
         }
-        if self.destination_node().is_none() && !self.destination.is_empty() && self.destination != "random" {
-            return Err(config_error("destination", format!("{:?}", self.destination), "\"o0\", \"o1\", \"o2\", \"o3\", or \"\"/\"random\" (drawn from o1..o3 at reset)"));
+        if self.destination_node().is_none()
+            && !self.destination.is_empty()
+            && self.destination != "random"
+        {
+            return Err(config_error(
+                "destination",
+                format!("{:?}", self.destination),
+                "\"o0\", \"o1\", \"o2\", \"o3\", or \"\"/\"random\" (drawn from o1..o3 at reset)",
+            ));
         }
         if self.controlled_vehicles != 1 {
-            return Err(config_error("controlled_vehicles", self.controlled_vehicles, "1 (one ego vehicle)"));
+            return Err(config_error(
+                "controlled_vehicles",
+                self.controlled_vehicles,
+                "1 (one ego vehicle)",
+            ));
         }
         if self.initial_vehicle_count > 100 {
-            return Err(config_error("initial_vehicle_count", self.initial_vehicle_count, "an integer in 0..=100"));
+            return Err(config_error(
+                "initial_vehicle_count",
+                self.initial_vehicle_count,
+                "an integer in 0..=100",
+            ));
         }
         if !(0.0..=1.0).contains(&self.spawn_probability) {
-            return Err(config_error("spawn_probability", self.spawn_probability, "a probability in [0, 1]"));
+            return Err(config_error(
+                "spawn_probability",
+                self.spawn_probability,
+                "a probability in [0, 1]",
+            ));
         }
         for (field, v) in [
             ("collision_reward", self.collision_reward),
@@ -423,10 +538,18 @@ impl IntersectionConfig {
         }
         let [lo, hi] = self.reward_speed_range;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            return Err(config_error("reward_speed_range", format!("[{lo}, {hi}]"), "[lo, hi] (m/s), finite, lo < hi"));
+            return Err(config_error(
+                "reward_speed_range",
+                format!("[{lo}, {hi}]"),
+                "[lo, hi] (m/s), finite, lo < hi",
+            ));
         }
         if self.normalize_reward && self.collision_reward == self.arrived_reward {
-            return Err(config_error("normalize_reward", true, "false while collision_reward = arrived_reward (nothing to map from)"));
+            return Err(config_error(
+                "normalize_reward",
+                true,
+                "false while collision_reward = arrived_reward (nothing to map from)",
+            ));
         }
         Ok(())
     }
@@ -435,9 +558,15 @@ impl IntersectionConfig {
 /// Every leaf of a table as (dotted path, value).
 fn leaves(table: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
     for (k, v) in table {
-        let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
         match v {
-            toml::Value::Table(t) if !t.is_empty() && path != "observation.features_range" => leaves(t, &path, out),
+            toml::Value::Table(t) if !t.is_empty() && path != "observation.features_range" => {
+                leaves(t, &path, out)
+            }
             _ => out.push((path, v.clone())),
         }
     }
@@ -463,7 +592,10 @@ fn set_path(table: &mut toml::Table, path: &str, value: toml::Value) {
 }
 
 /// `base` with `overrides` merged over it; a failure names the key that fails on its own.
-fn parse_over(base: &IntersectionConfig, overrides: &toml::Table) -> Result<IntersectionConfig, EnvError> {
+fn parse_over(
+    base: &IntersectionConfig,
+    overrides: &toml::Table,
+) -> Result<IntersectionConfig, EnvError> {
     let base_table = match toml::Value::try_from(base) {
         Ok(toml::Value::Table(t)) => t,
         _ => unreachable!("the config serialises to a table"),

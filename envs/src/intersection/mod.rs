@@ -202,7 +202,7 @@ impl Intersection {
             self.vehicles[i] = v;
         }
         self.road_steps += 1;
-        if self.road_steps % self.regulation_period == 0 {
+        if self.road_steps.is_multiple_of(self.regulation_period) {
             regulation::enforce_road_rules(&self.net, &mut self.vehicles, &mut self.predictions);
         }
         for v in self.vehicles.iter_mut() {
@@ -212,7 +212,14 @@ impl Intersection {
     }
 
     /// highway-env `_spawn_vehicle`: one try to place a car on a random access lane.
-    fn spawn(&mut self, longitudinal: f64, position_deviation: f64, speed_deviation: f64, probability: f64, go_straight: bool) {
+    fn spawn(
+        &mut self,
+        longitudinal: f64,
+        position_deviation: f64,
+        speed_deviation: f64,
+        probability: f64,
+        go_straight: bool,
+    ) {
         if self.rng.gen::<f64>() > probability {
             return;
         }
@@ -256,7 +263,13 @@ impl Intersection {
         let lane = self.net.lane(Network::access_lane(0));
         let speeds = &self.config.action.target_speeds;
         let speed_index = vehicle::speed_to_index(speed, speeds);
-        let mut ego = Vehicle::new(&self.net, lane.position(s, 0.0), lane.heading_at(heading_s), speed, Driver::Ego { speed_index });
+        let mut ego = Vehicle::new(
+            &self.net,
+            lane.position(s, 0.0),
+            lane.heading_at(heading_s),
+            speed,
+            Driver::Ego { speed_index },
+        );
         ego.target_speed = speeds[speed_index];
         ego.plan_route_to(&self.net, destination);
         let speed_index = vehicle::speed_to_index(lane.speed_limit, speeds);
@@ -311,7 +324,9 @@ impl Intersection {
 
     fn reward(&self, t: &RewardTerms) -> f64 {
         let c = &self.config;
-        let mut r = c.collision_reward * t.collision + c.high_speed_reward * t.high_speed + c.arrived_reward * t.arrived;
+        let mut r = c.collision_reward * t.collision
+            + c.high_speed_reward * t.high_speed
+            + c.arrived_reward * t.arrived;
         if t.arrived > 0.0 {
             r = c.arrived_reward;
         }
@@ -340,29 +355,48 @@ impl Intersection {
     pub fn parse_action(&self, action: &[f32]) -> Result<MetaAction, EnvError> {
         let n = self.actions.len();
         let expected = || {
-            let names: Vec<String> = self.config.action_names().iter().enumerate().map(|(i, a)| format!("{i} {a}")).collect();
+            let names: Vec<String> = self
+                .config
+                .action_names()
+                .iter()
+                .enumerate()
+                .map(|(i, a)| format!("{i} {a}"))
+                .collect();
             format!("an integer in 0..={} ({})", n - 1, names.join(", "))
         };
         if action.len() != 1 {
-            return Err(EnvError::Action(format!("length {}, expected 1 (one integer-valued number: {})", action.len(), expected())));
+            return Err(EnvError::Action(format!(
+                "length {}, expected 1 (one integer-valued number: {})",
+                action.len(),
+                expected()
+            )));
         }
         check_finite(action)?;
         let a = action[0];
         if a.fract() != 0.0 || a < 0.0 || a >= n as f32 {
-            return Err(EnvError::Action(format!("value {a}, expected {}", expected())));
+            return Err(EnvError::Action(format!(
+                "value {a}, expected {}",
+                expected()
+            )));
         }
         Ok(self.actions[a as usize])
     }
 
     /// One policy step, calling `on_frame` after every simulation frame (for rendering).
-    pub fn step_with_frames(&mut self, action: &[f32], obs: &mut [f32], mut on_frame: impl FnMut(&Self)) -> Result<Step, EnvError> {
+    pub fn step_with_frames(
+        &mut self,
+        action: &[f32],
+        obs: &mut [f32],
+        mut on_frame: impl FnMut(&Self),
+    ) -> Result<Step, EnvError> {
         let meta = self.parse_action(action)?;
         self.time += 1;
         for f in 0..self.frames {
             self.frame((f == 0).then_some(meta));
             on_frame(self);
         }
-        self.observer.observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer
+            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
         let terms = self.reward_terms();
         let reward = self.reward(&terms);
         let offroad = self.config.offroad_terminal && terms.on_road == 0.0;
@@ -387,15 +421,21 @@ impl Intersection {
                 return true;
             }
             let lane = net.lane(v.lane);
-            !(Network::is_exit(v.lane) && lane.local_coordinates(v.position).0 >= lane.length - CLEAR_BEFORE_END_M)
+            !(Network::is_exit(v.lane)
+                && lane.local_coordinates(v.position).0 >= lane.length - CLEAR_BEFORE_END_M)
         });
-        self.ego = self.vehicles.iter().position(Vehicle::is_ego).expect("the ego stays");
+        self.ego = self
+            .vehicles
+            .iter()
+            .position(Vehicle::is_ego)
+            .expect("the ego stays");
     }
 
     fn reset_info(&self) -> Info {
         let mut info = self.info(&self.reward_terms());
         info.success = false;
-        info.values.push((RESET_VALUES[0], self.others_after_reset as f64));
+        info.values
+            .push((RESET_VALUES[0], self.others_after_reset as f64));
         info.values.push((RESET_VALUES[1], self.ego_start_s));
         info
     }
@@ -403,11 +443,15 @@ impl Intersection {
     /// Places the ego alone at `s` on (o0, ir0) with `speed` and `target_speed`.
     fn set_ego_alone(&mut self, s: f64, speed: f64, target_speed: f64) -> Result<(), EnvError> {
         if !(0.0..=road::ACCESS_LENGTH_M).contains(&s) {
-            return Err(EnvError::State(format!("ego s {s}, expected a position on the 100 m access lane, 0..=100")));
+            return Err(EnvError::State(format!(
+                "ego s {s}, expected a position on the 100 m access lane, 0..=100"
+            )));
         }
         let speeds = &self.config.action.target_speeds;
         let Some(speed_index) = speeds.iter().position(|&t| t == target_speed) else {
-            return Err(EnvError::State(format!("ego target speed {target_speed}, expected one of action.target_speeds {speeds:?}")));
+            return Err(EnvError::State(format!(
+                "ego target speed {target_speed}, expected one of action.target_speeds {speeds:?}"
+            )));
         };
         let destination = self.config.destination_node().unwrap_or(1);
         let mut ego = self.make_ego(s, s, speed, destination);
@@ -424,8 +468,10 @@ impl Intersection {
     fn set_full_state(&mut self, state: &[f64]) -> Result<(), EnvError> {
         let bad = |what: String| Err(EnvError::State(what));
         let count = state[1];
-        if count.fract() != 0.0 || count < 1.0 || count > 1000.0 {
-            return bad(format!("element 1 (vehicle count) is {count}, expected an integer in 1..=1000"));
+        if count.fract() != 0.0 || !(1.0..=1000.0).contains(&count) {
+            return bad(format!(
+                "element 1 (vehicle count) is {count}, expected an integer in 1..=1000"
+            ));
         }
         let count = count as usize;
         let expected_len = STATE_HEADER_LEN + count * VEHICLE_STATE_LEN;
@@ -435,7 +481,9 @@ impl Intersection {
         let integer = |i: usize, lo: f64, hi: f64, what: &str| -> Result<usize, EnvError> {
             let v = state[i];
             if v.fract() != 0.0 || v < lo || v > hi {
-                return Err(EnvError::State(format!("element {i} ({what}) is {v}, expected an integer in {lo}..={hi}")));
+                return Err(EnvError::State(format!(
+                    "element {i} ({what}) is {v}, expected an integer in {lo}..={hi}"
+                )));
             }
             Ok(v as usize)
         };
@@ -447,29 +495,61 @@ impl Intersection {
         for k in 0..count {
             let b = STATE_HEADER_LEN + k * VEHICLE_STATE_LEN;
             let r = &state[b..b + VEHICLE_STATE_LEN];
-            let flag = |i: usize, what: &str| integer(b + i, 0.0, 1.0, &format!("vehicle {k} {what}")).map(|v| v == 1);
-            let is_ego = integer(b + 11, 0.0, 1.0, &format!("vehicle {k} driver (0 ego, 1 IDM)"))? == 0;
+            let flag = |i: usize, what: &str| {
+                integer(b + i, 0.0, 1.0, &format!("vehicle {k} {what}")).map(|v| v == 1)
+            };
+            let is_ego = integer(
+                b + 11,
+                0.0,
+                1.0,
+                &format!("vehicle {k} driver (0 ego, 1 IDM)"),
+            )? == 0;
             if is_ego != (k == ego) {
                 return bad(format!("vehicle {k}: driver {}, but the ego index is {ego} (exactly one ego, at that index)", r[11]));
             }
             let driver = if is_ego {
-                let speed_index = integer(b + 12, 0.0, (speeds.len() - 1) as f64, &format!("vehicle {k} speed index"))?;
+                let speed_index = integer(
+                    b + 12,
+                    0.0,
+                    (speeds.len() - 1) as f64,
+                    &format!("vehicle {k} speed index"),
+                )?;
                 Driver::Ego { speed_index }
             } else {
-                if !(r[12] > 0.0) {
-                    return bad(format!("element {} (vehicle {k} IDM delta) is {}, expected a number > 0", b + 12, r[12]));
+                if r[12].is_nan() || r[12] <= 0.0 {
+                    return bad(format!(
+                        "element {} (vehicle {k} IDM delta) is {}, expected a number > 0",
+                        b + 12,
+                        r[12]
+                    ));
                 }
                 Driver::Idm {
                     delta: r[12],
                     yielding: flag(13, "yielding")?,
                 }
             };
-            let target_lane = integer(b + 14, 0.0, lane_max, &format!("vehicle {k} target lane"))? as LaneId;
-            let route_len = integer(b + 15, 1.0, MAX_ROUTE_LEN as f64, &format!("vehicle {k} route length"))?;
-            let route_head = integer(b + 16, 0.0, route_len as f64, &format!("vehicle {k} route head"))?;
+            let target_lane =
+                integer(b + 14, 0.0, lane_max, &format!("vehicle {k} target lane"))? as LaneId;
+            let route_len = integer(
+                b + 15,
+                1.0,
+                MAX_ROUTE_LEN as f64,
+                &format!("vehicle {k} route length"),
+            )?;
+            let route_head = integer(
+                b + 16,
+                0.0,
+                route_len as f64,
+                &format!("vehicle {k} route head"),
+            )?;
             let mut lanes = [0 as LaneId; MAX_ROUTE_LEN];
             for (i, lane) in lanes.iter_mut().enumerate().take(route_len) {
-                *lane = integer(b + 17 + i, 0.0, lane_max, &format!("vehicle {k} route lane {i}"))? as LaneId;
+                *lane = integer(
+                    b + 17 + i,
+                    0.0,
+                    lane_max,
+                    &format!("vehicle {k} route lane {i}"),
+                )? as LaneId;
             }
             let position = [r[0], r[1]];
             let mut v = Vehicle::new(&self.net, position, r[2], r[3], driver);
@@ -531,7 +611,8 @@ impl Env for Intersection {
         self.road_steps = 0;
         self.time = 0;
         self.populate();
-        self.observer.observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer
+            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
         self.reset_info()
     }
 
@@ -548,7 +629,11 @@ impl Env for Intersection {
     /// and heading. The step counter and the RNG are not part of the state.
     fn state(&self) -> Vec<f64> {
         let mut s = Vec::with_capacity(STATE_HEADER_LEN + self.vehicles.len() * VEHICLE_STATE_LEN);
-        s.extend([self.road_steps as f64, self.vehicles.len() as f64, self.ego as f64]);
+        s.extend([
+            self.road_steps as f64,
+            self.vehicles.len() as f64,
+            self.ego as f64,
+        ]);
         for v in &self.vehicles {
             let (driver, param, yielding) = match v.driver {
                 Driver::Ego { speed_index } => (0.0, speed_index as f64, false),
@@ -576,7 +661,11 @@ impl Env for Intersection {
                 f64::from(v.route.head),
             ]);
             for i in 0..MAX_ROUTE_LEN {
-                s.push(if i < v.route.len as usize { f64::from(v.route.lanes[i]) } else { -1.0 });
+                s.push(if i < v.route.len as usize {
+                    f64::from(v.route.lanes[i])
+                } else {
+                    -1.0
+                });
             }
         }
         s
@@ -588,7 +677,10 @@ impl Env for Intersection {
     /// restarts at 0.
     fn set_state(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError> {
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
-            return Err(EnvError::State(format!("element {i} is {}, expected a finite number", state[i])));
+            return Err(EnvError::State(format!(
+                "element {i} is {}, expected a finite number",
+                state[i]
+            )));
         }
         match state.len() {
             3 => self.set_ego_alone(state[0], state[1], state[2])?,
@@ -600,7 +692,8 @@ impl Env for Intersection {
             }
         }
         self.time = 0;
-        self.observer.observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer
+            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
         Ok(())
     }
 

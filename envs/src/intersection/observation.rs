@@ -80,8 +80,21 @@ impl Observer {
     }
 
     /// Writes the observation of the ego `vehicles[ego]` into `obs` (length [`Self::dim`]).
-    pub fn observe<R: Rng>(&mut self, net: &Network, vehicles: &[Vehicle], ego: usize, rng: &mut R, obs: &mut [f32]) {
-        assert_eq!(obs.len(), self.dim(), "intersection obs buffer has length {}, expected {}", obs.len(), self.dim());
+    pub fn observe<R: Rng>(
+        &mut self,
+        net: &Network,
+        vehicles: &[Vehicle],
+        ego: usize,
+        rng: &mut R,
+        obs: &mut [f32],
+    ) {
+        assert_eq!(
+            obs.len(),
+            self.dim(),
+            "intersection obs buffer has length {}, expected {}",
+            obs.len(),
+            self.dim()
+        );
         let me = &vehicles[ego];
         let lane = net.lane(me.lane);
         let s_ego = lane.local_coordinates(me.position).0;
@@ -90,7 +103,10 @@ impl Observer {
             if j == ego {
                 continue;
             }
-            let (dx, dy) = (v.position[0] - me.position[0], v.position[1] - me.position[1]);
+            let (dx, dy) = (
+                v.position[0] - me.position[0],
+                v.position[1] - me.position[1],
+            );
             if (dx * dx + dy * dy).sqrt() >= PERCEPTION_DISTANCE_M {
                 continue;
             }

@@ -45,9 +45,9 @@ impl Prediction {
         self.min = [f64::INFINITY; 2];
         self.max = [f64::NEG_INFINITY; 2];
         for (p, _) in &self.poses {
-            for k in 0..2 {
-                self.min[k] = self.min[k].min(p[k]);
-                self.max[k] = self.max[k].max(p[k]);
+            for ((lo, hi), x) in self.min.iter_mut().zip(self.max.iter_mut()).zip(p) {
+                *lo = lo.min(*x);
+                *hi = hi.max(*x);
             }
         }
     }

@@ -137,7 +137,8 @@ impl Renderer {
             }
             let src = wr as usize * self.world_size;
             let dst = row * self.width + (c0 - offset[0]) as usize;
-            out[dst..dst + (c1 - c0) as usize].copy_from_slice(&self.world[src + c0 as usize..src + c1 as usize]);
+            out[dst..dst + (c1 - c0) as usize]
+                .copy_from_slice(&self.world[src + c0 as usize..src + c1 as usize]);
         }
         // the image's pixel grid is the world map's, shifted by the rounded offset
         let to_pixel = |p: [f64; 2]| {
@@ -183,9 +184,10 @@ impl Renderer {
                 if u.abs() > hl + outline || w.abs() > hw + outline {
                     continue;
                 }
-                let colour = if u.abs() > hl || w.abs() > hw {
-                    OUTLINE
-                } else if v.crashed && ((u / hl - w / hw).abs() < 0.25 || (u / hl + w / hw).abs() < 0.25) {
+                let on_edge = u.abs() > hl || w.abs() > hw;
+                let on_cross =
+                    v.crashed && ((u / hl - w / hw).abs() < 0.25 || (u / hl + w / hw).abs() < 0.25);
+                let colour = if on_edge || on_cross {
                     OUTLINE
                 } else if u > 0.6 * hl {
                     front
@@ -211,7 +213,11 @@ fn road_pixel(net: &Network, grid: &LaneGrid, p: [f64; 2]) -> u8 {
         colour = ROAD;
         let types = line_types(Network::kind(id));
         for (side, line) in types.iter().enumerate() {
-            let at = if side == 0 { -LANE_WIDTH_M / 2.0 } else { LANE_WIDTH_M / 2.0 };
+            let at = if side == 0 {
+                -LANE_WIDTH_M / 2.0
+            } else {
+                LANE_WIDTH_M / 2.0
+            };
             let on_line = (lateral - at).abs() <= LINE_WIDTH_M;
             let drawn = match line {
                 Line::None => false,

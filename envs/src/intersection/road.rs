@@ -232,7 +232,9 @@ impl Lane {
                 start,
                 direction_lateral,
                 ..
-            } => (p[0] - start[0]) * direction_lateral[0] + (p[1] - start[1]) * direction_lateral[1],
+            } => {
+                (p[0] - start[0]) * direction_lateral[0] + (p[1] - start[1]) * direction_lateral[1]
+            }
             Geometry::Circular {
                 center,
                 radius,
@@ -368,10 +370,7 @@ impl Network {
             ));
             // left turn
             lanes.push(Lane::circular(
-                rot([
-                    -LEFT_TURN_RADIUS_M + w / 2.0,
-                    LEFT_TURN_RADIUS_M - w / 2.0,
-                ]),
+                rot([-LEFT_TURN_RADIUS_M + w / 2.0, LEFT_TURN_RADIUS_M - w / 2.0]),
                 LEFT_TURN_RADIUS_M,
                 angle,
                 angle + (-90.0) * (PI / 180.0),
@@ -576,7 +575,9 @@ impl LaneGrid {
                         let lipschitz = match lane.geometry {
                             Geometry::Straight { .. } => std::f64::consts::SQRT_2,
                             Geometry::Circular { center, radius, .. } => {
-                                let r = ((centre[0] - center[0]).powi(2) + (centre[1] - center[1]).powi(2)).sqrt();
+                                let r = ((centre[0] - center[0]).powi(2)
+                                    + (centre[1] - center[1]).powi(2))
+                                .sqrt();
                                 let r_min = r - half_diagonal;
                                 if r_min <= 0.1 {
                                     f64::INFINITY
@@ -621,6 +622,10 @@ impl LaneGrid {
 
     /// Mean number of candidates per cell (for tests and tuning).
     pub fn mean_candidates(&self) -> f64 {
-        self.masks.iter().map(|m| m.count_ones() as f64).sum::<f64>() / self.masks.len() as f64
+        self.masks
+            .iter()
+            .map(|m| m.count_ones() as f64)
+            .sum::<f64>()
+            / self.masks.len() as f64
     }
 }

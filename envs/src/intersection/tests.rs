@@ -32,7 +32,10 @@ fn value(info: &Info, name: &str) -> f64 {
 
 /// `framesA`: per frame `[x, y, heading, speed, steering, acceleration]`, 180 frames.
 fn trace_a() -> (Vec<[f64; 6]>, Vec<serde_json::Value>) {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/intersection_ego_alone_trace.json");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../shared/reference/intersection_ego_alone_trace.json"
+    );
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
     let json: serde_json::Value = serde_json::from_str(&text).unwrap();
     let frames = json["framesA"]
@@ -63,7 +66,14 @@ fn trace_a_ego_alone_matches_highway_env_frame_by_frame() {
         let out = env
             .step_with_frames(&[action], &mut obs, |e| {
                 let v = e.ego();
-                recorded.push([v.position[0], v.position[1], v.heading(), v.speed, v.steering(), v.acceleration]);
+                recorded.push([
+                    v.position[0],
+                    v.position[1],
+                    v.heading(),
+                    v.speed,
+                    v.steering(),
+                    v.acceleration,
+                ]);
             })
             .unwrap();
         outcomes.push(out);
@@ -75,18 +85,48 @@ fn trace_a_ego_alone_matches_highway_env_frame_by_frame() {
     let names = ["x", "y", "heading", "speed", "steering", "acceleration"];
     for (k, (got, want)) in recorded.iter().zip(&frames).enumerate() {
         for i in 0..6 {
-            assert!((got[i] - want[i]).abs() < 1e-3, "frame {k} {}: {} vs reference {}", names[i], got[i], want[i]);
+            assert!(
+                (got[i] - want[i]).abs() < 1e-3,
+                "frame {k} {}: {} vs reference {}",
+                names[i],
+                got[i],
+                want[i]
+            );
         }
     }
     for (k, (out, step)) in outcomes.iter().zip(&steps).enumerate() {
         let want = step["reward"].as_f64().unwrap();
-        assert!((out.reward - want).abs() < 1e-3, "step {} reward {} vs {want}", k + 1, out.reward);
-        assert_eq!(out.terminated, step["term"].as_bool().unwrap(), "step {} terminated", k + 1);
-        assert_eq!(out.truncated, step["trunc"].as_bool().unwrap(), "step {} truncated", k + 1);
-        assert_eq!(out.info.success, step["arrived"].as_bool().unwrap(), "step {} arrived", k + 1);
+        assert!(
+            (out.reward - want).abs() < 1e-3,
+            "step {} reward {} vs {want}",
+            k + 1,
+            out.reward
+        );
+        assert_eq!(
+            out.terminated,
+            step["term"].as_bool().unwrap(),
+            "step {} terminated",
+            k + 1
+        );
+        assert_eq!(
+            out.truncated,
+            step["trunc"].as_bool().unwrap(),
+            "step {} truncated",
+            k + 1
+        );
+        assert_eq!(
+            out.info.success,
+            step["arrived"].as_bool().unwrap(),
+            "step {} arrived",
+            k + 1
+        );
         assert!(!out.info.crashed);
         let speed = step["speed"].as_f64().unwrap();
-        assert!((value(&out.info, "speed") - speed).abs() < 1e-3, "step {} speed", k + 1);
+        assert!(
+            (value(&out.info, "speed") - speed).abs() < 1e-3,
+            "step {} speed",
+            k + 1
+        );
     }
     // arrives at step 12 at (-41.745, -1.996), on (il1, o1)
     let ego = env.ego();
@@ -101,7 +141,16 @@ fn trace_a_ego_alone_matches_highway_env_frame_by_frame() {
 fn idm_car(speed: f64, target: f64, s: f64) -> Vehicle {
     let net = Network::new();
     let lane = net.lane(Network::access_lane(0));
-    let mut v = Vehicle::new(&net, lane.position(s, 0.0), lane.heading_at(s), speed, Driver::Idm { delta: 4.0, yielding: false });
+    let mut v = Vehicle::new(
+        &net,
+        lane.position(s, 0.0),
+        lane.heading_at(s),
+        speed,
+        Driver::Idm {
+            delta: 4.0,
+            yielding: false,
+        },
+    );
     v.target_speed = target;
     v
 }
@@ -112,17 +161,29 @@ fn idm_spot_checks_match_the_reference() {
     let free = |v: f64, target: f64| idm_car(v, target, 20.0).idm_acceleration(&net, None);
     assert!(free(8.0, 8.0).abs() < 1e-9);
     assert!((free(5.0, 8.0) - 5.0845).abs() < 1e-4, "{}", free(5.0, 8.0));
-    assert!((free(8.0, 12.0) - 3.5424).abs() < 1e-4, "{}", free(8.0, 12.0));
+    assert!(
+        (free(8.0, 12.0) - 3.5424).abs() < 1e-4,
+        "{}",
+        free(8.0, 12.0)
+    );
     let behind = |v: f64, gap: f64, v_front: f64, target: f64| {
         let me = idm_car(v, target, 20.0);
         let front = idm_car(v_front, v_front, 20.0 + gap);
         me.idm_acceleration(&net, Some(&front))
     };
-    assert!((behind(8.0, 20.0, 8.0, 8.0) + 5.415).abs() < 1e-3, "{}", behind(8.0, 20.0, 8.0, 8.0));
+    assert!(
+        (behind(8.0, 20.0, 8.0, 8.0) + 5.415).abs() < 1e-3,
+        "{}",
+        behind(8.0, 20.0, 8.0, 8.0)
+    );
     let raw = behind(8.0, 20.0, 4.0, 8.0);
     assert!((raw + 7.778).abs() < 1e-3, "{raw}");
     // target 8, the spawn speed
-    assert!((behind(3.0, 30.0, 6.0, 8.0) - 5.1548).abs() < 1e-3, "{}", behind(3.0, 30.0, 6.0, 8.0));
+    assert!(
+        (behind(3.0, 30.0, 6.0, 8.0) - 5.1548).abs() < 1e-3,
+        "{}",
+        behind(3.0, 30.0, 6.0, 8.0)
+    );
 
     // in act(), the clip to ±6 and the front-vehicle search: a car 20 m ahead on the same lane
     let mut cars = vec![idm_car(8.0, 8.0, 20.0), idm_car(4.0, 4.0, 40.0)];
@@ -144,9 +205,15 @@ fn idm_spot_checks_match_the_reference() {
 fn lanes_have_the_reference_lengths_headings_and_priorities() {
     let net = Network::new();
     let expect = |name: &str, length: f64, priority: i32| {
-        let id = (0..LANE_COUNT as LaneId).find(|&l| net.lane_name(l) == name).unwrap_or_else(|| panic!("no lane {name}"));
+        let id = (0..LANE_COUNT as LaneId)
+            .find(|&l| net.lane_name(l) == name)
+            .unwrap_or_else(|| panic!("no lane {name}"));
         let lane = net.lane(id);
-        assert!((lane.length - length).abs() < 1e-3, "{name}: length {}", lane.length);
+        assert!(
+            (lane.length - length).abs() < 1e-3,
+            "{name}: length {}",
+            lane.length
+        );
         assert_eq!(lane.priority, priority, "{name}");
         lane
     };
@@ -171,7 +238,10 @@ fn lanes_have_the_reference_lengths_headings_and_priorities() {
     assert!((start[0] - 2.0).abs() < 1e-9 && (start[1] - 11.0).abs() < 1e-9);
     assert!((wrap_to_pi(left.heading_at(0.0)) + PI / 2.0).abs() < 1e-12);
     let end = left.position(left.length, 0.0);
-    assert!((end[0] + 11.0).abs() < 1e-9 && (end[1] + 2.0).abs() < 1e-9, "{end:?}");
+    assert!(
+        (end[0] + 11.0).abs() < 1e-9 && (end[1] + 2.0).abs() < 1e-9,
+        "{end:?}"
+    );
     assert!((wrap_to_pi(left.heading_at(left.length)).abs() - PI).abs() < 1e-9);
     // local coordinates invert position on both kinds
     for lane in [access, right, left] {
@@ -193,7 +263,10 @@ fn closest_lane_with_pruning_equals_the_plain_argmin() {
         for id in 0..LANE_COUNT as LaneId {
             let lane = net.lane(id);
             let (s, r) = lane.local_coordinates(p);
-            let d = r.abs() + (s - lane.length).max(0.0) + (-s).max(0.0) + wrap_to_pi(h - lane.heading_at(s)).abs();
+            let d = r.abs()
+                + (s - lane.length).max(0.0)
+                + (-s).max(0.0)
+                + wrap_to_pi(h - lane.heading_at(s)).abs();
             if d < best.0 {
                 best = (d, id);
             }
@@ -207,13 +280,20 @@ fn closest_lane_with_pruning_equals_the_plain_argmin() {
         // half the points near the lanes, where the candidates compete
         let p = if k % 2 == 0 {
             let lane = net.lane(rng.gen_range(0..LANE_COUNT as LaneId));
-            lane.position(rng.gen_range(-8.0..lane.length + 8.0), rng.gen_range(-6.0..6.0))
+            lane.position(
+                rng.gen_range(-8.0..lane.length + 8.0),
+                rng.gen_range(-6.0..6.0),
+            )
         } else {
             [rng.gen_range(-130.0..130.0), rng.gen_range(-130.0..130.0)]
         };
         let h = rng.gen_range(-4.0..4.0);
         let hint = rng.gen_range(0..LANE_COUNT as LaneId);
-        assert_eq!(net.closest_lane(p, h, hint), plain(p, h), "at {p:?}, heading {h}, hint {hint}");
+        assert_eq!(
+            net.closest_lane(p, h, hint),
+            plain(p, h),
+            "at {p:?}, heading {h}, hint {hint}"
+        );
     }
 }
 
@@ -238,10 +318,15 @@ fn ego_row_is_normalised_like_the_seed_0_example() {
     // reference: ego at (2, 39.27), heading −π/2, 10 m/s → [1, 0.02, 0.3927, 0, −0.5, 0, −1]
     let mut env = env_with("spawn_probability = 0\ninitial_vehicle_count = 0");
     let mut obs = obs_for(&env);
-    env.set_state(&[111.0 - 39.27, 10.0, 9.0], &mut obs).unwrap();
-    let want = [1.0, 0.02, 0.3927, 0.0, -0.5, 0.0, -1.0];
+    env.set_state(&[111.0 - 39.27, 10.0, 9.0], &mut obs)
+        .unwrap();
+    let want = [1.0, 0.02, 39.27 / 100.0, 0.0, -0.5, 0.0, -1.0];
     for (i, w) in want.iter().enumerate() {
-        assert!((obs[i] as f64 - w).abs() < 1e-5, "column {i}: {} vs {w}", obs[i]);
+        assert!(
+            (obs[i] as f64 - w).abs() < 1e-5,
+            "column {i}: {} vs {w}",
+            obs[i]
+        );
     }
     assert!(obs[7..].iter().all(|&v| v == 0.0), "no other rows");
     assert_eq!(obs.len(), 105);
@@ -271,7 +356,11 @@ fn observation_sorts_by_lane_distance_and_drops_cars_behind() {
     add(lane.position(80.0, 0.0), lane.heading_at(80.0));
     add(lane.position(41.0, 0.0), lane.heading_at(41.0));
     add(lane.position(39.0, 0.0), lane.heading_at(39.0));
-    let exit = net.lane((0..LANE_COUNT as LaneId).find(|&l| net.lane_name(l) == "(il0, o0)").unwrap());
+    let exit = net.lane(
+        (0..LANE_COUNT as LaneId)
+            .find(|&l| net.lane_name(l) == "(il0, o0)")
+            .unwrap(),
+    );
     let beside = exit.position(100.0 - 75.0, 0.0); // (−2, 36): lane distance 75 − 50 = 25
     add(beside, exit.heading_at(25.0));
     env.set_state(&state, &mut obs).unwrap();
@@ -279,9 +368,16 @@ fn observation_sorts_by_lane_distance_and_drops_cars_behind() {
     // ego s 50 (y 61); sorted by |Δs|: 9 (y 70), 25 (the exit-lane car at (−2, 36), whose s on
     // the ego's lane is 111 − 36 = 75), 30 (y 31)
     assert!((row(1)[2] as f64 - 0.70).abs() < 1e-6, "{:?}", row(1));
-    assert!((row(2)[2] as f64 - 0.36).abs() < 1e-6 && (row(2)[1] as f64 + 0.02).abs() < 1e-6, "{:?}", row(2));
+    assert!(
+        (row(2)[2] as f64 - 0.36).abs() < 1e-6 && (row(2)[1] as f64 + 0.02).abs() < 1e-6,
+        "{:?}",
+        row(2)
+    );
     assert!((row(3)[2] as f64 - 0.31).abs() < 1e-6, "{:?}", row(3));
-    assert!(row(4).iter().all(|&v| v == 0.0), "the car 11 m behind is not observed");
+    assert!(
+        row(4).iter().all(|&v| v == 0.0),
+        "the car 11 m behind is not observed"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -289,19 +385,36 @@ fn observation_sorts_by_lane_distance_and_drops_cars_behind() {
 
 #[test]
 fn config_errors_name_the_field() {
-    let err = |text: &str| Intersection::from_table(&table(text)).err().unwrap().to_string();
+    let err = |text: &str| {
+        Intersection::from_table(&table(text))
+            .err()
+            .unwrap()
+            .to_string()
+    };
     let e = err("spawn_probability = 1.5");
-    assert!(e.contains("`spawn_probability`") && e.contains("1.5"), "{e}");
+    assert!(
+        e.contains("`spawn_probability`") && e.contains("1.5"),
+        "{e}"
+    );
     let e = err("duraton = 3");
     assert!(e.contains("`duraton`") && e.contains("known field"), "{e}");
     let e = err("[observation]\nvehicles_count = 0");
-    assert!(e.contains("`observation.vehicles_count`") && e.contains('0'), "{e}");
+    assert!(
+        e.contains("`observation.vehicles_count`") && e.contains('0'),
+        "{e}"
+    );
     let e = err("[observation]\nfeatures = [\"x\", \"speed\"]");
-    assert!(e.contains("`observation.features`") && e.contains("speed"), "{e}");
+    assert!(
+        e.contains("`observation.features`") && e.contains("speed"),
+        "{e}"
+    );
     let e = err("[action]\ntarget_speeds = [9, 4.5]");
     assert!(e.contains("`action.target_speeds`"), "{e}");
     let e = err("[action]\ntype = \"ContinuousAction\"");
-    assert!(e.contains("`action.type`") && e.contains("ContinuousAction"), "{e}");
+    assert!(
+        e.contains("`action.type`") && e.contains("ContinuousAction"),
+        "{e}"
+    );
     let e = err("reward_speed_range = [9, 7]");
     assert!(e.contains("`reward_speed_range`"), "{e}");
     let e = err("duration = \"long\"");
@@ -320,9 +433,15 @@ fn config_errors_name_the_field() {
 fn presets_and_keys() {
     let five = env_with("preset = \"five-action\"");
     assert_eq!(five.action_space(), Space::Discrete(5));
-    assert_eq!(five.action_names(), ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]);
+    assert_eq!(
+        five.action_names(),
+        ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]
+    );
     let c = five.config();
-    assert_eq!((c.collision_reward, c.high_speed_reward, c.arrived_reward), (-10.0, 2.0, 5.0));
+    assert_eq!(
+        (c.collision_reward, c.high_speed_reward, c.arrived_reward),
+        (-10.0, 2.0, 5.0)
+    );
     assert_eq!(c.reward_speed_range, [7.0, 9.0]);
     // keys override the preset
     let five = env_with("preset = \"five-action\"\narrived_reward = 3");
@@ -337,7 +456,8 @@ fn presets_and_keys() {
     assert_eq!(d.max_episode_steps(), 13);
     let built = crate::make("intersection", &toml::Table::new()).unwrap();
     assert_eq!(built.id(), "intersection");
-    let small = env_with("[observation]\nvehicles_count = 5\nfeatures = [\"presence\", \"x\", \"y\"]");
+    let small =
+        env_with("[observation]\nvehicles_count = 5\nfeatures = [\"presence\", \"x\", \"y\"]");
     assert_eq!(small.observation_space().dim(), 15);
 }
 
@@ -350,7 +470,10 @@ fn actions_must_be_integers_in_range() {
         assert!(e.contains("expected"), "{e}");
     }
     let e = env.step(&[2.5], &mut obs).err().unwrap().to_string();
-    assert!(e.contains("2.5") && e.contains("0..=2") && e.contains("FASTER"), "{e}");
+    assert!(
+        e.contains("2.5") && e.contains("0..=2") && e.contains("FASTER"),
+        "{e}"
+    );
     let e = env.step(&[1.0, 1.0], &mut obs).err().unwrap().to_string();
     assert!(e.contains("length 2"), "{e}");
     assert!(env.step(&[2.0], &mut obs).is_ok());
@@ -372,11 +495,17 @@ struct Stats {
 }
 
 /// Episodes seeded `first_seed..`; `policy(step, rng)` picks the action.
-fn run_episodes(config: &str, episodes: usize, first_seed: u64, mut policy: impl FnMut(&mut ChaCha8Rng) -> f32) -> Stats {
+fn run_episodes(
+    config: &str,
+    episodes: usize,
+    first_seed: u64,
+    mut policy: impl FnMut(&mut ChaCha8Rng) -> f32,
+) -> Stats {
     let mut env = env_with(config);
     let mut obs = obs_for(&env);
     let mut returns = Vec::with_capacity(episodes);
-    let (mut length, mut crash, mut arrived, mut timeout, mut others, mut start_s) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut length, mut crash, mut arrived, mut timeout, mut others, mut start_s) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for k in 0..episodes {
         let seed = first_seed + k as u64;
         let info = env.reset(Some(seed), &mut obs);
@@ -426,12 +555,52 @@ struct Target {
 
 /// reference/intersection.md "Statistical targets": highway-env 1.12.1, default config, seeds
 /// 0..99.
-const REFERENCE_RANDOM: Target = Target { source: "reference table", episodes: 100.0, return_mean: 1.027, return_std: 3.227, length_mean: 10.45, length_std: 3.13, crash: 0.40, arrived: 0.12, timeout: 0.48 };
-const REFERENCE_IDLE: Target = Target { source: "reference table", episodes: 100.0, return_mean: 4.568, return_std: 4.906, length_mean: 7.37, length_std: 2.06, crash: 0.49, arrived: 0.52, timeout: 0.00 };
+const REFERENCE_RANDOM: Target = Target {
+    source: "reference table",
+    episodes: 100.0,
+    return_mean: 1.027,
+    return_std: 3.227,
+    length_mean: 10.45,
+    length_std: 3.13,
+    crash: 0.40,
+    arrived: 0.12,
+    timeout: 0.48,
+};
+const REFERENCE_IDLE: Target = Target {
+    source: "reference table",
+    episodes: 100.0,
+    return_mean: 4.568,
+    return_std: 4.906,
+    length_mean: 7.37,
+    length_std: 2.06,
+    crash: 0.49,
+    arrived: 0.52,
+    timeout: 0.00,
+};
 /// highway-env 1.12.1 measured the same way on seeds 0..999 (uniform random actions from
 /// `numpy.random.default_rng(12345)`), for tighter bounds than 100 episodes allow.
-const HIGHWAY_ENV_RANDOM_1000: Target = Target { source: "highway-env, 1000 episodes", episodes: 1000.0, return_mean: 1.346, return_std: 3.600, length_mean: 10.111, length_std: 3.124, crash: 0.430, arrived: 0.163, timeout: 0.407 };
-const HIGHWAY_ENV_IDLE_1000: Target = Target { source: "highway-env, 1000 episodes", episodes: 1000.0, return_mean: 4.374, return_std: 4.838, length_mean: 7.313, length_std: 2.017, crash: 0.511, arrived: 0.495, timeout: 0.0 };
+const HIGHWAY_ENV_RANDOM_1000: Target = Target {
+    source: "highway-env, 1000 episodes",
+    episodes: 1000.0,
+    return_mean: 1.346,
+    return_std: 3.600,
+    length_mean: 10.111,
+    length_std: 3.124,
+    crash: 0.430,
+    arrived: 0.163,
+    timeout: 0.407,
+};
+const HIGHWAY_ENV_IDLE_1000: Target = Target {
+    source: "highway-env, 1000 episodes",
+    episodes: 1000.0,
+    return_mean: 4.374,
+    return_std: 4.838,
+    length_mean: 7.313,
+    length_std: 2.017,
+    crash: 0.511,
+    arrived: 0.495,
+    timeout: 0.0,
+};
 
 /// Checks `got` (n episodes) against `want`. Each bound is 3.5 σ of the difference of two
 /// independent estimates: σ² = v/n_want + v/n_got, with v = p(1 − p) for a rate (binomial, at
@@ -444,16 +613,37 @@ fn check_statistics(policy: &str, got: &Stats, want: &Target) -> Vec<String> {
     let mut failures = Vec::new();
     let mut check = |name: &str, value: f64, target: f64, variance: f64| {
         let sigma = (variance / want.episodes + variance / n).sqrt();
-        let bound = if variance == 0.0 { 3.0 / want.episodes } else { 3.5 * sigma };
-        let line = format!("{policy} {name}: {value:.3} vs {target:.3} ({}), bound ±{bound:.3}", want.source);
+        let bound = if variance == 0.0 {
+            3.0 / want.episodes
+        } else {
+            3.5 * sigma
+        };
+        let line = format!(
+            "{policy} {name}: {value:.3} vs {target:.3} ({}), bound ±{bound:.3}",
+            want.source
+        );
         eprintln!("{line}");
         if (value - target).abs() > bound {
             failures.push(line);
         }
     };
-    check("return mean", got.mean_return, want.return_mean, want.return_std.powi(2));
-    check("length mean", got.mean_length, want.length_mean, want.length_std.powi(2));
-    for (name, value, p) in [("crash rate", got.crash, want.crash), ("arrived rate", got.arrived, want.arrived), ("timeout rate", got.timeout, want.timeout)] {
+    check(
+        "return mean",
+        got.mean_return,
+        want.return_mean,
+        want.return_std.powi(2),
+    );
+    check(
+        "length mean",
+        got.mean_length,
+        want.length_mean,
+        want.length_std.powi(2),
+    );
+    for (name, value, p) in [
+        ("crash rate", got.crash, want.crash),
+        ("arrived rate", got.arrived, want.arrived),
+        ("timeout rate", got.timeout, want.timeout),
+    ] {
         check(name, value, p, p * (1.0 - p));
     }
     failures
@@ -467,7 +657,10 @@ fn random_and_idle_policies_match_highway_env_statistics() {
     // always FASTER is always IDLE here: the ego starts at the top target speed
     let faster = run_episodes("", 200, 0, |_| 2.0);
     let idle_200 = run_episodes("", 200, 0, |_| 1.0);
-    assert_eq!((faster.mean_return, faster.mean_length), (idle_200.mean_return, idle_200.mean_length));
+    assert_eq!(
+        (faster.mean_return, faster.mean_length),
+        (idle_200.mean_return, idle_200.mean_length)
+    );
     let mut failures = Vec::new();
     for target in [&REFERENCE_RANDOM, &HIGHWAY_ENV_RANDOM_1000] {
         failures.extend(check_statistics("random", &random, target));
@@ -478,8 +671,16 @@ fn random_and_idle_policies_match_highway_env_statistics() {
     assert!(failures.is_empty(), "{failures:#?}");
     // the reset draws: 9 tries at p = 0.6 less rejections and the 20 m clearance, ego s ~ N(65, 5)
     // (highway-env, 1000 resets: 4.614 others)
-    assert!((idle.others_after_reset - 4.614).abs() < 0.15, "{}", idle.others_after_reset);
-    assert!((idle.ego_start_s - 65.0).abs() < 3.5 * 5.0 / (episodes as f64).sqrt(), "{}", idle.ego_start_s);
+    assert!(
+        (idle.others_after_reset - 4.614).abs() < 0.15,
+        "{}",
+        idle.others_after_reset
+    );
+    assert!(
+        (idle.ego_start_s - 65.0).abs() < 3.5 * 5.0 / (episodes as f64).sqrt(),
+        "{}",
+        idle.ego_start_s
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -499,8 +700,15 @@ fn render_draws_road_and_vehicles_in_the_palette() {
     // the ego (5 × 2 m at 7.15 px/m ≈ 511 px, partly its darker front) sits at (300, 360)
     let ego_pixels = count(3) + count(8);
     assert!((350..700).contains(&ego_pixels), "{ego_pixels}");
-    assert_eq!(frame[360 * 600 + 300], 3, "ego body at the centring position");
-    assert!(count(1) > 20_000 && count(2) > 1_000, "road and lines drawn");
+    assert_eq!(
+        frame[360 * 600 + 300],
+        3,
+        "ego body at the centring position"
+    );
+    assert!(
+        count(1) > 20_000 && count(2) > 1_000,
+        "road and lines drawn"
+    );
     // a crashed ego turns red
     let mut state = env.state();
     state[STATE_HEADER_LEN + env.ego_index() * VEHICLE_STATE_LEN + 7] = 1.0;
@@ -508,7 +716,10 @@ fn render_draws_road_and_vehicles_in_the_palette() {
     renderer.render(&env, &mut frame);
     let red = frame.iter().filter(|&&c| c == 6).count();
     assert!(red > 150, "{red}");
-    assert!(frame.iter().filter(|&&c| c == 8).count() > 50, "the crashed ego keeps its front");
+    assert!(
+        frame.iter().filter(|&&c| c == 8).count() > 50,
+        "the crashed ego keeps its front"
+    );
     assert_eq!(frame.iter().filter(|&&c| c == 3).count(), 0);
     assert_eq!(render::to_rgb(&frame[..2]).len(), 6);
 }
@@ -521,32 +732,80 @@ fn replay_trace_b(episodes: &[serde_json::Value], tolerance: f64) -> Vec<String>
     let mut obs = obs_for(&env);
     let mut failures = Vec::new();
     for ep in episodes {
-        let numbers = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+        let numbers = |v: &serde_json::Value| -> Vec<f64> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        };
         env.set_state(&numbers(&ep["state"]), &mut obs).unwrap();
         let seed = &ep["seed"];
         let mut failure = None;
-        for (t, (a, want)) in ep["actions"].as_array().unwrap().iter().zip(ep["steps"].as_array().unwrap()).enumerate() {
+        for (t, (a, want)) in ep["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(ep["steps"].as_array().unwrap())
+            .enumerate()
+        {
             let mut last_frame: Vec<[f64; 5]> = Vec::new();
             let out = env
                 .step_with_frames(&[a.as_f64().unwrap() as f32], &mut obs, |e| {
-                    last_frame = e.vehicles().iter().map(|v| [v.position[0], v.position[1], v.heading(), v.speed, f64::from(u8::from(v.crashed))]).collect();
+                    last_frame = e
+                        .vehicles()
+                        .iter()
+                        .map(|v| {
+                            [
+                                v.position[0],
+                                v.position[1],
+                                v.heading(),
+                                v.speed,
+                                f64::from(u8::from(v.crashed)),
+                            ]
+                        })
+                        .collect();
                 })
                 .unwrap();
             let vehicles = want["vehicles"].as_array().unwrap();
             if vehicles.len() != last_frame.len() {
-                failure = Some(format!("step {}: {} vehicles, highway-env {}", t + 1, last_frame.len(), vehicles.len()));
+                failure = Some(format!(
+                    "step {}: {} vehicles, highway-env {}",
+                    t + 1,
+                    last_frame.len(),
+                    vehicles.len()
+                ));
             }
             for (i, (got, w)) in last_frame.iter().zip(vehicles).enumerate() {
                 let w = numbers(w);
-                let error = (got[0] - w[0]).abs().max((got[1] - w[1]).abs()).max((got[3] - w[3]).abs());
+                let error = (got[0] - w[0])
+                    .abs()
+                    .max((got[1] - w[1]).abs())
+                    .max((got[3] - w[3]).abs());
                 if failure.is_none() && (error > tolerance || got[4] != w[4]) {
-                    failure = Some(format!("step {} vehicle {i}: x, y, v, crashed {:?} vs highway-env {:?}", t + 1, [got[0], got[1], got[3], got[4]], [w[0], w[1], w[3], w[4]]));
+                    failure = Some(format!(
+                        "step {} vehicle {i}: x, y, v, crashed {:?} vs highway-env {:?}",
+                        t + 1,
+                        [got[0], got[1], got[3], got[4]],
+                        [w[0], w[1], w[3], w[4]]
+                    ));
                 }
             }
             let flags = (out.terminated, out.truncated);
-            let want_flags = (want["terminated"].as_bool().unwrap(), want["truncated"].as_bool().unwrap());
-            if failure.is_none() && ((out.reward - want["reward"].as_f64().unwrap()).abs() > 1e-3 || flags != want_flags) {
-                failure = Some(format!("step {}: reward {} {flags:?} vs highway-env {} {want_flags:?}", t + 1, out.reward, want["reward"]));
+            let want_flags = (
+                want["terminated"].as_bool().unwrap(),
+                want["truncated"].as_bool().unwrap(),
+            );
+            if failure.is_none()
+                && ((out.reward - want["reward"].as_f64().unwrap()).abs() > 1e-3
+                    || flags != want_flags)
+            {
+                failure = Some(format!(
+                    "step {}: reward {} {flags:?} vs highway-env {} {want_flags:?}",
+                    t + 1,
+                    out.reward,
+                    want["reward"]
+                ));
             }
             if failure.is_some() || out.terminated || out.truncated {
                 break;
@@ -562,7 +821,8 @@ fn replay_trace_b(episodes: &[serde_json::Value], tolerance: f64) -> Vec<String>
 #[test]
 fn trace_b_with_traffic_matches_highway_env() {
     // 12 episodes of highway-env from its own reset states (5–9 vehicles), random actions
-    let json: serde_json::Value = serde_json::from_str(include_str!("testdata/trace_b.json")).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(include_str!("testdata/trace_b.json")).unwrap();
     let episodes = json["episodes"].as_array().unwrap();
     assert_eq!(episodes.len(), 12);
     let failures = replay_trace_b(episodes, 1e-3);
@@ -576,18 +836,23 @@ fn trace_b_with_traffic_matches_highway_env() {
 #[test]
 #[ignore]
 fn compare_trace_b_file() {
-    let path = std::env::var("TRACE_B").expect("TRACE_B: a file written by testdata/make_trace_b.py");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let path =
+        std::env::var("TRACE_B").expect("TRACE_B: a file written by testdata/make_trace_b.py");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let episodes = json["episodes"].as_array().unwrap();
     for tolerance in [1e-3, 1e-1] {
         let failures = replay_trace_b(episodes, tolerance);
-        eprintln!("tolerance {tolerance}: {} of {} episodes depart", failures.len(), episodes.len());
+        eprintln!(
+            "tolerance {tolerance}: {} of {} episodes depart",
+            failures.len(),
+            episodes.len()
+        );
         for f in failures.iter().take(12) {
             eprintln!("  {f}");
         }
     }
 }
-
 
 // ---------------------------------------------------------------------------------------------
 // Gymnasium semantics: seeding, state, truncation, action maps
@@ -630,7 +895,10 @@ fn state_round_trip_continues_the_same_simulation() {
         env.step(&[1.0], &mut obs).unwrap();
     }
     let state = env.state();
-    assert_eq!(state.len(), STATE_HEADER_LEN + env.vehicles().len() * VEHICLE_STATE_LEN);
+    assert_eq!(
+        state.len(),
+        STATE_HEADER_LEN + env.vehicles().len() * VEHICLE_STATE_LEN
+    );
     let mut copy = env_with("spawn_probability = 0");
     let mut copy_obs = obs_for(&copy);
     copy.set_state(&state, &mut copy_obs).unwrap();
@@ -644,11 +912,19 @@ fn state_round_trip_continues_the_same_simulation() {
         }
         assert!((x.reward - y.reward).abs() < 1e-9);
     }
-    let e = copy.set_state(&state[..10], &mut copy_obs).err().unwrap().to_string();
+    let e = copy
+        .set_state(&state[..10], &mut copy_obs)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("length 10"), "{e}");
     let mut bad = state.clone();
     bad[STATE_HEADER_LEN + 14] = 25.0;
-    let e = copy.set_state(&bad, &mut copy_obs).err().unwrap().to_string();
+    let e = copy
+        .set_state(&bad, &mut copy_obs)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("target lane") && e.contains("25"), "{e}");
 }
 
@@ -690,7 +966,10 @@ fn reset_info_reports_the_start() {
     let mut env = Intersection::default();
     let mut obs = obs_for(&env);
     let info = env.reset(Some(0), &mut obs);
-    assert_eq!(value(&info, "others_after_reset"), (env.vehicles().len() - 1) as f64);
+    assert_eq!(
+        value(&info, "others_after_reset"),
+        (env.vehicles().len() - 1) as f64
+    );
     let s = value(&info, "ego_start_s");
     let lane = env.network().lane(Network::access_lane(0));
     let (s_now, _) = lane.local_coordinates(env.ego().position);
@@ -700,7 +979,9 @@ fn reset_info_reports_the_start() {
     // nobody starts within 20 m of the ego
     for (i, v) in env.vehicles().iter().enumerate() {
         if i != env.ego_index() {
-            let d = ((v.position[0] - env.ego().position[0]).powi(2) + (v.position[1] - env.ego().position[1]).powi(2)).sqrt();
+            let d = ((v.position[0] - env.ego().position[0]).powi(2)
+                + (v.position[1] - env.ego().position[1]).powi(2))
+            .sqrt();
             assert!(d >= 20.0, "vehicle {i} at {d} m");
         }
     }

@@ -5,7 +5,9 @@
 
 use std::f64::consts::PI;
 
-use super::road::{not_zero, wrap_to_pi, LaneId, Network, NodeId, LANE_VEHICLE_LENGTH_M, MAX_ROUTE_LEN};
+use super::road::{
+    not_zero, wrap_to_pi, LaneId, Network, NodeId, LANE_VEHICLE_LENGTH_M, MAX_ROUTE_LEN,
+};
 
 /// highway-env `Vehicle.LENGTH`, `Vehicle.WIDTH`.
 pub const LENGTH_M: f64 = 5.0;
@@ -124,7 +126,13 @@ pub struct Vehicle {
 impl Vehicle {
     /// A vehicle on its closest lane, following it, with `target_speed = speed`
     /// (`ControlledVehicle.__init__`) and a route of that lane alone.
-    pub fn new(net: &Network, position: [f64; 2], heading: f64, speed: f64, driver: Driver) -> Vehicle {
+    pub fn new(
+        net: &Network,
+        position: [f64; 2],
+        heading: f64,
+        speed: f64,
+        driver: Driver,
+    ) -> Vehicle {
         let lane = net.closest_lane(position, heading, 0);
         let (sin, cos) = heading.sin_cos();
         Vehicle {
@@ -237,7 +245,9 @@ impl Vehicle {
         // one division by the speed serves both conversions
         let inverse_speed = 1.0 / not_zero(self.speed);
         let lateral_speed_command = -KP_LATERAL * lateral;
-        let heading_command = (lateral_speed_command * inverse_speed).clamp(-1.0, 1.0).asin();
+        let heading_command = (lateral_speed_command * inverse_speed)
+            .clamp(-1.0, 1.0)
+            .asin();
         let heading_ref = future_heading + heading_command.clamp(-PI / 4.0, PI / 4.0);
         let heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - self.heading);
         let sin_slip = (LENGTH_M / 2.0 * inverse_speed * heading_rate_command).clamp(-1.0, 1.0);
@@ -281,7 +291,8 @@ impl Vehicle {
         let front = front_vehicle(net, others, me, self.position, self.lane, connected);
         let mut a = free - self.idm_interaction(net, front.map(|j| &others[j]));
         if self.lane != self.target_lane {
-            let target_front = front_vehicle(net, others, me, self.position, self.target_lane, connected);
+            let target_front =
+                front_vehicle(net, others, me, self.position, self.target_lane, connected);
             if target_front != front {
                 a = a.min(free - self.idm_interaction(net, target_front.map(|j| &others[j])));
             }
@@ -301,7 +312,9 @@ impl Vehicle {
             Driver::Idm { delta, .. } => delta,
             Driver::Ego { .. } => 4.0,
         };
-        let target = self.target_speed.clamp(0.0, net.lane(self.lane).speed_limit);
+        let target = self
+            .target_speed
+            .clamp(0.0, net.lane(self.lane).speed_limit);
         IDM_COMFORT_ACC_MAX * (1.0 - (self.speed.max(0.0) / not_zero(target).abs()).powf(delta))
     }
 
@@ -364,7 +377,9 @@ impl Vehicle {
 pub fn speed_to_index(speed: f64, target_speeds: &[f64]) -> usize {
     let n = target_speeds.len();
     let x = (speed - target_speeds[0]) / (target_speeds[n - 1] - target_speeds[0]);
-    (x * (n - 1) as f64).round_ties_even().clamp(0.0, (n - 1) as f64) as usize
+    (x * (n - 1) as f64)
+        .round_ties_even()
+        .clamp(0.0, (n - 1) as f64) as usize
 }
 
 /// highway-env `Road.neighbour_vehicles(v, lane)`, front side only: the vehicle with the smallest

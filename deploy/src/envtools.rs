@@ -1,5 +1,5 @@
-//! `shmrl env trace`, `shmrl env rollout` and `shmrl eval`: check an env against a reference
-//! and measure baselines or trained policies, all printing JSON.
+//! `shmrl env trace`, `shmrl env rollout`, `shmrl env render` and `shmrl eval`: check an env
+//! against a reference, measure baselines or trained policies (JSON), draw an episode.
 
 use anyhow::{anyhow, bail, Context, Result};
 use rand::SeedableRng;
@@ -111,18 +111,31 @@ pub fn stats_json(stats: &EvalStats) -> Value {
     })
 }
 
-/// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…` or a checkpoint.
+/// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…`, the name of a
+/// discrete action (`idle`, `slower`, `faster`, `lane_left`, … as the env names them: always that
+/// action), or a checkpoint.
 pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Policy>> {
     let space = env.action_space();
     let (low, high) = match &space {
         Space::Box { low, high } => (low.clone(), high.clone()),
         Space::Discrete(n) => (vec![0.0], vec![(*n - 1) as f32]),
     };
+    if let Space::Discrete(n) = space {
+        if spec == "random" {
+            return Ok(Box::new(DiscreteRandomPolicy {
+                n,
+                rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+            }));
+        }
+        if let Some(index) = env
+            .action_names()
+            .iter()
+            .position(|name| name.eq_ignore_ascii_case(spec))
+        {
+            return Ok(Box::new(ConstantPolicy(vec![index as f32])));
+        }
+    }
     match spec {
-        "random" if matches!(space, Space::Discrete(_)) => Ok(Box::new(DiscreteRandomPolicy {
-            n: high[0] as usize + 1,
-            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-        })),
         "random" => Ok(Box::new(RandomPolicy {
             low,
             high,
@@ -144,7 +157,7 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
             Ok(Box::new(ConstantPolicy(values)))
         }
         path => {
-            let stem = checkpoint_stem(Path::new(path))?;
+            let stem = checkpoint_stem_for(Path::new(path), env.action_names())?;
             let obs_dim = env.observation_space().dim();
             if let Some(PolicyLayout::QNetwork(_)) = checkpoint_layout(&stem)? {
                 let policy = QPolicy::from_checkpoint(&stem)?;
@@ -178,6 +191,11 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
 
 /// A run folder (its best checkpoint), a checkpoint stem, or a `.safetensors`/`.json` file.
 pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
+    checkpoint_stem_for(path, &[])
+}
+
+/// As [`checkpoint_stem`]; `action_names` lists the env's named actions for the error message.
+fn checkpoint_stem_for(path: &Path, action_names: &[&str]) -> Result<PathBuf> {
     if path.is_dir() {
         let best = path.join("checkpoints").join("best");
         if best.with_extension("safetensors").exists() {
@@ -193,8 +211,14 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
         _ => path.to_path_buf(),
     };
     if !stem.with_extension("safetensors").exists() {
+        let names: Vec<String> = action_names.iter().map(|n| n.to_lowercase()).collect();
+        let named = if names.is_empty() {
+            String::new()
+        } else {
+            format!(", an action name ({})", names.join(", "))
+        };
         bail!(
-            "--policy {}: not random, zero, constant:…, a run folder or a checkpoint",
+            "--policy {}: not random, zero, constant:…{named}, a run folder or a checkpoint",
             path.display()
         );
     }
@@ -204,19 +228,138 @@ pub fn checkpoint_stem(path: &Path) -> Result<PathBuf> {
 pub fn rollout(
     env_id: &str,
     params: &toml::Table,
-    policy: &str,
+    policy_spec: &str,
     episodes: usize,
     seed: u64,
 ) -> Result<Value> {
     let make_env = || shmrl_envs::make(env_id, params);
     let probe = make_env()?;
-    let mut policy = make_policy(policy, probe.as_ref(), seed)?;
+    let mut policy = make_policy(policy_spec, probe.as_ref(), seed)?;
     let seeds = eval_seeds(seed, "rollout", episodes);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
     let mut out = stats_json(&stats);
+    if env_id == shmrl_envs::intersection::INTERSECTION_ID {
+        out["arrived_rate"] = json!(stats.success_rate);
+        // what the resets drew, averaged: the same seeds give the same starts as above
+        let mut env = make_env()?;
+        let mut obs = vec![0.0f32; env.observation_space().dim()];
+        let mut sums = [0.0; shmrl_envs::intersection::RESET_VALUES.len()];
+        for &s in &seeds {
+            let info = env.reset(Some(s), &mut obs);
+            for (sum, name) in sums.iter_mut().zip(shmrl_envs::intersection::RESET_VALUES) {
+                *sum += info
+                    .values
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .map_or(0.0, |v| v.1);
+            }
+        }
+        for (sum, name) in sums.iter().zip(shmrl_envs::intersection::RESET_VALUES) {
+            out[format!("{name}_mean")] = json!(sum / seeds.len().max(1) as f64);
+        }
+    }
     out["env"] = json!(env_id);
+    out["policy"] = json!(policy_spec);
     out["seed"] = json!(seed);
     Ok(out)
+}
+
+/// `shmrl env render`: one episode of the intersection from `seed` under `policy`, one image per
+/// simulation frame (the reset's first, then `simulation_frequency / policy_frequency` per step)
+/// as `DIR/frame_NNNN.png`, and all of them as `DIR/episode.gif` at the simulation's rate.
+/// Returns a JSON summary (frames, steps, return, outcome, files).
+pub fn render(
+    env_id: &str,
+    params: &toml::Table,
+    policy_spec: &str,
+    seed: u64,
+    out_dir: &Path,
+) -> Result<Value> {
+    use shmrl_envs::intersection::{render as raster, Intersection, INTERSECTION_ID};
+    if env_id != INTERSECTION_ID {
+        bail!("--env {env_id:?}: render draws {INTERSECTION_ID:?} only");
+    }
+    let mut env = Intersection::from_table(params)?;
+    let mut policy = make_policy(policy_spec, &env, seed)?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut obs = vec![0.0f32; env.observation_space().dim()];
+    env.reset(Some(seed), &mut obs);
+    let renderer = raster::Renderer::new(&env);
+    let (width, height) = (renderer.width(), renderer.height());
+    let palette: Vec<u8> = raster::PALETTE.iter().flatten().copied().collect();
+    let gif_path = out_dir.join("episode.gif");
+    let gif_file = std::fs::File::create(&gif_path)
+        .with_context(|| format!("creating {}", gif_path.display()))?;
+    let mut gif = gif::Encoder::new(
+        std::io::BufWriter::new(gif_file),
+        width as u16,
+        height as u16,
+        &palette,
+    )?;
+    gif.set_repeat(gif::Repeat::Infinite)?;
+    // GIF delays are in 1/100 s
+    let delay = (100.0 / env.config().simulation_frequency as f64).round() as u16;
+    let mut pixels = Vec::new();
+    let mut frames = 0usize;
+    let mut write_frame = |env: &Intersection, frames: &mut usize| -> Result<()> {
+        renderer.render(env, &mut pixels);
+        let path = out_dir.join(format!("frame_{:04}.png", *frames));
+        let file =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut png = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
+        png.set_color(png::ColorType::Rgb);
+        png.set_depth(png::BitDepth::Eight);
+        png.write_header()?
+            .write_image_data(&raster::to_rgb(&pixels))?;
+        let mut frame =
+            gif::Frame::from_indexed_pixels(width as u16, height as u16, pixels.clone(), None);
+        frame.delay = delay;
+        gif.write_frame(&frame)?;
+        *frames += 1;
+        Ok(())
+    };
+    write_frame(&env, &mut frames)?;
+    let act_dim = env.action_space().dim();
+    let mut action = vec![0.0f32; act_dim];
+    let (mut steps, mut ret) = (0usize, 0.0);
+    let mut failure = None;
+    let outcome = loop {
+        policy.act(&obs, 1, &mut action);
+        let step = env.step_with_frames(&action, &mut obs, |e| {
+            if failure.is_none() {
+                if let Err(e) = write_frame(e, &mut frames) {
+                    failure = Some(e);
+                }
+            }
+        })?;
+        if let Some(e) = failure.take() {
+            return Err(e);
+        }
+        steps += 1;
+        ret += step.reward;
+        if step.terminated || step.truncated {
+            break if step.info.crashed {
+                "crashed"
+            } else if step.info.success {
+                "arrived"
+            } else {
+                "timeout"
+            };
+        }
+    };
+    drop(gif);
+    Ok(json!({
+        "env": env_id,
+        "policy": policy_spec,
+        "seed": seed,
+        "steps": steps,
+        "frames": frames,
+        "frame_size": [width, height],
+        "return": ret,
+        "outcome": outcome,
+        "gif": gif_path.display().to_string(),
+        "pngs": out_dir.join("frame_NNNN.png").display().to_string(),
+    }))
 }
 
 /// Greedy evaluation of a run's best checkpoint (or a given checkpoint) on its own env config.
@@ -236,4 +379,143 @@ pub fn eval(target: &Path, episodes: usize, seed: Option<u64>) -> Result<Value> 
     out["env"] = json!(topology.env.id);
     out["updates"] = meta["updates"].clone();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(assignments: &[&str]) -> toml::Table {
+        env_params(
+            &assignments
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn render_writes_decodable_pngs_and_a_gif_with_one_frame_per_simulation_frame() {
+        let dir = std::env::temp_dir().join(format!("shmrl-render-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = params(&[
+            "duration=2",
+            "screen_width=160",
+            "screen_height=120",
+            "scaling=3",
+        ]);
+        let summary = render("intersection", &p, "idle", 5, &dir).unwrap();
+        let steps = summary["steps"].as_u64().unwrap() as usize;
+        let frames = summary["frames"].as_u64().unwrap() as usize;
+        assert!((1..=2).contains(&steps), "{summary}");
+        // the reset's frame, then 15 per step
+        assert_eq!(frames, 1 + 15 * steps);
+        let pngs: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".png"))
+            .collect();
+        assert_eq!(pngs.len(), frames);
+        for k in [0, frames - 1] {
+            let file = std::fs::File::open(dir.join(format!("frame_{k:04}.png"))).unwrap();
+            let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+                .read_info()
+                .unwrap();
+            let mut buf = vec![0; reader.output_buffer_size()];
+            let info = reader.next_frame(&mut buf).unwrap();
+            assert_eq!((info.width, info.height), (160, 120));
+            assert_eq!(info.color_type, png::ColorType::Rgb);
+            // the ego's green (palette entry 3) is in the picture
+            let rgb = &buf[..info.buffer_size()];
+            assert!(
+                rgb.chunks(3).any(|p| p == [50, 200, 0]),
+                "frame {k}: no ego pixel"
+            );
+        }
+        let mut options = gif::DecodeOptions::new();
+        options.set_color_output(gif::ColorOutput::Indexed);
+        let mut decoder = options
+            .read_info(std::fs::File::open(dir.join("episode.gif")).unwrap())
+            .unwrap();
+        assert_eq!((decoder.width(), decoder.height()), (160, 120));
+        let mut gif_frames = 0;
+        while let Some(frame) = decoder.read_next_frame().unwrap() {
+            assert_eq!(frame.delay, 7);
+            gif_frames += 1;
+        }
+        assert_eq!(gif_frames, frames);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn rollout_reports_the_intersection_rates() {
+        let out = rollout("intersection", &toml::Table::new(), "idle", 40, 0).unwrap();
+        for key in [
+            "episodes",
+            "mean_return",
+            "std_return",
+            "mean_length",
+            "success_rate",
+            "crash_rate",
+            "arrived_rate",
+            "timeout_rate",
+            "others_after_reset_mean",
+            "ego_start_s_mean",
+        ] {
+            assert!(out[key].is_number(), "{key} missing in {out}");
+        }
+        let rate = |k: &str| out[k].as_f64().unwrap();
+        assert_eq!(rate("arrived_rate"), rate("success_rate"));
+        // IDLE never times out: the ego arrives or crashes within 13 s
+        assert_eq!(rate("timeout_rate"), 0.0);
+        assert!(rate("crash_rate") + rate("arrived_rate") >= 1.0);
+        assert!((rate("ego_start_s_mean") - 65.0).abs() < 3.0);
+    }
+
+    #[test]
+    fn named_actions_follow_the_action_map() {
+        let three = shmrl_envs::make("intersection", &toml::Table::new()).unwrap();
+        let five = shmrl_envs::make("intersection", &params(&["preset=five-action"])).unwrap();
+        let act = |spec: &str, env: &dyn Env| {
+            let mut policy = make_policy(spec, env, 0).unwrap();
+            let mut a = [0.0f32];
+            policy.act(&[0.0; 105], 1, &mut a);
+            a[0]
+        };
+        assert_eq!(
+            [
+                act("slower", three.as_ref()),
+                act("idle", three.as_ref()),
+                act("faster", three.as_ref())
+            ],
+            [0.0, 1.0, 2.0]
+        );
+        assert_eq!(
+            [
+                act("slower", five.as_ref()),
+                act("idle", five.as_ref()),
+                act("faster", five.as_ref())
+            ],
+            [4.0, 1.0, 3.0]
+        );
+        // random discrete actions are integers in range, all of them drawn
+        let mut policy = make_policy("random", five.as_ref(), 1).unwrap();
+        let mut actions = [0.0f32; 200];
+        policy.act(&[0.0; 200 * 105], 200, &mut actions);
+        assert!(actions
+            .iter()
+            .all(|a| a.fract() == 0.0 && (0.0..5.0).contains(a)));
+        for k in 0..5 {
+            assert!(actions.contains(&(k as f32)));
+        }
+        let e = make_policy("idel", three.as_ref(), 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("slower, idle, faster"), "{e}");
+        // continuous envs have no named actions
+        let quad = shmrl_envs::make("quadrotor", &toml::Table::new()).unwrap();
+        assert!(make_policy("idle", quad.as_ref(), 0).is_err());
+    }
 }

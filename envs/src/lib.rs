@@ -5,6 +5,7 @@
 //! Env ids: see [`env_ids`]; build one with [`make`].
 
 pub mod half_cheetah;
+pub mod intersection;
 pub mod quadrotor;
 mod table;
 
@@ -97,15 +98,21 @@ pub trait Env: Send {
     fn set_state(&mut self, state: &[f64], obs: &mut [f32]) -> Result<(), EnvError>;
     /// Episode step limit (truncation), for statistics.
     fn max_episode_steps(&self) -> u32;
+    /// Names of the discrete actions by index (e.g. `["SLOWER", "IDLE", "FASTER"]`); empty for
+    /// continuous actions.
+    fn action_names(&self) -> &'static [&'static str] {
+        &[]
+    }
 }
 
 const ENV_IDS: &[&str] = &[
     quadrotor::QUADROTOR_ID,
     quadrotor::QUADROTOR_LQR_ID,
     half_cheetah::HALF_CHEETAH_ID,
+    intersection::INTERSECTION_ID,
 ];
 
-/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr", "half-cheetah"]`.
+/// Every env id this crate knows: `["quadrotor", "quadrotor-lqr", "half-cheetah", "intersection"]`.
 pub fn env_ids() -> &'static [&'static str] {
     ENV_IDS
 }
@@ -126,6 +133,9 @@ pub fn make(id: &str, params: &toml::Table) -> Result<Box<dyn Env>, EnvError> {
         half_cheetah::HALF_CHEETAH_ID => {
             let config = half_cheetah::HalfCheetahConfig::from_table(params)?;
             Ok(Box::new(half_cheetah::HalfCheetah::new(config)?))
+        }
+        intersection::INTERSECTION_ID => {
+            Ok(Box::new(intersection::Intersection::from_table(params)?))
         }
         _ => Err(EnvError::UnknownEnv(
             id.to_string(),
@@ -158,13 +168,14 @@ mod tests {
     }
 
     #[test]
-    fn make_builds_every_id() {
+    fn make_builds_every_quadrotor_id() {
         for id in env_ids() {
             let env = make(id, &toml::Table::new()).unwrap();
             assert_eq!(env.id(), *id);
             let (obs_dim, action_dim, max_steps) = match *id {
                 half_cheetah::HALF_CHEETAH_ID => (17, 6, 1000),
                 quadrotor::QUADROTOR_LQR_ID => (9, 1, 500),
+                intersection::INTERSECTION_ID => (105, 1, 13),
                 _ => (9, 2, 500),
             };
             assert_eq!(env.observation_space().dim(), obs_dim, "{id}");

@@ -182,7 +182,7 @@ pub struct IntersectionConfig {
     pub real_time_rendering: bool,
     /// Search the lanes before and after the current one for the front vehicle (v2 behaviour).
     pub neighbour_vehicles_connected_lanes: bool,
-    /// Episode length in policy steps (seconds); reaching it truncates.
+    /// Episode length in seconds (policy steps at policy_frequency 1); reaching it truncates.
     pub duration: u32,
     /// The ego's destination node "o0".."o3"; "" or "random": o1..o3 drawn at reset.
     pub destination: String,

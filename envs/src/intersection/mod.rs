@@ -28,7 +28,8 @@
 //! clip((v − lo)/(hi − lo), 0, 1) + arrived_reward·arrived`, replaced by `arrived_reward` on
 //! arrival, times on_road; optionally mapped from [collision_reward, arrived_reward] onto [0, 1].
 //! Arrived = on any `il* → o*` lane with s ≥ 25 m. terminated = crashed or arrived (or off the
-//! road with `offroad_terminal`); truncated = `duration` steps done (both can hold at once).
+//! road with `offroad_terminal`); truncated = `duration` seconds done, i.e. 13 steps at policy
+//! frequency 1 (both can hold at once).
 //!
 //! Randomness: one ChaCha8 stream seeded by `reset(Some(seed))`, drawn in highway-env's order
 //! (spawn tries: chance, origin and destination, position, speed, then the IDM exponent if the
@@ -107,8 +108,11 @@ pub struct Intersection {
     ego: usize,
     /// highway-env `RegulatedRoad.steps`: frames since the road was made, warm-up included.
     road_steps: u64,
-    /// Policy steps since reset (highway-env `env.time` at policy frequency 1).
-    time: u32,
+    /// Policy steps since reset.
+    steps: u32,
+    /// highway-env `env.time`: seconds since reset, 1/policy_frequency per step (accumulated
+    /// in floating point as there, which decides the truncation step).
+    time_s: f64,
     rng: ChaCha8Rng,
     observer: Observer,
     actions: Vec<MetaAction>,
@@ -140,7 +144,8 @@ impl Intersection {
             vehicles: Vec::with_capacity(64),
             ego: 0,
             road_steps: 0,
-            time: 0,
+            steps: 0,
+            time_s: 0.0,
             rng: ChaCha8Rng::seed_from_u64(0),
             observer: Observer::new(&config),
             actions,
@@ -183,8 +188,19 @@ impl Intersection {
     }
 
     /// Policy steps since the reset.
-    pub fn time(&self) -> u32 {
-        self.time
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// Policy steps until truncation: the first step at which the accumulated time reaches
+    /// `duration`.
+    fn steps_until_truncation(config: &IntersectionConfig) -> u32 {
+        let (mut time, mut steps) = (0.0f64, 0u32);
+        while time < f64::from(config.duration) {
+            time += 1.0 / f64::from(config.policy_frequency);
+            steps += 1;
+        }
+        steps
     }
 
     /// One simulation frame (steps 1–5 of the module docs).
@@ -390,7 +406,8 @@ impl Intersection {
         mut on_frame: impl FnMut(&Self),
     ) -> Result<Step, EnvError> {
         let meta = self.parse_action(action)?;
-        self.time += 1;
+        self.steps += 1;
+        self.time_s += 1.0 / f64::from(self.config.policy_frequency);
         for f in 0..self.frames {
             self.frame((f == 0).then_some(meta));
             on_frame(self);
@@ -401,7 +418,7 @@ impl Intersection {
         let reward = self.reward(&terms);
         let offroad = self.config.offroad_terminal && terms.on_road == 0.0;
         let terminated = terms.collision > 0.0 || terms.arrived > 0.0 || offroad;
-        let truncated = self.time >= self.config.duration;
+        let truncated = self.time_s >= f64::from(self.config.duration);
         let info = self.info(&terms);
         self.clear_vehicles();
         self.spawn(0.0, 1.0, 1.0, self.config.spawn_probability, false);
@@ -609,7 +626,8 @@ impl Env for Intersection {
         }
         self.vehicles.clear();
         self.road_steps = 0;
-        self.time = 0;
+        self.steps = 0;
+        self.time_s = 0.0;
         self.populate();
         self.observer
             .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
@@ -691,14 +709,16 @@ impl Env for Intersection {
                 )))
             }
         }
-        self.time = 0;
+        self.steps = 0;
+        self.time_s = 0.0;
         self.observer
             .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
         Ok(())
     }
 
+    /// About `duration · policy_frequency` steps (13 by default).
     fn max_episode_steps(&self) -> u32 {
-        self.config.duration
+        Self::steps_until_truncation(&self.config)
     }
 }
 

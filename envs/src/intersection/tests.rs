@@ -903,7 +903,7 @@ fn state_round_trip_continues_the_same_simulation() {
     let mut copy_obs = obs_for(&copy);
     copy.set_state(&state, &mut copy_obs).unwrap();
     assert_eq!(copy_obs, obs);
-    assert_eq!(copy.time(), 0, "set_state restarts the step counter");
+    assert_eq!(copy.steps(), 0, "set_state restarts the step counter");
     for a in [0.0, 2.0, 1.0] {
         let x = env.step(&[a], &mut obs).unwrap();
         let y = copy.step(&[a], &mut copy_obs).unwrap();

@@ -3,28 +3,34 @@
 
 use shmrl_tests::{read_json, root, scratch, shmrl, u};
 
-const EXPERIMENTS: &[&str] = &[
-    "halfcheetah-ddpg-sigma0.1",
-    "halfcheetah-ddpg-sigma0.8",
-    "halfcheetah-clipped-sigma0.1",
-    "halfcheetah-clipped-sigma0.8",
-    "halfcheetah-td3-cleanrl",
-];
+/// Every topology in deploy/experiments/ (new ones are picked up without touching this test).
+fn experiments() -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(root().join("deploy/experiments"))
+        .unwrap()
+        .filter_map(|e| {
+            let path = e.ok()?.path();
+            (path.extension()? == "toml").then(|| path.file_stem()?.to_str().map(String::from))?
+        })
+        .collect();
+    names.sort();
+    assert!(names.len() >= 10, "experiments found: {names:?}");
+    names
+}
 
 #[test]
 fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
-    for name in EXPERIMENTS {
+    for name in experiments() {
+        let half_cheetah = name.starts_with("halfcheetah-");
         let dir = scratch(&format!("experiment-{name}"));
         let runs = dir.join("runs").display().to_string();
         let out_dir = dir.join("out").display().to_string();
-        // 1 run × 1 training episode (1000 steps); learning starts at 600 so that every
-        // algorithm does 400 updates; 2 test episodes.
-        let out = shmrl(&[
+        // 1 run; learning starts at 600 transitions; 2 test episodes. HalfCheetah: 1 training
+        // episode (1000 steps, so 400 updates); intersection: 700 env steps (100 updates) and
+        // the always-IDLE baseline on the same test seeds.
+        let mut args = vec![
             "experiment",
-            name,
+            &name,
             "--runs",
-            "1",
-            "--episodes",
             "1",
             "--test-episodes",
             "2",
@@ -41,7 +47,13 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
             "run.final_eval_episodes=2",
             "--set",
             "learner.eval_episodes=1",
-        ]);
+        ];
+        if half_cheetah {
+            args.extend(["--episodes", "1"]);
+        } else {
+            args.extend(["--set", "run.env_steps=700", "--baseline", "idle"]);
+        }
+        let out = shmrl(&args);
         assert!(
             out.status.success(),
             "{name}: {}\n{}",
@@ -58,29 +70,41 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
             .path();
         let results = read_json(&folder.join("results.json"));
         assert_eq!(results["runs"], 1, "{name}");
-        assert_eq!(results["env"], "half-cheetah");
         let run = &results["per_run"][0];
-        assert_eq!(run["training_episodes"], 1, "{name}: {run}");
         assert_eq!(run["test"]["episodes"], 2, "{name}");
-        assert_eq!(run["test"]["mean_length"], 1000.0, "{name}");
         assert!(run["test"]["mean_return"].as_f64().unwrap().is_finite());
         let summary = read_json(
             &root()
                 .join(run["run_dir"].as_str().unwrap())
                 .join("summary.json"),
         );
-        assert_eq!(u(&summary, "env_steps"), 1000, "{name}: {summary}");
-        assert_eq!(u(&summary, "learner_updates"), 400, "{name}: {summary}");
-        let actor = &summary["actors"][0];
-        assert_eq!(u(actor, "published"), 1000);
-        assert_eq!(u(actor, "received"), 1000);
-        assert_eq!(u(actor, "lost"), 0);
+        let actors = summary["actors"].as_array().unwrap();
+        let published: u64 = actors.iter().map(|a| u(a, "published")).sum();
+        let received: u64 = actors.iter().map(|a| u(a, "received")).sum();
+        assert_eq!(published, received, "{name}: {summary}");
+        assert!(actors.iter().all(|a| a["lost"] == 0), "{name}: {summary}");
+        assert_eq!(u(&summary, "env_steps"), published, "{name}");
         let curves = std::fs::read_to_string(folder.join("curves.csv")).unwrap();
-        assert_eq!(
-            curves.lines().count(),
-            2,
-            "{name}: header + 1 episode\n{curves}"
-        );
+        let episodes = curves.lines().count() - 1;
+        if half_cheetah {
+            assert_eq!(results["env"], "half-cheetah");
+            assert_eq!(run["training_episodes"], 1, "{name}: {run}");
+            assert_eq!(run["test"]["mean_length"], 1000.0, "{name}");
+            assert_eq!(u(&summary, "env_steps"), 1000, "{name}: {summary}");
+            assert_eq!(u(&summary, "learner_updates"), 400, "{name}: {summary}");
+            assert_eq!(episodes, 1, "{name}: header + 1 episode\n{curves}");
+        } else {
+            assert_eq!(results["env"], "intersection");
+            // each actor stops at its share of the budget, overshooting by less than its envs
+            let steps = u(&summary, "env_steps");
+            assert!((700..708).contains(&steps), "{name}: {steps} env steps");
+            assert_eq!(u(&summary, "learner_updates"), 100, "{name}: {summary}");
+            assert!(episodes >= 700 / 13, "{name}: {episodes} training episodes");
+            let baseline = &results["baseline"];
+            assert_eq!(baseline["policy"], "idle", "{name}");
+            assert_eq!(baseline["episodes"], 2, "{name}");
+            assert!(table.contains("baseline `idle`"), "{name}: {table}");
+        }
         assert!(folder.join("learning_curve.png").exists(), "{name}");
         assert!(folder.join("results.md").exists(), "{name}");
     }

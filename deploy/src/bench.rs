@@ -7,7 +7,7 @@
 //!   (`deploy/benchmarks/quadrotor_numpy.py`, which rebuilds the LQR matrices every step as the
 //!   notebook does). Both sides step in rounds of the same number of steps.
 //! - **env_intersection**: `intersection` steps per CPU-second against highway-env 1.12.1's
-//!   `intersection-v0` (`bench_intersection.rs`).
+//!   `intersection-v0` (`bench/intersection.rs`).
 //! - **transport**: transitions/s from 1 and 2 synthetic publisher processes (`shmrl bench
 //!   publish`, the actor's publishing path with pre-filled chunks) to a real `replay-server`
 //!   over iceoryx2 shared memory, against an in-process copy of the same chunks into a ring of
@@ -19,13 +19,14 @@
 //!   PyTorch (`deploy/benchmarks/torch_updates.py`), one intra-op thread each, one after the
 //!   other.
 //! - **replay**: batch sampling, priority updates and inserts of the replay buffer in this
-//!   process, uniform and prioritized, at 10 k / 100 k / 1 M (`bench_replay.rs`).
+//!   process, uniform and prioritized, at 10 k / 100 k / 1 M (`bench/replay.rs`).
 //!
 //! Results: `<out>/<suite>-<timestamp>.json` (and `latest-<suite>.json`), a list of
 //! `{"stage", "figure", "unit", "baseline", "baseline_figure", "ratio"}`, plus
 //! `<out>/<suite>-<timestamp>.md` with the table and the details.
 
 mod half_cheetah;
+mod intersection;
 mod replay;
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -807,8 +808,6 @@ fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     intersection::env_stage(ctx, report, &mut procs)
 }
 
-#[path = "bench_intersection.rs"]
-mod intersection;
 
 // ---------------------------------------------------------------------------------------------
 // transport stage

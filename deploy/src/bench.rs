@@ -808,7 +808,6 @@ fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     intersection::env_stage(ctx, report, &mut procs)
 }
 
-
 // ---------------------------------------------------------------------------------------------
 // transport stage
 

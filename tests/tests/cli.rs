@@ -138,8 +138,7 @@ fn env_rollout_reports_the_reference_baselines() {
 #[test]
 fn env_trace_reproduces_the_gymnasium_half_cheetah_trace() {
     let reference_path = shmrl_tests::root()
-        .join("..")
-        .join("shared/reference/half_cheetah_v5_trace_mj3.17.0.json");
+        .join("envs/src/half_cheetah/testdata/half_cheetah_v5_trace_mj3.17.0.json");
     let reference = shmrl_tests::read_json(&reference_path);
     let dir = scratch("trace-half-cheetah");
     let init = dir.join("init.json");

@@ -3,7 +3,9 @@ use serde_json::Value;
 
 const TRACE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/../../shared/reference/half_cheetah_v5_trace_mj3.17.0.json"
+    // a copy of ../shared/reference/half_cheetah_v5_trace_mj3.17.0.json (Gymnasium 1.4.0,
+    // MuJoCo 3.17.0), so that a clone tests without the shared folder beside it
+    "/src/half_cheetah/testdata/half_cheetah_v5_trace_mj3.17.0.json"
 );
 
 fn floats(v: &Value) -> Vec<f64> {

@@ -34,7 +34,9 @@ fn value(info: &Info, name: &str) -> f64 {
 fn trace_a() -> (Vec<[f64; 6]>, Vec<serde_json::Value>) {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/reference/intersection_ego_alone_trace.json"
+        // a copy of ../shared/reference/intersection_ego_alone_trace.json, so that a clone
+        // tests without the shared folder beside it
+        "/src/intersection/testdata/intersection_ego_alone_trace.json"
     );
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
     let json: serde_json::Value = serde_json::from_str(&text).unwrap();

@@ -73,20 +73,11 @@ struct RunResult {
 }
 
 fn training_returns(metrics_csv: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(metrics_csv)
-        .with_context(|| format!("reading {}", metrics_csv.display()))?;
-    let mut returns = Vec::new();
-    for line in text.lines().skip(1) {
-        let fields: Vec<&str> = line.split(',').collect();
-        if fields.len() == 5 && fields[3] == "charts/episodic_return" {
-            returns.push(
-                fields[4].parse::<f64>().with_context(|| {
-                    format!("{}: return {:?}", metrics_csv.display(), fields[4])
-                })?,
-            );
-        }
-    }
-    Ok(returns)
+    Ok(crate::metrics::read(metrics_csv)?
+        .into_iter()
+        .filter(|r| r.name == "charts/episodic_return")
+        .map(|r| r.value)
+        .collect())
 }
 
 fn mean_std(xs: &[f64]) -> (f64, f64) {

@@ -6,5 +6,6 @@ pub mod bench;
 pub mod envtools;
 pub mod experiment;
 pub mod launch;
+pub mod metrics;
 pub mod progress;
 pub mod summary;

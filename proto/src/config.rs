@@ -876,21 +876,7 @@ impl Topology {
         check_critic_shape("algorithm.critic", common.critic)?;
         check_learning_rate("algorithm.actor_lr", common.actor_lr)?;
         check_learning_rate("algorithm.critic_lr", common.critic_lr)?;
-        if !(0.0..=1.0).contains(&common.gamma) {
-            return Err(invalid(
-                "algorithm.gamma",
-                common.gamma,
-                "a discount in [0, 1]",
-            ));
-        }
-        if !(common.tau > 0.0 && common.tau <= 1.0) {
-            return Err(invalid(
-                "algorithm.tau",
-                common.tau,
-                "a Polyak factor in (0, 1]",
-            ));
-        }
-        Ok(())
+        check_discount_and_tau(common.gamma, common.tau)
     }
 
     /// The spec every process of this run must share.
@@ -927,15 +913,8 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
             "[rows, cols], both ≥ 1",
         ));
     }
-    if !(c.lr > 0.0 && c.lr < 1.0) {
-        return Err(invalid("algorithm.lr", c.lr, "a learning rate in (0, 1)"));
-    }
-    if !(0.0..=1.0).contains(&c.gamma) {
-        return Err(invalid("algorithm.gamma", c.gamma, "a discount in [0, 1]"));
-    }
-    if !(c.tau > 0.0 && c.tau <= 1.0) {
-        return Err(invalid("algorithm.tau", c.tau, "a Polyak factor in (0, 1]"));
-    }
+    check_learning_rate("algorithm.lr", c.lr)?;
+    check_discount_and_tau(c.gamma, c.tau)?;
     if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
         return Err(invalid(
             "algorithm.huber_delta",
@@ -980,6 +959,16 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
                 return Err(invalid("algorithm.epsilon.alpha", alpha, "a finite α ≥ 0"));
             }
         }
+    }
+    Ok(())
+}
+
+fn check_discount_and_tau(gamma: f64, tau: f64) -> Result<(), ConfigError> {
+    if !(0.0..=1.0).contains(&gamma) {
+        return Err(invalid("algorithm.gamma", gamma, "a discount in [0, 1]"));
+    }
+    if !(tau > 0.0 && tau <= 1.0) {
+        return Err(invalid("algorithm.tau", tau, "a Polyak factor in (0, 1]"));
     }
     Ok(())
 }

@@ -2,7 +2,7 @@
 //! (the `env` suite), and the end-to-end comparison of a learning TD3 run (the `e2e` suite).
 
 use super::{fmt_num, num, python_cmd, thread_cpu_seconds, time_env, Ctx, Procs, Report, Row};
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use mujoco_rs::prelude::MjData;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -126,22 +126,12 @@ pub(super) fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
 /// Env steps per second of the learning phase from a run's metrics.csv: from the first row
 /// with an update to the last training row (evaluation rows excluded).
 fn learning_phase_rate(metrics_csv: &Path) -> Result<(f64, u64, f64)> {
-    let text = std::fs::read_to_string(metrics_csv)
-        .with_context(|| format!("reading {}", metrics_csv.display()))?;
-    let mut first: Option<(f64, u64)> = None;
-    let mut last: Option<(f64, u64)> = None;
-    for line in text.lines().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() != 5 || f[3].starts_with("eval/") {
-            continue;
-        }
-        let (wall, updates, steps) = (f[0].parse::<f64>()?, f[1].parse::<u64>()?, f[2].parse()?);
-        if updates == 0 {
-            continue;
-        }
-        first.get_or_insert((wall, steps));
-        last = Some((wall, steps));
-    }
+    let training: Vec<(f64, u64)> = crate::metrics::read(metrics_csv)?
+        .into_iter()
+        .filter(|r| r.updates > 0 && !r.name.starts_with("eval/"))
+        .map(|r| (r.wall_s, r.env_steps))
+        .collect();
+    let (first, last) = (training.first().copied(), training.last().copied());
     match (first, last) {
         (Some((w0, s0)), Some((w1, s1))) if w1 > w0 && s1 > s0 => {
             Ok(((s1 - s0) as f64 / (w1 - w0), s1 - s0, w1 - w0))

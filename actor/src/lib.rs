@@ -1,7 +1,8 @@
 //! The actor role: K envs per process, batched policy inference in pure Rust (nalgebra) from
 //! the newest broadcast weights (tanh MLP or greedy Q-network), exploration schedules,
-//! transition chunks with sequence numbers.
+//! n-step transition rows ([`adder`]), chunks with sequence numbers.
 
+pub mod adder;
 pub mod eval;
 pub mod exploration;
 pub mod policy;

@@ -354,6 +354,32 @@ mod tests {
     }
 
     #[test]
+    fn a_cnn_over_the_intersection_with_the_time_column_reads_15_by_8() {
+        let params: toml::Table = "observation.time_feature = true".parse().unwrap();
+        let env = shmrl_envs::make("intersection", &params).unwrap();
+        let (obs_dim, actions) = (env.observation_space().dim(), env.action_space());
+        assert_eq!(obs_dim, 120);
+        let cnn = |shape: &str| -> AlgorithmConfig {
+            toml::from_str(&format!(
+                "name = \"dqn\"\nnetwork = \"cnn\"\nobs_shape = {shape}"
+            ))
+            .unwrap()
+        };
+        let err = layout_for_env(&cnn("[15, 7]"), "intersection", obs_dim, &actions).unwrap_err();
+        assert!(
+            err.to_string().contains("observation size 120"),
+            "the default shape is refused naming the size: {err}"
+        );
+        match layout_for_env(&cnn("[15, 8]"), "intersection", obs_dim, &actions).unwrap() {
+            PolicyLayout::QNetwork(q) => {
+                let conv = q.conv.unwrap();
+                assert_eq!((q.obs_dim, conv.rows, conv.cols), (120, 15, 8));
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
     fn discrete_random_policy_draws_every_index_uniformly() {
         use rand::SeedableRng;
         let mut p = DiscreteRandomPolicy {

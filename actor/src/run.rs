@@ -1,5 +1,6 @@
 //! The actor process: step K envs, publish transition chunks, follow the newest weights.
 
+use crate::adder::Adder;
 use crate::exploration::{EpsilonGreedy, Exploration, GaussianSchedule};
 use crate::policy::{from_layout, layout_for_env, DiscreteRandomPolicy, Policy, RandomPolicy};
 use anyhow::{bail, Context, Result};
@@ -11,9 +12,7 @@ use serde::Serialize;
 use shmrl_envs::{Env, Space};
 use shmrl_proto::channels::{latest, RunNode};
 use shmrl_proto::spec::{derive_seed, spec_text_str};
-use shmrl_proto::wire::{
-    transition_row_len, EpisodeRecord, TransitionHeader, WeightsHeader, MAX_ACTORS,
-};
+use shmrl_proto::wire::{EpisodeRecord, RowLayout, TransitionHeader, WeightsHeader, MAX_ACTORS};
 use shmrl_proto::Topology;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -104,14 +103,22 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     }
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
-    let row_len = transition_row_len(obs_dim, act_dim);
+    let row_layout = RowLayout::new(obs_dim, act_dim);
+    let row_len = row_layout.row_len();
+    let mut adder = Adder::new(
+        row_layout,
+        k,
+        topo.algorithm.n_step(),
+        topo.algorithm.gamma(),
+    );
     let expected_layout = layout.hash();
 
     let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;
     let transitions = node.transitions(index)?;
     let publisher = transitions
         .publisher_builder()
-        .initial_max_slice_len(topo.actors.chunk_size * row_len)
+        // an episode's end flushes up to n rows at once onto a chunk one row short of full
+        .initial_max_slice_len((topo.actors.chunk_size + topo.algorithm.n_step() - 1) * row_len)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .create()
         .map_err(|e| anyhow::anyhow!("transition publisher: {e:?}"))?;
@@ -188,7 +195,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         id: index,
         ..Default::default()
     };
-    let mut chunk: Vec<f32> = Vec::with_capacity(topo.actors.chunk_size * row_len);
+    let mut chunk: Vec<f32> =
+        Vec::with_capacity((topo.actors.chunk_size + topo.algorithm.n_step() - 1) * row_len);
     let mut batch_obs = vec![0.0f32; k * obs_dim];
     let mut actions = vec![0.0f32; k * act_dim];
     let mut next_obs = vec![0.0f32; obs_dim];
@@ -216,7 +224,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         if args.inject_nan_every > 0
             && (report.published_chunks + 1).is_multiple_of(args.inject_nan_every)
         {
-            chunk[obs_dim + act_dim] = f32::NAN;
+            chunk[row_layout.reward()] = f32::NAN;
             report.nan_chunks_injected += 1;
         }
         let header = TransitionHeader {
@@ -349,12 +357,9 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             report.env_steps += 1;
             slot.episode_return += step.reward;
             slot.episode_length += 1;
-            chunk.extend_from_slice(&slot.obs);
-            chunk.extend_from_slice(action);
-            chunk.push(step.reward as f32);
-            chunk.extend_from_slice(&next_obs);
-            chunk.push(step.terminated as u8 as f32);
-            chunk.push(step.truncated as u8 as f32);
+            // next_obs is the step's own final observation, also when the episode ends (the
+            // reset below overwrites slot.obs only).
+            adder.add(e, &slot.obs, action, &step, &next_obs, &mut chunk);
             if step.terminated || step.truncated {
                 let record = EpisodeRecord {
                     spec_hash,

@@ -37,7 +37,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use shmrl_proto::channels::{latest, Ipc, RunNode};
-use shmrl_proto::wire::{transition_row_len, ReplayStats, TransitionHeader};
+use shmrl_proto::wire::{ReplayStats, RowLayout, Transition, TransitionHeader};
 use shmrl_proto::Topology;
 use std::fs::File;
 use std::io::Write;
@@ -811,17 +811,27 @@ fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // transport stage
 
-/// `count` valid transition rows (finite values, flags 0/1), as an actor would publish them.
+/// `count` valid transition rows (finite values, flags 0, discount 0.99), as an actor would
+/// publish them.
 fn synthetic_chunk(count: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut chunk = Vec::with_capacity(count * transition_row_len(obs_dim, act_dim));
+    let layout = RowLayout::new(obs_dim, act_dim);
+    let mut chunk = Vec::with_capacity(count * layout.row_len());
     for _ in 0..count {
-        chunk.extend((0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)));
-        chunk.extend((0..act_dim).map(|_| rng.gen_range(-1.0f32..1.0)));
-        chunk.push(rng.gen_range(-2.0f32..0.0));
-        chunk.extend((0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)));
-        chunk.push(0.0);
-        chunk.push(0.0);
+        let obs: Vec<f32> = (0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)).collect();
+        let action: Vec<f32> = (0..act_dim).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let reward = rng.gen_range(-2.0f32..0.0);
+        let next_obs: Vec<f32> = (0..obs_dim).map(|_| rng.gen_range(-2.0f32..2.0)).collect();
+        let t = Transition {
+            obs: &obs,
+            action: &action,
+            reward,
+            next_obs: &next_obs,
+            terminated: false,
+            truncated: false,
+            discount: 0.99,
+        };
+        layout.push(&t, &mut chunk);
     }
     chunk
 }
@@ -1178,7 +1188,7 @@ fn fleet_note(report: &mut Report, stage: &str, f: &FleetOutcome) {
 fn transport_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     let env = shmrl_envs::make("quadrotor", &toml::Table::new())?;
     let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
-    let row_len = transition_row_len(obs_dim, act_dim);
+    let row_len = RowLayout::new(obs_dim, act_dim).row_len();
 
     let chunk = synthetic_chunk(ctx.chunk_size, obs_dim, act_dim, 0);
     let copy_rate = copy_baseline(&chunk, row_len, ctx.capacity, ctx.seconds);
@@ -1508,7 +1518,7 @@ mod tests {
     #[test]
     fn synthetic_chunk_rows_are_valid() {
         let c = synthetic_chunk(8, 9, 2, 0);
-        assert_eq!(c.len(), 8 * transition_row_len(9, 2));
+        assert_eq!(c.len(), 8 * RowLayout::new(9, 2).row_len());
         assert!(c.iter().all(|v| v.is_finite()));
     }
 }

@@ -1,5 +1,6 @@
 //! A training batch, built from the flat rows the replay server sends.
 
+use shmrl_proto::wire::RowLayout;
 use tch::{Device, Tensor};
 
 /// One minibatch of transitions, every tensor f32 on the algorithm's device.
@@ -9,28 +10,24 @@ pub struct Batch {
     pub obs: Tensor,
     /// `[B, action_dim]`, in [−1, 1].
     pub actions: Tensor,
-    /// `[B]`
+    /// `[B]`: the row's n-step return Σ_{k<m} γ^k r_{t+k} (the reward when n = 1).
     pub rewards: Tensor,
-    /// `[B, obs_dim]`
+    /// `[B, obs_dim]`: the observation m steps later.
     pub next_obs: Tensor,
     /// `[B]`, 1.0 where the episode ended inside the MDP (no bootstrap), else 0.0.
     pub terminated: Tensor,
     /// `[B]`, 1.0 where the episode was cut by a time limit. Such transitions still bootstrap;
     /// the column is carried for logging and must not enter the TD target.
     pub truncated: Tensor,
+    /// `[B]`, γ^m: the factor of the bootstrap value, `y = r + discount·(1 − terminated)·V(s')`.
+    pub discount: Tensor,
     /// `[B]` importance-sampling weights (all 1 for uniform replay).
     pub weights: Tensor,
 }
 
 impl Batch {
-    /// Floats per row: obs, action, reward, next_obs, terminated, truncated.
-    pub fn row_len(obs_dim: usize, action_dim: usize) -> usize {
-        2 * obs_dim + action_dim + 3
-    }
-
-    /// `flat` holds `count` rows of `[obs(obs_dim), action(action_dim), reward,
-    /// next_obs(obs_dim), terminated, truncated]`, then `count` IS weights: a batch payload
-    /// without its sampled-slot tail (see `shmrl_proto::wire::batch_payload_len`).
+    /// `flat` holds `count` rows laid out by [`RowLayout`], then `count` IS weights: a batch
+    /// payload without its sampled-slot tail (see `shmrl_proto::wire::batch_payload_len`).
     ///
     /// Panics if `flat.len()` is not `count · row_len + count`.
     pub fn from_flat(
@@ -40,7 +37,8 @@ impl Batch {
         action_dim: usize,
         device: Device,
     ) -> Batch {
-        let row = Batch::row_len(obs_dim, action_dim);
+        let layout = RowLayout::new(obs_dim, action_dim);
+        let row = layout.row_len();
         assert_eq!(
             flat.len(),
             count * row + count,
@@ -55,17 +53,15 @@ impl Batch {
         let mut next_obs = Vec::with_capacity(count * obs_dim);
         let mut terminated = Vec::with_capacity(count);
         let mut truncated = Vec::with_capacity(count);
+        let mut discount = Vec::with_capacity(count);
         for r in rows.chunks_exact(row) {
-            let (o, r) = r.split_at(obs_dim);
-            let (a, r) = r.split_at(action_dim);
-            let (rew, r) = r.split_at(1);
-            let (o2, r) = r.split_at(obs_dim);
-            obs.extend_from_slice(o);
-            actions.extend_from_slice(a);
-            rewards.push(rew[0]);
-            next_obs.extend_from_slice(o2);
-            terminated.push(r[0]);
-            truncated.push(r[1]);
+            obs.extend_from_slice(&r[layout.obs()]);
+            actions.extend_from_slice(&r[layout.action()]);
+            rewards.push(r[layout.reward()]);
+            next_obs.extend_from_slice(&r[layout.next_obs()]);
+            terminated.push(r[layout.terminated()]);
+            truncated.push(r[layout.truncated()]);
+            discount.push(r[layout.discount()]);
         }
         let b = count as i64;
         let tensor = |v: &[f32], cols: Option<usize>| {
@@ -87,6 +83,7 @@ impl Batch {
             next_obs: tensor(&next_obs, Some(obs_dim)),
             terminated: tensor(&terminated, None),
             truncated: tensor(&truncated, None),
+            discount: tensor(&discount, None),
             weights: tensor(weights, None),
         }
     }
@@ -107,10 +104,10 @@ mod tests {
 
     #[test]
     fn from_flat_splits_columns() {
-        // obs 2, action 1: row = [o0 o1 a r n0 n1 term trunc]
+        // obs 2, action 1: row = [o0 o1 a r n0 n1 term trunc discount]
         let flat = [
-            1.0, 2.0, 0.5, 10.0, 3.0, 4.0, 1.0, 0.0, //
-            5.0, 6.0, -0.5, 20.0, 7.0, 8.0, 0.0, 1.0, //
+            1.0, 2.0, 0.5, 10.0, 3.0, 4.0, 1.0, 0.0, 0.5, //
+            5.0, 6.0, -0.5, 20.0, 7.0, 8.0, 0.0, 1.0, 0.125, //
             0.9, 1.1,
         ];
         let b = Batch::from_flat(&flat, 2, 2, 1, Device::Cpu);
@@ -132,12 +129,13 @@ mod tests {
         );
         assert_eq!(Vec::<f32>::try_from(&b.terminated).unwrap(), vec![1.0, 0.0]);
         assert_eq!(Vec::<f32>::try_from(&b.truncated).unwrap(), vec![0.0, 1.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.discount).unwrap(), vec![0.5, 0.125]);
         assert_eq!(Vec::<f32>::try_from(&b.weights).unwrap(), vec![0.9, 1.1]);
     }
 
     #[test]
     #[should_panic(expected = "needs")]
     fn from_flat_refuses_wrong_length() {
-        Batch::from_flat(&[0.0; 10], 2, 2, 1, Device::Cpu);
+        Batch::from_flat(&[0.0; 12], 2, 2, 1, Device::Cpu);
     }
 }

@@ -157,7 +157,7 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     drop(probe);
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
-    let row_len = shmrl_proto::wire::transition_row_len(obs_dim, act_dim);
+    let row_len = shmrl_proto::wire::RowLayout::new(obs_dim, act_dim).row_len();
     let mut algorithm: Box<dyn Algorithm> = build(
         &topo.algorithm,
         obs_dim,

@@ -176,6 +176,7 @@ fn q_checkpoint_policy_read_without_libtorch_matches() {
             Tensor::randn([32, 1], opts),
             Tensor::randn([32, 105], opts),
             Tensor::zeros([32, 2], opts),
+            Tensor::full([32, 1], 0.99, opts),
         ];
         let rows: Vec<f32> = Vec::try_from(Tensor::cat(&flat, 1).flatten(0, -1)).unwrap();
         let mut with_weights = rows;

@@ -24,6 +24,10 @@ pub enum ConfigError {
     Override { assignment: String, message: String },
 }
 
+/// Longest n-step return: beyond it γ^n is tiny for any usual γ and the actors keep n steps
+/// per env.
+pub const MAX_N_STEP: usize = 100;
+
 fn invalid(field: &str, value: impl std::fmt::Display, expected: &str) -> ConfigError {
     ConfigError::Invalid {
         field: field.to_string(),
@@ -109,6 +113,28 @@ impl AlgorithmConfig {
             | AlgorithmConfig::DuelingDqn(c) => &c.hidden,
         }
     }
+    /// The discount γ of the TD targets.
+    pub fn gamma(&self) -> f64 {
+        match self {
+            AlgorithmConfig::Ddpg(c) => c.gamma,
+            AlgorithmConfig::Td3(c) => c.gamma,
+            AlgorithmConfig::DdpgDqnClipped(c) => c.gamma,
+            AlgorithmConfig::Dqn(c)
+            | AlgorithmConfig::DoubleDqn(c)
+            | AlgorithmConfig::DuelingDqn(c) => c.gamma,
+        }
+    }
+    /// Steps per n-step return (`algorithm.n_step`, ≥ 1).
+    pub fn n_step(&self) -> usize {
+        match self {
+            AlgorithmConfig::Ddpg(c) => c.n_step,
+            AlgorithmConfig::Td3(c) => c.n_step,
+            AlgorithmConfig::DdpgDqnClipped(c) => c.n_step,
+            AlgorithmConfig::Dqn(c)
+            | AlgorithmConfig::DoubleDqn(c)
+            | AlgorithmConfig::DuelingDqn(c) => c.n_step,
+        }
+    }
     /// The Q-learning settings of a DQN-family algorithm (discrete actions); `None` for the
     /// actor–critic algorithms (continuous actions).
     pub fn q_learning(&self) -> Option<&QLearningConfig> {
@@ -159,6 +185,10 @@ pub struct DdpgConfig {
     pub critic_lr: f64,
     #[serde(default = "defaults::gamma")]
     pub gamma: f64,
+    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+    #[serde(default = "defaults::n_step")]
+    pub n_step: usize,
     /// Polyak factor of the target networks after every update (ignored when hard copies are set).
     #[serde(default = "defaults::tau")]
     pub tau: f64,
@@ -189,6 +219,10 @@ pub struct Td3Config {
     pub critic_lr: f64,
     #[serde(default = "defaults::gamma")]
     pub gamma: f64,
+    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+    #[serde(default = "defaults::n_step")]
+    pub n_step: usize,
     #[serde(default = "defaults::tau")]
     pub tau: f64,
     #[serde(default)]
@@ -232,6 +266,10 @@ pub struct DdpgDqnClippedConfig {
     pub q_lr: Option<f64>,
     #[serde(default = "defaults::gamma")]
     pub gamma: f64,
+    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+    #[serde(default = "defaults::n_step")]
+    pub n_step: usize,
     #[serde(default = "defaults::tau")]
     pub tau: f64,
     /// Exact target copies every N updates (the report: 800); 0 = Polyak with `tau`.
@@ -285,6 +323,10 @@ pub struct QLearningConfig {
     pub lr: f64,
     #[serde(default = "defaults::gamma")]
     pub gamma: f64,
+    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+    #[serde(default = "defaults::n_step")]
+    pub n_step: usize,
     /// Copy the online net into the target every N updates (0 = Polyak with `tau` after
     /// every update).
     #[serde(default = "defaults::target_update_every")]
@@ -512,6 +554,9 @@ mod defaults {
     }
     pub fn lr() -> f64 {
         1e-3
+    }
+    pub fn n_step() -> usize {
+        1
     }
     pub fn gamma() -> f64 {
         0.99
@@ -808,6 +853,16 @@ impl Topology {
     }
 
     fn validate_algorithm(&self) -> Result<(), ConfigError> {
+        let n = self.algorithm.n_step();
+        if !(1..=MAX_N_STEP).contains(&n) {
+            return Err(invalid(
+                "algorithm.n_step",
+                n,
+                &format!(
+                    "an integer in 1..={MAX_N_STEP} (steps per n-step return; 1 = one-step TD)"
+                ),
+            ));
+        }
         struct Common<'a> {
             actor_hidden: &'a [usize],
             critic: &'a CriticShape,
@@ -1117,6 +1172,47 @@ mod tests {
         [algorithm]
         name = "double-dqn"
     "#;
+
+    #[test]
+    fn n_step_defaults_to_one_and_is_checked_for_every_algorithm() {
+        for (text, name) in [
+            (MINIMAL, "td3"),
+            (MINIMAL, "ddpg"),
+            (MINIMAL, "ddpg-dqn-clipped"),
+            (DQN, "dqn"),
+            (DQN, "double-dqn"),
+            (DQN, "dueling-dqn"),
+        ] {
+            let set_name = format!("algorithm.name=\"{name}\"");
+            let t = Topology::parse(text, "test", std::slice::from_ref(&set_name)).unwrap();
+            assert_eq!(
+                (t.algorithm.n_step(), t.algorithm.gamma()),
+                (1, 0.99),
+                "{name}"
+            );
+            let parse = |n: &str| {
+                Topology::parse(
+                    text,
+                    "test",
+                    &[set_name.clone(), format!("algorithm.n_step={n}")],
+                )
+            };
+            let t = parse("3").unwrap();
+            assert_eq!(t.algorithm.n_step(), 3, "{name}");
+            for bad in ["0", "101"] {
+                assert_eq!(
+                    parse(bad).unwrap_err().to_string(),
+                    format!(
+                        "field `algorithm.n_step`: value {bad}, expected an integer in 1..=100 \
+                         (steps per n-step return; 1 = one-step TD)"
+                    ),
+                    "{name}"
+                );
+            }
+        }
+        let t = Topology::parse(MINIMAL, "test", &["algorithm.gamma=0.5".into()]).unwrap();
+        assert_eq!(t.algorithm.gamma(), 0.5);
+    }
 
     #[test]
     fn dqn_family_takes_the_tutorial_defaults() {

@@ -1,12 +1,14 @@
 //! `#[repr(C)]` headers and fixed messages of every channel. Payloads are flat `f32` slices.
 
+use std::ops::Range;
+
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Most actors one run supports; fixed so the replay statistics fit one plain message.
 pub const MAX_ACTORS: usize = 32;
 
-/// Header of one chunk of transitions. The payload holds `count` rows of
-/// `[obs, action, reward, next_obs, terminated, truncated]`.
+/// Header of one chunk of transitions. The payload holds `count` rows laid out by
+/// [`RowLayout`].
 #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 pub struct TransitionHeader {
@@ -19,9 +21,103 @@ pub struct TransitionHeader {
     pub action_dim: u32,
 }
 
-/// Length of one transition row for the given dims.
-pub const fn transition_row_len(obs_dim: usize, action_dim: usize) -> usize {
-    2 * obs_dim + action_dim + 3
+/// Where each field of one transition row sits: `[obs, action, reward, next_obs, terminated,
+/// truncated, discount]`, one `f32` each (obs and action of their dims). Every writer and reader
+/// of rows (actors, replay server, learner, benches) goes through it.
+///
+/// A row is an n-step transition: `reward` is the discounted sum of the m ≤ n rewards after
+/// `obs`, `next_obs` the observation m steps later, and `discount` γ^m, the factor of the
+/// bootstrap value (the targets use `discount · (1 − terminated)`). `truncated` marks a row
+/// cut by a time limit: it still bootstraps, from the last real observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowLayout {
+    pub obs_dim: usize,
+    pub action_dim: usize,
+}
+
+/// One transition row, borrowed (see [`RowLayout`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition<'a> {
+    pub obs: &'a [f32],
+    pub action: &'a [f32],
+    pub reward: f32,
+    pub next_obs: &'a [f32],
+    pub terminated: bool,
+    pub truncated: bool,
+    pub discount: f32,
+}
+
+impl RowLayout {
+    pub const fn new(obs_dim: usize, action_dim: usize) -> RowLayout {
+        RowLayout {
+            obs_dim,
+            action_dim,
+        }
+    }
+
+    /// Floats in one row.
+    pub const fn row_len(&self) -> usize {
+        2 * self.obs_dim + self.action_dim + 4
+    }
+
+    pub const fn obs(&self) -> Range<usize> {
+        0..self.obs_dim
+    }
+
+    pub const fn action(&self) -> Range<usize> {
+        self.obs_dim..self.obs_dim + self.action_dim
+    }
+
+    pub const fn reward(&self) -> usize {
+        self.obs_dim + self.action_dim
+    }
+
+    pub const fn next_obs(&self) -> Range<usize> {
+        self.reward() + 1..self.reward() + 1 + self.obs_dim
+    }
+
+    /// 1.0 or 0.0.
+    pub const fn terminated(&self) -> usize {
+        self.reward() + 1 + self.obs_dim
+    }
+
+    /// 1.0 or 0.0.
+    pub const fn truncated(&self) -> usize {
+        self.terminated() + 1
+    }
+
+    /// γ^m, in [0, 1].
+    pub const fn discount(&self) -> usize {
+        self.truncated() + 1
+    }
+
+    /// Appends `t` as one row to `out`.
+    pub fn push(&self, t: &Transition, out: &mut Vec<f32>) {
+        debug_assert_eq!(t.obs.len(), self.obs_dim);
+        debug_assert_eq!(t.action.len(), self.action_dim);
+        debug_assert_eq!(t.next_obs.len(), self.obs_dim);
+        out.extend_from_slice(t.obs);
+        out.extend_from_slice(t.action);
+        out.push(t.reward);
+        out.extend_from_slice(t.next_obs);
+        out.push(f32::from(u8::from(t.terminated)));
+        out.push(f32::from(u8::from(t.truncated)));
+        out.push(t.discount);
+    }
+
+    /// The row `row` (of length [`Self::row_len`]); the flags read as set when they are 1.
+    pub fn read<'a>(&self, row: &'a [f32]) -> Transition<'a> {
+        assert_eq!(row.len(), self.row_len(), "transition row length");
+        Transition {
+            obs: &row[self.obs()],
+            action: &row[self.action()],
+            reward: row[self.reward()],
+            next_obs: &row[self.next_obs()],
+            terminated: row[self.terminated()] == 1.0,
+            truncated: row[self.truncated()] == 1.0,
+            discount: row[self.discount()],
+        }
+    }
 }
 
 /// A learner's ask for one batch; answered on the batches channel with the same `request_id`.
@@ -228,6 +324,32 @@ pub struct LearnerStatus {
 mod tests {
     use super::*;
     use std::mem::MaybeUninit;
+
+    #[test]
+    fn row_layout_offsets_tile_the_row_and_round_trip() {
+        // obs 2, action 1: [o0 o1 a r n0 n1 term trunc discount]
+        let l = RowLayout::new(2, 1);
+        assert_eq!(l.row_len(), 9);
+        assert_eq!((l.obs(), l.action(), l.reward()), (0..2, 2..3, 3));
+        assert_eq!(
+            (l.next_obs(), l.terminated(), l.truncated(), l.discount()),
+            (4..6, 6, 7, 8)
+        );
+        let t = Transition {
+            obs: &[1.0, 2.0],
+            action: &[0.5],
+            reward: -3.0,
+            next_obs: &[4.0, 5.0],
+            terminated: false,
+            truncated: true,
+            discount: 0.25,
+        };
+        let mut row = vec![9.0];
+        l.push(&t, &mut row);
+        assert_eq!(row, [9.0, 1.0, 2.0, 0.5, -3.0, 4.0, 5.0, 0.0, 1.0, 0.25]);
+        assert_eq!(l.read(&row[1..]), t);
+        assert_eq!(RowLayout::new(9, 2).row_len(), 24);
+    }
 
     #[test]
     fn sampled_slots_survive_the_f32_payload_bit_for_bit() {

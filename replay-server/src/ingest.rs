@@ -1,8 +1,9 @@
 //! Ingestion checks: a chunk from another run spec or of the wrong shape is refused whole; a
-//! row holding NaN/Inf or a flag other than 0/1 is refused alone, so the good rows of the same
-//! chunk are kept. Every refusal is counted per actor and logged once per kind.
+//! row holding NaN/Inf, a flag other than 0/1 or a discount outside [0, 1] is refused alone, so
+//! the good rows of the same chunk are kept. Every refusal is counted per actor and logged once
+//! per kind.
 
-use shmrl_proto::wire::{transition_row_len, ActorCounts, TransitionHeader, MAX_ACTORS};
+use shmrl_proto::wire::{ActorCounts, RowLayout, TransitionHeader, MAX_ACTORS};
 use std::collections::HashSet;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -29,9 +30,7 @@ pub struct Accepted {
 
 pub struct Ingest {
     spec_hash: u64,
-    obs_dim: usize,
-    action_dim: usize,
-    row_len: usize,
+    layout: RowLayout,
     pub counts: [ActorCounts; MAX_ACTORS],
     pub refused_wrong_spec: u64,
     logged: HashSet<&'static str>,
@@ -41,9 +40,7 @@ impl Ingest {
     pub fn new(spec_hash: u64, obs_dim: usize, action_dim: usize) -> Ingest {
         Ingest {
             spec_hash,
-            obs_dim,
-            action_dim,
-            row_len: transition_row_len(obs_dim, action_dim),
+            layout: RowLayout::new(obs_dim, action_dim),
             counts: [ActorCounts::default(); MAX_ACTORS],
             refused_wrong_spec: 0,
             logged: HashSet::new(),
@@ -63,6 +60,11 @@ impl Ingest {
         payload: &[f32],
     ) -> Result<Accepted, Refusal> {
         let actor = header.actor_id;
+        let (obs_dim, action_dim, row_len) = (
+            self.layout.obs_dim,
+            self.layout.action_dim,
+            self.layout.row_len(),
+        );
         if actor as usize >= MAX_ACTORS {
             let r = Refusal::UnknownActor(actor);
             self.log_once("unknown actor", &r.to_string());
@@ -75,26 +77,26 @@ impl Ingest {
                 got: header.spec_hash,
                 expected: self.spec_hash,
             })
-        } else if header.obs_dim as usize != self.obs_dim {
+        } else if header.obs_dim as usize != obs_dim {
             Some(Refusal::WrongShape {
                 actor,
                 field: "obs_dim",
                 got: header.obs_dim as u64,
-                expected: self.obs_dim as u64,
+                expected: obs_dim as u64,
             })
-        } else if header.action_dim as usize != self.action_dim {
+        } else if header.action_dim as usize != action_dim {
             Some(Refusal::WrongShape {
                 actor,
                 field: "action_dim",
                 got: header.action_dim as u64,
-                expected: self.action_dim as u64,
+                expected: action_dim as u64,
             })
-        } else if payload.len() != header.count as usize * self.row_len {
+        } else if payload.len() != header.count as usize * row_len {
             Some(Refusal::WrongShape {
                 actor,
                 field: "payload length",
                 got: payload.len() as u64,
-                expected: header.count as u64 * self.row_len as u64,
+                expected: header.count as u64 * row_len as u64,
             })
         } else {
             None
@@ -114,32 +116,34 @@ impl Ingest {
             self.log_once(kind, &r.to_string());
             return Err(r);
         }
-        let flags = 2 * self.obs_dim + self.action_dim + 1;
+        let l = self.layout;
         let mut accepted = Accepted::default();
         let mut first_bad: Option<String> = None;
-        for (i, row) in payload.chunks_exact(self.row_len).enumerate() {
-            let bad_value = row.iter().position(|v| !v.is_finite());
-            let bad_flag = row[flags..].iter().position(|&f| f != 0.0 && f != 1.0);
-            match (bad_value, bad_flag) {
-                (None, None) => accepted.rows.push(i),
-                (Some(col), _) => {
+        for (i, row) in payload.chunks_exact(row_len).enumerate() {
+            let problem = if let Some(col) = row.iter().position(|v| !v.is_finite()) {
+                Some(format!(
+                    "column {col} is {}, expected a finite number",
+                    row[col]
+                ))
+            } else if let Some((name, f)) =
+                [("terminated", l.terminated()), ("truncated", l.truncated())]
+                    .into_iter()
+                    .find(|&(_, c)| row[c] != 0.0 && row[c] != 1.0)
+            {
+                Some(format!("{name} flag {}, expected 0 or 1", row[f]))
+            } else if !(0.0..=1.0).contains(&row[l.discount()]) {
+                Some(format!(
+                    "discount {}, expected γ^m in [0, 1]",
+                    row[l.discount()]
+                ))
+            } else {
+                None
+            };
+            match problem {
+                None => accepted.rows.push(i),
+                Some(what) => {
                     accepted.refused_rows += 1;
-                    first_bad.get_or_insert_with(|| {
-                        format!(
-                            "actor {actor}: row {i} column {col} is {}, expected a finite number",
-                            row[col]
-                        )
-                    });
-                }
-                (None, Some(f)) => {
-                    accepted.refused_rows += 1;
-                    first_bad.get_or_insert_with(|| {
-                        let name = if f == 0 { "terminated" } else { "truncated" };
-                        format!(
-                            "actor {actor}: row {i} {name} flag {}, expected 0 or 1",
-                            row[flags + f]
-                        )
-                    });
+                    first_bad.get_or_insert_with(|| format!("actor {actor}: row {i} {what}"));
                 }
             }
         }
@@ -157,6 +161,7 @@ impl Ingest {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shmrl_proto::wire::Transition;
 
     fn header(count: u32, sequence: u64) -> TransitionHeader {
         TransitionHeader {
@@ -169,30 +174,34 @@ mod tests {
         }
     }
 
+    const L: RowLayout = RowLayout::new(1, 1);
+
+    /// Rows of obs 0, action 0, next obs 0 with these rewards, flags and discounts.
+    fn rows(rows: &[(f32, bool, bool, f32)]) -> Vec<f32> {
+        let mut out = Vec::new();
+        for &(reward, terminated, truncated, discount) in rows {
+            let t = Transition {
+                obs: &[0.0],
+                action: &[0.0],
+                reward,
+                next_obs: &[0.0],
+                terminated,
+                truncated,
+                discount,
+            };
+            L.push(&t, &mut out);
+        }
+        out
+    }
+
     #[test]
     fn nan_rows_refused_good_rows_kept() {
         let mut ing = Ingest::new(7, 1, 1);
-        // row: obs, act, rew, next, term, trunc
-        let payload = [
-            0.,
-            0.,
-            1.,
-            0.,
-            0.,
-            0.,
-            0.,
-            0.,
-            f32::NAN,
-            0.,
-            0.,
-            0.,
-            0.,
-            0.,
-            1.,
-            0.,
-            0.,
-            1.,
-        ];
+        let payload = rows(&[
+            (1.0, false, false, 0.99),
+            (f32::NAN, false, false, 0.99),
+            (0.0, true, false, 0.99),
+        ]);
         let acc = ing.check(&header(3, 0), &payload).unwrap();
         assert_eq!(acc.rows, vec![0, 2]);
         assert_eq!(acc.refused_rows, 1);
@@ -201,12 +210,21 @@ mod tests {
     }
 
     #[test]
-    fn bad_flag_is_refused() {
+    fn bad_flags_and_discounts_are_refused() {
         let mut ing = Ingest::new(7, 1, 1);
-        let acc = ing
-            .check(&header(1, 0), &[0., 0., 1., 0., 0.5, 0.])
-            .unwrap();
-        assert_eq!(acc.refused_rows, 1);
+        let mut payload = rows(&[
+            (1.0, false, false, 0.5),
+            (1.0, false, false, 0.5),
+            (1.0, false, false, 1.5),
+            (1.0, false, false, -0.1),
+            (1.0, false, true, 0.0),
+            (1.0, true, false, 1.0),
+        ]);
+        payload[L.terminated()] = 0.5;
+        payload[L.row_len() + L.truncated()] = 2.0;
+        let acc = ing.check(&header(6, 0), &payload).unwrap();
+        assert_eq!(acc.rows, vec![4, 5], "discounts 0 and 1 are fine");
+        assert_eq!(acc.refused_rows, 4);
     }
 
     #[test]
@@ -214,7 +232,7 @@ mod tests {
         let mut ing = Ingest::new(7, 1, 1);
         let mut h = header(1, 0);
         h.spec_hash = 9;
-        let err = ing.check(&h, &[0.; 6]).unwrap_err();
+        let err = ing.check(&h, &[0.; 7]).unwrap_err();
         assert_eq!(
             err.to_string(),
             "actor 1: run spec hash 0x0000000000000009, expected this run's 0x0000000000000007"
@@ -226,9 +244,9 @@ mod tests {
     #[test]
     fn wrong_length_and_gaps_are_counted() {
         let mut ing = Ingest::new(7, 1, 1);
-        let err = ing.check(&header(2, 0), &[0.; 6]).unwrap_err();
-        assert!(err.to_string().contains("payload length 6, expected 12"));
-        ing.check(&header(1, 3), &[0.; 6]).unwrap();
+        let err = ing.check(&header(2, 0), &[0.; 7]).unwrap_err();
+        assert!(err.to_string().contains("payload length 7, expected 14"));
+        ing.check(&header(1, 3), &[0.; 7]).unwrap();
         assert_eq!(ing.counts[1].gap_chunks, 2);
         assert_eq!(ing.counts[1].next_sequence, 4);
     }

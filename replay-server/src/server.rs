@@ -12,7 +12,7 @@ use serde::Serialize;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::spec::{derive_seed, spec_text};
 use shmrl_proto::wire::{
-    batch_payload_len, transition_row_len, BatchHeader, ReplayStats, SampleRequest, MAX_ACTORS,
+    batch_payload_len, BatchHeader, ReplayStats, RowLayout, SampleRequest, MAX_ACTORS,
 };
 use shmrl_proto::Topology;
 use std::collections::VecDeque;
@@ -65,7 +65,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     drop(env);
     let spec = topo.run_spec(obs_dim, act_dim);
     let spec_hash = spec.hash();
-    let row_len = transition_row_len(obs_dim, act_dim);
+    let row_len = RowLayout::new(obs_dim, act_dim).row_len();
     let mut buffer = RingBuffer::new(topo.replay.capacity, row_len);
     let mut sampler: Box<dyn Sampler> = crate::sampler::build(
         &topo.replay,

@@ -1,5 +1,5 @@
 //! The **replay** stage: what the replay server does per batch, in this process, on buffers of
-//! 10 k, 100 k and 1 M quadrotor transitions (23 floats a row), each figure beside a baseline
+//! 10 k, 100 k and 1 M quadrotor transitions (24 floats a row), each figure beside a baseline
 //! measured in the same run, all per CPU-second of one thread:
 //!
 //! - `replay_uniform_<n>`: batches of 256/s — uniform slots, then the rows, IS weights and
@@ -20,7 +20,7 @@ use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use shmrl_proto::config::ReplayConfig;
-use shmrl_proto::wire::{batch_payload_len, transition_row_len, PrioritiesHeader, PriorityUpdate};
+use shmrl_proto::wire::{batch_payload_len, PrioritiesHeader, PriorityUpdate, RowLayout};
 use shmrl_replay::buffer::RingBuffer;
 use shmrl_replay::priorities::PriorityIngest;
 use shmrl_replay::sampler::{PrioritizedSampler, Sampler, UniformSampler};
@@ -29,7 +29,7 @@ use std::mem::MaybeUninit;
 const BATCH: usize = 256;
 const SIZES: [(usize, &str); 3] = [(10_000, "10k"), (100_000, "100k"), (1_000_000, "1m")];
 /// Quadrotor: obs 9, action 2.
-const ROW_LEN: usize = transition_row_len(9, 2);
+const ROW_LEN: usize = RowLayout::new(9, 2).row_len();
 
 /// Calls `step` in rounds of 16 until `seconds` of this thread's CPU time have passed; returns
 /// calls per CPU-second (the 2-core machine is shared, so wall time would count other

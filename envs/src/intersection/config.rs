@@ -98,6 +98,12 @@ pub struct ObservationConfig {
     pub order: String,
     /// Accepted for compatibility; there are no obstacles on this road.
     pub include_obstacles: bool,
+    /// Not in highway-env: one more column after `features`, the fraction of `duration` still
+    /// left, `max(0, duration − time) / duration` (1 at reset, 0 on the step that times out),
+    /// in every observed vehicle's row and 0 in the unused rows, so the matrix stays
+    /// `vehicles_count × (features + 1)` and zero rows stay zero. Without it the deadline is
+    /// invisible and a bootstrapping learner values a task without one (Pardo et al. 2018).
+    pub time_feature: bool,
 }
 
 impl Default for ObservationConfig {
@@ -123,6 +129,7 @@ impl Default for ObservationConfig {
             see_behind: false,
             order: "sorted".into(),
             include_obstacles: true,
+            time_feature: false,
         }
     }
 }
@@ -201,6 +208,10 @@ pub struct IntersectionConfig {
     pub normalize_reward: bool,
     /// Leaving the lane terminates the episode.
     pub offroad_terminal: bool,
+    /// Not in highway-env 1.12.1: report reaching `duration` as `terminated` (no bootstrap)
+    /// rather than `truncated`, the semantics of highway-env before Gymnasium's split (2022).
+    /// Then `truncated` is always false.
+    pub time_limit_terminal: bool,
 }
 
 impl Default for IntersectionConfig {
@@ -232,6 +243,7 @@ impl Default for IntersectionConfig {
             reward_speed_range: [7.0, 9.0],
             normalize_reward: false,
             offroad_terminal: false,
+            time_limit_terminal: false,
         }
     }
 }

@@ -4,7 +4,8 @@
 //!
 //! Spaces (default config):
 //! - observation: 15 × 7 f32, row-major (`[presence, x, y, vx, vy, cos_h, sin_h]` per vehicle,
-//!   row 0 the ego), see [`observation`];
+//!   row 0 the ego), see [`observation`]; 15 × 8 with `observation.time_feature`, the last
+//!   column the fraction of `duration` left (0 in unused rows);
 //! - action: `Discrete(3)` {0 SLOWER, 1 IDLE, 2 FASTER}, passed as one integer-valued f32;
 //!   `Discrete(5)` {0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER} with
 //!   `action.lateral = true` (preset `five-action`).
@@ -29,7 +30,8 @@
 //! arrival, times on_road; optionally mapped from [collision_reward, arrived_reward] onto [0, 1].
 //! Arrived = on any `il* → o*` lane with s ≥ 25 m. terminated = crashed or arrived (or off the
 //! road with `offroad_terminal`); truncated = `duration` seconds done, i.e. 13 steps at policy
-//! frequency 1 (both can hold at once).
+//! frequency 1 (both can hold at once). With `time_limit_terminal` (not in highway-env 1.12.1)
+//! the time-out is reported as terminated instead, and truncated stays false.
 //!
 //! Randomness: one ChaCha8 stream seeded by `reset(Some(seed))`, drawn in highway-env's order
 //! (spawn tries: chance, origin and destination, position, speed, then the IDM exponent if the
@@ -190,6 +192,18 @@ impl Intersection {
     /// Policy steps since the reset.
     pub fn steps(&self) -> u32 {
         self.steps
+    }
+
+    /// The fraction of `duration` left, in [0, 1]: the time column of the observation
+    /// (`observation.time_feature`).
+    pub fn time_left(&self) -> f64 {
+        let duration = f64::from(self.config.duration);
+        ((duration - self.time_s) / duration).clamp(0.0, 1.0)
+    }
+
+    /// `[rows, columns]` of the row-major observation matrix (a CNN's `algorithm.obs_shape`).
+    pub fn observation_shape(&self) -> [usize; 2] {
+        [self.observer.rows(), self.observer.columns()]
     }
 
     /// Policy steps until truncation: the first step at which the accumulated time reaches
@@ -412,13 +426,23 @@ impl Intersection {
             self.frame((f == 0).then_some(meta));
             on_frame(self);
         }
-        self.observer
-            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer.observe(
+            &self.net,
+            &self.vehicles,
+            self.ego,
+            self.time_left(),
+            &mut self.rng,
+            obs,
+        );
         let terms = self.reward_terms();
         let reward = self.reward(&terms);
         let offroad = self.config.offroad_terminal && terms.on_road == 0.0;
-        let terminated = terms.collision > 0.0 || terms.arrived > 0.0 || offroad;
-        let truncated = self.time_s >= f64::from(self.config.duration);
+        let mut terminated = terms.collision > 0.0 || terms.arrived > 0.0 || offroad;
+        let mut truncated = self.time_s >= f64::from(self.config.duration);
+        if self.config.time_limit_terminal {
+            terminated |= truncated;
+            truncated = false;
+        }
         let info = self.info(&terms);
         self.clear_vehicles();
         self.spawn(0.0, 1.0, 1.0, self.config.spawn_probability, false);
@@ -629,8 +653,14 @@ impl Env for Intersection {
         self.steps = 0;
         self.time_s = 0.0;
         self.populate();
-        self.observer
-            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer.observe(
+            &self.net,
+            &self.vehicles,
+            self.ego,
+            self.time_left(),
+            &mut self.rng,
+            obs,
+        );
         self.reset_info()
     }
 
@@ -711,8 +741,14 @@ impl Env for Intersection {
         }
         self.steps = 0;
         self.time_s = 0.0;
-        self.observer
-            .observe(&self.net, &self.vehicles, self.ego, &mut self.rng, obs);
+        self.observer.observe(
+            &self.net,
+            &self.vehicles,
+            self.ego,
+            self.time_left(),
+            &mut self.rng,
+            obs,
+        );
         Ok(())
     }
 

@@ -5,6 +5,10 @@
 //! sorted (stably) by |lane distance| — the difference of their s and the ego's on the ego's
 //! current lane, not the Euclidean distance. Each feature with a range is mapped onto [−1, 1]
 //! and clipped; unused rows are zeros.
+//!
+//! With `observation.time_feature` (not in highway-env) every row has one more, last column:
+//! the fraction of the episode's duration left, in the rows of observed vehicles (ego
+//! included) and 0 in the unused rows.
 
 use rand::Rng;
 
@@ -27,6 +31,7 @@ pub struct Observer {
     see_behind: bool,
     shuffled: bool,
     observe_intentions: bool,
+    time_feature: bool,
     /// Scratch: (|lane distance|, vehicle index) of the candidates.
     candidates: Vec<(f64, usize)>,
 }
@@ -63,28 +68,32 @@ impl Observer {
             see_behind: o.see_behind,
             shuffled: o.order == "shuffled",
             observe_intentions: o.observe_intentions,
+            time_feature: o.time_feature,
             candidates: Vec::with_capacity(64),
         }
     }
 
     pub fn dim(&self) -> usize {
-        self.rows * self.features.len()
+        self.rows * self.columns()
     }
 
     pub fn rows(&self) -> usize {
         self.rows
     }
 
+    /// The features, plus the time column when `time_feature` is on.
     pub fn columns(&self) -> usize {
-        self.features.len()
+        self.features.len() + usize::from(self.time_feature)
     }
 
-    /// Writes the observation of the ego `vehicles[ego]` into `obs` (length [`Self::dim`]).
+    /// Writes the observation of the ego `vehicles[ego]` into `obs` (length [`Self::dim`]);
+    /// `time_left` (the fraction of the duration left) fills the time column, if any.
     pub fn observe<R: Rng>(
         &mut self,
         net: &Network,
         vehicles: &[Vehicle],
         ego: usize,
+        time_left: f64,
         rng: &mut R,
         obs: &mut [f32],
     ) {
@@ -120,15 +129,15 @@ impl Observer {
         self.candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
         self.candidates.truncate(self.rows - 1);
 
-        let columns = self.features.len();
+        let columns = self.columns();
         obs.fill(0.0);
         let ego_row = self.row_values(net, me, None);
-        self.write_row(&mut obs[..columns], &ego_row);
+        self.write_row(&mut obs[..columns], &ego_row, time_left);
         for (r, &(_, j)) in self.candidates.iter().enumerate() {
             let origin = if self.absolute { None } else { Some(me) };
             let row = self.row_values(net, &vehicles[j], origin);
             let start = (r + 1) * columns;
-            self.write_row(&mut obs[start..start + columns], &row);
+            self.write_row(&mut obs[start..start + columns], &row, time_left);
         }
         if self.shuffled {
             // numpy's shuffle of obs[1:], zero rows included
@@ -142,8 +151,12 @@ impl Observer {
         }
     }
 
-    fn write_row(&self, out: &mut [f32], values: &[f64; 13]) {
-        for (c, o) in out.iter_mut().enumerate() {
+    fn write_row(&self, out: &mut [f32], values: &[f64; 13], time_left: f64) {
+        let (features, time) = out.split_at_mut(self.features.len());
+        if let Some(t) = time.first_mut() {
+            *t = time_left as f32;
+        }
+        for (c, o) in features.iter_mut().enumerate() {
             let mut v = values[c];
             if self.normalize {
                 if let Some([lo, hi]) = self.ranges[c] {

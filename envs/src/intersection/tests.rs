@@ -988,3 +988,146 @@ fn reset_info_reports_the_start() {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// time semantics (not in highway-env): the time column and time_limit_terminal
+
+/// The full state of `env` with one more car: a copy of the ego at `s` on (o0, ir0), an IDM
+/// driver with `speed` and `target_speed`.
+fn with_car_ahead(env: &Intersection, s: f64, speed: f64, target_speed: f64) -> Vec<f64> {
+    let mut state = env.state();
+    let mut car = state[STATE_HEADER_LEN..STATE_HEADER_LEN + VEHICLE_STATE_LEN].to_vec();
+    let net = Network::new();
+    let lane = net.lane(Network::access_lane(0));
+    let p = lane.position(s, 0.0);
+    (car[0], car[1], car[2]) = (p[0], p[1], lane.heading_at(s));
+    (car[3], car[4]) = (speed, target_speed);
+    (car[11], car[12]) = (1.0, 4.0);
+    state.extend(car);
+    state[1] += 1.0;
+    state
+}
+
+#[test]
+fn time_feature_appends_the_fraction_of_the_duration_left_to_observed_rows() {
+    let base = "spawn_probability = 0\ninitial_vehicle_count = 0";
+    let mut plain = env_with(base);
+    let mut timed = env_with(&format!("{base}\nobservation.time_feature = true"));
+    assert_eq!(plain.observation_space().dim(), 105);
+    assert_eq!(plain.observation_shape(), [15, 7]);
+    assert_eq!(timed.observation_space().dim(), 120);
+    assert_eq!(timed.observation_shape(), [15, 8]);
+    let (mut obs7, mut obs8) = (obs_for(&plain), obs_for(&timed));
+    plain.set_state(&[20.0, 10.0, 9.0], &mut obs7).unwrap();
+    let state = with_car_ahead(&plain, 50.0, 8.0, 9.0);
+    plain.set_state(&state, &mut obs7).unwrap();
+    timed.set_state(&state, &mut obs8).unwrap();
+    // Every row: the same 7 features, then the time left in rows that hold a vehicle.
+    let check = |obs7: &[f32], obs8: &[f32], left: f32, when: &str| {
+        let mut present = 0;
+        for r in 0..15 {
+            let (row7, row8) = (&obs7[r * 7..(r + 1) * 7], &obs8[r * 8..(r + 1) * 8]);
+            assert_eq!(&row8[..7], row7, "{when}: row {r} features");
+            let expected = if row7[0] == 1.0 { left } else { 0.0 };
+            assert_eq!(row8[7], expected, "{when}: row {r} time column");
+            present += usize::from(row7[0] == 1.0);
+        }
+        present
+    };
+    assert_eq!(
+        check(&obs7, &obs8, 1.0, "after set_state"),
+        2,
+        "the ego and the car"
+    );
+    // SLOWER: the ego stops on its lane and the episode runs to the time limit (13 steps).
+    for t in 1..=13u32 {
+        let a = plain.step(&[0.0], &mut obs7).unwrap();
+        let b = timed.step(&[0.0], &mut obs8).unwrap();
+        assert_eq!(
+            (a.reward, a.terminated, a.truncated),
+            (b.reward, b.terminated, b.truncated)
+        );
+        assert_eq!(b.truncated, t == 13, "step {t}");
+        let left = (13 - t) as f32 / 13.0;
+        assert_eq!(timed.time_left() as f32, left, "step {t}");
+        let present = check(&obs7, &obs8, left, &format!("step {t}"));
+        assert!(present >= 1, "step {t}: the ego row");
+    }
+    assert!(
+        obs8[7] == 0.0 && obs8[0] == 1.0,
+        "the last step: no time left"
+    );
+    // a reset starts the clock again
+    timed.reset(Some(3), &mut obs8);
+    assert_eq!(obs8[7], 1.0);
+    let rows_with_time = (0..15).filter(|r| obs8[r * 8 + 7] == 1.0).count();
+    let rows_present = (0..15).filter(|r| obs8[r * 8] == 1.0).count();
+    assert_eq!(rows_with_time, rows_present);
+}
+
+#[test]
+fn time_limit_terminal_reports_the_timeout_as_terminated() {
+    let base = "spawn_probability = 0\ninitial_vehicle_count = 0\nduration = 3";
+    for flag in [false, true] {
+        let mut env = env_with(&format!("{base}\ntime_limit_terminal = {flag}"));
+        let mut obs = obs_for(&env);
+        env.set_state(&[20.0, 10.0, 9.0], &mut obs).unwrap();
+        let outs: Vec<_> = (0..3)
+            .map(|_| env.step(&[0.0], &mut obs).unwrap())
+            .collect();
+        for out in &outs[..2] {
+            assert!(!out.terminated && !out.truncated, "flag {flag}");
+        }
+        let last = &outs[2];
+        assert!(!last.info.crashed && !last.info.success);
+        // off: highway-env 1.12.1 (truncated); on: the pre-2022 semantics (terminated)
+        assert_eq!(
+            (last.terminated, last.truncated),
+            (flag, !flag),
+            "flag {flag}"
+        );
+    }
+}
+
+#[test]
+fn crashes_and_arrivals_keep_their_flags_under_time_limit_terminal() {
+    // A stopped car 7 m ahead of the ego (a 2 m gap), which keeps coming at 10 m/s.
+    for (duration, flag) in [(13, false), (13, true), (1, false), (1, true)] {
+        let text = format!(
+            "spawn_probability = 0\ninitial_vehicle_count = 0\nduration = {duration}\ntime_limit_terminal = {flag}"
+        );
+        let mut env = env_with(&text);
+        let mut obs = obs_for(&env);
+        env.set_state(&[20.0, 10.0, 9.0], &mut obs).unwrap();
+        let state = with_car_ahead(&env, 27.0, 0.0, 0.0);
+        env.set_state(&state, &mut obs).unwrap();
+        let out = env.step(&[1.0], &mut obs).unwrap();
+        assert!(out.info.crashed && out.terminated, "{text}");
+        // the crash and the time-out at once: both flags unless the time-out is terminal
+        assert_eq!(out.truncated, duration == 1 && !flag, "{text}");
+    }
+    // Trace A arrives at step 12; with duration 12 the time-out falls on the same step.
+    let (_, steps) = trace_a();
+    for (duration, flag) in [(13, false), (13, true), (12, false), (12, true)] {
+        let text = format!(
+            "spawn_probability = 0\ninitial_vehicle_count = 0\nduration = {duration}\ntime_limit_terminal = {flag}"
+        );
+        let mut env = env_with(&text);
+        let mut obs = obs_for(&env);
+        env.set_state(&[60.0, 10.0, 9.0], &mut obs).unwrap();
+        for (k, step) in steps.iter().enumerate() {
+            let out = env
+                .step(&[step["action"].as_f64().unwrap() as f32], &mut obs)
+                .unwrap();
+            let last = k == 11;
+            assert_eq!(out.info.success, last, "{text}: step {}", k + 1);
+            assert_eq!(out.terminated, last, "{text}: step {}", k + 1);
+            assert_eq!(
+                out.truncated,
+                last && duration == 12 && !flag,
+                "{text}: step {}",
+                k + 1
+            );
+        }
+    }
+}

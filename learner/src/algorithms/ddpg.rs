@@ -4,8 +4,9 @@
 //!
 //! A deterministic actor μ(s) ∈ [−1, 1]^act (tanh head) and a critic Q(s, a), each with a target
 //! copy μ', Q'. One update:
-//! 1. target  y = r + γ·(1 − terminated)·Q'(s', μ'(s'))  — truncated transitions bootstrap
-//!    (Gymnasium: a time limit is not the end of the MDP);
+//! 1. target  y = r + γ^m·(1 − terminated)·Q'(s', μ'(s'))  — truncated transitions bootstrap
+//!    (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's m-step
+//!    return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. critic  minimise mean(w·(Q(s, a) − y)²) (w = IS weights, 1 for uniform replay);
 //! 3. actor   minimise −mean Q(s, μ(s));
 //! 4. targets Polyak θ' ← τθ + (1 − τ)θ' after every update, or an exact copy every
@@ -20,7 +21,6 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct Ddpg {
-    gamma: f64,
     preactivation_l2: f64,
     target_update: TargetUpdate,
     device: Device,
@@ -69,7 +69,6 @@ impl Ddpg {
             .expect("critic Adam");
 
         Ddpg {
-            gamma: config.gamma,
             preactivation_l2: config.actor_preactivation_l2,
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
             device,
@@ -87,7 +86,7 @@ impl Ddpg {
         }
     }
 
-    /// y = r + γ·(1 − terminated)·Q'(s', μ'(s')), `[B]`, without grad. `truncated` is ignored
+    /// y = r + γ^m·(1 − terminated)·Q'(s', μ'(s')), `[B]`, without grad. `truncated` is ignored
     /// on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
@@ -95,7 +94,7 @@ impl Ddpg {
             let mut y = self.critic_target.forward(&batch.next_obs, &next_actions);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
-            y *= self.gamma;
+            y *= &batch.discount;
             y += &batch.rewards;
             y
         })
@@ -220,6 +219,7 @@ mod tests {
             actor_lr: 1e-3,
             critic_lr: 1e-3,
             gamma: 0.9,
+            n_step: 1,
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
@@ -246,12 +246,18 @@ mod tests {
         set_layer(qt, 0, &cw0, &cb0);
         set_layer(qt, 1, &cw1, &[cb1]);
 
-        // Rows: terminated; truncated (must bootstrap); neither.
-        let b = batch(&[
-            (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
-            (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
-            (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
-        ]);
+        // Rows: terminated; truncated (must bootstrap); neither. Each bootstraps with its own
+        // discount: γ = 0.9 for one step, γ² and γ³ for 2- and 3-step rows.
+        let mut b = batch(
+            &[
+                (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
+                (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
+            ],
+            0.9,
+        );
+        let discounts = [0.9f32, 0.81, 0.729];
+        b.discount = Tensor::from_slice(&discounts);
         let next = [[1.0, 2.0], [-0.5, 0.8], [0.6, -1.2]];
         let rewards = [1.5, -0.5, 2.0];
         let terminated = [1.0, 0.0, 0.0];
@@ -259,7 +265,7 @@ mod tests {
         for i in 0..3 {
             let a = tiny_net(&next[i], &aw0, &ab0, &aw1, ab1).tanh();
             let q = tiny_net(&[next[i][0], next[i][1], a], &cw0, &cb0, &cw1, cb1);
-            let expected = rewards[i] + 0.9 * (1.0 - terminated[i]) * q;
+            let expected = rewards[i] + discounts[i] as f64 * (1.0 - terminated[i]) * q;
             assert!(
                 (y[i] as f64 - expected).abs() < 1e-5,
                 "row {i}: {} vs {expected}",
@@ -330,6 +336,7 @@ mod tests {
                 rewards,
                 terminated: Tensor::ones([64], opts),
                 truncated: Tensor::zeros([64], opts),
+                discount: Tensor::full([64], 0.99, opts),
                 weights: Tensor::ones([64], opts),
             };
             ddpg.update(&b);

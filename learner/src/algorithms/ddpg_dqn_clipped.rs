@@ -4,8 +4,9 @@
 //! DDPG's actor μ and critic Q, plus a *separate* state–action Q network Q_dqn with its own
 //! optimiser; each of the three has a target copy. One update:
 //! 1. next action a' = clamp(μ'(s') + clamp(ε, ±c), −1, 1), ε ~ N(0, σ²);
-//! 2. target  y = r + γ·(1 − terminated)·min(Q'(s', a'), Q_dqn'(s', a'))  — truncated
+//! 2. target  y = r + γ^m·(1 − terminated)·min(Q'(s', a'), Q_dqn'(s', a'))  — truncated
 //!    transitions bootstrap (HalfCheetah never terminates: every 1000-step end is a truncation);
+//!    r and γ^m are the row's m-step return and `discount` (r and γ when `n_step` = 1);
 //! 3. both Q and Q_dqn minimise mean(w·(· − y)²) (w = IS weights, 1 for uniform replay);
 //! 4. actor minimises −mean Q(s, μ(s)): it follows the DDPG critic only, on every update;
 //! 5. targets: an exact copy every `hard_update_every` updates (the report: 800), or Polyak τ
@@ -23,7 +24,6 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct DdpgDqnClipped {
-    gamma: f64,
     preactivation_l2: f64,
     target_noise: f64,
     target_noise_clip: f64,
@@ -89,7 +89,6 @@ impl DdpgDqnClipped {
         let q_opt = adam(&q_vs, config.q_learning_rate());
 
         DdpgDqnClipped {
-            gamma: config.gamma,
             preactivation_l2: config.actor_preactivation_l2,
             target_noise: config.target_noise,
             target_noise_clip: config.target_noise_clip,
@@ -114,7 +113,7 @@ impl DdpgDqnClipped {
         }
     }
 
-    /// y = r + γ·(1 − terminated)·min(Q'(s', a'), Q_dqn'(s', a')), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·min(Q'(s', a'), Q_dqn'(s', a')), `[B]`, without grad.
     /// `truncated` is ignored on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
@@ -129,7 +128,7 @@ impl DdpgDqnClipped {
             let mut y = q_ddpg.minimum(&q_dqn);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
-            y *= self.gamma;
+            y *= &batch.discount;
             y += &batch.rewards;
             y
         })
@@ -275,6 +274,7 @@ mod tests {
             critic_lr: 1e-3,
             q_lr: None,
             gamma: 0.9,
+            n_step: 1,
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
@@ -315,11 +315,14 @@ mod tests {
         }
 
         // Rows: terminated; truncated (a HalfCheetah episode end: must bootstrap); neither.
-        let b = batch(&[
-            (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
-            (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
-            (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
-        ]);
+        let b = batch(
+            &[
+                (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
+                (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
+            ],
+            0.9,
+        );
         let next = [[1.0, 2.0], [-0.5, 0.8], [0.6, -1.2]];
         let rewards = [1.5, -0.5, 2.0];
         let terminated = [1.0, 0.0, 0.0];

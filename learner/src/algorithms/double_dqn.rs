@@ -4,8 +4,9 @@
 //! DQN's max_a Q'(s', a) both picks and values the next action with the same noisy estimate,
 //! which biases it upwards. Double DQN picks with the online net and values with the target
 //! net. One update:
-//! 1. target  y = r + γ·(1 − terminated)·Q'(s', argmax_a Q(s', a))  — truncated transitions
-//!    bootstrap (Gymnasium: a time limit is not the end of the MDP);
+//! 1. target  y = r + γ^m·(1 − terminated)·Q'(s', argmax_a Q(s', a))  — truncated transitions
+//!    bootstrap (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's
+//!    m-step return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
 //!    uniform replay); one Adam step with the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
@@ -36,10 +37,10 @@ impl DoubleDqn {
         }
     }
 
-    /// y = r + γ·(1 − terminated)·Q'(s', argmax_a Q(s', a)), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·Q'(s', argmax_a Q(s', a)), `[B]`, without grad.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         let next_value = double_next_value(&self.nets.online, &self.nets.target, &batch.next_obs);
-        tch::no_grad(|| td_target(batch, &next_value, self.nets.gamma))
+        tch::no_grad(|| td_target(batch, &next_value))
     }
 
     /// Q(s, ·) of the online net (batch norm with running statistics), without grad.
@@ -139,11 +140,14 @@ mod tests {
         }
         set_var(&double.nets.online_vs, "out.weight", &[0.0; 6]);
         set_var(&double.nets.online_vs, "out.bias", &[0.0, 0.0, 9.0]);
-        let b = batch(&[
-            (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
-            (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
-            (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
-        ]);
+        let b = batch(
+            &[
+                (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
+                (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
+            ],
+            0.9,
+        );
         // Q'(s', 2) = s'0 + s'1 − 1: 2 (terminated row: unused), 1, −1.5.
         let y = Vec::<f32>::try_from(&double.td_target(&b)).unwrap();
         let expected = [1.5, -0.5 + 0.9 * 1.0, 2.0 + 0.9 * -1.5];

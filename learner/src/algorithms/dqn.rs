@@ -2,8 +2,9 @@
 //! learning", Nature 518), in the CleanRL style: one file, read top to bottom.
 //!
 //! A Q-network Q(s, ·) over discrete actions and a target copy Q'. One update:
-//! 1. target  y = r + γ·(1 − terminated)·max_a Q'(s', a)  — truncated transitions bootstrap
-//!    (Gymnasium: a time limit is not the end of the MDP);
+//! 1. target  y = r + γ^m·(1 − terminated)·max_a Q'(s', a)  — truncated transitions bootstrap
+//!    (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's m-step
+//!    return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
 //!    uniform replay); one Adam step with the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
@@ -34,10 +35,10 @@ impl Dqn {
         }
     }
 
-    /// y = r + γ·(1 − terminated)·max_a Q'(s', a), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·max_a Q'(s', a), `[B]`, without grad.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         let next_value = max_next_value(&self.nets.target, &batch.next_obs);
-        tch::no_grad(|| td_target(batch, &next_value, self.nets.gamma))
+        tch::no_grad(|| td_target(batch, &next_value))
     }
 
     /// Q(s, ·) of the online net (batch norm with running statistics), without grad.
@@ -140,11 +141,14 @@ mod tests {
         set_var(&dqn.nets.online_vs, "out.weight", &[0.0; 6]);
         set_var(&dqn.nets.online_vs, "out.bias", &[0.0, 0.0, 9.0]);
         // Rows: terminated; truncated (must bootstrap); neither.
-        let b = batch(&[
-            (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
-            (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
-            (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
-        ]);
+        let b = batch(
+            &[
+                (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
+                (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
+            ],
+            0.9,
+        );
         // Q'(s'): [1, 2.5, 2]; [3, −0.5, 1] → max 3; [−2, 2, −1.5] → max 2.
         let y = Vec::<f32>::try_from(&dqn.td_target(&b)).unwrap();
         let expected = [1.5, -0.5 + 0.9 * 3.0, 2.0 + 0.9 * 2.0];
@@ -160,10 +164,13 @@ mod tests {
             ..linear(3, 4)
         };
         let mut dqn = Dqn::new(&q_config("name = \"dqn\""), &layout, Device::Cpu);
-        let b = batch(&[
-            (&[0.1, 0.2, 0.3], &[3.0], 1.0, &[0.0, 0.1, 0.2], 0.0, 0.0),
-            (&[-0.1, 0.5, 0.0], &[0.0], -1.0, &[0.3, 0.1, 0.2], 1.0, 0.0),
-        ]);
+        let b = batch(
+            &[
+                (&[0.1, 0.2, 0.3], &[3.0], 1.0, &[0.0, 0.1, 0.2], 0.0, 0.0),
+                (&[-0.1, 0.5, 0.0], &[0.0], -1.0, &[0.3, 0.1, 0.2], 1.0, 0.0),
+            ],
+            0.99,
+        );
         let q_before = dqn.q_values(&b.obs);
         let y = dqn.td_target(&b);
         let taken = [
@@ -209,6 +216,7 @@ mod tests {
                 rewards,
                 terminated: Tensor::ones([64], opts),
                 truncated: Tensor::zeros([64], opts),
+                discount: Tensor::full([64], 0.99, opts),
                 weights: Tensor::ones([64], opts),
             });
         }

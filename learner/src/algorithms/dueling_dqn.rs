@@ -6,8 +6,9 @@
 //! and A identifiable; see [`super::q_learning::dueling_aggregate`]), so V learns from every
 //! action's update. As in the paper, the target is Double DQN's, so `double-dqn` and
 //! `dueling-dqn` differ only in the network. One update:
-//! 1. target  y = r + γ·(1 − terminated)·Q'(s', argmax_a Q(s', a))  — truncated transitions
-//!    bootstrap (Gymnasium: a time limit is not the end of the MDP);
+//! 1. target  y = r + γ^m·(1 − terminated)·Q'(s', argmax_a Q(s', a))  — truncated transitions
+//!    bootstrap (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's
+//!    m-step return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
 //!    uniform replay); one Adam step with the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
@@ -42,10 +43,10 @@ impl DuelingDqn {
         }
     }
 
-    /// y = r + γ·(1 − terminated)·Q'(s', argmax_a Q(s', a)), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·Q'(s', argmax_a Q(s', a)), `[B]`, without grad.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         let next_value = double_next_value(&self.nets.online, &self.nets.target, &batch.next_obs);
-        tch::no_grad(|| td_target(batch, &next_value, self.nets.gamma))
+        tch::no_grad(|| td_target(batch, &next_value))
     }
 
     /// Q(s, ·) of the online net (batch norm with running statistics), without grad.
@@ -163,7 +164,7 @@ mod tests {
         set_var(&d.nets.online_vs, "value.weight", &[0.0, 0.0]);
         set_var(&d.nets.online_vs, "advantage.weight", &[0.0; 6]);
         set_var(&d.nets.online_vs, "advantage.bias", &[5.0, 0.0, 0.0]);
-        let b = batch(&[(&[0.0, 0.0], &[1.0], 1.0, &[1.0, 2.0], 0.0, 0.0)]);
+        let b = batch(&[(&[0.0, 0.0], &[1.0], 1.0, &[1.0, 2.0], 0.0, 0.0)], 0.5);
         // Q'(s') = [2, 3, 4]; the online argmax is 0 → y = 1 + 0.5·2 (DQN's max would give 3).
         let y = Vec::<f32>::try_from(&d.td_target(&b)).unwrap();
         assert!((y[0] - 2.0).abs() < 1e-6, "{y:?}");

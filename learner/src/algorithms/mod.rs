@@ -192,8 +192,8 @@ pub(crate) mod test_util {
     /// One transition: `(obs, action, reward, next_obs, terminated, truncated)`.
     pub type Row<'a> = (&'a [f32], &'a [f32], f32, &'a [f32], f32, f32);
 
-    /// A batch from rows, IS weights 1.
-    pub fn batch(rows: &[Row]) -> Batch {
+    /// A batch from rows, every row with bootstrap discount `discount`, IS weights 1.
+    pub fn batch(rows: &[Row], discount: f32) -> Batch {
         let obs_dim = rows[0].0.len();
         let action_dim = rows[0].1.len();
         let mut flat = Vec::new();
@@ -204,12 +204,14 @@ pub(crate) mod test_util {
             flat.extend_from_slice(o2);
             flat.push(*term);
             flat.push(*trunc);
+            flat.push(discount);
         }
         flat.extend(std::iter::repeat_n(1.0, rows.len()));
         Batch::from_flat(&flat, rows.len(), obs_dim, action_dim, Device::Cpu)
     }
 
-    /// Random-transition batch for a shape check: obs/next_obs ~ N(0,1), actions ~ U(−1,1).
+    /// Random-transition batch for a shape check: obs/next_obs ~ N(0,1), actions ~ U(−1,1),
+    /// discount 0.99.
     pub fn random_batch(b: usize, obs_dim: usize, action_dim: usize) -> Batch {
         let opts = (tch::Kind::Float, Device::Cpu);
         let b64 = b as i64;
@@ -220,6 +222,7 @@ pub(crate) mod test_util {
             next_obs: Tensor::randn([b64, obs_dim as i64], opts),
             terminated: Tensor::zeros([b64], opts),
             truncated: Tensor::zeros([b64], opts),
+            discount: Tensor::full([b64], 0.99, opts),
             weights: Tensor::ones([b64], opts),
         }
     }

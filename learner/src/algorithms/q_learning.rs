@@ -142,11 +142,12 @@ pub fn dueling_aggregate(value: &Tensor, advantage: &Tensor) -> Tensor {
     advantage - advantage.mean_dim(-1, true, Kind::Float) + value
 }
 
-/// y = r + γ·(1 − terminated)·next_value, `[B]`. `truncated` is ignored on purpose: a
-/// time-limit cut still bootstraps.
-pub fn td_target(batch: &Batch, next_value: &Tensor, gamma: f64) -> Tensor {
+/// y = r + discount·(1 − terminated)·next_value, `[B]`, with each row's own discount γ^m (γ for
+/// one-step rows, fewer powers for n-step rows cut by the episode's end). `truncated` is
+/// ignored on purpose: a time-limit cut still bootstraps.
+pub fn td_target(batch: &Batch, next_value: &Tensor) -> Tensor {
     let not_done = 1.0 - &batch.terminated;
-    next_value * not_done * gamma + &batch.rewards
+    next_value * not_done * &batch.discount + &batch.rewards
 }
 
 /// max_a Q'(s', a) (DQN), `[B]`, without grad.
@@ -235,7 +236,6 @@ pub struct QNets {
     pub target_vs: nn::VarStore,
     pub target: QNetwork,
     opt: nn::Optimizer,
-    pub gamma: f64,
     loss: QLoss,
     huber_delta: f64,
     max_grad_norm: f64,
@@ -264,7 +264,6 @@ impl QNets {
             target_vs,
             target,
             opt,
-            gamma: config.gamma,
             loss: config.loss,
             huber_delta: config.huber_delta,
             max_grad_norm: config.max_grad_norm,
@@ -444,32 +443,57 @@ mod tests {
     #[test]
     fn td_target_bootstraps_truncated_but_not_terminated_rows() {
         // Rows: terminated; truncated; neither. next_value = [10, 10, 10], γ = 0.5.
-        let b = batch(&[
-            (&[0.0], &[0.0], 1.0, &[0.0], 1.0, 0.0),
-            (&[0.0], &[0.0], 2.0, &[0.0], 0.0, 1.0),
-            (&[0.0], &[0.0], 3.0, &[0.0], 0.0, 0.0),
-        ]);
-        let y = td_target(&b, &Tensor::from_slice(&[10.0f32, 10.0, 10.0]), 0.5);
+        let b = batch(
+            &[
+                (&[0.0], &[0.0], 1.0, &[0.0], 1.0, 0.0),
+                (&[0.0], &[0.0], 2.0, &[0.0], 0.0, 1.0),
+                (&[0.0], &[0.0], 3.0, &[0.0], 0.0, 0.0),
+            ],
+            0.5,
+        );
+        let y = td_target(&b, &Tensor::from_slice(&[10.0f32, 10.0, 10.0]));
         assert_eq!(vec(&y), [1.0, 7.0, 8.0]);
     }
 
     #[test]
+    fn td_target_bootstraps_with_each_rows_discount() {
+        // n-step rows: a full 3-step row (γ³ = 0.125 for γ = 0.5), a 1-step row cut by a
+        // truncation (γ = 0.5) and a 2-step terminated one (no bootstrap whatever its
+        // discount). next_value = [8, 6, 100].
+        let mut b = batch(
+            &[
+                (&[0.0], &[0.0], 2.75, &[0.0], 0.0, 0.0),
+                (&[0.0], &[0.0], 5.0, &[0.0], 0.0, 1.0),
+                (&[0.0], &[0.0], 6.5, &[0.0], 1.0, 0.0),
+            ],
+            0.0,
+        );
+        b.discount = Tensor::from_slice(&[0.125f32, 0.5, 0.25]);
+        let y = td_target(&b, &Tensor::from_slice(&[8.0f32, 6.0, 100.0]));
+        // 2.75 + 0.125·8, 5 + 0.5·6, 6.5
+        assert_eq!(vec(&y), [3.75, 8.0, 6.5]);
+    }
+
+    #[test]
     fn is_weights_scale_each_rows_loss_and_gradient() {
-        // Q(s) = W·s + b over 1 input and 2 actions; W = [[1], [−1]], b = [0, 0].
-        let mut c = q_config("name = \"dqn\"\nmax_grad_norm = 0.0");
-        c.gamma = 0.0; // y = r
+        // Q(s) = W·s + b over 1 input and 2 actions; W = [[1], [−1]], b = [0, 0]; discount 0 and
+        // next values 0: y = r.
+        let c = q_config("name = \"dqn\"\nmax_grad_norm = 0.0");
         let nets = QNets::new(&c, &linear_layout(1, 2), Device::Cpu);
         set_var(&nets.online_vs, "out.weight", &[1.0, -1.0]);
         set_var(&nets.online_vs, "out.bias", &[0.0, 0.0]);
-        let mut b = batch(&[
-            (&[2.0], &[0.0], 1.0, &[0.0], 0.0, 0.0), // Q = 2, δ = 1
-            (&[1.0], &[1.0], 1.0, &[0.0], 0.0, 0.0), // Q = −1, δ = −2
-            (&[3.0], &[1.0], 0.0, &[0.0], 0.0, 0.0), // Q = −3, δ = −3
-        ]);
+        let mut b = batch(
+            &[
+                (&[2.0], &[0.0], 1.0, &[0.0], 0.0, 0.0), // Q = 2, δ = 1
+                (&[1.0], &[1.0], 1.0, &[0.0], 0.0, 0.0), // Q = −1, δ = −2
+                (&[3.0], &[1.0], 0.0, &[0.0], 0.0, 0.0), // Q = −3, δ = −3
+            ],
+            0.0,
+        );
         b.weights = Tensor::from_slice(&[2.0f32, 0.5, 0.0]);
         let q = nets.taken_q(&b);
         assert_eq!(vec(&q), [2.0, -1.0, -3.0]);
-        let y = td_target(&b, &Tensor::zeros([3], (Kind::Float, Device::Cpu)), 0.0);
+        let y = td_target(&b, &Tensor::zeros([3], (Kind::Float, Device::Cpu)));
         let (loss, td) = nets.td_loss(&q, &y, &b.weights);
         assert_eq!(vec(&td), [1.0, -2.0, -3.0]);
         // mean(w·δ²) = (2·1 + 0.5·4 + 0·9)/3
@@ -517,7 +541,7 @@ mod tests {
 
     #[test]
     fn hard_sync_every_n_and_polyak_every_update() {
-        let b = batch(&[(&[1.0, -1.0], &[2.0], 1.0, &[0.5, 0.5], 0.0, 0.0)]);
+        let b = batch(&[(&[1.0, -1.0], &[2.0], 1.0, &[0.5, 0.5], 0.0, 0.0)], 0.99);
         let flat = |vs: &nn::VarStore| export_flat(vs, &linear_layout(2, 3));
 
         let mut c = q_config("name = \"dqn\"\ntarget_update_every = 3");

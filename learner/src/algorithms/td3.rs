@@ -4,8 +4,9 @@
 //!
 //! DDPG plus three fixes against Q overestimation:
 //! * twin critics Q1, Q2 with targets Q1', Q2', and the clipped double-Q target
-//!   y = r + γ·(1 − terminated)·min(Q1'(s', a'), Q2'(s', a'))  — truncated transitions
-//!   bootstrap (Gymnasium: a time limit is not the end of the MDP);
+//!   y = r + γ^m·(1 − terminated)·min(Q1'(s', a'), Q2'(s', a'))  — truncated transitions
+//!   bootstrap (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's
+//!   m-step return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! * target policy smoothing a' = clamp(μ'(s') + clamp(ε, −c, c), −1, 1), ε ~ N(0, σ²);
 //! * delayed updates: the actor (loss −mean Q1(s, μ(s))) and all targets step once every
 //!   `policy_delay` critic updates.
@@ -23,7 +24,6 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct Td3 {
-    gamma: f64,
     preactivation_l2: f64,
     policy_delay: u64,
     target_noise: f64,
@@ -97,7 +97,6 @@ impl Td3 {
             .expect("critic2 Adam");
 
         Td3 {
-            gamma: config.gamma,
             preactivation_l2: config.actor_preactivation_l2,
             policy_delay: config.policy_delay,
             target_noise: config.target_noise,
@@ -134,7 +133,7 @@ impl Td3 {
         )
     }
 
-    /// y = r + γ·(1 − terminated)·min(Q1', Q2')(s', a'), `[B]`, without grad. `truncated` is
+    /// y = r + γ^m·(1 − terminated)·min(Q1', Q2')(s', a'), `[B]`, without grad. `truncated` is
     /// ignored on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
@@ -144,7 +143,7 @@ impl Td3 {
             let mut y = q1.minimum(&q2);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
-            y *= self.gamma;
+            y *= &batch.discount;
             y += &batch.rewards;
             y
         })
@@ -304,6 +303,7 @@ mod tests {
             actor_lr: 1e-3,
             critic_lr: 1e-3,
             gamma: 0.9,
+            n_step: 1,
             tau: 0.005,
             hard_update_every: 0,
             actor_output_init: 3e-3,
@@ -377,11 +377,14 @@ mod tests {
         }
 
         // Rows: terminated; truncated (must bootstrap); neither.
-        let b = batch(&[
-            (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
-            (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
-            (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
-        ]);
+        let b = batch(
+            &[
+                (&[0.3, -0.7], &[0.2], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.1, 0.1], &[-0.4], -0.5, &[-0.5, 0.8], 0.0, 1.0),
+                (&[0.0, 0.2], &[0.9], 2.0, &[0.6, -1.2], 0.0, 0.0),
+            ],
+            0.9,
+        );
         let next = [[1.0, 2.0], [-0.5, 0.8], [0.6, -1.2]];
         let rewards = [1.5, -0.5, 2.0];
         let terminated = [1.0, 0.0, 0.0];

@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use shmrl_learner::algorithms;
 use shmrl_learner::batch::Batch;
 use shmrl_proto::config::AlgorithmConfig;
+use shmrl_proto::wire::{RowLayout, Transition};
 use std::time::Instant;
 use tch::Device;
 
@@ -97,18 +98,28 @@ fn main() -> Result<()> {
     let mut algo = algorithms::build(&config, cli.obs, cli.act, Device::Cpu, cli.seed);
 
     // Random batches: obs/next_obs ~ U(−2, 2), actions ~ U(−1, 1), rewards ~ U(−1, 1),
-    // terminated with probability 0.02, IS weights 1.
+    // terminated with probability 0.02, discount 0.99, IS weights 1.
     let mut rng = rand::rngs::StdRng::seed_from_u64(cli.seed + 1);
+    let layout = RowLayout::new(cli.obs, cli.act);
     let batches: Vec<Batch> = (0..cli.batches)
         .map(|_| {
-            let mut flat = Vec::with_capacity(cli.batch * (Batch::row_len(cli.obs, cli.act) + 1));
+            let mut flat = Vec::with_capacity(cli.batch * (layout.row_len() + 1));
             for _ in 0..cli.batch {
-                flat.extend((0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)));
-                flat.extend((0..cli.act).map(|_| rng.gen_range(-1.0f32..1.0)));
-                flat.push(rng.gen_range(-1.0f32..1.0));
-                flat.extend((0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)));
-                flat.push(if rng.gen_bool(0.02) { 1.0 } else { 0.0 });
-                flat.push(0.0);
+                let obs: Vec<f32> = (0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)).collect();
+                let action: Vec<f32> = (0..cli.act).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+                let reward = rng.gen_range(-1.0f32..1.0);
+                let next_obs: Vec<f32> =
+                    (0..cli.obs).map(|_| rng.gen_range(-2.0f32..2.0)).collect();
+                let t = Transition {
+                    obs: &obs,
+                    action: &action,
+                    reward,
+                    next_obs: &next_obs,
+                    terminated: rng.gen_bool(0.02),
+                    truncated: false,
+                    discount: 0.99,
+                };
+                layout.push(&t, &mut flat);
             }
             flat.extend(std::iter::repeat_n(1.0f32, cli.batch));
             Batch::from_flat(&flat, cli.batch, cli.obs, cli.act, Device::Cpu)

@@ -128,7 +128,9 @@ fn an_episode_shorter_than_n_flushes_every_step() {
 fn one_step_rows_are_the_plain_transitions() {
     let gamma = 0.99;
     let mut adder = Adder::new(RowLayout::new(2, 1), 1, 1, gamma);
-    let steps: [([f32; 2], f32, f64, [f32; 2], bool, bool); 4] = [
+    /// (obs, action, reward, next_obs, terminated, truncated)
+    type PlainStep = ([f32; 2], f32, f64, [f32; 2], bool, bool);
+    let steps: [PlainStep; 4] = [
         ([0.5, -1.0], 2.0, 0.25, [0.75, -0.5], false, false),
         ([0.75, -0.5], 0.0, -1.5, [1.0, 0.0], false, true),
         ([3.0, 4.0], 1.0, 1e-3, [5.0, 6.0], false, false),

@@ -1,14 +1,18 @@
 //! The greedy Q-network policy of the DQN family, in pure Rust: the MLP, the dueling head and
-//! the CNN torso of a [`QNetworkLayout`], run from the learner's flat weights (or a
-//! checkpoint). A learner test holds its Q-values equal to tch's.
+//! the CNN and ego-attention torsos of a [`QNetworkLayout`], run from the learner's flat
+//! weights (or a checkpoint). A learner test holds its Q-values equal to tch's.
 //!
 //! The convolutions run as one matrix product per block over an im2col matrix of the whole
 //! batch (nalgebra's matrix product is far faster than nested loops); batch norm in eval mode is
-//! folded into a per-channel scale and shift when the weights are loaded.
+//! folded into a per-channel scale and shift when the weights are loaded. The attention torso
+//! embeds and projects every row of the batch in one product per layer; only the per-head
+//! softmax, over a handful of rows, is a loop.
 
 use crate::policy::{f32s, Policy, PolicyError};
 use nalgebra::{DMatrix, DVector};
-use shmrl_proto::layout::{PolicyLayout, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL};
+use shmrl_proto::layout::{
+    EgoAttentionTorso, PolicyLayout, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL,
+};
 use std::path::Path;
 
 /// Conv (no bias) → batch norm folded to `scale`·x + `shift` → ReLU → max-pool.
@@ -19,6 +23,17 @@ struct ConvBlock {
     scale: Vec<f32>,
     shift: Vec<f32>,
     in_channels: usize,
+}
+
+/// The weights of an [`EgoAttentionTorso`] (its doc gives the forward pass).
+#[derive(Debug, Clone)]
+struct AttentionBlock {
+    torso: EgoAttentionTorso,
+    embedding: Vec<(DMatrix<f32>, DVector<f32>)>,
+    query: DMatrix<f32>,
+    key: DMatrix<f32>,
+    value: DMatrix<f32>,
+    output: DMatrix<f32>,
 }
 
 #[derive(Debug, Clone)]
@@ -36,6 +51,7 @@ enum Head {
 pub struct QPolicy {
     layout: QNetworkLayout,
     blocks: Vec<ConvBlock>,
+    attention: Option<AttentionBlock>,
     hidden: Vec<(DMatrix<f32>, DVector<f32>)>,
     head: Head,
     q: Vec<f32>,
@@ -44,6 +60,7 @@ pub struct QPolicy {
 impl QPolicy {
     /// `flat` holds the tensors of `layout.tensors()` in order, each row-major.
     pub fn from_flat(layout: &QNetworkLayout, flat: &[f32]) -> Result<QPolicy, PolicyError> {
+        layout.check()?;
         let tensors = layout.tensors();
         let expected: usize = tensors
             .iter()
@@ -93,27 +110,35 @@ impl QPolicy {
                 in_channels = shape[0];
             }
         }
-        let mut dense = || {
-            let (shape, w) = parts.next().expect("dense weight");
-            let (_, b) = parts.next().expect("dense bias");
-            (
-                DMatrix::from_row_slice(shape[0], shape[1], w),
-                DVector::from_column_slice(b),
-            )
-        };
-        let hidden = layout.hidden.iter().map(|_| dense()).collect();
+        let attention = layout.attention.as_ref().map(|torso| {
+            let embedding = torso.embedding.iter().map(|_| dense(&mut parts)).collect();
+            let [query, key, value, output] = std::array::from_fn(|_| {
+                let (shape, w) = parts.next().expect("attention projection");
+                DMatrix::from_row_slice(shape[0], shape[1], w)
+            });
+            AttentionBlock {
+                torso: torso.clone(),
+                embedding,
+                query,
+                key,
+                value,
+                output,
+            }
+        });
+        let hidden = layout.hidden.iter().map(|_| dense(&mut parts)).collect();
         let head = if layout.dueling {
-            let value = dense();
+            let value = dense(&mut parts);
             Head::Dueling {
                 value,
-                advantage: dense(),
+                advantage: dense(&mut parts),
             }
         } else {
-            Head::Plain(dense())
+            Head::Plain(dense(&mut parts))
         };
         Ok(QPolicy {
             layout: layout.clone(),
             blocks,
+            attention,
             hidden,
             head,
             q: Vec::new(),
@@ -195,7 +220,10 @@ impl QPolicy {
                 cols -= POOL_KERNEL - 1;
             }
         }
-        let mut h = DMatrix::from_vec(self.layout.features(), batch, x);
+        let mut h = match &self.attention {
+            Some(attention) => attention.forward(&x, batch),
+            None => DMatrix::from_vec(self.layout.features(), batch, x),
+        };
         for (w, b) in &self.hidden {
             h = affine(w, b, &h);
             h.apply(|v| *v = v.max(0.0));
@@ -216,6 +244,18 @@ impl QPolicy {
     }
 }
 
+/// The next Linear layer of the flat weights: its weight `[out, in]`, then its bias.
+fn dense<'a>(
+    parts: &mut impl Iterator<Item = (&'a [usize], &'a [f32])>,
+) -> (DMatrix<f32>, DVector<f32>) {
+    let (shape, w) = parts.next().expect("dense weight");
+    let (_, b) = parts.next().expect("dense bias");
+    (
+        DMatrix::from_row_slice(shape[0], shape[1], w),
+        DVector::from_column_slice(b),
+    )
+}
+
 /// W·x + b for every column of `x`.
 fn affine(w: &DMatrix<f32>, b: &DVector<f32>, x: &DMatrix<f32>) -> DMatrix<f32> {
     let mut out = w * x;
@@ -223,6 +263,61 @@ fn affine(w: &DMatrix<f32>, b: &DVector<f32>, x: &DMatrix<f32>) -> DMatrix<f32> 
         column += b;
     }
     out
+}
+
+impl AttentionBlock {
+    /// `obs`: `batch` samples of `rows × cols` (row-major) → `[F × batch]`.
+    fn forward(&self, obs: &[f32], batch: usize) -> DMatrix<f32> {
+        let t = &self.torso;
+        let (rows, cols, f, d) = (t.rows, t.cols, t.feature(), t.head_dim());
+        // One column per (sample, row): exactly the observation's memory order.
+        let mut e = DMatrix::from_column_slice(cols, batch * rows, obs);
+        for (w, b) in &self.embedding {
+            e = affine(w, b, &e);
+            e.apply(|v| *v = v.max(0.0));
+        }
+        let keys = &self.key * &e;
+        let values = &self.value * &e;
+        let ego = DMatrix::from_fn(f, batch, |i, s| e[(i, s * rows)]);
+        let queries = &self.query * &ego;
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut mixed = DMatrix::<f32>::zeros(f, batch);
+        let mut weights = vec![0f32; rows];
+        for s in 0..batch {
+            // As the learner: rows whose presence is below 0.5 are out; the ego never is.
+            let present =
+                |r: usize| r == 0 || obs[(s * rows + r) * cols + t.presence_column] >= 0.5;
+            for h in 0..t.heads {
+                let span = h * d..(h + 1) * d;
+                let mut max = f32::NEG_INFINITY;
+                for (r, w) in weights.iter_mut().enumerate() {
+                    *w = if present(r) {
+                        let column = s * rows + r;
+                        span.clone()
+                            .map(|i| queries[(i, s)] * keys[(i, column)])
+                            .sum::<f32>()
+                            * scale
+                    } else {
+                        f32::NEG_INFINITY
+                    };
+                    max = max.max(*w);
+                }
+                let mut total = 0.0;
+                for w in weights.iter_mut() {
+                    *w = (*w - max).exp(); // exp(−∞) = 0 for the absent rows
+                    total += *w;
+                }
+                for i in span {
+                    let sum: f32 = (0..rows)
+                        .filter(|&r| weights[r] > 0.0)
+                        .map(|r| weights[r] * values[(i, s * rows + r)])
+                        .sum();
+                    mixed[(i, s)] = sum / total;
+                }
+            }
+        }
+        (&self.output * mixed + ego) * 0.5
+    }
 }
 
 impl ConvBlock {
@@ -318,6 +413,7 @@ mod tests {
         QNetworkLayout {
             obs_dim: 2,
             conv,
+            attention: None,
             hidden,
             dueling,
             actions: 3,
@@ -387,6 +483,120 @@ mod tests {
             (q[0] as f64 - expected).abs() < 1e-6,
             "{} vs {expected}",
             q[0]
+        );
+    }
+
+    fn attention_layout(
+        rows: usize,
+        cols: usize,
+        embedding: Vec<usize>,
+        heads: usize,
+        hidden: Vec<usize>,
+        actions: usize,
+    ) -> QNetworkLayout {
+        QNetworkLayout {
+            obs_dim: rows * cols,
+            conv: None,
+            attention: Some(EgoAttentionTorso {
+                rows,
+                cols,
+                presence_column: 0,
+                embedding,
+                heads,
+            }),
+            hidden,
+            dueling: false,
+            actions,
+        }
+    }
+
+    #[test]
+    fn ego_attention_by_hand() {
+        // 3 rows × [presence, x], one head, F = d = 2. Embedding = identity (no bias), so
+        // e = (presence, x) for x ≥ 0; query = key = identity; value swaps the two features;
+        // output = diag(2, −1); Q = the torso's two features.
+        let l = attention_layout(3, 2, vec![2], 1, vec![], 2);
+        let identity = [1.0, 0.0, 0.0, 1.0];
+        let mut flat = Vec::new();
+        flat.extend(identity); // embedding.l0.weight
+        flat.extend([0.0, 0.0]); // embedding.l0.bias
+        flat.extend(identity); // query
+        flat.extend(identity); // key
+        flat.extend([0.0, 1.0, 1.0, 0.0]); // value
+        flat.extend([2.0, 0.0, 0.0, -1.0]); // output
+        flat.extend(identity); // out.weight
+        flat.extend([0.0, 0.0]); // out.bias
+        let p = QPolicy::from_flat(&l, &flat).unwrap();
+        // Ego (1, 2); a vehicle (1, 1); an absent row (0, 5), whose key (0, 5) would dominate.
+        let obs = [1.0, 2.0, 1.0, 1.0, 0.0, 5.0];
+        let mut q = [0.0; 2];
+        p.q_values(&obs, 1, &mut q);
+        // scores q·k/√2 with q = (1, 2): ego 5/√2, vehicle 3/√2 → p_ego = 1/(1 + e^(−√2)).
+        // values: ego (2, 1), vehicle (1, 1) → mixed = (1 + p_ego, 1); output (2 + 2·p_ego, −1);
+        // averaged with the ego's embedding (1, 2): ((3 + 2·p_ego)/2, 1/2).
+        let p_ego = 1.0 / (1.0 + (-(2.0f64.sqrt())).exp());
+        let expected = [(3.0 + 2.0 * p_ego) / 2.0, 0.5];
+        for (got, want) in q.iter().zip(expected) {
+            assert!((*got as f64 - want).abs() < 1e-6, "{q:?} vs {expected:?}");
+        }
+        // Had the third row been present, its score 10/√2 would have taken most of the weight.
+        let mut present = obs;
+        present[4] = 1.0;
+        let mut q_present = [0.0; 2];
+        p.q_values(&present, 1, &mut q_present);
+        assert!((q_present[0] - q[0]).abs() > 0.1, "{q_present:?} vs {q:?}");
+    }
+
+    /// Deterministic weights in about ±0.5, different per index.
+    fn weights(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| (i as f32 * 0.731 + 0.3).sin() * 0.5)
+            .collect()
+    }
+
+    #[test]
+    fn absent_rows_do_not_change_the_q_values() {
+        let l = attention_layout(4, 3, vec![8, 6], 2, vec![5], 3);
+        let count = PolicyLayout::QNetwork(l.clone()).parameter_count();
+        let p = QPolicy::from_flat(&l, &weights(count)).unwrap();
+        // Two samples; in each, row 2 is absent (presence 0, and 0.3 < 0.5 counts as absent).
+        let mut obs = vec![
+            1.0, 0.2, -0.4, 1.0, 0.9, 0.1, 0.0, 0.5, 0.5, 1.0, -0.7, 0.3, // sample 0
+            1.0, -0.3, 0.8, 1.0, 0.4, -0.6, 0.3, -0.2, 0.9, 1.0, 0.6, 0.6, // sample 1
+        ];
+        let mut q = vec![0.0; 6];
+        p.q_values(&obs, 2, &mut q);
+        for (s, junk) in [(0, [0.0, 40.0, -30.0]), (1, [0.3, -25.0, 80.0])] {
+            obs[s * 12 + 6..s * 12 + 9].copy_from_slice(&junk);
+        }
+        let mut after = vec![0.0; 6];
+        p.q_values(&obs, 2, &mut after);
+        assert_eq!(q, after);
+        // A present row's features do matter (the check above is not vacuous).
+        obs[4] = -0.9;
+        p.q_values(&obs, 2, &mut after);
+        assert!(q[..3].iter().zip(&after).any(|(a, b)| (a - b).abs() > 1e-4));
+        // Even an ego whose presence reads 0 attends to itself: finite Q-values.
+        obs[0] = 0.0;
+        p.q_values(&obs, 2, &mut after);
+        assert!(after.iter().all(|v| v.is_finite()), "{after:?}");
+    }
+
+    #[test]
+    fn bad_attention_layouts_are_refused() {
+        let mut l = attention_layout(3, 2, vec![4], 3, vec![], 2);
+        let err = QPolicy::from_flat(&l, &[]).unwrap_err().to_string();
+        assert_eq!(
+            err,
+            "field `policy_layout.attention.heads`: value 3, expected a divisor ≥ 1 of the \
+             feature size 4"
+        );
+        l.attention.as_mut().unwrap().heads = 2;
+        let err = QPolicy::from_flat(&l, &[0.0; 7]).unwrap_err().to_string();
+        // embedding 2→4 (12), four 4×4 projections (64), out 4→2 (10)
+        assert!(
+            err.starts_with("Q-network weights: 7 values, expected 86 for layout"),
+            "{err}"
         );
     }
 

@@ -15,7 +15,9 @@
 //!   (e.g. `critic1.state.l0.weight`); concat critics are `l*` directly (`critic.l0.weight`).
 //! * A Q-learner's online net is `q.*` and its target `q_target.*`, named as
 //!   [`shmrl_proto::layout::QNetworkLayout::tensors`] lists them (`q.conv0.weight`,
-//!   `q.bn0.running_mean`, `q.l0.weight`, `q.out.weight` or `q.value.*` / `q.advantage.*`).
+//!   `q.bn0.running_mean`; for ego-attention `q.embedding.l0.weight`, `q.embedding.l0.bias`,
+//!   `q.attention.query.weight`, `.key`, `.value`, `.output` (no biases); then `q.l0.weight`,
+//!   `q.out.weight` or `q.value.*` / `q.advantage.*`).
 //! * The JSON is the caller's metadata object plus `"tensors"` (sorted names),
 //!   `"policy_layer_sizes"`, `"policy_layout"` (the [`shmrl_proto::layout::PolicyLayout`] the
 //!   actors run, as JSON), `"policy_prefix"` (`"actor"`, or `"q"` for a Q-learner), and

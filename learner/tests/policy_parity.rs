@@ -5,7 +5,7 @@ use shmrl_actor::{MlpPolicy, Policy, QPolicy};
 use shmrl_learner::algorithms::build;
 use shmrl_learner::algorithms::q_learning::QNets;
 use shmrl_learner::checkpoint;
-use shmrl_proto::config::AlgorithmConfig;
+use shmrl_proto::config::{AlgorithmConfig, QNetworkKind};
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::{Device, Kind, Tensor};
 
@@ -162,11 +162,127 @@ fn q_network_forward_in_rust_equals_tch_for_mlp_dueling_and_cnn() {
     }
 }
 
+/// `batch` observations of `rows × cols` in [−1, 1] whose presence column is 1 with
+/// probability 0.6 and 0 otherwise (the ego's too: it is attended whatever its presence).
+fn vehicle_rows(batch: i64, rows: i64, cols: i64, presence: i64) -> Tensor {
+    let opts = (Kind::Float, Device::Cpu);
+    let obs = Tensor::rand([batch, rows, cols], opts) * 2.0 - 1.0;
+    let present = Tensor::rand([batch, rows], opts)
+        .lt(0.6)
+        .to_kind(Kind::Float);
+    let _ = obs.select(2, presence).copy_(&present);
+    obs.view([batch, rows * cols])
+}
+
+fn q_difference(expected: &[f32], got: &[f32]) -> f32 {
+    expected
+        .iter()
+        .zip(got)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn ego_attention_forward_in_rust_equals_tch() {
+    tch::manual_seed(5);
+    for (text, rows, cols, presence, actions) in [
+        // rl-agents' ego_attention_2h over the intersection's 15 × 7 observation.
+        ("name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]", 15, 7, 0, 3),
+        (
+            "name = \"dueling-dqn\"\nnetwork = \"ego-attention\"\nattention_embedding = [16, 32, 8]\n\
+             attention_heads = 4\nhidden = [16]\nobs_shape = [5, 4]\nattention_presence_column = 2",
+            5,
+            4,
+            2,
+            4,
+        ),
+        (
+            "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_embedding = [12]\n\
+             attention_heads = 1\nhidden = []\nobs_shape = [3, 7]",
+            3,
+            7,
+            0,
+            5,
+        ),
+    ] {
+        let config = config(text);
+        let obs_dim = rows * cols;
+        let layout = q_layout(&config, obs_dim as usize, actions);
+        assert!(layout.attention.is_some(), "{text}");
+        let nets = QNets::new(config.q_learning().unwrap(), &layout, Device::Cpu);
+        // Larger weights than the initial ones sharpen the softmax, so the attention weights
+        // (and the masking) matter to the Q-values.
+        tch::no_grad(|| {
+            for (_, mut t) in nets.online_vs.variables() {
+                t *= 2.0;
+            }
+        });
+        let batch = 64;
+        let obs = vehicle_rows(batch, rows, cols, presence);
+        let expected: Vec<f32> = Vec::try_from(nets.q_values(&obs).flatten(0, -1)).unwrap();
+        let flat_obs: Vec<f32> = Vec::try_from(obs.flatten(0, -1)).unwrap();
+        let mut policy = QPolicy::from_flat(&layout, &nets.policy_flat()).unwrap();
+        let mut q = vec![0.0f32; batch as usize * actions];
+        policy.q_values(&flat_obs, batch as usize, &mut q);
+        let diff = q_difference(&expected, &q);
+        let scale = expected.iter().map(|v| v.abs()).fold(0.0, f32::max);
+        assert!(scale > 1e-2, "{text}: Q-values are not trivially zero ({scale})");
+        assert!(diff < 1e-5, "{text}: max |tch − Rust| Q = {diff} (max |Q| {scale})");
+        let greedy: Vec<f32> = Vec::try_from(nets.greedy(&obs).flatten(0, -1)).unwrap();
+        let mut actions_out = vec![0.0f32; batch as usize];
+        policy.act(&flat_obs, batch as usize, &mut actions_out);
+        assert_eq!(greedy, actions_out, "{text}: greedy actions");
+
+        // tch ignores the absent rows' features too: overwrite them (not the ego's) with junk.
+        let view = obs.view([batch, rows, cols]);
+        let absent = view.select(2, presence).lt(0.5);
+        let _ = absent.narrow(1, 0, 1).fill_(0);
+        let junk = Tensor::randn([batch, rows, cols], (Kind::Float, Device::Cpu)) * 50.0;
+        let _ = junk.select(2, presence).fill_(0.0);
+        let scrambled = view.where_self(&absent.unsqueeze(-1).logical_not(), &junk);
+        assert!(
+            f64::try_from(absent.sum(Kind::Float)).unwrap() > 10.0,
+            "{text}: some rows absent"
+        );
+        let after: Vec<f32> =
+            Vec::try_from(nets.q_values(&scrambled.view([batch, obs_dim])).flatten(0, -1)).unwrap();
+        let moved = q_difference(&expected, &after);
+        assert!(moved < 1e-6, "{text}: absent rows moved Q by {moved}");
+    }
+}
+
+#[test]
+fn ego_attention_trains_with_finite_gradients_when_rows_are_absent() {
+    // −∞ scores feed the softmax; its backward must not turn them into NaN gradients.
+    let config = config("name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]");
+    let layout = q_layout(&config, 105, 3);
+    let nets = QNets::new(config.q_learning().unwrap(), &layout, Device::Cpu);
+    tch::manual_seed(8);
+    let obs = vehicle_rows(32, 15, 7, 0);
+    let loss = nets.online.forward_t(&obs, true).square().sum(Kind::Float);
+    loss.backward();
+    for (name, t) in nets.online_vs.variables() {
+        let grad = t.grad();
+        assert!(grad.defined(), "{name} has a gradient");
+        let finite = bool::try_from(grad.isfinite().all()).unwrap();
+        assert!(finite, "{name}: non-finite gradient");
+        let norm = f64::try_from(grad.norm()).unwrap();
+        assert!(norm > 0.0, "{name}: zero gradient");
+    }
+}
+
 #[test]
 fn q_checkpoint_policy_read_without_libtorch_matches() {
-    let config =
-        config("name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [4, 8]\nhidden = [16]");
-    let mut algorithm = build(&config, 105, 5, Device::Cpu, 4);
+    for text in [
+        "name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [4, 8]\nhidden = [16]",
+        "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]",
+    ] {
+        q_checkpoint_round_trip(&config(text));
+    }
+}
+
+fn q_checkpoint_round_trip(config: &AlgorithmConfig) {
+    let mut algorithm = build(config, 105, 5, Device::Cpu, 4);
     for _ in 0..4 {
         let opts = (Kind::Float, Device::Cpu);
         let obs = Tensor::randn([32, 105], opts);
@@ -183,10 +299,39 @@ fn q_checkpoint_policy_read_without_libtorch_matches() {
         let batch = shmrl_learner::batch::Batch::from_flat(&with_weights, 32, 105, 1, Device::Cpu);
         algorithm.update(&batch);
     }
-    let dir = std::env::temp_dir().join(format!("shmrl-q-parity-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "shmrl-q-parity-{:?}-{}",
+        config.q_learning().unwrap().network,
+        std::process::id()
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let stem = dir.join("best");
     checkpoint::save(algorithm.as_ref(), &stem, &serde_json::json!({})).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(stem.with_extension("json")).unwrap())
+            .unwrap();
+    let names: Vec<&str> = meta["tensors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    if config.q_learning().unwrap().network == QNetworkKind::EgoAttention {
+        for name in [
+            "q.embedding.l1.bias",
+            "q.attention.query.weight",
+            "q.attention.output.weight",
+            "q_target.attention.value.weight",
+            "q.l1.weight",
+            "q.out.bias",
+        ] {
+            assert!(names.contains(&name), "{name} in {names:?}");
+        }
+        assert!(
+            !names.contains(&"q.attention.key.bias"),
+            "projections have no bias"
+        );
+    }
     let policy = QPolicy::from_checkpoint(&stem).unwrap();
     assert_eq!(
         PolicyLayout::QNetwork(policy.layout().clone()),

@@ -267,10 +267,13 @@ impl DdpgDqnClippedConfig {
 #[serde(deny_unknown_fields)]
 pub struct QLearningConfig {
     /// "mlp": dense layers over the flat observation; "cnn": conv blocks over the observation
-    /// as a one-channel `obs_shape` image, then the dense layers.
+    /// as a one-channel `obs_shape` image, then the dense layers; "ego-attention": the
+    /// observation as `obs_shape` = vehicles × features (row 0 the ego), each row embedded by a
+    /// shared MLP, the ego's embedding attending over all present rows, then the dense layers.
     #[serde(default)]
     pub network: QNetworkKind,
-    /// Dense hidden layers (ReLU after each), after the conv blocks for "cnn".
+    /// Dense hidden layers (ReLU after each), after the conv blocks for "cnn" or the attention
+    /// for "ego-attention" (whose Social Attention configuration uses [64, 64]).
     #[serde(default = "defaults::q_hidden")]
     pub hidden: Vec<usize>,
     /// Output channels of each conv block (3×3 conv, padding 1 → batch norm → ReLU → 3×3
@@ -281,6 +284,18 @@ pub struct QLearningConfig {
     /// checked when the run starts). Intersection: 15 vehicles × 7 features.
     #[serde(default = "defaults::obs_shape")]
     pub obs_shape: Vec<usize>,
+    /// "ego-attention": the embedding MLP every vehicle row goes through (ReLU after each layer,
+    /// the last included). Its last width is the attention's feature size.
+    #[serde(default = "defaults::attention_embedding")]
+    pub attention_embedding: Vec<usize>,
+    /// "ego-attention": attention heads; they split the feature size (the last
+    /// `attention_embedding` width) evenly, so they must divide it.
+    #[serde(default = "defaults::attention_heads")]
+    pub attention_heads: usize,
+    /// "ego-attention": the column of `obs_shape` holding presence (1 = a vehicle, 0 = an empty
+    /// row); rows with presence < 0.5 are left out of the attention (the ego never is).
+    #[serde(default)]
+    pub attention_presence_column: usize,
     #[serde(default = "defaults::lr")]
     pub lr: f64,
     #[serde(default = "defaults::gamma")]
@@ -310,6 +325,8 @@ pub enum QNetworkKind {
     #[default]
     Mlp,
     Cnn,
+    /// Social Attention (Leurent & Mercat 2019), as rl-agents' `EgoAttentionNetwork`.
+    EgoAttention,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -609,6 +626,13 @@ mod defaults {
     }
     pub fn obs_shape() -> Vec<usize> {
         vec![15, 7]
+    }
+    /// rl-agents' `ego_attention_2h` for the intersection: embedding [64, 64], 2 heads.
+    pub fn attention_embedding() -> Vec<usize> {
+        vec![64, 64]
+    }
+    pub fn attention_heads() -> usize {
+        2
     }
     pub fn target_update_every() -> u64 {
         10
@@ -913,6 +937,19 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
             "[rows, cols], both ≥ 1",
         ));
     }
+    if c.network == QNetworkKind::EgoAttention {
+        check_layers(
+            "algorithm.attention_embedding",
+            &c.attention_embedding,
+            true,
+        )?;
+        check_attention(
+            c.obs_shape[1],
+            c.attention_presence_column,
+            *c.attention_embedding.last().expect("checked non-empty"),
+            c.attention_heads,
+        )?;
+    }
     check_learning_rate("algorithm.lr", c.lr)?;
     check_discount_and_tau(c.gamma, c.tau)?;
     if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
@@ -959,6 +996,32 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
                 return Err(invalid("algorithm.epsilon.alpha", alpha, "a finite α ≥ 0"));
             }
         }
+    }
+    Ok(())
+}
+
+fn check_attention(
+    cols: usize,
+    presence_column: usize,
+    feature: usize,
+    heads: usize,
+) -> Result<(), ConfigError> {
+    if presence_column >= cols {
+        return Err(invalid(
+            "algorithm.attention_presence_column",
+            presence_column,
+            &format!("a column index below {cols} (obs_shape's columns, the features per row)"),
+        ));
+    }
+    if heads == 0 || !feature.is_multiple_of(heads) {
+        return Err(invalid(
+            "algorithm.attention_heads",
+            heads,
+            &format!(
+                "a divisor ≥ 1 of the attention feature size {feature} (the last \
+                 attention_embedding width), which the heads split evenly"
+            ),
+        ));
     }
     Ok(())
 }
@@ -1127,6 +1190,8 @@ mod tests {
         assert_eq!(q.hidden, vec![1024, 512]);
         assert_eq!(q.cnn_channels, vec![32, 64, 64]);
         assert_eq!(q.obs_shape, vec![15, 7]);
+        assert_eq!(q.attention_embedding, vec![64, 64]);
+        assert_eq!((q.attention_heads, q.attention_presence_column), (2, 0));
         assert_eq!((q.lr, q.gamma), (1e-3, 0.99));
         assert_eq!(q.target_update_every, 10);
         assert_eq!(q.loss, QLoss::Mse);
@@ -1212,11 +1277,35 @@ mod tests {
                 "field `algorithm.cnn_channels`: value [], expected at least one layer",
             ),
             ("algorithm.actor_hidden=[64]", "actor_hidden"),
+            (
+                "algorithm.attention_heads=3",
+                "field `algorithm.attention_heads`: value 3, expected a divisor ≥ 1 of the \
+                 attention feature size 64 (the last attention_embedding width), which the heads \
+                 split evenly",
+            ),
+            (
+                "algorithm.attention_heads=0",
+                "field `algorithm.attention_heads`: value 0, expected a divisor ≥ 1",
+            ),
+            (
+                "algorithm.attention_presence_column=7",
+                "field `algorithm.attention_presence_column`: value 7, expected a column index \
+                 below 7 (obs_shape's columns, the features per row)",
+            ),
+            (
+                "algorithm.attention_embedding=[]",
+                "field `algorithm.attention_embedding`: value [], expected at least one layer",
+            ),
         ];
         for (assignment, expected) in cases {
             let mut sets = vec![assignment.to_string()];
             if assignment.contains("cnn_channels") {
                 sets.push("algorithm.network=\"cnn\"".into());
+            }
+            if assignment.contains("attention_") {
+                sets.push("algorithm.network=\"ego-attention\"".into());
+                // Ignored by the other networks, as cnn_channels is.
+                assert!(Topology::parse(DQN, "test", &[assignment.to_string()]).is_ok());
             }
             let err = Topology::parse(DQN, "test", &sets).unwrap_err().to_string();
             assert!(err.contains(expected), "{assignment}: {err}");

@@ -8,7 +8,8 @@
 //! * [`PolicyLayout::TanhMlp`]: layer by layer, weight row-major `[out][in]` (torch's Linear),
 //!   then bias `[out]`.
 //! * [`PolicyLayout::QNetwork`]: the tensors of [`QNetworkLayout::tensors`], in that order, each
-//!   row-major in torch's layout (a convolution weight is `[out_channels, in_channels, 3, 3]`).
+//!   row-major in torch's layout (a convolution weight is `[out_channels, in_channels, 3, 3]`,
+//!   an attention projection `[out, in]` like any Linear weight).
 
 use crate::config::{AlgorithmConfig, ConfigError, QNetworkKind};
 use crate::spec::{fnv1a, layout_hash};
@@ -31,18 +32,22 @@ pub enum PolicyLayout {
     QNetwork(QNetworkLayout),
 }
 
-/// A Q-network: an optional convolutional torso, dense hidden layers, a plain or dueling head.
+/// A Q-network: an optional convolutional or ego-attention torso (at most one), dense hidden
+/// layers, a plain or dueling head.
 ///
 /// Forward pass: the observation `[obs_dim]`; with `conv`, read as a one-channel `rows × cols`
 /// image (row-major) through blocks of conv 3×3 (padding 1, no bias) → batch norm (running
 /// statistics) → ReLU → max-pool 3×3 stride 1, flattened channel-major (torch's `flatten`);
-/// then each `hidden` Linear followed by ReLU; then the head: `out` (Q = Linear), or
-/// `value` and `advantage` with Q = V + A − mean(A).
+/// with `attention`, see [`EgoAttentionTorso`]; then each `hidden` Linear followed by ReLU;
+/// then the head: `out` (Q = Linear), or `value` and `advantage` with Q = V + A − mean(A).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct QNetworkLayout {
     pub obs_dim: usize,
     pub conv: Option<ConvTorso>,
+    /// Absent from the JSON when `None`, so layouts without it keep their JSON and hash.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attention: Option<EgoAttentionTorso>,
     pub hidden: Vec<usize>,
     pub dueling: bool,
     pub actions: usize,
@@ -55,6 +60,45 @@ pub struct ConvTorso {
     pub cols: usize,
     /// Output channels of each block (the input has one channel).
     pub channels: Vec<usize>,
+}
+
+/// Social Attention's ego-attention torso (Leurent & Mercat 2019), as rl-agents'
+/// `EgoAttentionNetwork` without self-attention.
+///
+/// The observation is `rows` vehicles × `cols` features, row-major, row 0 the ego. Every row
+/// goes through the same embedding MLP (`embedding.l{i}`, ReLU after every layer, the last
+/// included) to `F` = the last embedding width. The ego's embedding `e₀` is projected to the
+/// query, every row's embedding to keys and values (`attention.query`, `.key`, `.value`:
+/// `[F, F]` Linear weights without bias). Head `h` takes features `h·d .. (h+1)·d`
+/// (`d = F / heads`) of each: scores `q·kᵣ / √d` over the rows, −∞ for rows whose
+/// `presence_column` is below 0.5 (never for the ego, so the softmax has a finite entry),
+/// softmax, then the weighted sum of the values. The heads' outputs, concatenated in head
+/// order, go through `attention.output` (`[F, F]`, no bias) and are averaged with `e₀`:
+/// features = (output + e₀) / 2, `F` of them.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoAttentionTorso {
+    pub rows: usize,
+    pub cols: usize,
+    pub presence_column: usize,
+    /// Widths of the embedding layers; the last is the feature size `F`.
+    pub embedding: Vec<usize>,
+    pub heads: usize,
+}
+
+impl EgoAttentionTorso {
+    /// The feature size `F` (queries, keys, values and the torso's output).
+    pub fn feature(&self) -> usize {
+        *self
+            .embedding
+            .last()
+            .expect("an attention torso has an embedding")
+    }
+
+    /// Features per head, `F / heads`.
+    pub fn head_dim(&self) -> usize {
+        self.feature() / self.heads
+    }
 }
 
 impl ConvTorso {
@@ -72,6 +116,9 @@ impl ConvTorso {
 impl QNetworkLayout {
     /// Inputs of the first dense layer (or of the head when `hidden` is empty).
     pub fn features(&self) -> usize {
+        if let Some(a) = &self.attention {
+            return a.feature();
+        }
         match &self.conv {
             None => self.obs_dim,
             Some(c) => {
@@ -79,6 +126,55 @@ impl QNetworkLayout {
                 ch * r * w
             }
         }
+    }
+
+    /// Refuses a layout no forward pass can run (one read from a checkpoint's JSON can be
+    /// anything): both torsos, or an attention torso that does not fit the observation.
+    pub fn check(&self) -> Result<(), ConfigError> {
+        let invalid = |field: &str, value: String, expected: String| ConfigError::Invalid {
+            field: format!("policy_layout.{field}"),
+            value,
+            expected,
+        };
+        let Some(a) = &self.attention else {
+            return Ok(());
+        };
+        if self.conv.is_some() {
+            return Err(invalid(
+                "conv",
+                "a conv torso beside an attention torso".into(),
+                "at most one torso".into(),
+            ));
+        }
+        if a.rows == 0 || a.rows * a.cols != self.obs_dim {
+            return Err(invalid(
+                "attention.rows",
+                format!("{} rows × {} cols", a.rows, a.cols),
+                format!("rows ≥ 1 and rows × cols = obs_dim {}", self.obs_dim),
+            ));
+        }
+        if a.presence_column >= a.cols {
+            return Err(invalid(
+                "attention.presence_column",
+                a.presence_column.to_string(),
+                format!("a column index below {}", a.cols),
+            ));
+        }
+        if a.embedding.is_empty() || a.embedding.contains(&0) {
+            return Err(invalid(
+                "attention.embedding",
+                format!("{:?}", a.embedding),
+                "at least one layer, none of width 0".into(),
+            ));
+        }
+        if a.heads == 0 || !a.feature().is_multiple_of(a.heads) {
+            return Err(invalid(
+                "attention.heads",
+                a.heads.to_string(),
+                format!("a divisor ≥ 1 of the feature size {}", a.feature()),
+            ));
+        }
+        Ok(())
     }
 
     /// Every tensor of the network, in the order of the flat weights, with its shape. Names are
@@ -96,6 +192,17 @@ impl QNetworkLayout {
                     out.push((format!("bn{i}.{part}"), vec![c]));
                 }
                 in_channels = c;
+            }
+        }
+        if let Some(a) = &self.attention {
+            let mut inputs = a.cols;
+            for (i, &e) in a.embedding.iter().enumerate() {
+                out.push((format!("embedding.l{i}.weight"), vec![e, inputs]));
+                out.push((format!("embedding.l{i}.bias"), vec![e]));
+                inputs = e;
+            }
+            for part in ["query", "key", "value", "output"] {
+                out.push((format!("attention.{part}.weight"), vec![inputs, inputs]));
             }
         }
         let mut inputs = self.features();
@@ -120,8 +227,8 @@ impl QNetworkLayout {
 impl PolicyLayout {
     /// The layout of the policy that `config` trains for an env with `obs_dim` observations and
     /// `outputs` = the action dimension (actor–critic) or the number of discrete actions
-    /// (Q-learning). Refuses a CNN whose `obs_shape` does not match the observation or that
-    /// trims the image to nothing.
+    /// (Q-learning). Refuses a CNN or ego-attention network whose `obs_shape` does not match the
+    /// observation, and a CNN that trims the image to nothing.
     pub fn for_algorithm(
         config: &AlgorithmConfig,
         obs_dim: usize,
@@ -131,17 +238,24 @@ impl PolicyLayout {
             let layer_sizes = [&[obs_dim][..], config.actor_hidden(), &[outputs]].concat();
             return Ok(PolicyLayout::TanhMlp { layer_sizes });
         };
+        let (rows, cols) = (q.obs_shape[0], q.obs_shape[1]);
+        if q.network != QNetworkKind::Mlp && rows * cols != obs_dim {
+            return Err(ConfigError::Invalid {
+                field: "algorithm.obs_shape".into(),
+                value: format!("{:?} ({} values)", q.obs_shape, rows * cols),
+                expected: format!("rows × cols = the env's observation size {obs_dim}"),
+            });
+        }
+        let attention = (q.network == QNetworkKind::EgoAttention).then(|| EgoAttentionTorso {
+            rows,
+            cols,
+            presence_column: q.attention_presence_column,
+            embedding: q.attention_embedding.clone(),
+            heads: q.attention_heads,
+        });
         let conv = match q.network {
-            QNetworkKind::Mlp => None,
+            QNetworkKind::Mlp | QNetworkKind::EgoAttention => None,
             QNetworkKind::Cnn => {
-                let (rows, cols) = (q.obs_shape[0], q.obs_shape[1]);
-                if rows * cols != obs_dim {
-                    return Err(ConfigError::Invalid {
-                        field: "algorithm.obs_shape".into(),
-                        value: format!("{:?} ({} values)", q.obs_shape, rows * cols),
-                        expected: format!("rows × cols = the env's observation size {obs_dim}"),
-                    });
-                }
                 let trim = (POOL_KERNEL - 1) * q.cnn_channels.len();
                 if rows <= trim || cols <= trim {
                     return Err(ConfigError::Invalid {
@@ -162,13 +276,16 @@ impl PolicyLayout {
                 })
             }
         };
-        Ok(PolicyLayout::QNetwork(QNetworkLayout {
+        let layout = QNetworkLayout {
             obs_dim,
             conv,
+            attention,
             hidden: q.hidden.clone(),
             dueling: matches!(config, AlgorithmConfig::DuelingDqn(_)),
             actions: outputs,
-        }))
+        };
+        layout.check()?;
+        Ok(PolicyLayout::QNetwork(layout))
     }
 
     /// Stamped into every weights header. For a tanh MLP it is [`layout_hash`] of the layer
@@ -285,6 +402,109 @@ mod tests {
     }
 
     #[test]
+    fn ego_attention_tensors_shapes_and_count() {
+        let text = "name = \"dueling-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]";
+        let layout = PolicyLayout::for_algorithm(&config(text), 105, 3).unwrap();
+        let PolicyLayout::QNetwork(q) = &layout else {
+            panic!("q-network")
+        };
+        assert_eq!(
+            q.attention,
+            Some(EgoAttentionTorso {
+                rows: 15,
+                cols: 7,
+                presence_column: 0,
+                embedding: vec![64, 64],
+                heads: 2,
+            })
+        );
+        assert_eq!(q.features(), 64);
+        assert_eq!(q.attention.as_ref().unwrap().head_dim(), 32);
+        let tensors = q.tensors();
+        let names: Vec<&str> = tensors.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "embedding.l0.weight",
+                "embedding.l0.bias",
+                "embedding.l1.weight",
+                "embedding.l1.bias",
+                "attention.query.weight",
+                "attention.key.weight",
+                "attention.value.weight",
+                "attention.output.weight",
+                "l0.weight",
+                "l0.bias",
+                "l1.weight",
+                "l1.bias",
+                "value.weight",
+                "value.bias",
+                "advantage.weight",
+                "advantage.bias"
+            ]
+        );
+        assert_eq!(tensors[0].1, vec![64, 7]);
+        assert_eq!(tensors[7].1, vec![64, 64]);
+        assert_eq!(tensors[8].1, vec![64, 64]);
+        // embedding 7→64→64, four 64×64 projections, 64→64→64, value and advantage heads.
+        let expected =
+            (7 * 64 + 64) + (64 * 64 + 64) + 4 * 64 * 64 + 2 * (64 * 64 + 64) + 65 + 3 * 65;
+        assert_eq!(layout.parameter_count(), expected);
+    }
+
+    #[test]
+    fn ego_attention_layout_errors_name_the_field() {
+        let text = "name = \"dqn\"\nnetwork = \"ego-attention\"";
+        let err = PolicyLayout::for_algorithm(&config(text), 100, 3)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            err,
+            "field `algorithm.obs_shape`: value [15, 7] (105 values), expected rows × cols = \
+             the env's observation size 100"
+        );
+        // A layout read from a checkpoint is checked before any forward pass runs on it.
+        let PolicyLayout::QNetwork(good) =
+            PolicyLayout::for_algorithm(&config(text), 105, 3).unwrap()
+        else {
+            panic!("q-network")
+        };
+        let with = |f: &dyn Fn(&mut QNetworkLayout)| {
+            let mut l = good.clone();
+            f(&mut l);
+            l.check().unwrap_err().to_string()
+        };
+        assert_eq!(
+            with(&|l| l.attention.as_mut().unwrap().heads = 3),
+            "field `policy_layout.attention.heads`: value 3, expected a divisor ≥ 1 of the \
+             feature size 64"
+        );
+        assert_eq!(
+            with(&|l| l.attention.as_mut().unwrap().presence_column = 7),
+            "field `policy_layout.attention.presence_column`: value 7, expected a column index \
+             below 7"
+        );
+        assert_eq!(
+            with(&|l| l.obs_dim = 104),
+            "field `policy_layout.attention.rows`: value 15 rows × 7 cols, expected rows ≥ 1 and \
+             rows × cols = obs_dim 104"
+        );
+        assert_eq!(
+            with(&|l| l.attention.as_mut().unwrap().embedding = vec![]),
+            "field `policy_layout.attention.embedding`: value [], expected at least one layer, \
+             none of width 0"
+        );
+        assert!(with(&|l| {
+            l.conv = Some(ConvTorso {
+                rows: 15,
+                cols: 7,
+                channels: vec![4],
+            })
+        })
+        .starts_with("field `policy_layout.conv`"));
+    }
+
+    #[test]
     fn hash_separates_torso_and_head() {
         let hashes: Vec<u64> = [
             "name = \"dqn\"",
@@ -292,6 +512,10 @@ mod tests {
             "name = \"dqn\"\nnetwork = \"cnn\"",
             "name = \"dqn\"\nnetwork = \"cnn\"\ncnn_channels = [32, 64]",
             "name = \"dqn\"\nhidden = [64]",
+            "name = \"dqn\"\nnetwork = \"ego-attention\"",
+            "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_heads = 4",
+            "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_embedding = [32]",
+            "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_presence_column = 1",
         ]
         .iter()
         .map(|t| {
@@ -338,6 +562,28 @@ mod tests {
         let json = serde_json::to_value(&layout).unwrap();
         assert_eq!(json["kind"], "q-network");
         let back: PolicyLayout = serde_json::from_value(json).unwrap();
+        assert_eq!(back, layout);
+
+        let text = "name = \"dqn\"\nnetwork = \"ego-attention\"";
+        let layout = PolicyLayout::for_algorithm(&config(text), 105, 5).unwrap();
+        let json = serde_json::to_value(&layout).unwrap();
+        assert_eq!(json["attention"]["heads"], 2);
+        let back: PolicyLayout = serde_json::from_value(json).unwrap();
+        assert_eq!(back, layout);
+    }
+
+    #[test]
+    fn layouts_without_attention_keep_their_json() {
+        // Checkpoints written before the attention torso existed have no `attention` key; they
+        // must read back, and hash (the hash is of this JSON), as before.
+        let layout = PolicyLayout::for_algorithm(&config("name = \"dqn\""), 105, 5).unwrap();
+        let text = serde_json::to_string(&layout).unwrap();
+        assert_eq!(
+            text,
+            "{\"kind\":\"q-network\",\"obs_dim\":105,\"conv\":null,\"hidden\":[1024,512],\
+             \"dueling\":false,\"actions\":5}"
+        );
+        let back: PolicyLayout = serde_json::from_str(&text).unwrap();
         assert_eq!(back, layout);
     }
 }

@@ -118,6 +118,7 @@ mod tests {
         QNetworkLayout {
             obs_dim,
             conv: None,
+            attention: None,
             hidden: vec![],
             dueling: false,
             actions,

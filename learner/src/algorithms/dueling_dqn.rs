@@ -123,6 +123,7 @@ mod tests {
         QNetworkLayout {
             obs_dim,
             conv: None,
+            attention: None,
             hidden: vec![],
             dueling: true,
             actions,

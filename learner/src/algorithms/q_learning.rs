@@ -1,6 +1,7 @@
-//! What the DQN family shares: the Q-network (MLP or CNN torso, plain or dueling head) built
-//! from the [`QNetworkLayout`] the actors also read, the TD targets, the per-row loss, gradient
-//! clipping and the online/target pair with its optimiser and target schedule.
+//! What the DQN family shares: the Q-network (MLP, CNN or ego-attention torso, plain or
+//! dueling head) built from the [`QNetworkLayout`] the actors also read, the TD targets, the
+//! per-row loss, gradient clipping and the online/target pair with its optimiser and target
+//! schedule.
 //!
 //! Actions arrive in the batch as one float holding the action index. Batch norm (CNN only)
 //! uses batch statistics in the online forward pass of the loss and its running statistics
@@ -11,7 +12,9 @@ use super::{scalar, TargetUpdate};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update};
 use shmrl_proto::config::{QLearningConfig, QLoss};
-use shmrl_proto::layout::{QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL};
+use shmrl_proto::layout::{
+    EgoAttentionTorso, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL,
+};
 use std::collections::BTreeSet;
 use tch::nn::{self, Init, Module, ModuleT, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
@@ -35,6 +38,77 @@ fn linear(path: nn::Path, inputs: usize, outputs: usize) -> nn::Linear {
     nn::linear(path, inputs as i64, outputs as i64, config)
 }
 
+/// The ego-attention torso of [`EgoAttentionTorso`] (its doc gives the forward pass).
+struct EgoAttention {
+    torso: EgoAttentionTorso,
+    embedding: Vec<nn::Linear>,
+    query: nn::Linear,
+    key: nn::Linear,
+    value: nn::Linear,
+    output: nn::Linear,
+}
+
+impl EgoAttention {
+    fn new(path: &nn::Path, torso: &EgoAttentionTorso) -> EgoAttention {
+        let mut inputs = torso.cols;
+        let mut embedding = Vec::new();
+        for (i, &e) in torso.embedding.iter().enumerate() {
+            embedding.push(linear(path / "embedding" / format!("l{i}"), inputs, e));
+            inputs = e;
+        }
+        // rl-agents' projections have no bias; torch's default weight init like every Linear.
+        let projection = |name: &str| {
+            let config = nn::LinearConfig {
+                ws_init: torch_default_init(inputs),
+                bs_init: None,
+                bias: false,
+            };
+            nn::linear(
+                path / "attention" / name,
+                inputs as i64,
+                inputs as i64,
+                config,
+            )
+        };
+        EgoAttention {
+            torso: torso.clone(),
+            embedding,
+            query: projection("query"),
+            key: projection("key"),
+            value: projection("value"),
+            output: projection("output"),
+        }
+    }
+
+    /// `obs` `[B, rows·cols]` → `[B, F]`.
+    fn forward(&self, obs: &Tensor) -> Tensor {
+        let t = &self.torso;
+        let (rows, heads, d) = (t.rows as i64, t.heads as i64, t.head_dim() as i64);
+        let x = obs.view([-1, rows, t.cols as i64]);
+        // Linear acts on the last dimension: the same embedding for every row.
+        let mut e = x.shallow_clone();
+        for layer in &self.embedding {
+            e = layer.forward(&e).relu();
+        }
+        let ego = e.select(1, 0); // [B, F]
+        let query = self.query.forward(&ego).view([-1, heads, 1, d]);
+        // [B, R, F] → [B, H, R, d]: head h owns features h·d .. (h+1)·d.
+        let split = |t: Tensor| t.view([-1, rows, heads, d]).permute([0, 2, 1, 3]);
+        let key = split(self.key.forward(&e));
+        let value = split(self.value.forward(&e));
+        let scores = query.matmul(&key.transpose(-2, -1)) / (d as f64).sqrt(); // [B, H, 1, R]
+        let absent = x.select(2, t.presence_column as i64).lt(0.5);
+        // The ego is always attended, so every softmax has a finite entry.
+        let _ = absent.narrow(1, 0, 1).fill_(0);
+        let scores = scores.masked_fill(&absent.view([-1, 1, 1, rows]), f64::NEG_INFINITY);
+        let mixed = scores
+            .softmax(-1, Kind::Float)
+            .matmul(&value)
+            .reshape([-1, heads * d]); // heads concatenated in order
+        (self.output.forward(&mixed) + ego) * 0.5
+    }
+}
+
 enum Head {
     Plain(nn::Linear),
     Dueling {
@@ -46,6 +120,7 @@ enum Head {
 /// Q(s, ·) → `[B, actions]`. Variable names are [`QNetworkLayout::tensors`]'s.
 pub struct QNetwork {
     layout: QNetworkLayout,
+    attention: Option<EgoAttention>,
     blocks: Vec<(nn::Conv2D, nn::BatchNorm)>,
     hidden: Vec<nn::Linear>,
     head: Head,
@@ -53,6 +128,13 @@ pub struct QNetwork {
 
 impl QNetwork {
     pub fn new(path: nn::Path, layout: &QNetworkLayout) -> QNetwork {
+        if let Err(e) = layout.check() {
+            panic!("Q-network layout: {e}");
+        }
+        let attention = layout
+            .attention
+            .as_ref()
+            .map(|torso| EgoAttention::new(&path, torso));
         let mut blocks = Vec::new();
         if let Some(conv) = &layout.conv {
             let mut in_channels = 1;
@@ -99,6 +181,7 @@ impl QNetwork {
         };
         QNetwork {
             layout: layout.clone(),
+            attention,
             blocks,
             hidden,
             head,
@@ -106,10 +189,13 @@ impl QNetwork {
     }
 
     /// `obs` `[B, obs_dim]` → `[B, actions]`. `train` selects batch statistics (and updates the
-    /// running ones) in batch norm; MLPs ignore it.
+    /// running ones) in batch norm; MLPs and ego-attention ignore it.
     pub fn forward_t(&self, obs: &Tensor, train: bool) -> Tensor {
         let mut h = match &self.layout.conv {
-            None => obs.shallow_clone(),
+            None => match &self.attention {
+                None => obs.shallow_clone(),
+                Some(attention) => attention.forward(obs),
+            },
             Some(conv) => {
                 let mut x = obs.view([-1, 1, conv.rows as i64, conv.cols as i64]);
                 let pool = POOL_KERNEL as i64;
@@ -405,6 +491,7 @@ mod tests {
         QNetworkLayout {
             obs_dim,
             conv: None,
+            attention: None,
             hidden: vec![],
             dueling: false,
             actions,
@@ -566,6 +653,7 @@ mod tests {
                 cols: 5,
                 channels: vec![3, 4],
             }),
+            attention: None,
             hidden: vec![6],
             dueling: true,
             actions: 5,

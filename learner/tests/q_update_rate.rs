@@ -1,0 +1,81 @@
+//! Updates per second of the DQN-family networks at the intersection's sizes (15 × 7
+//! observations, 3 actions), batch 64, one libtorch thread as the experiments' learner runs.
+//! A measurement, not a check: `cargo test --release -p shmrl-learner --test q_update_rate --
+//! --ignored --nocapture`. Besides wall time it reports the rate per second of CPU time the
+//! thread got, which is what an idle core would give when the machine is shared.
+
+use shmrl_learner::algorithms::build;
+use shmrl_learner::batch::Batch;
+use shmrl_proto::config::AlgorithmConfig;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+const OBS: i64 = 105;
+const BATCH: i64 = 64;
+
+/// A batch of intersection-like rows: features in [−1, 1], presence 0 or 1 per vehicle.
+fn batch() -> Batch {
+    let opts = (Kind::Float, Device::Cpu);
+    let obs = |_| {
+        let x = Tensor::rand([BATCH, 15, 7], opts) * 2.0 - 1.0;
+        let present = Tensor::rand([BATCH, 15], opts).lt(0.6).to_kind(Kind::Float);
+        let _ = x.select(2, 0).copy_(&present);
+        x.view([BATCH, OBS])
+    };
+    let parts = [
+        obs(0),
+        Tensor::randint(3, [BATCH, 1], opts),
+        Tensor::randn([BATCH, 1], opts),
+        obs(1),
+        Tensor::zeros([BATCH, 2], opts),
+    ];
+    let mut flat: Vec<f32> = Vec::try_from(Tensor::cat(&parts, 1).flatten(0, -1)).unwrap();
+    flat.extend(std::iter::repeat_n(1.0, BATCH as usize));
+    Batch::from_flat(&flat, BATCH as usize, OBS as usize, 1, Device::Cpu)
+}
+
+/// Seconds this thread has run on a CPU (the first field of `/proc/thread-self/schedstat`, in
+/// ns); with one libtorch thread the ops run on the calling thread.
+fn cpu_seconds() -> f64 {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").expect("schedstat");
+    let ns: f64 = text.split_whitespace().next().unwrap().parse().unwrap();
+    ns * 1e-9
+}
+
+#[test]
+#[ignore]
+fn q_update_rate_at_batch_64() {
+    tch::set_num_threads(1);
+    let b = batch();
+    for (label, text) in [
+        (
+            "mlp 1024-512",
+            "name = \"double-dqn\"\nnetwork = \"mlp\"\nhidden = [1024, 512]",
+        ),
+        (
+            "ego-attention 64-64 / 2 heads / 64-64",
+            "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]",
+        ),
+    ] {
+        let config: AlgorithmConfig = toml::from_str(text).unwrap();
+        let mut algorithm = build(&config, OBS as usize, 3, Device::Cpu, 1);
+        for _ in 0..10 {
+            algorithm.update(&b);
+        }
+        let n = 200;
+        let (start, cpu_start) = (Instant::now(), cpu_seconds());
+        for _ in 0..n {
+            algorithm.update(&b);
+        }
+        let wall = start.elapsed().as_secs_f64();
+        let cpu = cpu_seconds() - cpu_start;
+        eprintln!(
+            "{label}: {:.0} updates per CPU second ({:.2} ms of CPU each), {:.0} per wall \
+             second; {} parameters",
+            n as f64 / cpu,
+            1e3 * cpu / n as f64,
+            n as f64 / wall,
+            algorithm.policy_flat().len()
+        );
+    }
+}

@@ -170,7 +170,7 @@ fn vehicle_rows(batch: i64, rows: i64, cols: i64, presence: i64) -> Tensor {
     let present = Tensor::rand([batch, rows], opts)
         .lt(0.6)
         .to_kind(Kind::Float);
-    let _ = obs.select(2, presence).copy_(&present);
+    obs.select(2, presence).copy_(&present);
     obs.view([batch, rows * cols])
 }
 

@@ -19,7 +19,7 @@ fn batch() -> Batch {
     let obs = |_| {
         let x = Tensor::rand([BATCH, 15, 7], opts) * 2.0 - 1.0;
         let present = Tensor::rand([BATCH, 15], opts).lt(0.6).to_kind(Kind::Float);
-        let _ = x.select(2, 0).copy_(&present);
+        x.select(2, 0).copy_(&present);
         x.view([BATCH, OBS])
     };
     let parts = [

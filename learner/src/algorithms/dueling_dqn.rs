@@ -124,6 +124,7 @@ mod tests {
         QNetworkLayout {
             obs_dim,
             conv: None,
+            attention: None,
             hidden: vec![],
             dueling: true,
             actions,

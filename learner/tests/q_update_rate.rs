@@ -28,6 +28,7 @@ fn batch() -> Batch {
         Tensor::randn([BATCH, 1], opts),
         obs(1),
         Tensor::zeros([BATCH, 2], opts),
+        Tensor::full([BATCH, 1], 0.99, opts), // discount γ^1
     ];
     let mut flat: Vec<f32> = Vec::try_from(Tensor::cat(&parts, 1).flatten(0, -1)).unwrap();
     flat.extend(std::iter::repeat_n(1.0, BATCH as usize));

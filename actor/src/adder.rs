@@ -20,10 +20,12 @@ pub struct Adder {
     windows: Vec<Window>,
 }
 
-/// One env's last steps, a ring of n: `obs` and `action` of each, and its reward.
+/// One env's last steps, a ring of n: `obs` and `action` of each, and its reward; and the
+/// observation the latest step reached.
 struct Window {
     steps: Vec<f32>,
     rewards: Vec<f64>,
+    last_next_obs: Vec<f32>,
     start: usize,
     len: usize,
 }
@@ -37,6 +39,7 @@ impl Adder {
             .map(|_| Window {
                 steps: vec![0.0; n * width],
                 rewards: vec![0.0; n],
+                last_next_obs: vec![0.0; layout.obs_dim],
                 start: 0,
                 len: 0,
             })
@@ -74,31 +77,60 @@ impl Adder {
         w.steps[slot * width..slot * width + obs_dim].copy_from_slice(obs);
         w.steps[slot * width + obs_dim..(slot + 1) * width].copy_from_slice(action);
         w.rewards[slot] = reward;
+        w.last_next_obs.copy_from_slice(next_obs);
         w.len += 1;
         let done = terminated || truncated;
         while w.len == n || (done && w.len > 0) {
-            let m = w.len;
-            let (mut ret, mut discount) = (0.0, 1.0);
-            for k in 0..m {
-                ret += discount * w.rewards[(w.start + k) % n];
-                discount *= gamma;
-            }
-            let first = &w.steps[w.start * width..(w.start + 1) * width];
-            layout.push(
-                &Transition {
-                    obs: &first[..obs_dim],
-                    action: &first[obs_dim..],
-                    reward: ret as f32,
-                    next_obs,
-                    terminated,
-                    truncated,
-                    discount: discount as f32,
-                },
-                out,
-            );
-            w.start = (w.start + 1) % n;
-            w.len -= 1;
+            w.emit_oldest(layout, gamma, next_obs, (terminated, truncated), out);
         }
+    }
+
+    /// Appends every step env `env` still holds as a row of the m < n rewards it has, from the
+    /// latest observation with discount γ^m and neither flag set: a correct m-step target of an
+    /// episode that goes on. Called once the actor stops stepping; nothing is held afterwards.
+    pub fn flush(&mut self, env: usize, out: &mut Vec<f32>) {
+        let (gamma, layout) = (self.gamma, self.layout);
+        let w = &mut self.windows[env];
+        let next_obs = std::mem::take(&mut w.last_next_obs);
+        while w.len > 0 {
+            w.emit_oldest(layout, gamma, &next_obs, (false, false), out);
+        }
+        w.last_next_obs = next_obs;
+    }
+}
+
+impl Window {
+    /// Writes the oldest held step as a row over the rewards held from it on (m of them,
+    /// discount γ^m) towards `next_obs` with `ends` = (terminated, truncated), then drops it.
+    fn emit_oldest(
+        &mut self,
+        layout: RowLayout,
+        gamma: f64,
+        next_obs: &[f32],
+        ends: (bool, bool),
+        out: &mut Vec<f32>,
+    ) {
+        let (n, width) = (self.rewards.len(), layout.obs_dim + layout.action_dim);
+        let (mut ret, mut discount) = (0.0, 1.0);
+        for k in 0..self.len {
+            ret += discount * self.rewards[(self.start + k) % n];
+            discount *= gamma;
+        }
+        let first = &self.steps[self.start * width..(self.start + 1) * width];
+        layout.push(
+            &Transition {
+                obs: &first[..layout.obs_dim],
+                action: &first[layout.obs_dim..],
+                reward: ret as f32,
+                next_obs,
+                terminated: ends.0,
+                truncated: ends.1,
+                discount: discount as f32,
+            },
+            out,
+        );
+        self.start = (self.start + 1) % n;
+        self.len -= 1;
     }
 }
 

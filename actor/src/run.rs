@@ -303,6 +303,15 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             }
         }
         if report.env_steps >= step_budget {
+            // The budget counts env steps and the learner waits for as many rows: steps still
+            // in an n-step window leave as shorter rows (at most n − 1 per env, one chunk each
+            // so no chunk outgrows the publisher's slice).
+            for e in 0..k {
+                if adder.pending(e) > 0 {
+                    send_chunk(&mut chunk, &mut report)?;
+                    adder.flush(e, &mut chunk);
+                }
+            }
             send_chunk(&mut chunk, &mut report)?;
             let _ = episodes.update_connections();
             if !node.wait(Duration::from_millis(5)) {

@@ -69,6 +69,39 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
 }
 
 #[test]
+fn an_n_step_run_stops_on_its_env_step_budget_with_one_row_per_step() {
+    // Each env's last steps never fill a 3-step window: the actor writes them as shorter rows
+    // when it reaches its budget, so the rows the learner waits for do arrive.
+    let (summary, run_dir) = run_topology(
+        "nstep-budget",
+        QUICK,
+        &[
+            "--set",
+            "run.learner_updates=0",
+            "--set",
+            "run.env_steps=3000",
+            "--set",
+            "algorithm.n_step=3",
+        ],
+    );
+    assert_eq!(
+        summary["stop_reason"], "env_steps 3000 reached",
+        "{summary}"
+    );
+    assert_eq!(summary["budget_reached"], true);
+    let mut stepped = 0;
+    for i in 0..2 {
+        let report = read_json(&run_dir.join(format!("actor-{i}.json")));
+        assert_eq!(u(&report, "published"), u(&report, "env_steps"), "{report}");
+        stepped += u(&report, "env_steps");
+    }
+    assert_eq!(stepped, 3000);
+    assert_eq!(u(&summary["replay"], "total_inserted"), 3000);
+    // 3000 rows after learning_starts 1000, one update per row.
+    assert_eq!(u(&summary, "learner_updates"), 2000);
+}
+
+#[test]
 fn prioritized_replay_priorities_come_back_and_reconcile() {
     // A ring smaller than the run's transitions, so slots are overwritten while their batches
     // are in flight and some updates arrive stale; β anneals to 1 within the run.

@@ -207,3 +207,27 @@ fn interleaved_envs_keep_their_windows_apart() {
     );
     assert_eq!((adder.pending(0), adder.pending(1)), (1, 0));
 }
+
+#[test]
+fn flush_writes_the_held_steps_as_shorter_rows_that_bootstrap() {
+    let mut adder = Adder::new(LAYOUT, 2, 3, 0.5);
+    // env 1 holds two steps of an episode that goes on: s_0 → s_1 → s_2
+    let after = episode(&mut adder, 1, 0.0, &[1.0, 2.0], (false, false));
+    assert!(after.iter().all(|rows| rows.is_empty()));
+    let mut out = Vec::new();
+    adder.flush(0, &mut out);
+    assert!(out.is_empty(), "env 0 holds nothing");
+    adder.flush(1, &mut out);
+    // R_0 = 1 + 2/2 with 1/4, R_1 = 2 with 1/2, both from s_2, neither flag
+    assert_eq!(
+        rows(&out),
+        [
+            (0.0, 10.0, 2.0, 2.0, false, false, 0.25),
+            (1.0, 11.0, 2.0, 2.0, false, false, 0.5),
+        ]
+    );
+    assert_eq!(adder.pending(1), 0);
+    out.clear();
+    adder.flush(1, &mut out);
+    assert!(out.is_empty(), "a second flush writes nothing");
+}

@@ -20,12 +20,10 @@ pub struct Adder {
     windows: Vec<Window>,
 }
 
-/// One env's last steps, a ring of n: `obs` and `action` of each, and its reward; and the
-/// observation the latest step reached.
+/// One env's last steps, a ring of n: `obs` and `action` of each, and its reward.
 struct Window {
     steps: Vec<f32>,
     rewards: Vec<f64>,
-    last_next_obs: Vec<f32>,
     start: usize,
     len: usize,
 }
@@ -39,7 +37,6 @@ impl Adder {
             .map(|_| Window {
                 steps: vec![0.0; n * width],
                 rewards: vec![0.0; n],
-                last_next_obs: vec![0.0; layout.obs_dim],
                 start: 0,
                 len: 0,
             })
@@ -77,7 +74,6 @@ impl Adder {
         w.steps[slot * width..slot * width + obs_dim].copy_from_slice(obs);
         w.steps[slot * width + obs_dim..(slot + 1) * width].copy_from_slice(action);
         w.rewards[slot] = reward;
-        w.last_next_obs.copy_from_slice(next_obs);
         w.len += 1;
         let done = terminated || truncated;
         while w.len == n || (done && w.len > 0) {
@@ -85,17 +81,15 @@ impl Adder {
         }
     }
 
-    /// Appends every step env `env` still holds as a row of the m < n rewards it has, from the
-    /// latest observation with discount γ^m and neither flag set: a correct m-step target of an
-    /// episode that goes on. Called once the actor stops stepping; nothing is held afterwards.
-    pub fn flush(&mut self, env: usize, out: &mut Vec<f32>) {
+    /// Appends every step env `env` still holds as a row of the m < n rewards it has, towards
+    /// `obs` (the observation its latest step reached) with discount γ^m and neither flag set: a
+    /// correct m-step target of an episode that goes on. Called once the actor stops stepping.
+    pub fn flush(&mut self, env: usize, obs: &[f32], out: &mut Vec<f32>) {
         let (gamma, layout) = (self.gamma, self.layout);
         let w = &mut self.windows[env];
-        let next_obs = std::mem::take(&mut w.last_next_obs);
         while w.len > 0 {
-            w.emit_oldest(layout, gamma, &next_obs, (false, false), out);
+            w.emit_oldest(layout, gamma, obs, (false, false), out);
         }
-        w.last_next_obs = next_obs;
     }
 }
 

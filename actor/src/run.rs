@@ -306,10 +306,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             // The budget counts env steps and the learner waits for as many rows: steps still
             // in an n-step window leave as shorter rows (at most n − 1 per env, one chunk each
             // so no chunk outgrows the publisher's slice).
-            for e in 0..k {
+            for (e, slot) in slots.iter().enumerate() {
                 if adder.pending(e) > 0 {
                     send_chunk(&mut chunk, &mut report)?;
-                    adder.flush(e, &mut chunk);
+                    adder.flush(e, &slot.obs, &mut chunk);
                 }
             }
             send_chunk(&mut chunk, &mut report)?;

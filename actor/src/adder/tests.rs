@@ -215,9 +215,9 @@ fn flush_writes_the_held_steps_as_shorter_rows_that_bootstrap() {
     let after = episode(&mut adder, 1, 0.0, &[1.0, 2.0], (false, false));
     assert!(after.iter().all(|rows| rows.is_empty()));
     let mut out = Vec::new();
-    adder.flush(0, &mut out);
+    adder.flush(0, &[0.0], &mut out);
     assert!(out.is_empty(), "env 0 holds nothing");
-    adder.flush(1, &mut out);
+    adder.flush(1, &[2.0], &mut out);
     // R_0 = 1 + 2/2 with 1/4, R_1 = 2 with 1/2, both from s_2, neither flag
     assert_eq!(
         rows(&out),
@@ -228,6 +228,6 @@ fn flush_writes_the_held_steps_as_shorter_rows_that_bootstrap() {
     );
     assert_eq!(adder.pending(1), 0);
     out.clear();
-    adder.flush(1, &mut out);
+    adder.flush(1, &[2.0], &mut out);
     assert!(out.is_empty(), "a second flush writes nothing");
 }

@@ -201,6 +201,19 @@ impl Intersection {
         ((duration - self.time_s) / duration).clamp(0.0, 1.0)
     }
 
+    /// Writes the current observation (with the time left when `observation.time_feature`).
+    fn observe(&mut self, obs: &mut [f32]) {
+        let time_left = self.time_left();
+        self.observer.observe(
+            &self.net,
+            &self.vehicles,
+            self.ego,
+            time_left,
+            &mut self.rng,
+            obs,
+        );
+    }
+
     /// `[rows, columns]` of the row-major observation matrix (a CNN's `algorithm.obs_shape`).
     pub fn observation_shape(&self) -> [usize; 2] {
         [self.observer.rows(), self.observer.columns()]
@@ -426,14 +439,7 @@ impl Intersection {
             self.frame((f == 0).then_some(meta));
             on_frame(self);
         }
-        self.observer.observe(
-            &self.net,
-            &self.vehicles,
-            self.ego,
-            self.time_left(),
-            &mut self.rng,
-            obs,
-        );
+        self.observe(obs);
         let terms = self.reward_terms();
         let reward = self.reward(&terms);
         let offroad = self.config.offroad_terminal && terms.on_road == 0.0;
@@ -653,14 +659,7 @@ impl Env for Intersection {
         self.steps = 0;
         self.time_s = 0.0;
         self.populate();
-        self.observer.observe(
-            &self.net,
-            &self.vehicles,
-            self.ego,
-            self.time_left(),
-            &mut self.rng,
-            obs,
-        );
+        self.observe(obs);
         self.reset_info()
     }
 
@@ -741,14 +740,7 @@ impl Env for Intersection {
         }
         self.steps = 0;
         self.time_s = 0.0;
-        self.observer.observe(
-            &self.net,
-            &self.vehicles,
-            self.ego,
-            self.time_left(),
-            &mut self.rng,
-            obs,
-        );
+        self.observe(obs);
         Ok(())
     }
 

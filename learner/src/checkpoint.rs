@@ -342,7 +342,10 @@ mod tests {
         // A DDPG model loading a TD3 file misses its `critic.*` tensors.
         let ddpg = AlgorithmConfig::Ddpg(shmrl_proto::config::DdpgConfig {
             actor_hidden: vec![16],
-            critic: CriticShape::Concat { hidden: vec![8] },
+            critic: CriticShape::Concat {
+                hidden: vec![8],
+                layer_norm: false,
+            },
             actor_lr: 1e-3,
             critic_lr: 1e-3,
             gamma: 0.99,

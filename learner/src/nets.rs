@@ -17,6 +17,8 @@ use tch::Tensor;
 #[derive(Debug)]
 pub struct Mlp {
     layers: Vec<nn::Linear>,
+    /// Empty, or one LayerNorm per hidden layer (`ln{i}` after `l{i}`, before its ReLU).
+    norms: Vec<nn::LayerNorm>,
     sizes: Vec<usize>,
     tanh_output: bool,
 }
@@ -58,8 +60,25 @@ impl Mlp {
             .collect();
         Mlp {
             layers,
+            norms: Vec::new(),
             sizes: sizes.to_vec(),
             tanh_output,
+        }
+    }
+
+    /// An identity-output MLP with a LayerNorm after every hidden Linear (`ln{i}`, gain 1 and
+    /// bias 0 at the start, as torch's `nn.LayerNorm`).
+    pub fn layer_normed(path: nn::Path, sizes: &[usize]) -> Mlp {
+        let norms = sizes[1..sizes.len().saturating_sub(1)]
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| {
+                nn::layer_norm(&path / format!("ln{i}"), vec![n as i64], Default::default())
+            })
+            .collect();
+        Mlp {
+            norms,
+            ..Mlp::new(path, sizes, false, None)
         }
     }
 
@@ -81,6 +100,9 @@ impl Mlp {
                 h = layer.forward(&h);
             }
             if i < last {
+                if let Some(norm) = self.norms.get(i) {
+                    h = norm.forward(&h);
+                }
                 // In place: the Linear backward needs its input, not its output, and ReLU's
                 // backward only needs its own result, so overwriting is safe under autograd.
                 let _ = h.relu_();
@@ -102,7 +124,8 @@ impl Mlp {
 
 /// Q(s, a) → `[B]`.
 ///
-/// * `Concat { hidden }`: one MLP over `[s, a]` (`l0`, `l1`, ... at the critic's root).
+/// * `Concat { hidden, layer_norm }`: one MLP over `[s, a]` (`l0`, `l1`, ... at the critic's
+///   root; with `layer_norm`, `ln0`, `ln1`, ... after each hidden layer).
 /// * `TwoTower { state_tower, action_tower, head }`: a state tower (`state.l*`) and an action
 ///   tower (`action.l*`), each with ReLU after every layer, concatenated and fed to a head MLP
 ///   (`head.l*`, ReLU between layers, identity output of size 1).
@@ -115,9 +138,13 @@ pub enum Critic {
 impl Critic {
     pub fn new(path: nn::Path, obs_dim: usize, action_dim: usize, shape: &CriticShape) -> Critic {
         match shape {
-            CriticShape::Concat { hidden } => {
+            CriticShape::Concat { hidden, layer_norm } => {
                 let sizes = [&[obs_dim + action_dim][..], hidden, &[1]].concat();
-                Critic::Concat(Mlp::new(path, &sizes, false, None))
+                Critic::Concat(if *layer_norm {
+                    Mlp::layer_normed(path, &sizes)
+                } else {
+                    Mlp::new(path, &sizes, false, None)
+                })
             }
             CriticShape::TwoTower {
                 state_tower,
@@ -311,6 +338,37 @@ mod tests {
             flat[off + 8 + 1],
             l1.bs.as_ref().unwrap().double_value(&[1]) as f32
         );
+    }
+
+    #[test]
+    fn layer_normed_critic_normalises_each_hidden_layer_before_its_relu() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let shape = CriticShape::Concat {
+            hidden: vec![3],
+            layer_norm: true,
+        };
+        let critic = Critic::new(vs.root(), 1, 1, &shape);
+        let mut names: Vec<_> = vs.variables().into_keys().collect();
+        names.sort();
+        assert_eq!(
+            names,
+            ["l0.bias", "l0.weight", "l1.bias", "l1.weight", "ln0.bias", "ln0.weight"]
+        );
+        let Critic::Concat(mlp) = &critic else {
+            unreachable!()
+        };
+        // Hidden pre-activations [1, 2, 6] for the input [s, a] = [1, 1]: mean 3, variance
+        // 14/3, so the normalised hidden is (h − 3)/√(14/3 + 1e-5) and its ReLU keeps only 6's.
+        set(&mlp.layers()[0].ws, &[0.5, 0.5, 1.0, 1.0, 3.0, 3.0]);
+        set(mlp.layers()[0].bs.as_ref().unwrap(), &[0.0, 0.0, 0.0]);
+        set(&mlp.layers()[1].ws, &[1.0, 1.0, 2.0]);
+        set(mlp.layers()[1].bs.as_ref().unwrap(), &[0.5]);
+        let q = critic.forward(
+            &Tensor::ones([1, 1], (Kind::Float, Device::Cpu)),
+            &Tensor::ones([1, 1], (Kind::Float, Device::Cpu)),
+        );
+        let expected = 0.5 + 2.0 * 3.0 / (14.0f64 / 3.0 + 1e-5).sqrt();
+        assert!((q.double_value(&[0]) - expected).abs() < 1e-5, "{q:?}");
     }
 
     #[test]

@@ -155,6 +155,10 @@ impl AlgorithmConfig {
 pub enum CriticShape {
     Concat {
         hidden: Vec<usize>,
+        /// LayerNorm (with its affine gain and bias) after every hidden Linear, before the
+        /// ReLU: keeps the critic's features at one scale while its targets move.
+        #[serde(default)]
+        layer_norm: bool,
     },
     TwoTower {
         state_tower: Vec<usize>,
@@ -167,6 +171,7 @@ impl Default for CriticShape {
     fn default() -> Self {
         CriticShape::Concat {
             hidden: vec![256, 256],
+            layer_norm: false,
         }
     }
 }
@@ -1106,7 +1111,7 @@ fn check_learning_rate(field: &str, lr: f64) -> Result<(), ConfigError> {
 /// `prefix` is the critic's field path, e.g. "algorithm.critic".
 fn check_critic_shape(prefix: &str, shape: &CriticShape) -> Result<(), ConfigError> {
     match shape {
-        CriticShape::Concat { hidden } => check_layers(&format!("{prefix}.hidden"), hidden, false),
+        CriticShape::Concat { hidden, .. } => check_layers(&format!("{prefix}.hidden"), hidden, false),
         CriticShape::TwoTower {
             state_tower,
             action_tower,

@@ -215,6 +215,7 @@ mod tests {
             actor_hidden,
             critic: CriticShape::Concat {
                 hidden: critic_hidden,
+                layer_norm: false,
             },
             actor_lr: 1e-3,
             critic_lr: 1e-3,

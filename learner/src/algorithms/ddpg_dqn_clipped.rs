@@ -268,6 +268,7 @@ mod tests {
             actor_hidden,
             critic: CriticShape::Concat {
                 hidden: hidden.clone(),
+                layer_norm: false,
             },
             q_network: None,
             actor_lr: 1e-3,
@@ -376,6 +377,7 @@ mod tests {
         let mut c = config(vec![8], vec![8]);
         c.q_network = Some(CriticShape::Concat {
             hidden: vec![16, 16],
+            layer_norm: false,
         });
         let mut algo = DdpgDqnClipped::new(&c, 3, 2, Device::Cpu);
         let flat = |vs: &nn::VarStore| -> Vec<f32> {

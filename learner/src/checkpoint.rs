@@ -129,6 +129,49 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
     Ok(())
 }
 
+/// Moves the checkpoint `<from>` to `<to>` (replacing it), with `key` set to `value` in its
+/// metadata: how an evaluated candidate becomes the best checkpoint. The tensors are renamed,
+/// not rewritten; the JSON goes through a synced temporary file as in [`save`].
+pub fn promote(from: &Path, to: &Path, key: &str, value: Value) -> Result<()> {
+    let from_json = metadata_path(from);
+    let text = std::fs::read_to_string(&from_json)
+        .with_context(|| format!("reading {}", from_json.display()))?;
+    let mut json: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", from_json.display()))?;
+    let Some(map) = json.as_object_mut() else {
+        bail!("{}: expected a JSON object", from_json.display());
+    };
+    map.insert(key.to_string(), value);
+    let json_tmp = with_ext(to, "json.tmp");
+    {
+        let mut f = std::fs::File::create(&json_tmp)
+            .with_context(|| format!("creating {}", json_tmp.display()))?;
+        serde_json::to_writer_pretty(&mut f, &json)?;
+        f.write_all(b"\n")?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", json_tmp.display()))?;
+    }
+    let tensors_to = tensors_path(to);
+    std::fs::rename(tensors_path(from), &tensors_to)
+        .with_context(|| format!("renaming to {}", tensors_to.display()))?;
+    std::fs::rename(&json_tmp, metadata_path(to))
+        .with_context(|| format!("renaming to {}", metadata_path(to).display()))?;
+    remove(from)
+}
+
+/// Deletes `<stem>.safetensors` and `<stem>.json` where they exist.
+pub fn remove(stem: &Path) -> Result<()> {
+    for path in [tensors_path(stem), metadata_path(stem)] {
+        match std::fs::remove_file(&path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("removing {}", path.display()))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Loads `<stem>.safetensors` into the var stores of `algorithm` and returns the metadata of
 /// `<stem>.json`. Every tensor is checked (present, same shape) before any is copied, so a
 /// failed load leaves the algorithm untouched; the error names each missing or mismatched

@@ -3,6 +3,13 @@
 
 pub mod algorithms;
 pub mod batch;
+pub mod batch_stream;
 pub mod checkpoint;
+pub mod checkpointer;
+pub mod evaluator;
+pub mod metrics;
 pub mod nets;
+pub mod priority_sink;
 pub mod run;
+pub mod telemetry;
+pub mod variable_source;

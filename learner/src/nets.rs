@@ -352,7 +352,14 @@ mod tests {
         names.sort();
         assert_eq!(
             names,
-            ["l0.bias", "l0.weight", "l1.bias", "l1.weight", "ln0.bias", "ln0.weight"]
+            [
+                "l0.bias",
+                "l0.weight",
+                "l1.bias",
+                "l1.weight",
+                "ln0.bias",
+                "ln0.weight"
+            ]
         );
         let Critic::Concat(mlp) = &critic else {
             unreachable!()

@@ -1,23 +1,31 @@
-//! The learner process loop: keep sample requests in flight, update on every batch that
-//! arrives, send the batch's new |TD| priorities back (prioritized replay), broadcast policy
-//! weights, evaluate the greedy policy and keep the best checkpoint.
+//! The learner process: a [`Learner`] composed of named parts, driven by [`run`].
+//!
+//! * [`BatchStream`]: sample requests in flight (the samples-per-insert limit), batches in;
+//! * [`Algorithm::update`] in [`Learner::step`], the batch's |TD| back through the
+//!   [`PrioritySink`] (prioritized replay);
+//! * [`VariableSource`]: policy weights out every `broadcast_every` updates;
+//! * [`Evaluator`]: greedy evaluation on its own thread, judged by the [`Checkpointer`], which
+//!   keeps `best` and `last`;
+//! * [`Telemetry`] and [`Metrics`]: replay counters and episodes in, status and `metrics.csv` out.
 
 use crate::algorithms::{build, Algorithm};
-use crate::batch::Batch;
-use crate::checkpoint;
+use crate::batch_stream::{BatchStream, BatchStreamConfig, ReceivedBatch};
+use crate::checkpointer::Checkpointer;
+pub use crate::checkpointer::EvalPoint;
+use crate::evaluator::{EvalJob, EvalResult, Evaluator};
+use crate::metrics::Metrics;
+use crate::priority_sink::PrioritySink;
+use crate::telemetry::{priorities_received, EvalSummary, Telemetry};
+use crate::variable_source::VariableSource;
 use anyhow::{anyhow, bail, Context, Result};
-use iceoryx2::prelude::*;
 use serde::Serialize;
-use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
-use shmrl_actor::policy::{from_layout, layout_for_env};
-use shmrl_proto::channels::{latest, RunNode};
+use shmrl_actor::eval::eval_seeds;
+use shmrl_actor::policy::layout_for_env;
+use shmrl_proto::channels::RunNode;
+use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::spec::SeedUse;
-use shmrl_proto::wire::{
-    batch_payload_len, read_sampled_slots, EpisodeRecord, LearnerStatus, PrioritiesHeader,
-    PriorityUpdate, SampleRequest, WeightsHeader,
-};
+use shmrl_proto::wire::{LearnerStatus, RowLayout};
 use shmrl_proto::Topology;
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -25,16 +33,6 @@ pub struct LearnerArgs {
     pub run_id: String,
     pub topology: Topology,
     pub run_dir: PathBuf,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalPoint {
-    pub updates: u64,
-    pub env_steps: u64,
-    pub wall_s: f64,
-    pub success_rate: f64,
-    pub mean_return: f64,
-    pub mean_length: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -55,93 +53,38 @@ pub struct LearnerReport {
     pub priorities_acknowledged: bool,
 }
 
-/// `exploration_metric` names the record's exploration value: σ or ε.
-fn log_episode(
-    metrics: &mut Metrics,
-    updates: u64,
-    env_steps: u64,
-    ep: &EpisodeRecord,
-    exploration_metric: &str,
-) {
-    metrics.log(
-        updates,
-        env_steps,
-        "charts/episodic_return",
-        ep.episode_return,
-    );
-    metrics.log(
-        updates,
-        env_steps,
-        "charts/episodic_length",
-        ep.length as f64,
-    );
-    metrics.log(updates, env_steps, "charts/success", ep.success as f64);
-    metrics.log(
-        updates,
-        env_steps,
-        exploration_metric,
-        ep.exploration_sigma as f64,
-    );
-}
-
-/// Appends `wall_s,updates,env_steps,name,value` rows (long format: any metric, one schema).
-struct Metrics {
-    out: std::io::BufWriter<std::fs::File>,
-    start: Instant,
-}
-
-impl Metrics {
-    fn create(path: &std::path::Path) -> Result<Metrics> {
-        let file =
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = std::io::BufWriter::new(file);
-        writeln!(out, "wall_s,updates,env_steps,name,value")?;
-        Ok(Metrics {
-            out,
-            start: Instant::now(),
-        })
-    }
-    fn log(&mut self, updates: u64, env_steps: u64, name: &str, value: f64) {
-        let _ = writeln!(
-            self.out,
-            "{:.3},{updates},{env_steps},{name},{value}",
-            self.start.elapsed().as_secs_f64()
-        );
-    }
-}
-
 fn device(name: &str) -> Result<tch::Device> {
-    match name {
-        "cpu" => Ok(tch::Device::Cpu),
-        "cuda" => Ok(tch::Device::Cuda(0)),
-        other => {
-            let n = other
+    let device = match name {
+        "cpu" => tch::Device::Cpu,
+        "cuda" => tch::Device::Cuda(0),
+        other => tch::Device::Cuda(
+            other
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse().ok())
                 .ok_or_else(|| {
                     anyhow!("learner.device {other:?}: expected \"cpu\", \"cuda\" or \"cuda:N\"")
-                })?;
-            Ok(tch::Device::Cuda(n))
-        }
-    }
-}
-
-pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
-    let topo = &args.topology;
-    let cfg = &topo.learner;
-    tch::set_num_threads(cfg.threads as i32);
-    tch::set_num_interop_threads(1);
-    let device = device(&cfg.device)?;
+                })?,
+        ),
+    };
     if let tch::Device::Cuda(n) = device {
         if !tch::Cuda::is_available() || n >= tch::Cuda::device_count() as usize {
-            bail!(
-                "learner.device {:?}: no such CUDA device on this machine",
-                cfg.device
-            );
+            bail!("learner.device {name:?}: no such CUDA device on this machine");
         }
     }
-    let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
-    let probe = make_env().with_context(|| format!("env section (id {:?})", topo.env.id))?;
+    Ok(device)
+}
+
+/// Sizes of the run's data and networks, read from one env built for the purpose.
+struct Shape {
+    rows: RowLayout,
+    layout: PolicyLayout,
+    /// The action dimension, or the number of discrete actions.
+    policy_outputs: usize,
+}
+
+fn probe_shape(topo: &Topology) -> Result<Shape> {
+    let probe = shmrl_envs::make(&topo.env.id, &topo.env.params)
+        .with_context(|| format!("env section (id {:?})", topo.env.id))?;
     let (obs_dim, act_dim) = (probe.observation_space().dim(), probe.action_space().dim());
     // What the actors will run; also refuses an algorithm that does not fit the action space.
     let layout = layout_for_env(
@@ -150,157 +93,262 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         obs_dim,
         &probe.action_space(),
     )?;
-    // The network's outputs: the action dimension, or the number of discrete actions.
     let policy_outputs = match &layout {
-        shmrl_proto::layout::PolicyLayout::QNetwork(q) => q.actions,
+        PolicyLayout::QNetwork(q) => q.actions,
         _ => act_dim,
     };
-    drop(probe);
-    let spec = topo.run_spec(obs_dim, act_dim);
-    let spec_hash = spec.hash();
-    let row_len = shmrl_proto::wire::RowLayout::new(obs_dim, act_dim).row_len();
-    let mut algorithm: Box<dyn Algorithm> = build(
-        &topo.algorithm,
-        obs_dim,
+    Ok(Shape {
+        rows: RowLayout::new(obs_dim, act_dim),
+        layout,
         policy_outputs,
-        device,
-        shmrl_proto::spec::derive_seed(topo.run.seed, "learner", 0),
-    );
-    if algorithm.policy_layout() != layout {
-        bail!(
-            "{} exports policy layout {}, but the actors expect {}",
-            algorithm.name(),
-            algorithm.policy_layout().describe(),
-            layout.describe()
+    })
+}
+
+pub struct Learner {
+    algorithm: Box<dyn Algorithm>,
+    stream: BatchStream,
+    priorities: Option<PrioritySink>,
+    variables: VariableSource,
+    evaluator: Evaluator,
+    checkpointer: Checkpointer,
+    telemetry: Telemetry,
+    metrics: Metrics,
+    topology: Topology,
+    spec_hash: u64,
+    start: Instant,
+    total_inserted: u64,
+    replay_priorities_received: u64,
+    last_submitted_eval: Option<u64>,
+    eval_summary: EvalSummary,
+    rate_mark: (Instant, u64),
+}
+
+impl Learner {
+    pub fn connect(args: &LearnerArgs, node: &RunNode) -> Result<Learner> {
+        let topo = &args.topology;
+        let cfg = &topo.learner;
+        tch::set_num_threads(cfg.threads as i32);
+        tch::set_num_interop_threads(1);
+        let device = device(&cfg.device)?;
+        let shape = probe_shape(topo)?;
+        let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
+        let spec_hash = spec.hash();
+        let algorithm = build(
+            &topo.algorithm,
+            shape.rows.obs_dim,
+            shape.policy_outputs,
+            device,
+            shmrl_proto::spec::derive_seed(topo.run.seed, "learner", 0),
         );
-    }
-    let layout_hash = layout.hash();
-    let checkpoints = args.run_dir.join("checkpoints");
-    std::fs::create_dir_all(&checkpoints)
-        .with_context(|| format!("creating {}", checkpoints.display()))?;
-    let mut metrics = Metrics::create(&args.run_dir.join("metrics.csv"))?;
-
-    let node = RunNode::create(&args.run_id, "learner")?;
-    let request_service = node.sample_requests()?;
-    let requests = request_service
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow!("sample request publisher: {e:?}"))?;
-    let batches = node
-        .batches()?
-        .subscriber_builder()
-        .buffer_size(32)
-        .create()
-        .map_err(|e| anyhow!("batch subscriber: {e:?}"))?;
-    let weights = node
-        .weights()?
-        .publisher_builder()
-        .initial_max_slice_len(layout.parameter_count())
-        .create()
-        .map_err(|e| anyhow!("weights publisher: {e:?}"))?;
-    let status_publisher = node
-        .learner_status()?
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow!("learner status publisher: {e:?}"))?;
-    let episodes = node
-        .episodes()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("episode subscriber: {e:?}"))?;
-    let replay_stats = node
-        .replay_stats()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
-    // Only prioritized replay has use for TD errors; with uniform replay nothing is published.
-    let priorities = if topo.replay.prioritized() {
-        Some(
-            node.priorities()?
-                .publisher_builder()
-                .initial_max_slice_len(cfg.batch_size)
-                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                .create()
-                .map_err(|e| anyhow!("priorities publisher: {e:?}"))?,
-        )
-    } else {
-        None
-    };
-
-    // The episode record's exploration level is ε for ε-greedy actors (CleanRL's name).
-    let exploration_metric = if topo.algorithm.q_learning().is_some() {
-        "charts/epsilon"
-    } else {
-        "charts/exploration_sigma"
-    };
-    let mut version = 0u64;
-    let broadcast = |algorithm: &dyn Algorithm, version: &mut u64| -> Result<()> {
-        let flat = algorithm.policy_flat();
-        *version += 1;
-        let mut sample = weights
-            .loan_slice_uninit(flat.len())
-            .map_err(|e| anyhow!("loaning weights: {e:?}"))?;
-        *sample.user_header_mut() = WeightsHeader {
-            spec_hash,
-            version: *version,
-            learner_step: algorithm.updates(),
-            layout_hash,
-            len: flat.len() as u64,
-        };
-        sample
-            .write_from_slice(&flat)
-            .send()
-            .map_err(|e| anyhow!("sending weights: {e:?}"))?;
-        Ok(())
-    };
-
-    // The replay server must be listening before a request is sent, or it is lost.
-    let waited = Instant::now();
-    while request_service.dynamic_config().number_of_subscribers() == 0 {
-        if !node.wait(Duration::from_millis(2)) {
+        if algorithm.policy_layout() != shape.layout {
             bail!(
-                "stopped before the replay server of run {:?} appeared",
-                args.run_id
+                "{} exports policy layout {}, but the actors expect {}",
+                algorithm.name(),
+                algorithm.policy_layout().describe(),
+                shape.layout.describe()
             );
         }
-        if waited.elapsed() > Duration::from_secs(60) {
-            bail!("no replay server on run {:?} within 60 s", args.run_id);
+        let mut run_metadata = serde_json::Map::new();
+        run_metadata.insert("run_id".into(), args.run_id.clone().into());
+        run_metadata.insert("run_spec".into(), serde_json::to_value(&spec)?);
+        run_metadata.insert("spec_hash".into(), format!("{spec_hash:#018x}").into());
+        run_metadata.insert("topology".into(), serde_json::to_value(topo)?);
+        let seeds = eval_seeds(
+            topo.run.seed,
+            SeedUse::PeriodicEval,
+            cfg.eval_episodes as usize,
+        );
+        let eval_cpu = topo.actors.cpus.first().copied();
+        let stream_config = BatchStreamConfig {
+            spec_hash,
+            layout: shape.rows,
+            batch_size: cfg.batch_size,
+            max_in_flight: cfg.requests_in_flight,
+            device,
+            keep_slots: topo.replay.prioritized(),
+        };
+        let priorities = match topo.replay.prioritized() {
+            true => Some(PrioritySink::connect(node, spec_hash, cfg.batch_size)?),
+            false => None,
+        };
+        let learner = Learner {
+            variables: VariableSource::connect(
+                node,
+                spec_hash,
+                shape.layout.hash(),
+                shape.layout.parameter_count(),
+            )?,
+            telemetry: Telemetry::connect(node)?,
+            priorities,
+            // Last: it waits for the replay server, and every other port must exist by then.
+            stream: BatchStream::connect(node, stream_config)?,
+            evaluator: Evaluator::spawn(topo.env.clone(), shape.layout, seeds, eval_cpu)?,
+            checkpointer: Checkpointer::create(&args.run_dir.join("checkpoints"), run_metadata)?,
+            metrics: Metrics::create(
+                &args.run_dir.join("metrics.csv"),
+                topo.algorithm.q_learning().is_some(),
+            )?,
+            algorithm,
+            topology: topo.clone(),
+            spec_hash,
+            start: Instant::now(),
+            total_inserted: 0,
+            replay_priorities_received: 0,
+            last_submitted_eval: None,
+            eval_summary: EvalSummary::default(),
+            rate_mark: (Instant::now(), 0),
+        };
+        Ok(learner)
+    }
+
+    fn updates_earned(&self, inserted: u64) -> u64 {
+        let cfg = &self.topology.learner;
+        (inserted.saturating_sub(cfg.learning_starts) as f64 * cfg.updates_per_insert) as u64
+    }
+
+    /// Why the run ends now, if it does: a budget reached or the safety cap hit.
+    fn stop_reason(&self) -> Option<String> {
+        let budget = &self.topology.run;
+        let updates = self.algorithm.updates();
+        if budget.learner_updates > 0 && updates >= budget.learner_updates {
+            return Some(format!(
+                "learner_updates {} reached",
+                budget.learner_updates
+            ));
+        }
+        // The env-step budget ends the run once the learner has also done the updates those
+        // steps earn (the actors stop stepping at the budget and wait).
+        if budget.env_steps > 0
+            && self.total_inserted >= budget.env_steps
+            && updates >= self.updates_earned(budget.env_steps)
+        {
+            return Some(format!("env_steps {} reached", budget.env_steps));
+        }
+        if budget.max_train_seconds > 0
+            && self.start.elapsed().as_secs() >= budget.max_train_seconds
+        {
+            return Some(format!(
+                "safety cap max_train_seconds {} reached before the budget",
+                budget.max_train_seconds
+            ));
+        }
+        None
+    }
+
+    /// Samples-per-insert limit: never run ahead of what the buffer has earned.
+    fn request_batches(&mut self) -> Result<()> {
+        let allowed = if self.total_inserted >= self.topology.learner.learning_starts {
+            self.updates_earned(self.total_inserted) + 1
+        } else {
+            0
+        };
+        self.stream.request_up_to(self.algorithm.updates(), allowed)
+    }
+
+    /// One update on `received`, then whatever falls due at the new update count.
+    pub fn step(&mut self, received: ReceivedBatch) -> Result<()> {
+        self.total_inserted = self.total_inserted.max(received.total_inserted);
+        let out = self.algorithm.update(&received.batch);
+        let updates = self.algorithm.updates();
+        if let (Some(sink), Some(sampled)) = (&mut self.priorities, &received.sampled) {
+            sink.send(
+                self.algorithm.name(),
+                received.request_id,
+                updates,
+                sampled,
+                out.td_errors.as_deref(),
+            )?;
+        }
+        let cfg = &self.topology.learner;
+        let (broadcast_every, eval_every) = (cfg.broadcast_every, cfg.eval_every);
+        let checkpoint_every = cfg.checkpoint_every;
+        if updates.is_multiple_of(100) {
+            for (name, value) in &out.metrics {
+                self.metrics.log(updates, self.total_inserted, name, *value);
+            }
+            self.log_rates(updates);
+        }
+        if updates.is_multiple_of(broadcast_every) {
+            self.variables.broadcast(self.algorithm.as_ref())?;
+        }
+        if updates.is_multiple_of(eval_every) {
+            self.submit_evaluation()?;
+        }
+        if updates.is_multiple_of(checkpoint_every) {
+            self.checkpointer
+                .save_last(self.algorithm.as_ref(), self.total_inserted)?;
+        }
+        Ok(())
+    }
+
+    fn log_rates(&mut self, updates: u64) {
+        let (mark, marked_updates) = self.rate_mark;
+        let elapsed = self.start.elapsed().as_secs_f64().max(1e-9);
+        let sps = self.total_inserted as f64 / elapsed;
+        self.metrics
+            .log(updates, self.total_inserted, "charts/SPS", sps);
+        let dt = mark.elapsed().as_secs_f64();
+        if dt > 0.0 {
+            let rate = (updates - marked_updates) as f64 / dt;
+            self.metrics.log(
+                updates,
+                self.total_inserted,
+                "charts/updates_per_second",
+                rate,
+            );
+        }
+        self.rate_mark = (Instant::now(), updates);
+    }
+
+    /// Saves the current weights as a candidate and queues them for evaluation.
+    fn submit_evaluation(&mut self) -> Result<()> {
+        let algorithm = self.algorithm.as_ref();
+        self.checkpointer
+            .save_candidate(algorithm, self.total_inserted)?;
+        self.evaluator.submit(EvalJob {
+            updates: algorithm.updates(),
+            env_steps: self.total_inserted,
+            wall_s: self.start.elapsed().as_secs_f64(),
+            weights: algorithm.policy_flat(),
+        })?;
+        self.last_submitted_eval = Some(algorithm.updates());
+        Ok(())
+    }
+
+    /// Logs and judges every finished evaluation; with `wait`, every pending one.
+    fn collect_evaluations(&mut self, wait: bool) -> Result<()> {
+        loop {
+            let result = match wait {
+                true => self.evaluator.wait_result()?,
+                false => self.evaluator.try_result()?,
+            };
+            let Some(result) = result else {
+                return Ok(());
+            };
+            self.record_evaluation(result)?;
         }
     }
-    broadcast(algorithm.as_ref(), &mut version)?;
 
-    let seeds = eval_seeds(
-        topo.run.seed,
-        SeedUse::PeriodicEval,
-        cfg.eval_episodes as usize,
-    );
-    let mut evals: Vec<EvalPoint> = Vec::new();
-    let mut best: Option<EvalPoint> = None;
-    let metadata = |updates: u64, env_steps: u64, eval: Option<&EvalPoint>| {
-        serde_json::json!({
-            "run_id": args.run_id,
-            "updates": updates,
-            "env_steps": env_steps,
-            "run_spec": spec,
-            "spec_hash": format!("{spec_hash:#018x}"),
-            "topology": topo,
-            "eval": eval,
-        })
-    };
-    let run_eval = |algorithm: &dyn Algorithm| -> Result<EvalStats> {
-        let mut policy = from_layout(&layout, &algorithm.policy_flat())?;
-        Ok(evaluate(&make_env, policy.as_mut(), &seeds, 0)?)
-    };
-    // Greedy evaluation on the fixed seeds; a new best (success, then return) is saved.
-    let evaluate_and_keep_best = |algorithm: &dyn Algorithm,
-                                  env_steps: u64,
-                                  wall_s: f64,
-                                  metrics: &mut Metrics,
-                                  best: &mut Option<EvalPoint>,
-                                  evals: &mut Vec<EvalPoint>|
-     -> Result<EvalPoint> {
-        let stats = run_eval(algorithm)?;
-        let updates = algorithm.updates();
+    fn record_evaluation(&mut self, result: EvalResult) -> Result<()> {
+        let EvalResult {
+            updates,
+            env_steps,
+            wall_s,
+            stats,
+        } = result;
+        for (name, value) in [
+            ("eval/success_rate", stats.success_rate),
+            ("eval/mean_return", stats.mean_return),
+            ("eval/mean_length", stats.mean_length),
+            ("eval/crash_rate", stats.crash_rate),
+            ("eval/timeout_rate", stats.timeout_rate),
+            (
+                "eval/success_without_crash_rate",
+                stats.success_without_crash_rate,
+            ),
+        ] {
+            self.metrics.log(updates, env_steps, name, value);
+        }
         let point = EvalPoint {
             updates,
             env_steps,
@@ -309,334 +357,134 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
             mean_return: stats.mean_return,
             mean_length: stats.mean_length,
         };
-        metrics.log(updates, env_steps, "eval/success_rate", stats.success_rate);
-        metrics.log(updates, env_steps, "eval/mean_return", stats.mean_return);
-        metrics.log(updates, env_steps, "eval/mean_length", stats.mean_length);
-        metrics.log(updates, env_steps, "eval/crash_rate", stats.crash_rate);
-        metrics.log(updates, env_steps, "eval/timeout_rate", stats.timeout_rate);
-        metrics.log(
-            updates,
-            env_steps,
-            "eval/success_without_crash_rate",
-            stats.success_without_crash_rate,
-        );
-        let better = best.as_ref().is_none_or(|b| {
-            (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
-        });
-        if better {
-            checkpoint::save(
-                algorithm,
-                &checkpoints.join("best"),
-                &metadata(updates, env_steps, Some(&point)),
-            )?;
-            *best = Some(point.clone());
-        }
-        evals.push(point.clone());
-        Ok(point)
-    };
-
-    let start = Instant::now();
-    let mut total_inserted = 0u64;
-    let mut in_flight = 0usize;
-    let mut next_request = 0u64;
-    let mut batches_refused = 0u64;
-    let (mut priority_updates_sent, mut priority_messages_sent) = (0u64, 0u64);
-    let mut replay_priorities_received = 0u64;
-    let mut last_status = Instant::now();
-    let mut last_sps = (Instant::now(), 0u64);
-    let mut best_success = f64::NAN;
-    let mut last_eval = (f64::NAN, f64::NAN);
-    let updates_earned = |inserted: u64| {
-        (inserted.saturating_sub(cfg.learning_starts) as f64 * cfg.updates_per_insert) as u64
-    };
-    let stop_reason;
-    loop {
-        if !node.keep_running() {
-            stop_reason = "interrupted".to_string();
-            break;
-        }
-        if let Some(s) = latest(&replay_stats) {
-            total_inserted = s.total_inserted;
-            replay_priorities_received = priorities_received(&s);
-        }
-        let updates = algorithm.updates();
-        let budget = &topo.run;
-        if budget.learner_updates > 0 && updates >= budget.learner_updates {
-            stop_reason = format!("learner_updates {} reached", budget.learner_updates);
-            break;
-        }
-        // The env-step budget ends the run once the learner has also done the updates those
-        // steps earn (the actors stop stepping at the budget and wait).
-        if budget.env_steps > 0
-            && total_inserted >= budget.env_steps
-            && updates >= updates_earned(budget.env_steps)
-        {
-            stop_reason = format!("env_steps {} reached", budget.env_steps);
-            break;
-        }
-        if budget.max_train_seconds > 0 && start.elapsed().as_secs() >= budget.max_train_seconds {
-            stop_reason = format!(
-                "safety cap max_train_seconds {} reached before the budget",
-                budget.max_train_seconds
-            );
-            break;
-        }
-
-        // Samples-per-insert limit: never run ahead of what the buffer has earned.
-        let allowed = if total_inserted >= cfg.learning_starts {
-            updates_earned(total_inserted) + 1
-        } else {
-            0
+        self.checkpointer.record(point)?;
+        let best = self.checkpointer.best.as_ref();
+        self.eval_summary = EvalSummary {
+            last_success: stats.success_rate,
+            last_return: stats.mean_return,
+            best_success: best.map_or(f64::NAN, |b| b.success_rate),
+            evals: self.checkpointer.evals.len() as u64,
         };
-        while in_flight < cfg.requests_in_flight && updates + (in_flight as u64) < allowed {
-            requests
-                .send_copy(SampleRequest {
-                    spec_hash,
-                    request_id: next_request,
-                    batch_size: cfg.batch_size as u32,
-                    _pad: 0,
-                })
-                .map_err(|e| anyhow!("sending a sample request: {e:?}"))?;
-            next_request += 1;
-            in_flight += 1;
-        }
+        tracing::info!(
+            "eval at {updates} updates / {env_steps} env steps: success {:.2}, return {:.1} (best {:.2})",
+            stats.success_rate, stats.mean_return, self.eval_summary.best_success
+        );
+        Ok(())
+    }
 
-        let mut worked = false;
-        if let Some(sample) = batches
-            .receive()
-            .map_err(|e| anyhow!("receiving a batch: {e:?}"))?
-        {
-            worked = true;
-            in_flight = in_flight.saturating_sub(1);
-            let header = *sample.user_header();
-            let count = header.count as usize;
-            if header.spec_hash != spec_hash
-                || header.obs_dim as usize != obs_dim
-                || header.action_dim as usize != act_dim
-                || sample.payload().len() != batch_payload_len(count, row_len)
-            {
-                batches_refused += 1;
+    /// Replay counters and episodes that arrived; the status, when it is due.
+    fn exchange_telemetry(&mut self, finished: bool) {
+        if let Some(s) = self.telemetry.replay_stats() {
+            self.total_inserted = self.total_inserted.max(s.total_inserted);
+            self.replay_priorities_received = priorities_received(&s);
+        }
+        let (updates, env_steps) = (self.algorithm.updates(), self.total_inserted);
+        for ep in self.telemetry.episodes() {
+            self.metrics.log_episode(updates, env_steps, &ep);
+        }
+        let status = LearnerStatus {
+            spec_hash: self.spec_hash,
+            updates,
+            weight_version: self.variables.version,
+            total_inserted: env_steps,
+            finished: u8::from(finished),
+            ..Default::default()
+        };
+        self.telemetry.publish_status(status, self.eval_summary);
+    }
+
+    /// A departing publisher's queued samples are discarded: stay until the replay server has
+    /// counted every priority update sent (it stops after the learner), up to `patience`.
+    fn await_priority_acknowledgement(&mut self, patience: Duration) -> bool {
+        let sent = self.priorities.as_ref().map_or(0, |p| p.updates_sent);
+        let waited = Instant::now();
+        loop {
+            if let Some(s) = self.telemetry.replay_stats() {
+                self.replay_priorities_received = priorities_received(&s);
+            }
+            if self.replay_priorities_received >= sent {
+                return true;
+            }
+            if waited.elapsed() >= patience {
                 tracing::warn!(
-                    "refused batch {}: spec {:#x} dims {}x{} len {}, expected spec {spec_hash:#x} dims {obs_dim}x{act_dim} len {}",
-                    header.request_id, header.spec_hash, header.obs_dim, header.action_dim,
-                    sample.payload().len(), batch_payload_len(count, row_len)
+                    "the replay server counted fewer priority updates than the {sent} sent"
                 );
-                continue;
+                return false;
             }
-            total_inserted = total_inserted.max(header.total_inserted);
-            // Rows and IS weights become tensors; the rows' slots stay here for the priorities.
-            let payload = sample.payload();
-            let batch = Batch::from_flat(
-                &payload[..count * (row_len + 1)],
-                count,
-                obs_dim,
-                act_dim,
-                device,
-            );
-            let sampled = priorities
-                .is_some()
-                .then(|| read_sampled_slots(payload, count, row_len));
-            drop(sample);
-            let out = algorithm.update(&batch);
-            let updates = algorithm.updates();
-            if let (Some(publisher), Some(sampled)) = (&priorities, sampled) {
-                let Some(td) = &out.td_errors else {
-                    bail!(
-                        "algorithm {} returns no TD errors; replay.sampler = \"prioritized\" needs them",
-                        algorithm.name()
-                    );
-                };
-                if td.len() != count {
-                    bail!(
-                        "algorithm {} returned {} TD errors for a batch of {count}",
-                        algorithm.name(),
-                        td.len()
-                    );
-                }
-                let sample = publisher
-                    .loan_slice_uninit(count)
-                    .map_err(|e| anyhow!("loaning a priority update: {e:?}"))?;
-                let mut sample = sample.write_from_fn(|i| PriorityUpdate {
-                    slot: sampled[i].slot,
-                    generation: sampled[i].generation,
-                    td_abs: td[i],
-                });
-                *sample.user_header_mut() = PrioritiesHeader {
-                    spec_hash,
-                    learner_update: updates,
-                    request_id: header.request_id,
-                    count: count as u32,
-                    _pad: 0,
-                };
-                sample
-                    .send()
-                    .map_err(|e| anyhow!("sending a priority update: {e:?}"))?;
-                priority_updates_sent += count as u64;
-                priority_messages_sent += 1;
-            }
-            if updates.is_multiple_of(100) {
-                for (name, value) in &out.metrics {
-                    metrics.log(updates, total_inserted, name, *value);
-                }
-                let (t0, u0) = last_sps;
-                let dt = t0.elapsed().as_secs_f64();
-                metrics.log(
-                    updates,
-                    total_inserted,
-                    "charts/SPS",
-                    total_inserted as f64 / start.elapsed().as_secs_f64().max(1e-9),
-                );
-                if dt > 0.0 {
-                    metrics.log(
-                        updates,
-                        total_inserted,
-                        "charts/updates_per_second",
-                        (updates - u0) as f64 / dt,
-                    );
-                }
-                last_sps = (Instant::now(), updates);
-            }
-            if updates.is_multiple_of(cfg.broadcast_every) {
-                broadcast(algorithm.as_ref(), &mut version)?;
-            }
-            if updates.is_multiple_of(cfg.eval_every) {
-                let point = evaluate_and_keep_best(
-                    algorithm.as_ref(),
-                    total_inserted,
-                    start.elapsed().as_secs_f64(),
-                    &mut metrics,
-                    &mut best,
-                    &mut evals,
-                )?;
-                last_eval = (point.success_rate, point.mean_return);
-                best_success = best.as_ref().map_or(f64::NAN, |b| b.success_rate);
-                tracing::info!(
-                    "eval at {updates} updates / {total_inserted} env steps: success {:.2}, return {:.1} (best {:.2})",
-                    point.success_rate, point.mean_return, best_success
-                );
-            }
-            if updates.is_multiple_of(cfg.checkpoint_every) {
-                checkpoint::save(
-                    algorithm.as_ref(),
-                    &checkpoints.join("last"),
-                    &metadata(updates, total_inserted, evals.last()),
-                )?;
-            }
+            std::thread::sleep(Duration::from_millis(2));
         }
+    }
+}
 
-        while let Ok(Some(ep)) = episodes.receive() {
-            log_episode(
-                &mut metrics,
-                algorithm.updates(),
-                total_inserted,
-                ep.payload(),
-                exploration_metric,
-            );
+pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
+    let node = RunNode::create(&args.run_id, "learner")?;
+    let mut learner = Learner::connect(&args, &node)?;
+    learner.variables.broadcast(learner.algorithm.as_ref())?;
+    learner.start = Instant::now();
+    let stop_reason = loop {
+        if !node.keep_running() {
+            break "interrupted".to_string();
         }
-        if last_status.elapsed() >= Duration::from_millis(100) {
-            let _ = status_publisher.send_copy(LearnerStatus {
-                spec_hash,
-                updates: algorithm.updates(),
-                weight_version: version,
-                total_inserted,
-                last_eval_success: last_eval.0,
-                last_eval_return: last_eval.1,
-                best_eval_success: best_success,
-                evals: evals.len() as u64,
-                finished: 0,
-                _pad: [0; 7],
-            });
-            last_status = Instant::now();
+        learner.exchange_telemetry(false);
+        if let Some(reason) = learner.stop_reason() {
+            break reason;
         }
+        learner.request_batches()?;
+        let received = learner.stream.receive()?;
+        let worked = received.is_some();
+        if let Some(received) = received {
+            learner.step(received)?;
+        }
+        learner.collect_evaluations(false)?;
         if !worked && !node.wait(Duration::from_micros(100)) {
-            stop_reason = "interrupted".to_string();
-            break;
+            break "interrupted".to_string();
         }
-    }
-    let train_seconds = start.elapsed().as_secs_f64();
-    // Episodes that ended just before the stop still belong to the learning curve.
-    while let Ok(Some(ep)) = episodes.receive() {
-        log_episode(
-            &mut metrics,
-            algorithm.updates(),
-            total_inserted,
-            ep.payload(),
-            exploration_metric,
-        );
-    }
+    };
+    finish(learner, stop_reason, &args)
+}
 
+/// The last evaluation and checkpoint, the priority handshake, the final status and report.
+fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Result<LearnerReport> {
+    let train_seconds = learner.start.elapsed().as_secs_f64();
+    // Episodes that ended just before the stop still belong to the learning curve.
+    learner.exchange_telemetry(false);
     // One last evaluation so a short run still has a best checkpoint to hand over.
-    let updates = algorithm.updates();
-    if evals.last().is_none_or(|e| e.updates != updates) {
-        evaluate_and_keep_best(
-            algorithm.as_ref(),
-            total_inserted,
-            train_seconds,
-            &mut metrics,
-            &mut best,
-            &mut evals,
-        )?;
+    let updates = learner.algorithm.updates();
+    if learner.last_submitted_eval != Some(updates) {
+        learner.submit_evaluation()?;
     }
-    checkpoint::save(
-        algorithm.as_ref(),
-        &checkpoints.join("last"),
-        &metadata(updates, total_inserted, evals.last()),
-    )?;
-    metrics.out.flush()?;
-    // A departing publisher's queued samples are discarded: stay until the replay server has
-    // counted every priority update sent (it is still running; it stops after the learner).
+    learner.collect_evaluations(true)?;
+    learner
+        .checkpointer
+        .save_last(learner.algorithm.as_ref(), learner.total_inserted)?;
+    learner.metrics.flush()?;
     // After Ctrl-C the replay server may be stopping too: wait less.
-    let patience = Duration::from_millis(if stop_reason == "interrupted" {
-        500
-    } else {
-        10_000
+    let patience = Duration::from_millis(match stop_reason.as_str() {
+        "interrupted" => 500,
+        _ => 10_000,
     });
-    let mut priorities_acknowledged = replay_priorities_received >= priority_updates_sent;
-    let waited = Instant::now();
-    while !priorities_acknowledged && waited.elapsed() < patience {
-        if let Some(s) = latest(&replay_stats) {
-            priorities_acknowledged = priorities_received(&s) >= priority_updates_sent;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    if !priorities_acknowledged {
-        tracing::warn!(
-            "the replay server counted fewer priority updates than the {priority_updates_sent} sent"
-        );
-    }
-    let _ = status_publisher.send_copy(LearnerStatus {
-        spec_hash,
-        updates,
-        weight_version: version,
-        total_inserted,
-        last_eval_success: last_eval.0,
-        last_eval_return: last_eval.1,
-        best_eval_success: best.as_ref().map_or(f64::NAN, |b| b.success_rate),
-        evals: evals.len() as u64,
-        finished: 1,
-        _pad: [0; 7],
-    });
+    let priorities_acknowledged = learner.await_priority_acknowledgement(patience);
+    learner.exchange_telemetry(true);
+    let (sent, messages) = learner
+        .priorities
+        .as_ref()
+        .map_or((0, 0), |p| (p.updates_sent, p.messages_sent));
     let report = LearnerReport {
         updates,
-        env_steps: total_inserted,
+        env_steps: learner.total_inserted,
         train_seconds,
         updates_per_second: updates as f64 / train_seconds.max(1e-9),
         stop_reason,
-        weight_version: version,
-        evals,
-        best,
-        batches_refused,
-        priority_updates_sent,
-        priority_messages_sent,
+        weight_version: learner.variables.version,
+        evals: learner.checkpointer.evals.clone(),
+        best: learner.checkpointer.best.clone(),
+        batches_refused: learner.stream.refused,
+        priority_updates_sent: sent,
+        priority_messages_sent: messages,
         priorities_acknowledged,
     };
     let path = args.run_dir.join("learner.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(report)
-}
-
-/// Priority entries the replay server has taken, whatever became of them.
-fn priorities_received(s: &shmrl_proto::wire::ReplayStats) -> u64 {
-    s.priority_updates_applied + s.priority_updates_stale + s.priority_updates_refused
 }

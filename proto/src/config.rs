@@ -1111,7 +1111,9 @@ fn check_learning_rate(field: &str, lr: f64) -> Result<(), ConfigError> {
 /// `prefix` is the critic's field path, e.g. "algorithm.critic".
 fn check_critic_shape(prefix: &str, shape: &CriticShape) -> Result<(), ConfigError> {
     match shape {
-        CriticShape::Concat { hidden, .. } => check_layers(&format!("{prefix}.hidden"), hidden, false),
+        CriticShape::Concat { hidden, .. } => {
+            check_layers(&format!("{prefix}.hidden"), hidden, false)
+        }
         CriticShape::TwoTower {
             state_tower,
             action_tower,

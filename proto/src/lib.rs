@@ -5,6 +5,7 @@ pub mod channels;
 pub mod config;
 pub mod layout;
 pub mod process;
+pub mod rate;
 pub mod spec;
 pub mod wire;
 

@@ -6,8 +6,17 @@ use std::time::{Duration, Instant};
 
 const QUICK: &str = "tests/topologies/quick.toml";
 
+/// The shared-memory leak check compares /dev/shm before and after its run, so no other test
+/// of this file may create segments meanwhile: it holds this lock exclusively, the others share.
+static SHARED_MEMORY: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn shared_memory_shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    SHARED_MEMORY.read().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn counts_reconcile_weights_advance_and_nan_is_refused() {
+    let _shm = shared_memory_shared();
     // Actor 1 corrupts every 5th chunk with a NaN reward.
     let (summary, run_dir) = run_topology(
         "reconcile",
@@ -70,6 +79,7 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
 
 #[test]
 fn an_n_step_run_stops_on_its_env_step_budget_with_one_row_per_step() {
+    let _shm = shared_memory_shared();
     // Each env's last steps never fill a 3-step window: the actor writes them as shorter rows
     // when it reaches its budget, so the rows the learner waits for do arrive.
     let (summary, run_dir) = run_topology(
@@ -103,6 +113,7 @@ fn an_n_step_run_stops_on_its_env_step_budget_with_one_row_per_step() {
 
 #[test]
 fn prioritized_replay_priorities_come_back_and_reconcile() {
+    let _shm = shared_memory_shared();
     // A ring smaller than the run's transitions, so slots are overwritten while their batches
     // are in flight and some updates arrive stale; β anneals to 1 within the run.
     let (summary, run_dir) = run_topology(
@@ -154,6 +165,7 @@ fn prioritized_replay_priorities_come_back_and_reconcile() {
 
 #[test]
 fn malformed_topology_names_the_field() {
+    let _shm = shared_memory_shared();
     let dir = scratch("malformed");
     let cases = [
         ("[actors]\ncount = 0\n", "actors.count", "0"),
@@ -217,6 +229,7 @@ fn malformed_topology_names_the_field() {
 
 #[test]
 fn actor_with_another_run_spec_is_refused_naming_both() {
+    let _shm = shared_memory_shared();
     let dir = scratch("spec-mismatch");
     let run_id = format!("spec-mismatch-{}", std::process::id());
     let topology = shmrl_tests::root().join(QUICK);
@@ -281,6 +294,7 @@ fn iceoryx_segments() -> std::collections::BTreeSet<String> {
 
 #[test]
 fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
+    let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());
     let before = iceoryx_segments();
     let dir = scratch("ctrl-c");
     let runs = dir.join("runs");
@@ -348,6 +362,7 @@ fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
 
 #[test]
 fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
+    let _shm = shared_memory_shared();
     // The same env config as tests/topologies/learn.toml, measured in this run.
     let random = rollout_success("random", &["--set", "target_box_m=0.3"]);
     let zero = rollout_success("zero", &["--set", "target_box_m=0.3"]);

@@ -1,0 +1,159 @@
+//! The run's checkpoints: `last` every `checkpoint_every` updates and at the end, and `best`,
+//! the evaluated policy with the highest (success rate, mean return). Evaluation runs beside
+//! training, so the weights it judges are saved as a candidate (`eval-<updates>`) when it
+//! starts; the candidate becomes `best` or is deleted when its result arrives.
+
+use crate::algorithms::Algorithm;
+use crate::checkpoint;
+use anyhow::{Context, Result};
+use serde::Serialize;
+use serde_json::{Map, Value};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalPoint {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub success_rate: f64,
+    pub mean_return: f64,
+    pub mean_length: f64,
+}
+
+pub struct Checkpointer {
+    dir: PathBuf,
+    /// What every checkpoint's JSON carries besides its counters (run id, spec, topology).
+    run_metadata: Map<String, Value>,
+    pub evals: Vec<EvalPoint>,
+    pub best: Option<EvalPoint>,
+}
+
+impl Checkpointer {
+    pub fn create(dir: &Path, run_metadata: Map<String, Value>) -> Result<Checkpointer> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Checkpointer {
+            dir: dir.to_path_buf(),
+            run_metadata,
+            evals: Vec::new(),
+            best: None,
+        })
+    }
+
+    fn metadata(&self, updates: u64, env_steps: u64, eval: Option<&EvalPoint>) -> Value {
+        let mut json = self.run_metadata.clone();
+        json.insert("updates".into(), updates.into());
+        json.insert("env_steps".into(), env_steps.into());
+        json.insert(
+            "eval".into(),
+            serde_json::to_value(eval).unwrap_or(Value::Null),
+        );
+        Value::Object(json)
+    }
+
+    fn candidate(&self, updates: u64) -> PathBuf {
+        self.dir.join(format!("eval-{updates}"))
+    }
+
+    /// Saves the weights about to be evaluated.
+    pub fn save_candidate(&self, algorithm: &dyn Algorithm, env_steps: u64) -> Result<()> {
+        let updates = algorithm.updates();
+        checkpoint::save(
+            algorithm,
+            &self.candidate(updates),
+            &self.metadata(updates, env_steps, None),
+        )
+    }
+
+    /// Records an evaluation of the candidate saved at `point.updates`; true if it is the new
+    /// best (success first, then return; a tie keeps the earlier).
+    pub fn record(&mut self, point: EvalPoint) -> Result<bool> {
+        let better = self.best.as_ref().is_none_or(|b| {
+            (point.success_rate, point.mean_return) > (b.success_rate, b.mean_return)
+        });
+        let candidate = self.candidate(point.updates);
+        if better {
+            checkpoint::promote(
+                &candidate,
+                &self.dir.join("best"),
+                "eval",
+                serde_json::to_value(&point)?,
+            )?;
+            self.best = Some(point.clone());
+        } else {
+            checkpoint::remove(&candidate)?;
+        }
+        self.evals.push(point);
+        Ok(better)
+    }
+
+    pub fn save_last(&self, algorithm: &dyn Algorithm, env_steps: u64) -> Result<()> {
+        checkpoint::save(
+            algorithm,
+            &self.dir.join("last"),
+            &self.metadata(algorithm.updates(), env_steps, self.evals.last()),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algorithms::build;
+    use shmrl_proto::config::AlgorithmConfig;
+
+    fn point(updates: u64, success_rate: f64, mean_return: f64) -> EvalPoint {
+        EvalPoint {
+            updates,
+            env_steps: 2 * updates,
+            wall_s: 0.0,
+            success_rate,
+            mean_return,
+            mean_length: 10.0,
+        }
+    }
+
+    #[test]
+    fn a_candidate_becomes_best_only_when_it_beats_the_best_so_far() {
+        let dir = std::env::temp_dir().join(format!("shmrl-checkpointer-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut run = Map::new();
+        run.insert("run_id".into(), "t".into());
+        let mut keeper = Checkpointer::create(&dir, run).unwrap();
+        let config: AlgorithmConfig = toml::from_str("name = \"td3\"\nactor_hidden = [4]").unwrap();
+        let mut algorithm = build(&config, 3, 1, tch::Device::Cpu, 1);
+        let best_json = || -> Value {
+            serde_json::from_str(&std::fs::read_to_string(dir.join("best.json")).unwrap()).unwrap()
+        };
+
+        algorithm.set_updates(10);
+        keeper.save_candidate(algorithm.as_ref(), 20).unwrap();
+        assert!(dir.join("eval-10.safetensors").exists());
+        assert!(keeper.record(point(10, 0.5, 1.0)).unwrap());
+        assert!(!dir.join("eval-10.safetensors").exists());
+        assert!(!dir.join("eval-10.json").exists());
+        assert_eq!(best_json()["eval"]["updates"], 10);
+        assert_eq!(best_json()["run_id"], "t");
+        assert_eq!(best_json()["env_steps"], 20);
+
+        // Same success, lower return: not better; the candidate goes, best stays.
+        algorithm.set_updates(20);
+        keeper.save_candidate(algorithm.as_ref(), 40).unwrap();
+        assert!(!keeper.record(point(20, 0.5, 0.5)).unwrap());
+        assert!(!dir.join("eval-20.json").exists());
+        assert_eq!(best_json()["eval"]["updates"], 10);
+
+        algorithm.set_updates(30);
+        keeper.save_candidate(algorithm.as_ref(), 60).unwrap();
+        assert!(keeper.record(point(30, 0.75, 0.0)).unwrap());
+        assert_eq!(best_json()["eval"]["updates"], 30);
+        assert_eq!(keeper.evals.len(), 3);
+        assert_eq!(keeper.best.as_ref().unwrap().updates, 30);
+
+        keeper.save_last(algorithm.as_ref(), 60).unwrap();
+        let last: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("last.json")).unwrap()).unwrap();
+        assert_eq!(last["eval"]["updates"], 30);
+        assert_eq!(last["updates"], 30);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -6,8 +6,8 @@
 //! leaves at once, each with the m ≤ n rewards left in its episode: `next_obs` is the final
 //! observation of the step that ended it (never the reset's), `terminated`/`truncated` are that
 //! step's flags and the discount is γ^m, so a truncated row bootstraps from the last real
-//! observation and a terminated one does not bootstrap. Steps held when the actor stops are
-//! dropped (fewer than n per env).
+//! observation and a terminated one does not bootstrap. Steps held when the actor stops leave
+//! through [`Adder::flush`] as shorter rows.
 
 use shmrl_envs::Step;
 use shmrl_proto::wire::{RowLayout, Transition};

@@ -31,13 +31,12 @@ mod replay;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use iceoryx2::port::SendError;
-use iceoryx2::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+use shmrl_actor::transition_publisher::TransitionPublisher;
 use shmrl_proto::channels::{latest, Ipc, RunNode};
-use shmrl_proto::wire::{ReplayStats, RowLayout, Transition, TransitionHeader};
+use shmrl_proto::wire::{ReplayStats, RowLayout, Transition};
 use shmrl_proto::Topology;
 use std::fs::File;
 use std::io::Write;
@@ -1382,105 +1381,49 @@ fn publish(args: PublishArgs) -> Result<()> {
     let topo = Topology::load(&args.topology, &[])?;
     let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
         .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
-    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
+    let rows = RowLayout::new(env.observation_space().dim(), env.action_space().dim());
     drop(env);
-    let spec = topo.run_spec(obs_dim, act_dim);
-    let spec_hash = spec.hash();
+    let spec = topo.run_spec(rows.obs_dim, rows.action_dim);
     let chunk_size = topo.actors.chunk_size;
-    let chunk = synthetic_chunk(chunk_size, obs_dim, act_dim, args.index as u64 + 1);
+    let chunk = synthetic_chunk(
+        chunk_size,
+        rows.obs_dim,
+        rows.action_dim,
+        args.index as u64 + 1,
+    );
 
     let node = RunNode::create(&args.run_id, &format!("bench-publisher-{}", args.index))?;
-    let transitions = node.transitions(args.index)?;
-    let publisher = transitions
-        .publisher_builder()
-        .initial_max_slice_len(chunk.len())
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .create()
-        .map_err(|e| anyhow!("transition publisher: {e:?}"))?;
+    let mut publisher = TransitionPublisher::connect(&node, args.index, &spec, rows, chunk_size)?;
     let stats_sub = node
         .replay_stats()?
         .subscriber_builder()
         .create()
         .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
-
     // As the actor: nothing is sent before the replay server is subscribed and its spec matches.
-    let waited = Instant::now();
-    let stats = loop {
-        if let Some(s) = latest(&stats_sub) {
-            break s;
-        }
-        if !node.wait(Duration::from_millis(2)) {
-            return Ok(());
-        }
-        if waited.elapsed() > Duration::from_secs(60) {
-            bail!(
-                "no replay server answered on run {:?} within 60 s",
-                args.run_id
-            );
-        }
-    };
-    if stats.spec_hash != spec_hash {
-        bail!("run spec mismatch: this publisher has {}", spec.describe());
+    if publisher
+        .await_replay_server(&node, &stats_sub, &spec)?
+        .is_none()
+    {
+        return Ok(());
     }
-    while transitions.dynamic_config().number_of_subscribers() == 0 {
-        if !node.wait(Duration::from_millis(1)) {
-            return Ok(());
-        }
-    }
-
-    let mut report = PublisherReport {
-        id: args.index,
-        published_chunks: 0,
-        published: 0,
-        seconds: 0.0,
-        acknowledged: false,
-    };
     let t0 = Instant::now();
     loop {
-        if report.published_chunks.is_multiple_of(8)
+        if publisher.published_chunks.is_multiple_of(8)
             && (!node.keep_running() || t0.elapsed().as_secs_f64() > args.max_seconds)
         {
             break;
         }
-        // A signal (the SIGINT that stops this process) arriving while the send waits on a full
-        // queue (back-pressure) makes iceoryx2 return InternalError (EINTR) without delivering
-        // the chunk: send it again under the same sequence number.
-        let mut interrupted = 0;
-        loop {
-            let mut sample = publisher
-                .loan_slice_uninit(chunk.len())
-                .map_err(|e| anyhow!("loaning a transition chunk: {e:?}"))?;
-            *sample.user_header_mut() = TransitionHeader {
-                spec_hash,
-                actor_id: args.index as u32,
-                count: chunk_size as u32,
-                sequence: report.published_chunks,
-                obs_dim: obs_dim as u32,
-                action_dim: act_dim as u32,
-            };
-            match sample.write_from_slice(&chunk).send() {
-                Ok(_) => break,
-                Err(SendError::InternalError) if interrupted < 100 => interrupted += 1,
-                Err(e) => bail!("sending a transition chunk: {e:?}"),
-            }
-        }
-        report.published_chunks += 1;
-        report.published += chunk_size as u64;
+        publisher.send(&chunk)?;
     }
-    report.seconds = t0.elapsed().as_secs_f64();
-    // Stay until the replay server has counted every chunk (a departing publisher's queued
-    // chunks would be discarded).
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while Instant::now() < deadline {
-        if let Some(s) = latest(&stats_sub) {
-            let c = &s.actors[args.index];
-            if c.chunks + c.refused_chunks >= report.published_chunks {
-                report.acknowledged = true;
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let acknowledged = publisher.await_acknowledgement(&stats_sub, Duration::from_secs(10));
+    let report = PublisherReport {
+        id: args.index,
+        published_chunks: publisher.published_chunks,
+        published: publisher.published,
+        seconds,
+        acknowledged,
+    };
     let path = args.run_dir.join(format!("actor-{}.json", args.index));
     let mut f = File::create(&path).with_context(|| format!("writing {}", path.display()))?;
     writeln!(f, "{}", serde_json::to_string_pretty(&report)?)?;

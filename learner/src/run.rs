@@ -23,6 +23,7 @@ use shmrl_actor::eval::eval_seeds;
 use shmrl_actor::policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::layout::PolicyLayout;
+use shmrl_proto::rate::RateLimit;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::wire::{LearnerStatus, RowLayout};
 use shmrl_proto::Topology;
@@ -202,8 +203,7 @@ impl Learner {
     }
 
     fn updates_earned(&self, inserted: u64) -> u64 {
-        let cfg = &self.topology.learner;
-        (inserted.saturating_sub(cfg.learning_starts) as f64 * cfg.updates_per_insert) as u64
+        RateLimit::of(&self.topology).updates_earned(inserted)
     }
 
     /// Why the run ends now, if it does: a budget reached or the safety cap hit.

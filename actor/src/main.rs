@@ -20,9 +20,14 @@ fn main() -> Result<()> {
     init_logging();
     let cli = Cli::parse();
     let topology = cli.process.load_topology()?;
+    let shape = match cli.process.shape {
+        Some(_) => Some(cli.process.load_shape(&topology, "actor")?),
+        None => None,
+    };
     let report = run(ActorArgs {
         run_id: cli.process.run_id,
         topology,
+        shape,
         index: cli.index,
         run_dir: cli.process.run_dir,
         inject_nan_every: cli.inject_nan_every,

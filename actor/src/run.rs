@@ -18,6 +18,7 @@ use serde::Serialize;
 use shmrl_envs::Step;
 use shmrl_proto::channels::{Ipc, RunNode};
 use shmrl_proto::rate::RateLimit;
+use shmrl_proto::shape::RunShape;
 use shmrl_proto::wire::{EpisodeRecord, RowLayout, MAX_ACTORS};
 use shmrl_proto::Topology;
 use std::path::PathBuf;
@@ -31,6 +32,8 @@ const CONTROL_POLL: u64 = 8;
 pub struct ActorArgs {
     pub run_id: String,
     pub topology: Topology,
+    /// The launcher's run shape, checked against this actor's envs (None: not checked).
+    pub shape: Option<RunShape>,
     pub index: usize,
     /// Where `actor-<index>.json` goes at exit.
     pub run_dir: Option<PathBuf>,
@@ -162,6 +165,9 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     }
     let mut envs = EnvLoop::new(topo, index)?;
     let rows = envs.rows();
+    if let Some(shape) = &args.shape {
+        shape.check(rows)?;
+    }
     let spec = topo.run_spec(rows.obs_dim, rows.action_dim);
     let n_step = topo.algorithm.n_step();
     let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;

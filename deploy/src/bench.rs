@@ -985,7 +985,9 @@ fn run_fleet(
     std::fs::create_dir_all(&dir)?;
     let topo_path = dir.join("topology.toml");
     std::fs::write(&topo_path, topology_text)?;
-    Topology::parse(topology_text, &topo_path.display().to_string(), &[])?;
+    let topology = Topology::parse(topology_text, &topo_path.display().to_string(), &[])?;
+    let shape_path = dir.join("shape.json");
+    crate::launch::resolve_shape(&topology)?.save(&shape_path)?;
     let run_id = format!("bench-{name}-{}", std::process::id());
     let node = RunNode::create(&run_id, "bench")?;
     let stats = node
@@ -1001,6 +1003,8 @@ fn run_fleet(
             .arg(&topo_path)
             .arg("--run-dir")
             .arg(&dir)
+            .arg("--shape")
+            .arg(&shape_path)
             .env("RUST_LOG", "warn");
     };
 

@@ -143,7 +143,7 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         bail!("--episodes 0: expected at least 1 training episode");
     }
     let topology_path = resolve(&opts.experiment)?;
-    let (topology, _, _) = launch::load_topology(&topology_path, &opts.overrides)?;
+    let (topology, _) = launch::load_topology(&topology_path, &opts.overrides)?;
     let name = topology_path
         .file_stem()
         .and_then(|s| s.to_str())

@@ -9,6 +9,7 @@ use crate::progress::Progress;
 use crate::summary;
 use anyhow::{anyhow, bail, Context, Result};
 use shmrl_proto::channels::{latest, RunNode};
+use shmrl_proto::shape::RunShape;
 use shmrl_proto::Topology;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -180,18 +181,33 @@ pub fn timestamp() -> String {
     )
 }
 
+/// The run's shape, read from one env built from the topology's env section.
+pub fn resolve_shape(topology: &Topology) -> Result<RunShape, shmrl_envs::EnvError> {
+    let env = shmrl_envs::make(&topology.env.id, &topology.env.params)?;
+    let action_space = env.action_space();
+    Ok(RunShape {
+        env_id: topology.env.id.clone(),
+        obs_dim: env.observation_space().dim(),
+        action_dim: action_space.dim(),
+        discrete_actions: match action_space {
+            shmrl_envs::Space::Discrete(n) => Some(n),
+            shmrl_envs::Space::Box { .. } => None,
+        },
+    })
+}
+
 /// Loads and validates a topology, including its env section (which only the env crate knows).
-pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, usize, usize)> {
+pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, RunShape)> {
     let topology = Topology::load(path, overrides)?;
-    let env = shmrl_envs::make(&topology.env.id, &topology.env.params)
-        .map_err(|e| anyhow!("topology {}: [env] {e}", path.display()))?;
-    let dims = (env.observation_space().dim(), env.action_space().dim());
-    Ok((topology, dims.0, dims.1))
+    let shape =
+        resolve_shape(&topology).map_err(|e| anyhow!("topology {}: [env] {e}", path.display()))?;
+    Ok((topology, shape))
 }
 
 pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let started = Instant::now();
-    let (topology, obs_dim, act_dim) = load_topology(&opts.topology_path, &opts.overrides)?;
+    let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
+    let (obs_dim, act_dim) = (shape.obs_dim, shape.action_dim);
     let run_id = opts.run_id.clone().unwrap_or_else(|| {
         format!(
             "{}-s{}-{}",
@@ -206,6 +222,10 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let resolved = run_dir.join("topology.toml");
     std::fs::write(&resolved, toml::to_string(&topology)?)
         .with_context(|| format!("writing {}", resolved.display()))?;
+    let shape_path = run_dir.join("shape.json");
+    shape
+        .save(&shape_path)
+        .with_context(|| format!("writing {}", shape_path.display()))?;
     let spec = topology.run_spec(obs_dim, act_dim);
     tracing::info!("run {run_id}: {}", spec.describe());
 
@@ -234,6 +254,8 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
             resolved.display().to_string(),
             "--run-dir".to_string(),
             run_dir.display().to_string(),
+            "--shape".to_string(),
+            shape_path.display().to_string(),
         ];
         a.extend_from_slice(extra);
         a

@@ -73,6 +73,17 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// The run shape (dims and action kind) a topology's env gives, as the JSON the processes
+    /// read with --shape.
+    Shape {
+        /// Topology TOML.
+        topology: PathBuf,
+        #[arg(long = "set")]
+        overrides: Vec<String>,
+        /// Write it here instead of stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Throughput benchmarks (deploy/bench runs the suite): `shmrl bench --help`.
     Bench {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -216,6 +227,17 @@ fn main() -> Result<()> {
                 bin_dir: default_bin_dir()?,
                 show_progress: !quiet,
             })?;
+        }
+        Cmd::Shape {
+            topology,
+            overrides,
+            out,
+        } => {
+            let (_, shape) = launch::load_topology(&topology, &overrides)?;
+            match out {
+                Some(path) => shape.save(&path)?,
+                None => println!("{}", serde_json::to_string_pretty(&shape)?),
+            }
         }
         Cmd::Bench { args } => shmrl_deploy::bench::main(args)?,
         Cmd::Env { command } => match command {

@@ -14,6 +14,10 @@ fn main() -> Result<()> {
     init_logging();
     let cli = Cli::parse();
     let topology = cli.process.load_topology()?;
+    let shape = match cli.process.shape {
+        Some(_) => Some(cli.process.load_shape(&topology, "learner")?),
+        None => None,
+    };
     let run_dir = cli
         .process
         .run_dir
@@ -22,6 +26,7 @@ fn main() -> Result<()> {
     let report = run(LearnerArgs {
         run_id: cli.process.run_id,
         topology,
+        shape,
         run_dir,
     })?;
     tracing::info!(

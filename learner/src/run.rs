@@ -24,6 +24,7 @@ use shmrl_actor::policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
+use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::wire::{LearnerStatus, RowLayout};
 use shmrl_proto::Topology;
@@ -33,6 +34,8 @@ use std::time::{Duration, Instant};
 pub struct LearnerArgs {
     pub run_id: String,
     pub topology: Topology,
+    /// The launcher's run shape, checked against the learner's env (None: not checked).
+    pub shape: Option<RunShape>,
     pub run_dir: PathBuf,
 }
 
@@ -132,6 +135,9 @@ impl Learner {
         tch::set_num_interop_threads(1);
         let device = device(&cfg.device)?;
         let shape = probe_shape(topo)?;
+        if let Some(run_shape) = &args.shape {
+            run_shape.check(shape.rows)?;
+        }
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();
         let algorithm = build(

@@ -1,5 +1,6 @@
 //! What every process binary of a run shares: its command-line arguments and its logging.
 
+use crate::shape::{RunShape, ShapeError};
 use crate::{ConfigError, Topology};
 use std::path::PathBuf;
 
@@ -18,11 +19,23 @@ pub struct ProcessArgs {
     /// Folder for the process's report (and the learner's metrics and checkpoints).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// The run's data shape (`shape.json`, written by the launcher beside the resolved topology).
+    #[arg(long)]
+    pub shape: Option<PathBuf>,
 }
 
 impl ProcessArgs {
     pub fn load_topology(&self) -> Result<Topology, ConfigError> {
         Topology::load(&self.topology, &self.overrides)
+    }
+
+    /// The `--shape` file, checked against `topology`; `role` names the process in the error
+    /// when the flag is missing.
+    pub fn load_shape(&self, topology: &Topology, role: &str) -> Result<RunShape, ShapeError> {
+        let path = self.shape.as_ref().ok_or_else(|| ShapeError::Missing {
+            role: role.to_string(),
+        })?;
+        RunShape::load(path, topology)
     }
 }
 

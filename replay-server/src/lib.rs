@@ -2,8 +2,10 @@
 //! prioritized sampling (a sum tree), and batches served over the sample-request / batch
 //! publish–subscribe pair; priority updates come back from the learner.
 
+pub mod batch_service;
 pub mod buffer;
 pub mod ingest;
+pub mod intake;
 pub mod priorities;
 pub mod sampler;
 pub mod server;

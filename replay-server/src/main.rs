@@ -14,9 +14,11 @@ fn main() -> Result<()> {
     init_logging();
     let cli = Cli::parse();
     let topology = cli.process.load_topology()?;
+    let shape = cli.process.load_shape(&topology, "replay server")?;
     let report = run(ServerArgs {
         run_id: cli.process.run_id,
         topology,
+        shape,
         run_dir: cli.process.run_dir,
     })?;
     tracing::info!(

@@ -1,27 +1,34 @@
-//! The replay-server process loop: ingest chunks, apply priority updates, answer sample
-//! requests, publish statistics.
+//! The replay-server process, a composition of named parts:
+//!
+//! * [`TransitionIntake`]: chunks from every actor, checked, into the [`Store`] (ring buffer
+//!   and sampler);
+//! * [`PriorityIntake`]: the learner's |TD| priorities onto the sampler;
+//! * [`BatchService`]: sample requests answered with batches;
+//! * [`StatsBoard`]: the counters every other process reads (fill, inserts, per-actor counts).
+//!
+//! It needs the run's [`RunShape`], not an env: no env code is linked here.
 
+use crate::batch_service::BatchService;
 use crate::buffer::RingBuffer;
 use crate::ingest::Ingest;
+use crate::intake::{PriorityIntake, Store, TransitionIntake};
 use crate::priorities::{PriorityCounts, PriorityIngest};
-use crate::sampler::Sampler;
 use anyhow::{anyhow, Context, Result};
-use iceoryx2::prelude::*;
+use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
 use serde::Serialize;
-use shmrl_proto::channels::RunNode;
+use shmrl_proto::channels::{Ipc, RunNode};
+use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::{derive_seed, spec_text};
-use shmrl_proto::wire::{
-    batch_payload_len, BatchHeader, ReplayStats, RowLayout, SampleRequest, MAX_ACTORS,
-};
+use shmrl_proto::wire::{ReplayStats, MAX_ACTORS};
 use shmrl_proto::Topology;
-use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 pub struct ServerArgs {
     pub run_id: String,
     pub topology: Topology,
+    pub shape: RunShape,
     /// Where `replay.json` goes at exit.
     pub run_dir: Option<PathBuf>,
 }
@@ -57,257 +64,186 @@ const STATS_PERIOD: Duration = Duration::from_millis(2);
 const STATS_IDLE_PERIOD: Duration = Duration::from_millis(20);
 const IDLE_WAIT: Duration = Duration::from_micros(200);
 
-pub fn run(args: ServerArgs) -> Result<ServerReport> {
-    let topo = &args.topology;
-    let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
-        .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
-    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
-    drop(env);
-    let spec = topo.run_spec(obs_dim, act_dim);
-    let spec_hash = spec.hash();
-    let row_len = RowLayout::new(obs_dim, act_dim).row_len();
-    let mut buffer = RingBuffer::new(topo.replay.capacity, row_len);
-    let mut sampler: Box<dyn Sampler> = crate::sampler::build(
-        &topo.replay,
-        rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "replay", 0)),
-    );
-    let mut ingest = Ingest::new(spec_hash, obs_dim, act_dim);
-    let mut priority_ingest = PriorityIngest::new(spec_hash);
+/// Publishes the counters: every `STATS_PERIOD` while rows move, every `STATS_IDLE_PERIOD`
+/// otherwise (a subscriber that connects late receives the history sample only on the next send).
+pub struct StatsBoard {
+    publisher: Publisher<Ipc, ReplayStats, ()>,
+    stats: ReplayStats,
+    last: Instant,
+    dirty: bool,
+}
 
-    let node = RunNode::create(&args.run_id, "replay-server")?;
-    let mut transitions = Vec::with_capacity(topo.actors.count);
-    for actor in 0..topo.actors.count {
-        transitions.push(
-            node.transitions(actor)?
-                .subscriber_builder()
-                .buffer_size(shmrl_proto::channels::TRANSITION_QUEUE)
-                .create()
-                .map_err(|e| anyhow!("transition subscriber of actor {actor}: {e:?}"))?,
+impl StatsBoard {
+    pub fn connect(node: &RunNode, stats: ReplayStats) -> Result<StatsBoard> {
+        let publisher = node
+            .replay_stats()?
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("replay stats publisher: {e:?}"))?;
+        Ok(StatsBoard {
+            publisher,
+            stats,
+            last: Instant::now(),
+            dirty: false,
+        })
+    }
+
+    pub fn publish(
+        &mut self,
+        store: &Store,
+        ingest: &Ingest,
+        priorities: &PriorityCounts,
+        batches_served: u64,
+    ) {
+        let s = &mut self.stats;
+        s.buffer_len = store.buffer.len() as u64;
+        s.total_inserted = store.buffer.total_inserted();
+        s.batches_served = batches_served;
+        s.refused_wrong_spec = ingest.refused_wrong_spec;
+        s.priority_updates_applied = priorities.applied;
+        s.priority_updates_stale = priorities.stale;
+        s.priority_updates_refused = priorities.refused;
+        s.priority_messages = priorities.messages;
+        s.priority_messages_refused = priorities.messages_refused;
+        s.actors = ingest.counts;
+        let _ = self.publisher.send_copy(*s);
+        self.last = Instant::now();
+        self.dirty = false;
+    }
+
+    /// Whether [`Self::publish`] is due, `moved` saying whether anything arrived just now.
+    pub fn due(&mut self, moved: bool) -> bool {
+        self.dirty |= moved;
+        let since = self.last.elapsed();
+        (self.dirty && since >= STATS_PERIOD) || since >= STATS_IDLE_PERIOD
+    }
+}
+
+struct Server {
+    store: Store,
+    transitions: TransitionIntake,
+    priorities: PriorityIntake,
+    batches: BatchService,
+    board: StatsBoard,
+}
+
+impl Server {
+    fn connect(args: &ServerArgs, node: &RunNode) -> Result<Server> {
+        let topo = &args.topology;
+        let rows = args.shape.rows();
+        let spec = topo.run_spec(rows.obs_dim, rows.action_dim);
+        let spec_hash = spec.hash();
+        let store = Store {
+            buffer: RingBuffer::new(topo.replay.capacity, rows.row_len()),
+            sampler: crate::sampler::build(
+                &topo.replay,
+                rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "replay", 0)),
+            ),
+        };
+        let transitions = TransitionIntake::connect(
+            node,
+            topo.actors.count,
+            Ingest::new(spec_hash, rows.obs_dim, rows.action_dim),
+        )?;
+        // Subscribed before the request subscriber appears: the learner starts once that one
+        // does, so its first priority update finds this one connected.
+        let priorities = PriorityIntake::connect(node, PriorityIngest::new(spec_hash))?;
+        let batches = BatchService::connect(node, spec_hash, rows, topo.learner.batch_size)?;
+        let stats = ReplayStats {
+            spec_hash,
+            capacity: store.buffer.capacity() as u64,
+            spec_text: spec_text(&spec),
+            ..Default::default()
+        };
+        let board = StatsBoard::connect(node, stats)?;
+        tracing::info!("replay server ready: {}", spec.describe());
+        Ok(Server {
+            store,
+            transitions,
+            priorities,
+            batches,
+            board,
+        })
+    }
+
+    /// Takes what arrived (at most `limit` chunks per actor); returns messages taken.
+    fn take_in(&mut self, limit: usize) -> Result<usize> {
+        Ok(self.transitions.drain(&mut self.store, limit)?
+            + self.priorities.drain(&mut self.store)?)
+    }
+
+    fn publish_stats(&mut self) {
+        self.board.publish(
+            &self.store,
+            &self.transitions.ingest,
+            &self.priorities.ingest.counts,
+            self.batches.batches_served,
         );
     }
-    // Subscribed before the request subscriber appears: the learner starts once that one does,
-    // so its first priority update finds this one connected.
-    let priorities = node
-        .priorities()?
-        .subscriber_builder()
-        .buffer_size(shmrl_proto::channels::PRIORITY_QUEUE)
-        .create()
-        .map_err(|e| anyhow!("priority subscriber: {e:?}"))?;
-    let requests = node
-        .sample_requests()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("sample request subscriber: {e:?}"))?;
-    let max_batch = topo.learner.batch_size;
-    let batches = node
-        .batches()?
-        .publisher_builder()
-        .initial_max_slice_len(batch_payload_len(max_batch, row_len))
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .create()
-        .map_err(|e| anyhow!("batch publisher: {e:?}"))?;
-    let stats_publisher = node
-        .replay_stats()?
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow!("replay stats publisher: {e:?}"))?;
 
-    let mut stats = ReplayStats {
-        spec_hash,
-        capacity: buffer.capacity() as u64,
-        spec_text: spec_text(&spec),
-        ..Default::default()
-    };
-    let publish_stats = |stats: &mut ReplayStats,
-                         buffer: &RingBuffer,
-                         ingest: &Ingest,
-                         priorities: &PriorityCounts| {
-        stats.buffer_len = buffer.len() as u64;
-        stats.total_inserted = buffer.total_inserted();
-        stats.refused_wrong_spec = ingest.refused_wrong_spec;
-        stats.priority_updates_applied = priorities.applied;
-        stats.priority_updates_stale = priorities.stale;
-        stats.priority_updates_refused = priorities.refused;
-        stats.priority_messages = priorities.messages;
-        stats.priority_messages_refused = priorities.messages_refused;
-        stats.actors = ingest.counts;
-        let _ = stats_publisher.send_copy(*stats);
-    };
-    publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
-    tracing::info!("replay server ready: {}", spec.describe());
-
-    let mut pending: VecDeque<SampleRequest> = VecDeque::new();
-    let mut slots = Vec::with_capacity(max_batch);
-    let mut weights = Vec::with_capacity(max_batch);
-    let mut refused_requests = 0u64;
-    let mut last_stats = Instant::now();
-    let mut dirty = false;
-    let mut iteration = 0u64;
-
-    // Every queued priority message, applied in arrival order.
-    let drain_priorities = |buffer: &RingBuffer,
-                            sampler: &mut Box<dyn Sampler>,
-                            priority_ingest: &mut PriorityIngest|
-     -> Result<usize> {
-        let mut n = 0;
-        while let Some(sample) = priorities
-            .receive()
-            .map_err(|e| anyhow!("receiving priorities: {e:?}"))?
-        {
-            n += 1;
-            // A refusal is logged and counted inside; nothing stored changes.
-            let _ = priority_ingest.apply(
-                sample.user_header(),
-                sample.payload(),
-                buffer,
-                sampler.as_mut(),
-            );
-        }
-        Ok(n)
-    };
-
-    let drain = |buffer: &mut RingBuffer,
-                 ingest: &mut Ingest,
-                 sampler: &mut Box<dyn Sampler>,
-                 limit: usize|
-     -> Result<usize> {
-        // Round-robin over the actors, at most `limit` chunks from each.
-        let mut n = 0;
-        for (actor, subscriber) in transitions.iter().enumerate() {
-            let mut taken = 0;
-            while taken < limit {
-                let Some(sample) = subscriber
-                    .receive()
-                    .map_err(|e| anyhow!("receiving transitions of actor {actor}: {e:?}"))?
-                else {
-                    break;
-                };
-                taken += 1;
-                n += 1;
-                let payload = sample.payload();
-                if let Ok(accepted) = ingest.check(sample.user_header(), payload) {
-                    for &r in &accepted.rows {
-                        buffer.insert_rows(&payload[r * row_len..(r + 1) * row_len], |slot| {
-                            sampler.on_insert(slot)
-                        });
+    fn report(&self, topo: &Topology) -> ServerReport {
+        let ingest = &self.transitions.ingest;
+        let buffer = &self.store.buffer;
+        ServerReport {
+            buffer_len: buffer.len(),
+            capacity: buffer.capacity(),
+            total_inserted: buffer.total_inserted(),
+            batches_served: self.batches.batches_served,
+            refused_wrong_spec: ingest.refused_wrong_spec,
+            refused_requests: self.batches.refused_requests,
+            sampler: topo.replay.sampler.clone(),
+            beta: self.store.sampler.beta(),
+            priority_updates: self.priorities.ingest.counts,
+            actors: (0..MAX_ACTORS)
+                .filter(|&i| ingest.counts[i].next_sequence > 0 || i < topo.actors.count)
+                .map(|i| {
+                    let c = ingest.counts[i];
+                    ActorIngest {
+                        id: i,
+                        received_chunks: c.chunks,
+                        received: c.transitions,
+                        refused_chunks: c.refused_chunks,
+                        refused: c.refused_transitions,
+                        gap_chunks: c.gap_chunks,
                     }
-                }
-            }
+                })
+                .collect(),
         }
-        Ok(n)
-    };
+    }
+}
 
+pub fn run(args: ServerArgs) -> Result<ServerReport> {
+    let node = RunNode::create(&args.run_id, "replay-server")?;
+    let mut server = Server::connect(&args, &node)?;
+    server.publish_stats();
+    let mut iteration = 0u64;
     loop {
         iteration += 1;
         if iteration.is_multiple_of(64) && !node.keep_running() {
             break;
         }
-        let received = drain(&mut buffer, &mut ingest, &mut sampler, 64)?
-            + drain_priorities(&buffer, &mut sampler, &mut priority_ingest)?;
-        dirty |= received > 0;
-
-        while let Some(req) = requests
-            .receive()
-            .map_err(|e| anyhow!("receiving sample requests: {e:?}"))?
-        {
-            let req = *req.payload();
-            if req.spec_hash != spec_hash
-                || req.batch_size == 0
-                || req.batch_size as usize > max_batch
-            {
-                refused_requests += 1;
-                tracing::warn!(
-                    "refused sample request {}: spec hash {:#x} (expected {:#x}), batch {} (expected 1..={max_batch})",
-                    req.request_id, req.spec_hash, spec_hash, req.batch_size
-                );
-                continue;
-            }
-            pending.push_back(req);
-        }
-        let mut served = 0;
-        while let Some(req) = pending.front().copied() {
-            let count = req.batch_size as usize;
-            if buffer.len() < count {
-                break;
-            }
-            pending.pop_front();
-            sampler.sample(buffer.len(), count, &mut slots, &mut weights);
-            let mut sample = batches
-                .loan_slice_uninit(batch_payload_len(count, row_len))
-                .map_err(|e| anyhow!("loaning a batch: {e:?}"))?;
-            *sample.user_header_mut() = BatchHeader {
-                spec_hash,
-                request_id: req.request_id,
-                count: count as u32,
-                obs_dim: obs_dim as u32,
-                action_dim: act_dim as u32,
-                _pad: 0,
-                buffer_len: buffer.len() as u64,
-                total_inserted: buffer.total_inserted(),
-            };
-            buffer.write_batch(&slots, &weights, sample.payload_mut());
-            // SAFETY: write_batch writes every element of the slice (it checks the length).
-            let sample = unsafe { sample.assume_init() };
-            sample
-                .send()
-                .map_err(|e| anyhow!("sending a batch: {e:?}"))?;
-            stats.batches_served += 1;
-            served += 1;
-        }
-        // Also republished when idle: a subscriber that connects late receives the history
-        // sample only on the next send.
-        let since = last_stats.elapsed();
-        if (dirty && since >= STATS_PERIOD) || since >= STATS_IDLE_PERIOD {
-            publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
-            last_stats = Instant::now();
-            dirty = false;
+        let received = server.take_in(64)?;
+        server.batches.take_requests()?;
+        let served = server.batches.serve(&mut server.store)?;
+        if server.board.due(received > 0) {
+            server.publish_stats();
         }
         if received == 0 && served == 0 && !node.wait(IDLE_WAIT) {
             break;
         }
     }
-
     // Take what is still queued: actors (and the learner, for priorities) wait for these
     // counts before they exit.
     let mut quiet_since = Instant::now();
     while quiet_since.elapsed() < Duration::from_millis(50) {
-        if drain(&mut buffer, &mut ingest, &mut sampler, usize::MAX)?
-            + drain_priorities(&buffer, &mut sampler, &mut priority_ingest)?
-            > 0
-        {
+        if server.take_in(usize::MAX)? > 0 {
             quiet_since = Instant::now();
         }
-        publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
+        server.publish_stats();
         std::thread::sleep(Duration::from_millis(1));
     }
-    publish_stats(&mut stats, &buffer, &ingest, &priority_ingest.counts);
-
-    let report = ServerReport {
-        buffer_len: buffer.len(),
-        capacity: buffer.capacity(),
-        total_inserted: buffer.total_inserted(),
-        batches_served: stats.batches_served,
-        refused_wrong_spec: ingest.refused_wrong_spec,
-        refused_requests,
-        sampler: topo.replay.sampler.clone(),
-        beta: sampler.beta(),
-        priority_updates: priority_ingest.counts,
-        actors: (0..MAX_ACTORS)
-            .filter(|&i| ingest.counts[i].next_sequence > 0 || i < topo.actors.count)
-            .map(|i| {
-                let c = ingest.counts[i];
-                ActorIngest {
-                    id: i,
-                    received_chunks: c.chunks,
-                    received: c.transitions,
-                    refused_chunks: c.refused_chunks,
-                    refused: c.refused_transitions,
-                    gap_chunks: c.gap_chunks,
-                }
-            })
-            .collect(),
-    };
+    server.publish_stats();
+    let report = server.report(&args.topology);
     if let Some(dir) = &args.run_dir {
         let path = dir.join("replay.json");
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)

@@ -228,17 +228,65 @@ fn malformed_topology_names_the_field() {
 }
 
 #[test]
+fn a_replay_server_without_the_run_shape_names_the_flag_and_an_actor_of_another_shape_is_refused() {
+    let _shm = shared_memory_shared();
+    let dir = scratch("no-shape");
+    let out = Command::new(binary("replay-server"))
+        .args(["--run-id", "no-shape", "--topology", QUICK])
+        .current_dir(shmrl_tests::root())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("--shape") && stderr.contains("replay server"),
+        "{stderr}"
+    );
+
+    // A shape of the quadrotor handed to an actor whose override gives another observation.
+    let shape = dir.join("shape.json");
+    let out = shmrl(&["shape", QUICK, "--out", shape.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = Command::new(binary("actor"))
+        .args(["--run-id", "no-shape", "--topology", QUICK, "--index", "0"])
+        .args(["--shape", shape.to_str().unwrap()])
+        .args(["--set", "env.id=half-cheetah"])
+        .current_dir(shmrl_tests::root())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("\"quadrotor\"") && stderr.contains("\"half-cheetah\""),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn actor_with_another_run_spec_is_refused_naming_both() {
     let _shm = shared_memory_shared();
     let dir = scratch("spec-mismatch");
     let run_id = format!("spec-mismatch-{}", std::process::id());
     let topology = shmrl_tests::root().join(QUICK);
+    let shape = dir.join("shape.json");
+    let out = shmrl(&["shape", QUICK, "--out", shape.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut replay = Command::new(binary("replay-server"))
         .args([
             "--run-id",
             &run_id,
             "--topology",
             topology.to_str().unwrap(),
+            "--shape",
+            shape.to_str().unwrap(),
         ])
         .args(["--run-dir", dir.to_str().unwrap()])
         .stderr(Stdio::null())

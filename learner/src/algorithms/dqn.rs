@@ -1,43 +1,69 @@
-//! DQN — Deep Q-Network (Mnih et al. 2015, "Human-level control through deep reinforcement
-//! learning", Nature 518), in the CleanRL style: one file, read top to bottom.
+//! The DQN family in one update, in the CleanRL style: read top to bottom.
 //!
-//! A Q-network Q(s, ·) over discrete actions and a target copy Q'. One update:
-//! 1. target  y = r + γ^m·(1 − terminated)·max_a Q'(s', a)  — truncated transitions bootstrap
+//! - DQN (Mnih et al. 2015, Nature 518): the target net values its own best next action,
+//!   `V(s') = max_a Q'(s', a)` ([`Target::Max`]).
+//! - Double DQN (van Hasselt, Guez & Silver 2016, AAAI): max over one noisy estimate biases it
+//!   upwards, so the online net picks and the target net values,
+//!   `V(s') = Q'(s', argmax_a Q(s', a))` ([`Target::Double`]).
+//! - Dueling DQN (Wang et al. 2016, ICML): the network changes, not the update — after the
+//!   torso a value head V(s) and an advantage head A(s, a) give Q = V + A − mean_a A (see
+//!   [`super::q_learning::dueling_aggregate`]); as in the paper its target is Double DQN's.
+//!
+//! One update:
+//! 1. target  y = r + γ^m·(1 − terminated)·V(s')  — truncated transitions bootstrap
 //!    (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's m-step
 //!    return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
 //!    uniform replay); one Adam step with the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
 //!
-//! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy.
+//! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy. The config
+//! names stay what users write: `dqn` (max, plain head), `double-dqn` (double, plain) and
+//! `dueling-dqn` (double, dueling head).
 
 pub use shmrl_proto::config::QLearningConfig as Config;
 
-use super::q_learning::{max_next_value, td_target, QNets};
+use super::q_learning::{double_next_value, max_next_value, td_target, QNets};
 use super::{Algorithm, UpdateOut};
 use crate::batch::Batch;
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::nn;
 use tch::{Device, Tensor};
 
+/// How the next state's value in the target is formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Target {
+    /// max_a Q'(s', a)
+    Max,
+    /// Q'(s', argmax_a Q(s', a))
+    Double,
+}
+
 pub struct Dqn {
     nets: QNets,
+    target: Target,
     updates: u64,
 }
 
 impl Dqn {
-    /// Builds Q and Q' (an exact copy) from `layout` and the Adam optimiser. Seed libtorch
-    /// first (see [`super::build`]) for reproducible weights.
-    pub fn new(config: &Config, layout: &QNetworkLayout, device: Device) -> Dqn {
+    /// Builds Q and Q' (an exact copy) from `layout` (plain or dueling head) and the Adam
+    /// optimiser. Seed libtorch first (see [`super::build`]) for reproducible weights.
+    pub fn new(config: &Config, layout: &QNetworkLayout, target: Target, device: Device) -> Dqn {
         Dqn {
             nets: QNets::new(config, layout, device),
+            target,
             updates: 0,
         }
     }
 
-    /// y = r + γ^m·(1 − terminated)·max_a Q'(s', a), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·V(s'), `[B]`, without grad.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
-        let next_value = max_next_value(&self.nets.target, &batch.next_obs);
+        let next_value = match self.target {
+            Target::Max => max_next_value(&self.nets.target, &batch.next_obs),
+            Target::Double => {
+                double_next_value(&self.nets.online, &self.nets.target, &batch.next_obs)
+            }
+        };
         tch::no_grad(|| td_target(batch, &next_value))
     }
 
@@ -49,13 +75,18 @@ impl Dqn {
 
 impl Algorithm for Dqn {
     fn name(&self) -> &'static str {
-        "dqn"
+        match (self.target, self.nets.online.layout().dueling) {
+            (Target::Max, false) => "dqn",
+            (Target::Double, false) => "double-dqn",
+            (Target::Double, true) => "dueling-dqn",
+            (Target::Max, true) => "dqn (dueling head)",
+        }
     }
 
     fn update(&mut self, batch: &Batch) -> UpdateOut {
         self.updates += 1;
 
-        // 1. Compute targets from the target net's best next action value (no grad).
+        // 1. Compute targets (no grad).
         let y = self.td_target(batch);
 
         // 2. Regress Q(s, a) of the stored actions towards y; one clipped Adam step.
@@ -129,6 +160,7 @@ mod tests {
         let dqn = Dqn::new(
             &q_config("name = \"dqn\"\ngamma = 0.9"),
             &linear(2, 3),
+            Target::Max,
             Device::Cpu,
         );
         // Q'(s') = W·s' + b with W = [[1, 0], [0, 1], [1, 1]], b = [0, 0.5, −1]; the online
@@ -164,7 +196,12 @@ mod tests {
             hidden: vec![8],
             ..linear(3, 4)
         };
-        let mut dqn = Dqn::new(&q_config("name = \"dqn\""), &layout, Device::Cpu);
+        let mut dqn = Dqn::new(
+            &q_config("name = \"dqn\""),
+            &layout,
+            Target::Max,
+            Device::Cpu,
+        );
         let b = batch(
             &[
                 (&[0.1, 0.2, 0.3], &[3.0], 1.0, &[0.0, 0.1, 0.2], 0.0, 0.0),
@@ -203,7 +240,7 @@ mod tests {
         tch::manual_seed(0);
         let mut c = q_config("name = \"dqn\"\nhidden = [32]\ntarget_update_every = 10");
         c.lr = 1e-2;
-        let mut dqn = Dqn::new(&c, &linear(1, 2), Device::Cpu);
+        let mut dqn = Dqn::new(&c, &linear(1, 2), Target::Max, Device::Cpu);
         let opts = (Kind::Float, Device::Cpu);
         for _ in 0..400 {
             let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
@@ -224,5 +261,104 @@ mod tests {
         let probe = Tensor::from_slice(&[-0.8f32, -0.3, 0.3, 0.8]).view([4, 1]);
         let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
         assert_eq!(greedy, [0.0, 0.0, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn td_target_by_hand_values_the_online_argmax_with_the_target_net() {
+        let c = q_config("name = \"double-dqn\"\ngamma = 0.9");
+        let double = Dqn::new(&c, &linear(2, 3), Target::Double, Device::Cpu);
+        let dqn = Dqn::new(&c, &linear(2, 3), Target::Max, Device::Cpu);
+        // Target Q'(s') = W·s' + b, W = [[1, 0], [0, 1], [1, 1]], b = [0, 0.5, −1] (both
+        // algorithms); the online net prefers action 2 everywhere (bias only).
+        let dqn_stores = dqn.var_stores();
+        assert_eq!(dqn_stores[1].0, "q_target");
+        for vs in [&double.nets.target_vs, dqn_stores[1].1] {
+            set_var(vs, "out.weight", &[1.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+            set_var(vs, "out.bias", &[0.0, 0.5, -1.0]);
+        }
+        set_var(&double.nets.online_vs, "out.weight", &[0.0; 6]);
+        set_var(&double.nets.online_vs, "out.bias", &[0.0, 0.0, 9.0]);
+        let b = batch(
+            &[
+                (&[0.0, 0.0], &[0.0], 1.5, &[1.0, 2.0], 1.0, 0.0),
+                (&[0.0, 0.0], &[1.0], -0.5, &[3.0, -1.0], 0.0, 1.0),
+                (&[0.0, 0.0], &[2.0], 2.0, &[-2.0, 1.5], 0.0, 0.0),
+            ],
+            0.9,
+        );
+        // Q'(s', 2) = s'0 + s'1 − 1: 2 (terminated row: unused), 1, −1.5.
+        let y = Vec::<f32>::try_from(&double.td_target(&b)).unwrap();
+        let expected = [1.5, -0.5 + 0.9 * 1.0, 2.0 + 0.9 * -1.5];
+        for (got, want) in y.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{y:?} vs {expected:?}");
+        }
+        // DQN's max over the same target net is larger (3 and 2 on the bootstrapped rows).
+        let y_dqn = Vec::<f32>::try_from(&dqn.td_target(&b)).unwrap();
+        assert!((y_dqn[1] - (-0.5 + 2.7)).abs() < 1e-6 && (y_dqn[2] - 3.8).abs() < 1e-6);
+    }
+
+    fn dueling(obs_dim: usize, actions: usize) -> QNetworkLayout {
+        QNetworkLayout {
+            obs_dim,
+            conv: None,
+            attention: None,
+            hidden: vec![],
+            dueling: true,
+            actions,
+        }
+    }
+
+    /// V(s) = s0 + s1, A(s) = [s0, 2·s0, 0] + [0, 0, 3] in `vs`.
+    fn set_heads(vs: &nn::VarStore) {
+        set_var(vs, "value.weight", &[1.0, 1.0]);
+        set_var(vs, "value.bias", &[0.0]);
+        set_var(vs, "advantage.weight", &[1.0, 0.0, 2.0, 0.0, 0.0, 0.0]);
+        set_var(vs, "advantage.bias", &[0.0, 0.0, 3.0]);
+    }
+
+    #[test]
+    fn q_is_value_plus_mean_subtracted_advantage() {
+        let c = q_config("name = \"dueling-dqn\"");
+        let d = Dqn::new(&c, &dueling(2, 3), Target::Double, Device::Cpu);
+        set_heads(&d.nets.online_vs);
+        let obs = Tensor::from_slice(&[1.0f32, 2.0, -1.0, 0.0]).view([2, 2]);
+        // Row 0: V = 3, A = [1, 2, 3] (mean 2) → [2, 3, 4].
+        // Row 1: V = −1, A = [−1, −2, 3] (mean 0) → [−2, −3, 2].
+        let q = Vec::<f32>::try_from(d.q_values(&obs).view([-1])).unwrap();
+        assert_eq!(q, [2.0, 3.0, 4.0, -2.0, -3.0, 2.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(d.act(&obs).view([-1])).unwrap(),
+            [2.0, 2.0]
+        );
+        assert!(matches!(d.policy_layout(), PolicyLayout::QNetwork(l) if l.dueling));
+    }
+
+    #[test]
+    fn td_target_is_double_dqns_over_dueling_nets() {
+        let c = q_config("name = \"dueling-dqn\"\ngamma = 0.5");
+        let d = Dqn::new(&c, &dueling(2, 3), Target::Double, Device::Cpu);
+        set_heads(&d.nets.target_vs);
+        // Online: A prefers action 0 (bias), V = 0.
+        set_var(&d.nets.online_vs, "value.weight", &[0.0, 0.0]);
+        set_var(&d.nets.online_vs, "advantage.weight", &[0.0; 6]);
+        set_var(&d.nets.online_vs, "advantage.bias", &[5.0, 0.0, 0.0]);
+        let b = batch(&[(&[0.0, 0.0], &[1.0], 1.0, &[1.0, 2.0], 0.0, 0.0)], 0.5);
+        // Q'(s') = [2, 3, 4]; the online argmax is 0 → y = 1 + 0.5·2 (DQN's max would give 3).
+        let y = Vec::<f32>::try_from(&d.td_target(&b)).unwrap();
+        assert!((y[0] - 2.0).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn names_follow_the_target_and_the_head() {
+        let c = q_config("name = \"dqn\"");
+        let names: Vec<_> = [
+            (linear(2, 3), Target::Max),
+            (linear(2, 3), Target::Double),
+            (dueling(2, 3), Target::Double),
+        ]
+        .iter()
+        .map(|(layout, target)| Dqn::new(&c, layout, *target, Device::Cpu).name())
+        .collect();
+        assert_eq!(names, ["dqn", "double-dqn", "dueling-dqn"]);
     }
 }

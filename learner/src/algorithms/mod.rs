@@ -3,9 +3,7 @@
 
 pub mod ddpg;
 pub mod ddpg_dqn_clipped;
-pub mod double_dqn;
 pub mod dqn;
-pub mod dueling_dqn;
 pub mod q_learning;
 pub mod td3;
 
@@ -92,17 +90,16 @@ pub fn build(
         AlgorithmConfig::DdpgDqnClipped(c) => Box::new(ddpg_dqn_clipped::DdpgDqnClipped::new(
             c, obs_dim, action_dim, device,
         )),
-        AlgorithmConfig::Dqn(c) => {
+        // The layout carries the head (dueling for `dueling-dqn`); the name picks the target.
+        AlgorithmConfig::Dqn(c)
+        | AlgorithmConfig::DoubleDqn(c)
+        | AlgorithmConfig::DuelingDqn(c) => {
             let layout = q_learning::layout_for(config, obs_dim, action_dim);
-            Box::new(dqn::Dqn::new(c, &layout, device))
-        }
-        AlgorithmConfig::DoubleDqn(c) => {
-            let layout = q_learning::layout_for(config, obs_dim, action_dim);
-            Box::new(double_dqn::DoubleDqn::new(c, &layout, device))
-        }
-        AlgorithmConfig::DuelingDqn(c) => {
-            let layout = q_learning::layout_for(config, obs_dim, action_dim);
-            Box::new(dueling_dqn::DuelingDqn::new(c, &layout, device))
+            let target = match config {
+                AlgorithmConfig::Dqn(_) => dqn::Target::Max,
+                _ => dqn::Target::Double,
+            };
+            Box::new(dqn::Dqn::new(c, &layout, target, device))
         }
     }
 }

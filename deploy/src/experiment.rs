@@ -12,6 +12,7 @@ use serde_json::{json, Value};
 use shmrl_actor::eval::{eval_seeds, evaluate};
 use shmrl_actor::policy::load_checkpoint;
 use shmrl_proto::spec::SeedUse;
+use shmrl_proto::Topology;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -153,9 +154,56 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
     let episode_steps = u64::from(probe.max_episode_steps());
     let out = opts.out_dir.join(format!("{name}-{}", launch::timestamp()));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let plan = Plan {
+        opts: &opts,
+        topology_path: &topology_path,
+        topology: &topology,
+        name: &name,
+        episode_steps,
+    };
+    let results = (0..opts.runs)
+        .map(|i| plan.train_and_test(i))
+        .collect::<Result<Vec<_>>>()?;
+    let baseline = plan.baseline()?;
+    let report = plan.report(&results, &baseline);
+    std::fs::write(
+        out.join("results.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    let md = plan.markdown(&results, &baseline, &report);
+    std::fs::write(out.join("results.md"), &md)?;
+    let mut csv = String::from("run,seed,episode,return\n");
+    for (i, r) in results.iter().enumerate() {
+        for (e, ret) in r.episodes.iter().enumerate() {
+            let _ = writeln!(csv, "{},{},{},{ret}", i + 1, r.seed, e + 1);
+        }
+    }
+    std::fs::write(out.join("curves.csv"), csv)?;
+    crate::summary::plot_script(
+        "plot_experiment.py",
+        &[out.join("curves.csv"), out.join("learning_curve.png")],
+        &format!("{name} ({} runs)", opts.runs),
+    );
+    print!("{md}");
+    eprintln!("experiment folder: {}", out.display());
+    Ok(report)
+}
 
-    let mut results = Vec::new();
-    for i in 0..opts.runs {
+/// One experiment's fixed inputs.
+struct Plan<'a> {
+    opts: &'a ExperimentOptions,
+    topology_path: &'a Path,
+    topology: &'a Topology,
+    name: &'a str,
+    episode_steps: u64,
+}
+
+impl Plan<'_> {
+    /// Run `i`: trained with the shipped launcher, its last policy tested.
+    fn train_and_test(&self, i: u32) -> Result<RunResult> {
+        let (opts, topology, name) = (self.opts, self.topology, self.name);
+        let topology_path = self.topology_path.to_path_buf();
+        let episode_steps = self.episode_steps;
         let seed = topology.run.seed + u64::from(i);
         let mut overrides = opts.overrides.clone();
         overrides.push(format!("run.seed={seed}"));
@@ -199,11 +247,11 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         // run and the baseline share one test set, so their differences are not seed luck.
         let last = outcome.run_dir.join("checkpoints").join("last");
         let mut policy = load_checkpoint(&last)?;
-        let seeds = test_seeds(&topology, opts.test_episodes);
+        let seeds = test_seeds(topology, opts.test_episodes);
         let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
         let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
         let test = crate::envtools::stats_json(&stats);
-        results.push(RunResult {
+        Ok(RunResult {
             seed,
             run_dir: outcome.run_dir.clone(),
             train_seconds: num(summary, "train_seconds"),
@@ -211,170 +259,172 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
             episodes: training_returns(&outcome.run_dir.join("metrics.csv"))?,
             test,
             best_eval: summary["eval"].clone(),
-        });
+        })
     }
 
-    let baseline = match &opts.baseline {
-        None => Value::Null,
-        Some(spec) => {
-            let seed = topology.run.seed;
-            let seeds = test_seeds(&topology, opts.test_episodes);
-            let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
-            let env = make_env()?;
-            let mut policy = crate::envtools::make_policy(spec, env.as_ref(), seed)?;
-            let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
-            let mut v = crate::envtools::stats_json(&stats);
-            v["policy"] = json!(spec);
-            v
-        }
-    };
-    let mean_of = |key: &str| {
-        mean_std(
-            &results
-                .iter()
-                .map(|r| num(&r.test, key))
-                .collect::<Vec<_>>(),
-        )
-        .0
-    };
+    /// The baseline policy on the same test seeds, if one was asked for.
+    fn baseline(&self) -> Result<Value> {
+        let (opts, topology) = (self.opts, self.topology);
+        Ok(match &opts.baseline {
+            None => Value::Null,
+            Some(spec) => {
+                let seed = topology.run.seed;
+                let seeds = test_seeds(topology, opts.test_episodes);
+                let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
+                let env = make_env()?;
+                let mut policy = crate::envtools::make_policy(spec, env.as_ref(), seed)?;
+                let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
+                let mut v = crate::envtools::stats_json(&stats);
+                v["policy"] = json!(spec);
+                v
+            }
+        })
+    }
 
-    let end: Vec<f64> = results
-        .iter()
-        .map(|r| num(&r.test, "mean_return"))
-        .collect();
-    let best: Vec<f64> = results
-        .iter()
-        .map(|r| num(&r.best_eval, "mean_return"))
-        .collect();
-    let train: Vec<f64> = results.iter().map(|r| r.train_seconds).collect();
-    let total: Vec<f64> = results.iter().map(|r| r.total_seconds).collect();
-    let (end_mean, end_std) = mean_std(&end);
-    let (best_mean, _) = mean_std(&best);
-    let (train_mean, _) = mean_std(&train);
-    let (total_mean, _) = mean_std(&total);
-    let report = json!({
-        "experiment": name,
-        "topology": topology_path.display().to_string(),
-        "env": topology.env.id,
-        "algorithm": topology.algorithm.name(),
-        "runs": opts.runs,
-        "training_episodes": opts.episodes,
-        "test_episodes": opts.test_episodes,
-        "end_performance_mean": end_mean,
-        "end_performance_std": end_std,
-        "best_checkpoint_return_mean": best_mean,
-        "end_success_rate_mean": mean_of("success_rate"),
-        "end_crash_rate_mean": mean_of("crash_rate"),
-        "end_rates": RATES.iter().map(|k| {
-            let (mean, se) = mean_with_se(&results, k);
-            (k.to_string(), json!({"mean": mean, "se": se}))
-        }).collect::<serde_json::Map<_, _>>(),
-        "baseline": baseline,
-        "against_baseline": if baseline.is_null() { Value::Null } else { baseline_comparisons(&results, &baseline) },
-        "training_seconds_mean": train_mean,
-        "total_seconds_mean": total_mean,
-        "per_run": results.iter().map(|r| json!({
-            "seed": r.seed,
-            "run_dir": r.run_dir.display().to_string(),
-            "training_episodes": r.episodes.len(),
-            "training_seconds": r.train_seconds,
-            "total_seconds": r.total_seconds,
-            "test": r.test,
-            "best_checkpoint_eval": r.best_eval,
-        })).collect::<Vec<_>>(),
-    });
-    std::fs::write(
-        out.join("results.json"),
-        serde_json::to_string_pretty(&report)?,
-    )?;
+    fn report(&self, results: &[RunResult], baseline: &Value) -> Value {
+        let (opts, topology, name) = (self.opts, self.topology, self.name);
+        let topology_path = self.topology_path;
+        let mean_of = |key: &str| {
+            mean_std(
+                &results
+                    .iter()
+                    .map(|r| num(&r.test, key))
+                    .collect::<Vec<_>>(),
+            )
+            .0
+        };
 
-    let mut md = String::new();
-    let _ = writeln!(
-        md,
-        "# {name}: {} run(s) × {} training episodes, {} test episodes each\n",
-        opts.runs,
-        opts.episodes
-            .map_or_else(|| "(topology budget)".to_string(), |e| e.to_string()),
-        opts.test_episodes
-    );
-    let _ = writeln!(
+        let end: Vec<f64> = results
+            .iter()
+            .map(|r| num(&r.test, "mean_return"))
+            .collect();
+        let best: Vec<f64> = results
+            .iter()
+            .map(|r| num(&r.best_eval, "mean_return"))
+            .collect();
+        let train: Vec<f64> = results.iter().map(|r| r.train_seconds).collect();
+        let total: Vec<f64> = results.iter().map(|r| r.total_seconds).collect();
+        let (end_mean, end_std) = mean_std(&end);
+        let (best_mean, _) = mean_std(&best);
+        let (train_mean, _) = mean_std(&train);
+        let (total_mean, _) = mean_std(&total);
+        json!({
+            "experiment": name,
+            "topology": topology_path.display().to_string(),
+            "env": topology.env.id,
+            "algorithm": topology.algorithm.name(),
+            "runs": opts.runs,
+            "training_episodes": opts.episodes,
+            "test_episodes": opts.test_episodes,
+            "end_performance_mean": end_mean,
+            "end_performance_std": end_std,
+            "best_checkpoint_return_mean": best_mean,
+            "end_success_rate_mean": mean_of("success_rate"),
+            "end_crash_rate_mean": mean_of("crash_rate"),
+            "end_rates": RATES.iter().map(|k| {
+                let (mean, se) = mean_with_se(results, k);
+                (k.to_string(), json!({"mean": mean, "se": se}))
+            }).collect::<serde_json::Map<_, _>>(),
+            "baseline": baseline,
+            "against_baseline": if baseline.is_null() { Value::Null } else { baseline_comparisons(results, baseline) },
+            "training_seconds_mean": train_mean,
+            "total_seconds_mean": total_mean,
+            "per_run": results.iter().map(|r| json!({
+                "seed": r.seed,
+                "run_dir": r.run_dir.display().to_string(),
+                "training_episodes": r.episodes.len(),
+                "training_seconds": r.train_seconds,
+                "total_seconds": r.total_seconds,
+                "test": r.test,
+                "best_checkpoint_eval": r.best_eval,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    fn markdown(&self, results: &[RunResult], baseline: &Value, report: &Value) -> String {
+        let (opts, name) = (self.opts, self.name);
+        let (end_mean, end_std) = (
+            num(report, "end_performance_mean"),
+            num(report, "end_performance_std"),
+        );
+        let best_mean = num(report, "best_checkpoint_return_mean");
+        let (train_mean, total_mean) = (
+            num(report, "training_seconds_mean"),
+            num(report, "total_seconds_mean"),
+        );
+        let mut md = String::new();
+        let _ = writeln!(
+            md,
+            "# {name}: {} run(s) × {} training episodes, {} test episodes each\n",
+            opts.runs,
+            opts.episodes
+                .map_or_else(|| "(topology budget)".to_string(), |e| e.to_string()),
+            opts.test_episodes
+        );
+        let _ = writeln!(
         md,
         "| run | seed | average end performance (test return ± se) | test success | success without crash | crash | best-checkpoint return | training time (s) | total time (s) |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
-    let rate =
-        |v: &Value, key: &str| format!("{:.3} ± {:.3}", num(v, key), num(v, &format!("{key}_se")));
-    for (i, r) in results.iter().enumerate() {
+        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
+        let rate = |v: &Value, key: &str| {
+            format!("{:.3} ± {:.3}", num(v, key), num(v, &format!("{key}_se")))
+        };
+        for (i, r) in results.iter().enumerate() {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {:.2} ± {:.2} | {} | {} | {} | {:.2} | {:.0} | {:.0} |",
+                i + 1,
+                r.seed,
+                num(&r.test, "mean_return"),
+                num(&r.test, "mean_return_se"),
+                rate(&r.test, "success_rate"),
+                rate(&r.test, "success_without_crash_rate"),
+                rate(&r.test, "crash_rate"),
+                num(&r.best_eval, "mean_return"),
+                r.train_seconds,
+                r.total_seconds
+            );
+        }
+        let mean_rate = |key: &str| {
+            let (m, se) = mean_with_se(results, key);
+            format!("{m:.3} ± {se:.3}")
+        };
         let _ = writeln!(
-            md,
-            "| {} | {} | {:.2} ± {:.2} | {} | {} | {} | {:.2} | {:.0} | {:.0} |",
-            i + 1,
-            r.seed,
-            num(&r.test, "mean_return"),
-            num(&r.test, "mean_return_se"),
-            rate(&r.test, "success_rate"),
-            rate(&r.test, "success_without_crash_rate"),
-            rate(&r.test, "crash_rate"),
-            num(&r.best_eval, "mean_return"),
-            r.train_seconds,
-            r.total_seconds
-        );
-    }
-    let mean_rate = |key: &str| {
-        let (m, se) = mean_with_se(&results, key);
-        format!("{m:.3} ± {se:.3}")
-    };
-    let _ = writeln!(
         md,
         "| **mean** | | **{end_mean:.2}** (± {end_std:.2} std over runs) | {} | {} | {} | {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
         mean_rate("success_rate"),
         mean_rate("success_without_crash_rate"),
         mean_rate("crash_rate"),
     );
-    if !baseline.is_null() {
-        let _ = writeln!(
-            md,
-            "| baseline `{}` | same test seeds | {:.2} ± {:.2} | {} | {} | {} | | | |",
-            baseline["policy"].as_str().unwrap_or("?"),
-            num(&baseline, "mean_return"),
-            num(&baseline, "mean_return_se"),
-            rate(&baseline, "success_rate"),
-            rate(&baseline, "success_without_crash_rate"),
-            rate(&baseline, "crash_rate"),
-        );
-        let _ = writeln!(
-            md,
-            "\nAgainst the baseline (runs' mean − baseline, ± se; beyond 2 se?):\n"
-        );
-        for (key, c) in report["against_baseline"].as_object().into_iter().flatten() {
+        if !baseline.is_null() {
             let _ = writeln!(
                 md,
-                "- {key}: {:+.3} ± {:.3} — {}",
-                num(c, "difference"),
-                num(c, "difference_se"),
-                if c["beyond_2se"] == true {
-                    "beyond 2 se"
-                } else {
-                    "within 2 se"
-                }
+                "| baseline `{}` | same test seeds | {:.2} ± {:.2} | {} | {} | {} | | | |",
+                baseline["policy"].as_str().unwrap_or("?"),
+                num(baseline, "mean_return"),
+                num(baseline, "mean_return_se"),
+                rate(baseline, "success_rate"),
+                rate(baseline, "success_without_crash_rate"),
+                rate(baseline, "crash_rate"),
             );
+            let _ = writeln!(
+                md,
+                "\nAgainst the baseline (runs' mean − baseline, ± se; beyond 2 se?):\n"
+            );
+            for (key, c) in report["against_baseline"].as_object().into_iter().flatten() {
+                let _ = writeln!(
+                    md,
+                    "- {key}: {:+.3} ± {:.3} — {}",
+                    num(c, "difference"),
+                    num(c, "difference_se"),
+                    if c["beyond_2se"] == true {
+                        "beyond 2 se"
+                    } else {
+                        "within 2 se"
+                    }
+                );
+            }
         }
+        md
     }
-    std::fs::write(out.join("results.md"), &md)?;
-
-    let mut csv = String::from("run,seed,episode,return\n");
-    for (i, r) in results.iter().enumerate() {
-        for (e, ret) in r.episodes.iter().enumerate() {
-            let _ = writeln!(csv, "{},{},{},{ret}", i + 1, r.seed, e + 1);
-        }
-    }
-    std::fs::write(out.join("curves.csv"), csv)?;
-    crate::summary::plot_script(
-        "plot_experiment.py",
-        &[out.join("curves.csv"), out.join("learning_curve.png")],
-        &format!("{name} ({} runs)", opts.runs),
-    );
-    print!("{md}");
-    eprintln!("experiment folder: {}", out.display());
-    Ok(report)
 }

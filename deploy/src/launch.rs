@@ -8,8 +8,10 @@
 use crate::progress::Progress;
 use crate::summary;
 use anyhow::{anyhow, bail, Context, Result};
-use shmrl_proto::channels::{latest, RunNode};
+use iceoryx2::port::subscriber::Subscriber;
+use shmrl_proto::channels::{latest, Ipc, RunNode};
 use shmrl_proto::shape::RunShape;
+use shmrl_proto::wire::{EpisodeRecord, LearnerStatus, ReplayStats};
 use shmrl_proto::Topology;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -204,203 +206,276 @@ pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, Run
     Ok((topology, shape))
 }
 
-pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
-    let started = Instant::now();
-    let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
-    let (obs_dim, act_dim) = (shape.obs_dim, shape.action_dim);
-    let run_id = opts.run_id.clone().unwrap_or_else(|| {
-        format!(
-            "{}-s{}-{}",
-            topology.run.name,
-            topology.run.seed,
-            timestamp()
-        )
-    });
-    let run_dir = opts.runs_dir.join(&run_id);
-    let logs = run_dir.join("logs");
-    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-    let resolved = run_dir.join("topology.toml");
-    std::fs::write(&resolved, toml::to_string(&topology)?)
-        .with_context(|| format!("writing {}", resolved.display()))?;
-    let shape_path = run_dir.join("shape.json");
-    shape
-        .save(&shape_path)
-        .with_context(|| format!("writing {}", shape_path.display()))?;
-    let spec = topology.run_spec(obs_dim, act_dim);
-    tracing::info!("run {run_id}: {}", spec.describe());
+/// The channels the launcher watches: readiness, progress and the episode stream.
+struct Watch {
+    node: RunNode,
+    replay_stats: Subscriber<Ipc, ReplayStats, ()>,
+    learner_status: Subscriber<Ipc, LearnerStatus, ()>,
+    episodes: Subscriber<Ipc, EpisodeRecord, ()>,
+}
 
-    let node = RunNode::create(&run_id, "launcher")?;
-    let replay_stats = node
-        .replay_stats()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
-    let learner_status = node
-        .learner_status()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("learner status subscriber: {e:?}"))?;
-    let episodes = node
-        .episodes()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("episode subscriber: {e:?}"))?;
-
-    let common = |extra: &[String]| -> Vec<String> {
-        let mut a = vec![
-            "--run-id".to_string(),
-            run_id.clone(),
-            "--topology".to_string(),
-            resolved.display().to_string(),
-            "--run-dir".to_string(),
-            run_dir.display().to_string(),
-            "--shape".to_string(),
-            shape_path.display().to_string(),
-        ];
-        a.extend_from_slice(extra);
-        a
-    };
-    let bin = |name: &str| opts.bin_dir.join(name);
-
-    let mut replay = Proc::spawn(
-        "replay-server",
-        &bin("replay-server"),
-        common(&[]),
-        topology.replay.cpu,
-        logs.join("replay-server.log"),
-    )?;
-    // The replay server publishes its statistics once it is subscribed and ready.
-    let waited = Instant::now();
-    loop {
-        if latest(&replay_stats).is_some() {
-            break;
-        }
-        if let Some(status) = replay.poll() {
-            bail!(
-                "replay-server exited during start-up ({status}):\n{}",
-                replay.log_tail()
-            );
-        }
-        if waited.elapsed() > Duration::from_secs(60) || !node.wait(Duration::from_millis(5)) {
-            replay.stop(Duration::from_secs(5));
-            bail!(
-                "replay-server not ready within 60 s:\n{}",
-                replay.log_tail()
-            );
-        }
-    }
-    let mut learner = Proc::spawn(
-        "learner",
-        &bin("learner"),
-        common(&[]),
-        topology.learner.cpu,
-        logs.join("learner.log"),
-    )?;
-    let mut actors = Vec::new();
-    for i in 0..topology.actors.count {
-        let mut extra = vec!["--index".to_string(), i.to_string()];
-        for (idx, args) in &opts.actor_extra_args {
-            if *idx == i {
-                extra.extend(args.iter().cloned());
-            }
-        }
-        let cpus = &topology.actors.cpus;
-        let cpu = (!cpus.is_empty()).then(|| cpus[i % cpus.len()]);
-        actors.push(Proc::spawn(
-            &format!("actor-{i}"),
-            &bin("actor"),
-            common(&extra),
-            cpu,
-            logs.join(format!("actor-{i}.log")),
-        )?);
+impl Watch {
+    fn connect(run_id: &str) -> Result<Watch> {
+        let node = RunNode::create(run_id, "launcher")?;
+        let replay_stats = node
+            .replay_stats()?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+        let learner_status = node
+            .learner_status()?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("learner status subscriber: {e:?}"))?;
+        let episodes = node
+            .episodes()?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("episode subscriber: {e:?}"))?;
+        Ok(Watch {
+            node,
+            replay_stats,
+            learner_status,
+            episodes,
+        })
     }
 
-    let mut progress = Progress::new(&topology, opts.show_progress);
-    let mut failure: Option<String> = None;
-    let mut interrupted = false;
-    loop {
-        if !node.wait(Duration::from_millis(50)) {
-            interrupted = true;
-            progress.note("Ctrl-C: stopping the run cleanly (learner, actors, replay server)");
-            break;
-        }
-        while let Ok(Some(ep)) = episodes.receive() {
+    /// Hands what arrived to the progress line.
+    fn report_to(&self, progress: &mut Progress) {
+        while let Ok(Some(ep)) = self.episodes.receive() {
             progress.episode(ep.payload());
         }
-        if let Some(s) = latest(&replay_stats) {
+        if let Some(s) = latest(&self.replay_stats) {
             progress.replay(&s);
         }
-        if let Some(s) = latest(&learner_status) {
+        if let Some(s) = latest(&self.learner_status) {
             progress.learner(&s);
         }
         progress.tick();
-        if let Some(status) = learner.poll() {
-            if !status.success() {
-                failure = Some(format!(
-                    "learner failed ({status}):\n{}",
-                    learner.log_tail()
-                ));
+    }
+}
+
+/// The run's folder, its resolved topology and shape, and the arguments every process gets.
+struct RunFolder {
+    run_id: String,
+    dir: PathBuf,
+    logs: PathBuf,
+    common_args: Vec<String>,
+}
+
+impl RunFolder {
+    fn create(opts: &LaunchOptions, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
+        let run_id = opts.run_id.clone().unwrap_or_else(|| {
+            format!(
+                "{}-s{}-{}",
+                topology.run.name,
+                topology.run.seed,
+                timestamp()
+            )
+        });
+        let dir = opts.runs_dir.join(&run_id);
+        let logs = dir.join("logs");
+        std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+        let resolved = dir.join("topology.toml");
+        std::fs::write(&resolved, toml::to_string(topology)?)
+            .with_context(|| format!("writing {}", resolved.display()))?;
+        let shape_path = dir.join("shape.json");
+        shape
+            .save(&shape_path)
+            .with_context(|| format!("writing {}", shape_path.display()))?;
+        let common_args = [
+            "--run-id",
+            &run_id,
+            "--topology",
+            &resolved.display().to_string(),
+            "--run-dir",
+            &dir.display().to_string(),
+            "--shape",
+            &shape_path.display().to_string(),
+        ]
+        .map(String::from)
+        .to_vec();
+        Ok(RunFolder {
+            run_id,
+            dir,
+            logs,
+            common_args,
+        })
+    }
+
+    fn spawn(
+        &self,
+        opts: &LaunchOptions,
+        role: &str,
+        binary: &str,
+        extra: &[String],
+        cpu: Option<usize>,
+    ) -> Result<Proc> {
+        let args = [self.common_args.as_slice(), extra].concat();
+        Proc::spawn(
+            role,
+            &opts.bin_dir.join(binary),
+            args,
+            cpu,
+            self.logs.join(format!("{role}.log")),
+        )
+    }
+}
+
+/// The run's processes.
+struct Fleet {
+    replay: Proc,
+    learner: Proc,
+    actors: Vec<Proc>,
+}
+
+impl Fleet {
+    /// The replay server first (until it publishes its statistics, i.e. is subscribed and
+    /// ready), then the learner and the actors.
+    fn start(
+        opts: &LaunchOptions,
+        folder: &RunFolder,
+        topology: &Topology,
+        watch: &Watch,
+    ) -> Result<Fleet> {
+        let mut replay = folder.spawn(
+            opts,
+            "replay-server",
+            "replay-server",
+            &[],
+            topology.replay.cpu,
+        )?;
+        let waited = Instant::now();
+        while latest(&watch.replay_stats).is_none() {
+            if let Some(status) = replay.poll() {
+                bail!(
+                    "replay-server exited during start-up ({status}):\n{}",
+                    replay.log_tail()
+                );
             }
-            break;
+            if waited.elapsed() > Duration::from_secs(60)
+                || !watch.node.wait(Duration::from_millis(5))
+            {
+                replay.stop(Duration::from_secs(5));
+                bail!(
+                    "replay-server not ready within 60 s:\n{}",
+                    replay.log_tail()
+                );
+            }
         }
-        if let Some(status) = replay.poll() {
-            failure = Some(format!(
-                "replay-server failed ({status}):\n{}",
-                replay.log_tail()
-            ));
-            break;
-        }
-        for actor in actors.iter_mut() {
-            if let Some(status) = actor.poll() {
-                if actor.restarts < MAX_ACTOR_RESTARTS {
-                    progress.note(&format!(
-                        "{} exited ({status}); restarting it ({} of {MAX_ACTOR_RESTARTS})",
-                        actor.role,
-                        actor.restarts + 1
-                    ));
-                    actor.restart()?;
-                } else if failure.is_none() {
-                    failure = Some(format!(
-                        "{} failed {} times; last ({status}):\n{}",
-                        actor.role,
-                        actor.restarts + 1,
-                        actor.log_tail()
-                    ));
+        let learner = folder.spawn(opts, "learner", "learner", &[], topology.learner.cpu)?;
+        let mut actors = Vec::new();
+        for i in 0..topology.actors.count {
+            let mut extra = vec!["--index".to_string(), i.to_string()];
+            for (idx, args) in &opts.actor_extra_args {
+                if *idx == i {
+                    extra.extend(args.iter().cloned());
                 }
             }
+            let cpus = &topology.actors.cpus;
+            let cpu = (!cpus.is_empty()).then(|| cpus[i % cpus.len()]);
+            actors.push(folder.spawn(opts, &format!("actor-{i}"), "actor", &extra, cpu)?);
         }
-        if failure.is_some() {
-            break;
-        }
+        Ok(Fleet {
+            replay,
+            learner,
+            actors,
+        })
     }
+
+    /// One look at every process: None while the run goes on, Some(failure or None) once it
+    /// ends. An actor that exits is restarted up to MAX_ACTOR_RESTARTS times.
+    fn check(&mut self, progress: &mut Progress) -> Result<Option<Option<String>>> {
+        if let Some(status) = self.learner.poll() {
+            return Ok(Some((!status.success()).then(|| {
+                format!("learner failed ({status}):\n{}", self.learner.log_tail())
+            })));
+        }
+        if let Some(status) = self.replay.poll() {
+            return Ok(Some(Some(format!(
+                "replay-server failed ({status}):\n{}",
+                self.replay.log_tail()
+            ))));
+        }
+        for actor in self.actors.iter_mut() {
+            let Some(status) = actor.poll() else {
+                continue;
+            };
+            if actor.restarts >= MAX_ACTOR_RESTARTS {
+                return Ok(Some(Some(format!(
+                    "{} failed {} times; last ({status}):\n{}",
+                    actor.role,
+                    actor.restarts + 1,
+                    actor.log_tail()
+                ))));
+            }
+            progress.note(&format!(
+                "{} exited ({status}); restarting it ({} of {MAX_ACTOR_RESTARTS})",
+                actor.role,
+                actor.restarts + 1
+            ));
+            actor.restart()?;
+        }
+        Ok(None)
+    }
+
+    /// Stops the learner first (it writes the last checkpoint), then the actors, then the
+    /// replay server; returns the first failure among `failure` and their exits.
+    fn stop(&mut self, mut failure: Option<String>) -> Option<String> {
+        let learner_status = self.learner.stop(Duration::from_secs(120));
+        for actor in self.actors.iter_mut() {
+            actor.signal(libc::SIGINT);
+        }
+        for actor in self.actors.iter_mut() {
+            actor.stop(Duration::from_secs(20));
+        }
+        let replay_status = self.replay.stop(Duration::from_secs(20));
+        if failure.is_none() && !learner_status.success() {
+            failure = Some(format!(
+                "learner failed ({learner_status}):\n{}",
+                self.learner.log_tail()
+            ));
+        }
+        if failure.is_none() && !replay_status.success() {
+            failure = Some(format!(
+                "replay-server failed ({replay_status}):\n{}",
+                self.replay.log_tail()
+            ));
+        }
+        failure
+    }
+}
+
+pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
+    let started = Instant::now();
+    let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
+    let folder = RunFolder::create(&opts, &topology, &shape)?;
+    let spec = topology.run_spec(shape.obs_dim, shape.action_dim);
+    tracing::info!("run {}: {}", folder.run_id, spec.describe());
+    let watch = Watch::connect(&folder.run_id)?;
+    let mut fleet = Fleet::start(&opts, &folder, &topology, &watch)?;
+
+    let mut progress = Progress::new(&topology, opts.show_progress);
+    let mut interrupted = false;
+    let failure = loop {
+        if !watch.node.wait(Duration::from_millis(50)) {
+            interrupted = true;
+            progress.note("Ctrl-C: stopping the run cleanly (learner, actors, replay server)");
+            break None;
+        }
+        watch.report_to(&mut progress);
+        if let Some(failure) = fleet.check(&mut progress)? {
+            break failure;
+        }
+    };
     progress.finish();
-
-    let learner_status = learner.stop(Duration::from_secs(120));
-    for actor in actors.iter_mut() {
-        actor.signal(libc::SIGINT);
-    }
-    for actor in actors.iter_mut() {
-        actor.stop(Duration::from_secs(20));
-    }
-    let replay_status = replay.stop(Duration::from_secs(20));
+    let failure = fleet.stop(failure);
     let train_end = Instant::now();
-    if failure.is_none() && !learner_status.success() {
-        failure = Some(format!(
-            "learner failed ({learner_status}):\n{}",
-            learner.log_tail()
-        ));
-    }
-    if !replay_status.success() && failure.is_none() {
-        failure = Some(format!(
-            "replay-server failed ({replay_status}):\n{}",
-            replay.log_tail()
-        ));
-    }
 
-    let restarts: Vec<u32> = actors.iter().map(|a| a.restarts).collect();
+    let restarts: Vec<u32> = fleet.actors.iter().map(|a| a.restarts).collect();
     let summary = summary::write(&summary::SummaryInput {
-        run_id: &run_id,
-        run_dir: &run_dir,
+        run_id: &folder.run_id,
+        run_dir: &folder.dir,
         topology: &topology,
         restarts: &restarts,
         interrupted,
@@ -411,9 +486,13 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     })?;
     if let Some(f) = failure {
         bail!(
-            "run {run_id} failed: {f}\n(summary: {})",
-            run_dir.join("summary.json").display()
+            "run {} failed: {f}\n(summary: {})",
+            folder.run_id,
+            folder.dir.join("summary.json").display()
         );
     }
-    Ok(RunOutcome { run_dir, summary })
+    Ok(RunOutcome {
+        run_dir: folder.dir,
+        summary,
+    })
 }

@@ -1075,38 +1075,12 @@ fn run_fleet(
 
     // Stop the publishers first (they wait for the replay server to confirm every chunk), then
     // the replay server (which writes replay.json).
-    for (_, c) in procs.children.iter().filter(|(n, _)| names.contains(n)) {
-        // SAFETY: plain kill(2) on our own child's pid.
-        unsafe { libc::kill(c.id() as i32, libc::SIGINT) };
-    }
-    let mut published = 0u64;
-    let mut acknowledged = true;
-    let mut failures = Vec::new();
-    for (i, pname) in names.iter().enumerate() {
-        let status = procs.wait(pname, Duration::from_secs(20))?;
-        if !status.success() {
-            // reported, not fatal: the window's rate is still measured; the loss count is not
-            let log = std::fs::read_to_string(procs.log_path(pname)).unwrap_or_default();
-            let why = log
-                .lines()
-                .find(|l| l.starts_with("Error:"))
-                .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
-                .unwrap_or("(empty log)");
-            failures.push(format!("{pname} exited with {status} on SIGINT: {why}"));
-            acknowledged = false;
-            continue;
-        }
-        let path = dir.join(format!("actor-{i}.json"));
-        let v: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?,
-        )?;
-        published += num(&v, "published")? as u64;
-        acknowledged &= v
-            .get("acknowledged")
-            .and_then(|a| a.as_bool())
-            .unwrap_or(false);
-    }
+    let publishers = stop_publishers(&mut procs, &names, &dir)?;
+    let (published, acknowledged, failures) = (
+        publishers.published,
+        publishers.acknowledged,
+        publishers.failures,
+    );
     let status = procs.stop("replay-server", Duration::from_secs(20))?;
     if !status.success() {
         bail!(
@@ -1114,20 +1088,7 @@ fn run_fleet(
             procs.tail("replay-server")
         );
     }
-    let path = dir.join("replay.json");
-    let v: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
-    )?;
-    let (mut received, mut refused, mut gap_chunks) = (0u64, 0u64, 0u64);
-    for a in v
-        .get("actors")
-        .and_then(|a| a.as_array())
-        .ok_or_else(|| anyhow!("{}: no actors list", path.display()))?
-    {
-        received += num(a, "received")? as u64;
-        refused += num(a, "refused")? as u64;
-        gap_chunks += num(a, "gap_chunks")? as u64;
-    }
+    let (received, refused, gap_chunks) = replay_totals(&dir.join("replay.json"))?;
     Ok(FleetOutcome {
         rate,
         window_s,
@@ -1142,6 +1103,72 @@ fn run_fleet(
         failures,
         window_counts,
     })
+}
+
+/// What the publishers of a fleet reported once stopped.
+struct PublisherTotals {
+    published: u64,
+    acknowledged: bool,
+    failures: Vec<String>,
+}
+
+/// SIGINT to every publisher, then their reports (`actor-<i>.json` in `dir`). A publisher that
+/// failed is reported, not fatal: the window's rate is still measured; the loss count is not.
+fn stop_publishers(procs: &mut Procs, names: &[String], dir: &Path) -> Result<PublisherTotals> {
+    for (_, c) in procs.children.iter().filter(|(n, _)| names.contains(n)) {
+        // SAFETY: plain kill(2) on our own child's pid.
+        unsafe { libc::kill(c.id() as i32, libc::SIGINT) };
+    }
+    let mut totals = PublisherTotals {
+        published: 0,
+        acknowledged: true,
+        failures: Vec::new(),
+    };
+    for (i, pname) in names.iter().enumerate() {
+        let status = procs.wait(pname, Duration::from_secs(20))?;
+        if !status.success() {
+            let log = std::fs::read_to_string(procs.log_path(pname)).unwrap_or_default();
+            let why = log
+                .lines()
+                .find(|l| l.starts_with("Error:"))
+                .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
+                .unwrap_or("(empty log)");
+            totals
+                .failures
+                .push(format!("{pname} exited with {status} on SIGINT: {why}"));
+            totals.acknowledged = false;
+            continue;
+        }
+        let path = dir.join(format!("actor-{i}.json"));
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?,
+        )?;
+        totals.published += num(&v, "published")? as u64;
+        totals.acknowledged &= v
+            .get("acknowledged")
+            .and_then(|a| a.as_bool())
+            .unwrap_or(false);
+    }
+    Ok(totals)
+}
+
+/// Received, refused and gap-chunk totals over the actors of a replay report.
+fn replay_totals(path: &Path) -> Result<(u64, u64, u64)> {
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+    )?;
+    let (mut received, mut refused, mut gap_chunks) = (0u64, 0u64, 0u64);
+    for a in v
+        .get("actors")
+        .and_then(|a| a.as_array())
+        .ok_or_else(|| anyhow!("{}: no actors list", path.display()))?
+    {
+        received += num(a, "received")? as u64;
+        refused += num(a, "refused")? as u64;
+        gap_chunks += num(a, "gap_chunks")? as u64;
+    }
+    Ok((received, refused, gap_chunks))
 }
 
 fn fleet_note(report: &mut Report, stage: &str, f: &FleetOutcome) {

@@ -11,13 +11,13 @@ use crate::env_loop::{EnvLoop, EpisodeEnd, StepSink};
 use crate::pacer::Pacer;
 use crate::transition_publisher::TransitionPublisher;
 use crate::variable_client::VariableClient;
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
-use serde::Serialize;
 use shmrl_envs::Step;
 use shmrl_proto::channels::{Ipc, RunNode};
 use shmrl_proto::rate::RateLimit;
+pub use shmrl_proto::reports::ActorReport;
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::wire::{EpisodeRecord, RowLayout, MAX_ACTORS};
 use shmrl_proto::Topology;
@@ -39,20 +39,6 @@ pub struct ActorArgs {
     pub run_dir: Option<PathBuf>,
     /// Fault injection for tests: every Nth chunk carries a NaN reward.
     pub inject_nan_every: u64,
-}
-
-#[derive(Debug, Default, Serialize)]
-pub struct ActorReport {
-    pub id: usize,
-    pub published_chunks: u64,
-    pub published: u64,
-    pub nan_chunks_injected: u64,
-    pub env_steps: u64,
-    pub episodes: u64,
-    pub weight_version: u64,
-    pub weight_updates: u64,
-    /// Whether the replay server confirmed every chunk before the actor exited.
-    pub acknowledged: bool,
 }
 
 /// Rows through the adder into chunks of `chunk_size` rows; finished episodes as records.
@@ -249,9 +235,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         acknowledged,
     };
     if let Some(dir) = &args.run_dir {
-        let path = dir.join(format!("actor-{index}.json"));
-        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+        shmrl_proto::reports::write(&dir.join(format!("actor-{index}.json")), &report)?;
     }
     Ok(report)
 }

@@ -1155,20 +1155,11 @@ fn stop_publishers(procs: &mut Procs, names: &[String], dir: &Path) -> Result<Pu
 
 /// Received, refused and gap-chunk totals over the actors of a replay report.
 fn replay_totals(path: &Path) -> Result<(u64, u64, u64)> {
-    let v: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
-    )?;
-    let (mut received, mut refused, mut gap_chunks) = (0u64, 0u64, 0u64);
-    for a in v
-        .get("actors")
-        .and_then(|a| a.as_array())
-        .ok_or_else(|| anyhow!("{}: no actors list", path.display()))?
-    {
-        received += num(a, "received")? as u64;
-        refused += num(a, "refused")? as u64;
-        gap_chunks += num(a, "gap_chunks")? as u64;
-    }
-    Ok((received, refused, gap_chunks))
+    let report: shmrl_proto::reports::ServerReport = shmrl_proto::reports::read(path)?
+        .ok_or_else(|| anyhow!("{}: the replay server wrote no report", path.display()))?;
+    Ok(report.actors.iter().fold((0, 0, 0), |(r, f, g), a| {
+        (r + a.received, f + a.refused, g + a.gap_chunks)
+    }))
 }
 
 fn fleet_note(report: &mut Report, stage: &str, f: &FleetOutcome) {

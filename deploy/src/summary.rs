@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use shmrl_actor::eval::{eval_seeds, evaluate};
 use shmrl_actor::policy::load_checkpoint;
+use shmrl_proto::reports::{self, ActorIngest, ActorReport, LearnerReport, ServerReport};
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;
 use std::path::Path;
@@ -32,44 +33,57 @@ fn u(v: &Value, key: &str) -> u64 {
     v.get(key).and_then(Value::as_u64).unwrap_or(0)
 }
 
+/// One actor's line: its own counts beside what the replay server took from it. Where a report
+/// is missing (its process never wrote it), the counts it would give are null and so is `lost`.
+fn reconcile_actor(
+    id: usize,
+    report: Option<&ActorReport>,
+    ingest: Option<&ActorIngest>,
+    restarts: u32,
+) -> Value {
+    let lost = match (report, ingest) {
+        (Some(r), Some(g)) => json!(r.published as i64 - g.received as i64 - g.refused as i64),
+        _ => Value::Null,
+    };
+    let missing: Vec<&str> = [
+        report.is_none().then_some("actor report"),
+        ingest.is_none().then_some("replay server's count"),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    json!({
+        "id": id,
+        "published": report.map(|r| r.published),
+        "received": ingest.map(|g| g.received),
+        "refused": ingest.map(|g| g.refused),
+        "lost": lost,
+        "restarts": restarts,
+        "published_chunks": report.map(|r| r.published_chunks),
+        "gap_chunks": ingest.map(|g| g.gap_chunks),
+        "episodes": report.map(|r| r.episodes),
+        "weight_version": report.map(|r| r.weight_version),
+        "weight_updates": report.map(|r| r.weight_updates),
+        "acknowledged": report.is_some_and(|r| r.acknowledged),
+        "missing": missing,
+    })
+}
+
 pub fn write(input: &SummaryInput) -> Result<Value> {
     let dir = input.run_dir;
     let topo = input.topology;
-    let learner = read_json(&dir.join("learner.json")).unwrap_or(Value::Null);
-    let replay = read_json(&dir.join("replay.json")).unwrap_or(Value::Null);
-    let empty = Vec::new();
-    let replay_actors = replay
-        .get("actors")
-        .and_then(Value::as_array)
-        .unwrap_or(&empty);
-
+    let learner: Option<LearnerReport> = reports::read(&dir.join("learner.json"))?;
+    let replay: Option<ServerReport> = reports::read(&dir.join("replay.json"))?;
     let mut actors = Vec::new();
     let mut env_steps = 0u64;
     for i in 0..topo.actors.count {
-        let report = read_json(&dir.join(format!("actor-{i}.json"))).unwrap_or(Value::Null);
-        let ingest = replay_actors
-            .iter()
-            .find(|a| u(a, "id") == i as u64)
-            .cloned()
-            .unwrap_or(Value::Null);
-        let published = u(&report, "published");
-        let received = u(&ingest, "received");
-        let refused = u(&ingest, "refused");
-        env_steps += u(&report, "env_steps");
-        actors.push(json!({
-            "id": i,
-            "published": published,
-            "received": received,
-            "refused": refused,
-            "lost": published as i64 - received as i64 - refused as i64,
-            "restarts": input.restarts.get(i).copied().unwrap_or(0),
-            "published_chunks": u(&report, "published_chunks"),
-            "gap_chunks": u(&ingest, "gap_chunks"),
-            "episodes": u(&report, "episodes"),
-            "weight_version": u(&report, "weight_version"),
-            "weight_updates": u(&report, "weight_updates"),
-            "acknowledged": report.get("acknowledged").cloned().unwrap_or(Value::Bool(false)),
-        }));
+        let report: Option<ActorReport> = reports::read(&dir.join(format!("actor-{i}.json")))?;
+        let ingest = replay
+            .as_ref()
+            .and_then(|r| r.actors.iter().find(|a| a.id == i));
+        env_steps += report.as_ref().map_or(0, |r| r.env_steps);
+        let restarts = input.restarts.get(i).copied().unwrap_or(0);
+        actors.push(reconcile_actor(i, report.as_ref(), ingest, restarts));
     }
 
     let best = dir.join("checkpoints").join("best");
@@ -106,7 +120,7 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         None => Value::Null,
     };
 
-    let learner_stop = learner.get("stop_reason").and_then(Value::as_str);
+    let learner_stop = learner.as_ref().map(|l| l.stop_reason.as_str());
     // Only a budget in env steps or updates is a finished run; the wall-clock cap is a safety
     // stop, and a run it ended is reported as short of its budget.
     let budget_reached = input.failure.is_none()
@@ -116,10 +130,8 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
     let stop_reason = match (input.failure, input.interrupted) {
         (Some(f), _) => format!("failed: {}", f.lines().next().unwrap_or(f)),
         (None, true) => "interrupted (Ctrl-C)".to_string(),
-        (None, false) => learner
-            .get("stop_reason")
-            .and_then(Value::as_str)
-            .unwrap_or("unknown")
+        (None, false) => learner_stop
+            .unwrap_or("unknown (no learner report)")
             .to_string(),
     };
     let summary = json!({
@@ -128,23 +140,23 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         "algorithm": topo.algorithm.name(),
         "seed": topo.run.seed,
         "env_steps": env_steps,
-        "learner_updates": u(&learner, "updates"),
+        "learner_updates": learner.as_ref().map(|l| l.updates),
         "wall_seconds": input.started.elapsed().as_secs_f64(),
         "train_seconds": input.train_seconds,
         "stop_reason": stop_reason,
         "budget_reached": budget_reached,
         "actors": actors,
-        "replay": {
-            "total_inserted": u(&replay, "total_inserted"),
-            "buffer_len": u(&replay, "buffer_len"),
-            "batches_served": u(&replay, "batches_served"),
-            "refused_wrong_spec": u(&replay, "refused_wrong_spec"),
-            "sampler": replay.get("sampler").cloned().unwrap_or(Value::Null),
-            "priority_updates": replay.get("priority_updates").cloned().unwrap_or(Value::Null),
-        },
+        "replay": replay.as_ref().map(|r| json!({
+            "total_inserted": r.total_inserted,
+            "buffer_len": r.buffer_len,
+            "batches_served": r.batches_served,
+            "refused_wrong_spec": r.refused_wrong_spec,
+            "sampler": r.sampler,
+            "priority_updates": r.priority_updates,
+        })),
         "eval": eval,
         "eval_last": eval_last,
-        "best_training_eval": learner.get("best").cloned().unwrap_or(Value::Null),
+        "best_training_eval": learner.as_ref().and_then(|l| l.best.clone()),
     });
     let path = dir.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?)

@@ -6,19 +6,9 @@
 use crate::algorithms::Algorithm;
 use crate::checkpoint;
 use anyhow::{Context, Result};
-use serde::Serialize;
 use serde_json::{Map, Value};
+pub use shmrl_proto::reports::EvalPoint;
 use std::path::{Path, PathBuf};
-
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalPoint {
-    pub updates: u64,
-    pub env_steps: u64,
-    pub wall_s: f64,
-    pub success_rate: f64,
-    pub mean_return: f64,
-    pub mean_length: f64,
-}
 
 pub struct Checkpointer {
     dir: PathBuf,

@@ -11,19 +11,18 @@
 use crate::algorithms::{build, Algorithm};
 use crate::batch_stream::{BatchStream, BatchStreamConfig, ReceivedBatch};
 use crate::checkpointer::Checkpointer;
-pub use crate::checkpointer::EvalPoint;
 use crate::evaluator::{EvalJob, EvalResult, Evaluator};
 use crate::metrics::Metrics;
 use crate::priority_sink::PrioritySink;
 use crate::telemetry::{priorities_received, EvalSummary, Telemetry};
 use crate::variable_source::VariableSource;
 use anyhow::{anyhow, bail, Context, Result};
-use serde::Serialize;
 use shmrl_actor::eval::eval_seeds;
 use shmrl_actor::policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
+pub use shmrl_proto::reports::{EvalPoint, LearnerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::wire::{LearnerStatus, RowLayout};
@@ -37,24 +36,6 @@ pub struct LearnerArgs {
     /// The launcher's run shape, checked against the learner's env (None: not checked).
     pub shape: Option<RunShape>,
     pub run_dir: PathBuf,
-}
-
-#[derive(Debug, Serialize)]
-pub struct LearnerReport {
-    pub updates: u64,
-    pub env_steps: u64,
-    pub train_seconds: f64,
-    pub updates_per_second: f64,
-    pub stop_reason: String,
-    pub weight_version: u64,
-    pub evals: Vec<EvalPoint>,
-    pub best: Option<EvalPoint>,
-    pub batches_refused: u64,
-    /// Prioritized replay: priority entries (one per trained batch row) and messages sent, and
-    /// whether the replay server had counted them all before the learner left.
-    pub priority_updates_sent: u64,
-    pub priority_messages_sent: u64,
-    pub priorities_acknowledged: bool,
 }
 
 fn device(name: &str) -> Result<tch::Device> {
@@ -489,8 +470,6 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
         priority_messages_sent: messages,
         priorities_acknowledged,
     };
-    let path = args.run_dir.join("learner.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-        .with_context(|| format!("writing {}", path.display()))?;
+    shmrl_proto::reports::write(&args.run_dir.join("learner.json"), &report)?;
     Ok(report)
 }

@@ -6,6 +6,7 @@ pub mod config;
 pub mod layout;
 pub mod process;
 pub mod rate;
+pub mod reports;
 pub mod shape;
 pub mod spec;
 pub mod wire;

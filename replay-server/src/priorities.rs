@@ -7,6 +7,7 @@
 
 use crate::buffer::RingBuffer;
 use crate::sampler::Sampler;
+pub use shmrl_proto::reports::PriorityCounts;
 use shmrl_proto::wire::{PrioritiesHeader, PriorityUpdate};
 use std::collections::HashSet;
 
@@ -26,23 +27,6 @@ pub enum MessageRefusal {
         count: u32,
         entries: usize,
     },
-}
-
-/// Counts of entries (one per batch row) and of messages.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-pub struct PriorityCounts {
-    pub applied: u64,
-    pub stale: u64,
-    pub refused: u64,
-    pub messages: u64,
-    pub messages_refused: u64,
-}
-
-impl PriorityCounts {
-    /// Entries received, whatever became of them.
-    pub fn received(&self) -> u64 {
-        self.applied + self.stale + self.refused
-    }
 }
 
 pub struct PriorityIngest {

@@ -13,11 +13,11 @@ use crate::buffer::RingBuffer;
 use crate::ingest::Ingest;
 use crate::intake::{PriorityIntake, Store, TransitionIntake};
 use crate::priorities::{PriorityCounts, PriorityIngest};
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, Result};
 use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
-use serde::Serialize;
 use shmrl_proto::channels::{Ipc, RunNode};
+pub use shmrl_proto::reports::{ActorIngest, ServerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::{derive_seed, spec_text};
 use shmrl_proto::wire::{ReplayStats, MAX_ACTORS};
@@ -31,33 +31,6 @@ pub struct ServerArgs {
     pub shape: RunShape,
     /// Where `replay.json` goes at exit.
     pub run_dir: Option<PathBuf>,
-}
-
-#[derive(Debug, Serialize)]
-pub struct ActorIngest {
-    pub id: usize,
-    pub received_chunks: u64,
-    pub received: u64,
-    pub refused_chunks: u64,
-    pub refused: u64,
-    pub gap_chunks: u64,
-}
-
-#[derive(Debug, Serialize)]
-pub struct ServerReport {
-    pub buffer_len: usize,
-    pub capacity: usize,
-    pub total_inserted: u64,
-    pub batches_served: u64,
-    pub refused_wrong_spec: u64,
-    pub refused_requests: u64,
-    /// "uniform" or "prioritized", and β of the next batch (prioritized only).
-    pub sampler: String,
-    pub beta: Option<f64>,
-    /// Priority updates received from the learner (entries and messages); applied + stale +
-    /// refused entries add up to what it sent.
-    pub priority_updates: PriorityCounts,
-    pub actors: Vec<ActorIngest>,
 }
 
 const STATS_PERIOD: Duration = Duration::from_millis(2);
@@ -245,9 +218,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     server.publish_stats();
     let report = server.report(&args.topology);
     if let Some(dir) = &args.run_dir {
-        let path = dir.join("replay.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+        shmrl_proto::reports::write(&dir.join("replay.json"), &report)?;
     }
     Ok(report)
 }

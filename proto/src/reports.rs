@@ -1,0 +1,167 @@
+//! What each process writes into the run folder at exit (`actor-<i>.json`, `replay.json`,
+//! `learner.json`), as one set of types for the writer and every reader: a report that lacks
+//! a field is an error naming the file and the field, never a silent 0.
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Debug, Default, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorReport {
+    pub id: usize,
+    pub published_chunks: u64,
+    pub published: u64,
+    pub nan_chunks_injected: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub weight_version: u64,
+    pub weight_updates: u64,
+    /// Whether the replay server confirmed every chunk before the actor exited.
+    pub acknowledged: bool,
+}
+
+/// What the replay server took from one actor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorIngest {
+    pub id: usize,
+    pub received_chunks: u64,
+    pub received: u64,
+    pub refused_chunks: u64,
+    pub refused: u64,
+    pub gap_chunks: u64,
+}
+
+/// Counts of priority entries (one per batch row) and of messages.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorityCounts {
+    pub applied: u64,
+    pub stale: u64,
+    pub refused: u64,
+    pub messages: u64,
+    pub messages_refused: u64,
+}
+
+impl PriorityCounts {
+    /// Entries received, whatever became of them.
+    pub fn received(&self) -> u64 {
+        self.applied + self.stale + self.refused
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerReport {
+    pub buffer_len: usize,
+    pub capacity: usize,
+    pub total_inserted: u64,
+    pub batches_served: u64,
+    pub refused_wrong_spec: u64,
+    pub refused_requests: u64,
+    /// "uniform" or "prioritized", and β of the next batch (prioritized only).
+    pub sampler: String,
+    pub beta: Option<f64>,
+    /// Priority updates received from the learner (entries and messages); applied + stale +
+    /// refused entries add up to what it sent.
+    pub priority_updates: PriorityCounts,
+    pub actors: Vec<ActorIngest>,
+}
+
+/// One periodic greedy evaluation of the learner's policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalPoint {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub success_rate: f64,
+    pub mean_return: f64,
+    pub mean_length: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearnerReport {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub train_seconds: f64,
+    pub updates_per_second: f64,
+    pub stop_reason: String,
+    pub weight_version: u64,
+    pub evals: Vec<EvalPoint>,
+    pub best: Option<EvalPoint>,
+    pub batches_refused: u64,
+    /// Prioritized replay: priority entries (one per trained batch row) and messages sent, and
+    /// whether the replay server had counted them all before the learner left.
+    pub priority_updates_sent: u64,
+    pub priority_messages_sent: u64,
+    pub priorities_acknowledged: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {message}")]
+pub struct ReportError {
+    pub path: String,
+    pub message: String,
+}
+
+/// Writes `report` as pretty JSON.
+pub fn write<T: Serialize>(path: &Path, report: &T) -> Result<(), ReportError> {
+    let fail = |message: String| ReportError {
+        path: path.display().to_string(),
+        message,
+    };
+    let text = serde_json::to_string_pretty(report).map_err(|e| fail(e.to_string()))?;
+    std::fs::write(path, text).map_err(|e| fail(e.to_string()))
+}
+
+/// Reads a report; Ok(None) when the file does not exist (its process never got to write it).
+pub fn read<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, ReportError> {
+    let fail = |message: String| ReportError {
+        path: path.display().to_string(),
+        message,
+    };
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(fail(e.to_string())),
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| fail(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_report_reads_back_as_written_and_a_missing_field_is_named() {
+        let dir = std::env::temp_dir().join(format!("shmrl-reports-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("actor-0.json");
+        let report = ActorReport {
+            id: 0,
+            published: 96,
+            published_chunks: 3,
+            acknowledged: true,
+            ..Default::default()
+        };
+        write(&path, &report).unwrap();
+        assert_eq!(read::<ActorReport>(&path).unwrap(), Some(report));
+        assert_eq!(
+            read::<ActorReport>(&dir.join("actor-9.json")).unwrap(),
+            None
+        );
+
+        std::fs::write(&path, r#"{"id": 0, "published_chunks": 3}"#).unwrap();
+        let err = read::<ActorReport>(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("actor-0.json") && err.contains("missing field `published`"),
+            "{err}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -15,6 +15,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::table::config_error;
 use crate::EnvError;
 
 /// The only other-vehicle model ported.
@@ -245,18 +246,6 @@ impl Default for IntersectionConfig {
             offroad_terminal: false,
             time_limit_terminal: false,
         }
-    }
-}
-
-fn config_error(
-    field: &str,
-    value: impl std::fmt::Display,
-    expected: impl Into<String>,
-) -> EnvError {
-    EnvError::Config {
-        field: field.to_string(),
-        value: value.to_string(),
-        expected: expected.into(),
     }
 }
 

@@ -14,28 +14,23 @@
 
 pub use shmrl_proto::config::DdpgConfig as Config;
 
+use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
+use crate::nets::{hard_update, polyak_update, Critic};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct Ddpg {
-    preactivation_l2: f64,
     target_update: TargetUpdate,
-    device: Device,
     updates: u64,
 
-    actor_vs: nn::VarStore,
-    actor: Mlp,
-    actor_target_vs: nn::VarStore,
-    actor_target: Mlp,
+    policy: ActorPolicy,
     critic_vs: nn::VarStore,
     critic: Critic,
     critic_target_vs: nn::VarStore,
     critic_target: Critic,
 
-    actor_opt: nn::Optimizer,
     critic_opt: nn::Optimizer,
 }
 
@@ -43,45 +38,31 @@ impl Ddpg {
     /// Builds the four nets (targets start as exact copies) and the two Adam optimisers.
     /// Seed libtorch first (see [`super::build`]) for reproducible weights.
     pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Ddpg {
-        let actor_sizes = [&[obs_dim][..], &config.actor_hidden, &[action_dim]].concat();
-        let init = Some(config.actor_output_init);
-
-        let actor_vs = nn::VarStore::new(device);
-        let actor = Mlp::new(actor_vs.root(), &actor_sizes, true, init);
-        let mut actor_target_vs = nn::VarStore::new(device);
-        let actor_target = Mlp::new(actor_target_vs.root(), &actor_sizes, true, init);
-        hard_update(&mut actor_target_vs, &actor_vs);
-        actor_target_vs.freeze();
-
-        let critic_vs = nn::VarStore::new(device);
-        let critic = Critic::new(critic_vs.root(), obs_dim, action_dim, &config.critic);
-        let mut critic_target_vs = nn::VarStore::new(device);
-        let critic_target =
-            Critic::new(critic_target_vs.root(), obs_dim, action_dim, &config.critic);
-        hard_update(&mut critic_target_vs, &critic_vs);
-        critic_target_vs.freeze();
-
-        let actor_opt = nn::Adam::default()
-            .build(&actor_vs, config.actor_lr)
-            .expect("actor Adam");
+        let policy = ActorPolicy::new(
+            obs_dim,
+            action_dim,
+            ActorSettings {
+                hidden: &config.actor_hidden,
+                output_init: config.actor_output_init,
+                lr: config.actor_lr,
+                preactivation_l2: config.actor_preactivation_l2,
+            },
+            device,
+        );
+        let (critic_vs, critic, critic_target_vs, critic_target) =
+            critic_pair(obs_dim, action_dim, &config.critic, device);
         let critic_opt = nn::Adam::default()
             .build(&critic_vs, config.critic_lr)
             .expect("critic Adam");
 
         Ddpg {
-            preactivation_l2: config.actor_preactivation_l2,
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
-            device,
             updates: 0,
-            actor_vs,
-            actor,
-            actor_target_vs,
-            actor_target,
+            policy,
             critic_vs,
             critic,
             critic_target_vs,
             critic_target,
-            actor_opt,
             critic_opt,
         }
     }
@@ -90,7 +71,7 @@ impl Ddpg {
     /// on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
-            let next_actions = self.actor_target.forward(&batch.next_obs);
+            let next_actions = self.policy.target.forward(&batch.next_obs);
             let mut y = self.critic_target.forward(&batch.next_obs, &next_actions);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
@@ -119,29 +100,20 @@ impl Algorithm for Ddpg {
         let critic_loss = (td.square() * &batch.weights).mean(None);
         self.critic_opt.backward_step(&critic_loss);
 
-        // 3. Update the actor: maximise Q(s, μ(s)). The critic is frozen meanwhile so that no
-        //    (unused) critic weight gradients are computed. An optional penalty on the pre-tanh
-        //    action keeps the head out of saturation, where no gradient reaches it.
-        self.critic_vs.freeze();
-        let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
-        let q_loss = -self.critic.forward(&batch.obs, &pre_tanh.tanh()).mean(None);
-        let actor_loss = if self.preactivation_l2 > 0.0 {
-            q_loss + pre_tanh.square().mean(None) * self.preactivation_l2
-        } else {
-            q_loss
-        };
-        self.actor_opt.backward_step(&actor_loss);
-        self.critic_vs.unfreeze();
+        // 3. Update the actor: maximise Q(s, μ(s)) (critic frozen meanwhile).
+        let actor_loss = self
+            .policy
+            .improve(&batch.obs, &self.critic, &mut self.critic_vs);
 
         // 4. Update the targets.
         match self.target_update {
             TargetUpdate::Polyak(tau) => {
-                polyak_update(&mut self.actor_target_vs, &self.actor_vs, tau);
+                polyak_update(&mut self.policy.target_vs, &self.policy.vs, tau);
                 polyak_update(&mut self.critic_target_vs, &self.critic_vs, tau);
             }
             TargetUpdate::HardEvery(every) => {
                 if n.is_multiple_of(every) {
-                    hard_update(&mut self.actor_target_vs, &self.actor_vs);
+                    hard_update(&mut self.policy.target_vs, &self.policy.vs);
                     hard_update(&mut self.critic_target_vs, &self.critic_vs);
                 }
             }
@@ -170,21 +142,21 @@ impl Algorithm for Ddpg {
     }
 
     fn act(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.actor.forward(&obs.to_device(self.device)))
+        self.policy.act(obs)
     }
 
     fn policy_flat(&self) -> Vec<f32> {
-        export_flat(&self.actor)
+        self.policy.flat()
     }
 
     fn policy_layer_sizes(&self) -> Vec<usize> {
-        self.actor.layer_sizes()
+        self.policy.layer_sizes()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         vec![
-            ("actor", &self.actor_vs),
-            ("actor_target", &self.actor_target_vs),
+            ("actor", &self.policy.vs),
+            ("actor_target", &self.policy.target_vs),
             ("critic", &self.critic_vs),
             ("critic_target", &self.critic_target_vs),
         ]
@@ -192,8 +164,8 @@ impl Algorithm for Ddpg {
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         vec![
-            ("actor", &mut self.actor_vs),
-            ("actor_target", &mut self.actor_target_vs),
+            ("actor", &mut self.policy.vs),
+            ("actor_target", &mut self.policy.target_vs),
             ("critic", &mut self.critic_vs),
             ("critic_target", &mut self.critic_target_vs),
         ]
@@ -208,6 +180,7 @@ impl Algorithm for Ddpg {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::nets::export_flat;
     use shmrl_proto::config::CriticShape;
 
     fn config(actor_hidden: Vec<usize>, critic_hidden: Vec<usize>) -> Config {
@@ -239,8 +212,8 @@ mod tests {
             [1.25, -0.4],
             0.1,
         );
-        set_layer(&ddpg.actor_target, 0, &aw0, &ab0);
-        set_layer(&ddpg.actor_target, 1, &aw1, &[ab1]);
+        set_layer(&ddpg.policy.target, 0, &aw0, &ab0);
+        set_layer(&ddpg.policy.target, 1, &aw1, &[ab1]);
         let Critic::Concat(qt) = &ddpg.critic_target else {
             panic!("concat critic")
         };
@@ -287,13 +260,13 @@ mod tests {
         let mut c = config(vec![8], vec![8]);
         c.hard_update_every = 3;
         let mut ddpg = Ddpg::new(&c, 3, 2, Device::Cpu);
-        let mut previous = export_flat(&ddpg.actor_target);
+        let mut previous = export_flat(&ddpg.policy.target);
         assert_eq!(previous, ddpg.policy_flat(), "targets start as copies");
         let mut changed_on = Vec::new();
         for n in 1..=7u64 {
             let b = random_batch(16, 3, 2);
             ddpg.update(&b);
-            let now = export_flat(&ddpg.actor_target);
+            let now = export_flat(&ddpg.policy.target);
             if now != previous {
                 changed_on.push(n);
                 assert_eq!(now, ddpg.policy_flat(), "hard copy is exact");
@@ -306,9 +279,9 @@ mod tests {
     #[test]
     fn polyak_moves_targets_every_update() {
         let mut ddpg = Ddpg::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
-        let before = export_flat(&ddpg.actor_target);
+        let before = export_flat(&ddpg.policy.target);
         let out = ddpg.update(&random_batch(16, 3, 2));
-        assert_ne!(export_flat(&ddpg.actor_target), before);
+        assert_ne!(export_flat(&ddpg.policy.target), before);
         assert_eq!(ddpg.updates(), 1);
         assert_eq!(out.td_errors.as_ref().unwrap().len(), 16);
         for name in ["losses/qf1_loss", "losses/qf1_values", "losses/actor_loss"] {

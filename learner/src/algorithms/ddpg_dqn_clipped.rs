@@ -17,24 +17,20 @@
 
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
+use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
+use crate::nets::{hard_update, polyak_update, Critic};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct DdpgDqnClipped {
-    preactivation_l2: f64,
     target_noise: f64,
     target_noise_clip: f64,
     target_update: TargetUpdate,
-    device: Device,
     updates: u64,
 
-    actor_vs: nn::VarStore,
-    actor: Mlp,
-    actor_target_vs: nn::VarStore,
-    actor_target: Mlp,
+    policy: ActorPolicy,
     critic_vs: nn::VarStore,
     critic: Critic,
     critic_target_vs: nn::VarStore,
@@ -44,39 +40,25 @@ pub struct DdpgDqnClipped {
     q_target_vs: nn::VarStore,
     q_target: Critic,
 
-    actor_opt: nn::Optimizer,
     critic_opt: nn::Optimizer,
     q_opt: nn::Optimizer,
-}
-
-/// An online critic and its target, which starts as an exact copy and is frozen.
-fn critic_pair(
-    obs_dim: usize,
-    action_dim: usize,
-    shape: &shmrl_proto::config::CriticShape,
-    device: Device,
-) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
-    let online_vs = nn::VarStore::new(device);
-    let online = Critic::new(online_vs.root(), obs_dim, action_dim, shape);
-    let mut target_vs = nn::VarStore::new(device);
-    let target = Critic::new(target_vs.root(), obs_dim, action_dim, shape);
-    hard_update(&mut target_vs, &online_vs);
-    target_vs.freeze();
-    (online_vs, online, target_vs, target)
 }
 
 impl DdpgDqnClipped {
     /// Builds the six nets and the three Adam optimisers. Seed libtorch first (see
     /// [`super::build`]) for reproducible weights.
     pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Self {
-        let actor_sizes = [&[obs_dim][..], &config.actor_hidden, &[action_dim]].concat();
-        let init = Some(config.actor_output_init);
-        let actor_vs = nn::VarStore::new(device);
-        let actor = Mlp::new(actor_vs.root(), &actor_sizes, true, init);
-        let mut actor_target_vs = nn::VarStore::new(device);
-        let actor_target = Mlp::new(actor_target_vs.root(), &actor_sizes, true, init);
-        hard_update(&mut actor_target_vs, &actor_vs);
-        actor_target_vs.freeze();
+        let policy = ActorPolicy::new(
+            obs_dim,
+            action_dim,
+            ActorSettings {
+                hidden: &config.actor_hidden,
+                output_init: config.actor_output_init,
+                lr: config.actor_lr,
+                preactivation_l2: config.actor_preactivation_l2,
+            },
+            device,
+        );
 
         let (critic_vs, critic, critic_target_vs, critic_target) =
             critic_pair(obs_dim, action_dim, &config.critic, device);
@@ -84,21 +66,15 @@ impl DdpgDqnClipped {
             critic_pair(obs_dim, action_dim, config.q_network_shape(), device);
 
         let adam = |vs: &nn::VarStore, lr: f64| nn::Adam::default().build(vs, lr).expect("Adam");
-        let actor_opt = adam(&actor_vs, config.actor_lr);
         let critic_opt = adam(&critic_vs, config.critic_lr);
         let q_opt = adam(&q_vs, config.q_learning_rate());
 
         DdpgDqnClipped {
-            preactivation_l2: config.actor_preactivation_l2,
             target_noise: config.target_noise,
             target_noise_clip: config.target_noise_clip,
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
-            device,
             updates: 0,
-            actor_vs,
-            actor,
-            actor_target_vs,
-            actor_target,
+            policy,
             critic_vs,
             critic,
             critic_target_vs,
@@ -107,7 +83,6 @@ impl DdpgDqnClipped {
             q,
             q_target_vs,
             q_target,
-            actor_opt,
             critic_opt,
             q_opt,
         }
@@ -118,7 +93,7 @@ impl DdpgDqnClipped {
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
             let next_actions = smoothed_target_action(
-                &self.actor_target,
+                &self.policy.target,
                 &batch.next_obs,
                 self.target_noise,
                 self.target_noise_clip,
@@ -136,7 +111,7 @@ impl DdpgDqnClipped {
 
     fn update_targets(&mut self, n: u64) {
         let pairs = [
-            (&mut self.actor_target_vs, &self.actor_vs),
+            (&mut self.policy.target_vs, &self.policy.vs),
             (&mut self.critic_target_vs, &self.critic_vs),
             (&mut self.q_target_vs, &self.q_vs),
         ];
@@ -180,16 +155,9 @@ impl Algorithm for DdpgDqnClipped {
         self.q_opt.backward_step(&q_loss);
 
         // 4. The actor follows the DDPG critic (frozen meanwhile: no unused critic gradients).
-        self.critic_vs.freeze();
-        let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
-        let follow = -self.critic.forward(&batch.obs, &pre_tanh.tanh()).mean(None);
-        let actor_loss = if self.preactivation_l2 > 0.0 {
-            follow + pre_tanh.square().mean(None) * self.preactivation_l2
-        } else {
-            follow
-        };
-        self.actor_opt.backward_step(&actor_loss);
-        self.critic_vs.unfreeze();
+        let actor_loss = self
+            .policy
+            .improve(&batch.obs, &self.critic, &mut self.critic_vs);
 
         // 5. Targets.
         self.update_targets(n);
@@ -219,21 +187,21 @@ impl Algorithm for DdpgDqnClipped {
     }
 
     fn act(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.actor.forward(&obs.to_device(self.device)))
+        self.policy.act(obs)
     }
 
     fn policy_flat(&self) -> Vec<f32> {
-        export_flat(&self.actor)
+        self.policy.flat()
     }
 
     fn policy_layer_sizes(&self) -> Vec<usize> {
-        self.actor.layer_sizes()
+        self.policy.layer_sizes()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         vec![
-            ("actor", &self.actor_vs),
-            ("actor_target", &self.actor_target_vs),
+            ("actor", &self.policy.vs),
+            ("actor_target", &self.policy.target_vs),
             ("critic", &self.critic_vs),
             ("critic_target", &self.critic_target_vs),
             ("q_network", &self.q_vs),
@@ -243,8 +211,8 @@ impl Algorithm for DdpgDqnClipped {
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         vec![
-            ("actor", &mut self.actor_vs),
-            ("actor_target", &mut self.actor_target_vs),
+            ("actor", &mut self.policy.vs),
+            ("actor_target", &mut self.policy.target_vs),
             ("critic", &mut self.critic_vs),
             ("critic_target", &mut self.critic_target_vs),
             ("q_network", &mut self.q_vs),
@@ -261,6 +229,7 @@ impl Algorithm for DdpgDqnClipped {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
 
     fn config(actor_hidden: Vec<usize>, hidden: Vec<usize>) -> Config {
@@ -308,8 +277,8 @@ mod tests {
             [0.9, 0.7],
             -0.2,
         );
-        set_layer(&algo.actor_target, 0, &aw0, &ab0);
-        set_layer(&algo.actor_target, 1, &aw1, &[ab1]);
+        set_layer(&algo.policy.target, 0, &aw0, &ab0);
+        set_layer(&algo.policy.target, 1, &aw1, &[ab1]);
         for (net, (w0, b0, w1, b1)) in [(&algo.critic_target, ddpg_q), (&algo.q_target, dqn_q)] {
             set_layer(concat(net), 0, &w0, &b0);
             set_layer(concat(net), 1, &w1, &[b1]);
@@ -365,8 +334,8 @@ mod tests {
         c.actor_output_init = 2.0;
         let algo = DdpgDqnClipped::new(&c, 3, 4, Device::Cpu);
         let next_obs = Tensor::randn([512, 3], (tch::Kind::Float, Device::Cpu)) * 3.0;
-        let mu = tch::no_grad(|| algo.actor_target.forward(&next_obs));
-        let a = smoothed_target_action(&algo.actor_target, &next_obs, 0.6, 0.3);
+        let mu = tch::no_grad(|| algo.policy.target.forward(&next_obs));
+        let a = smoothed_target_action(&algo.policy.target, &next_obs, 0.6, 0.3);
         let dev = f64::try_from((&a - &mu).abs().max()).unwrap();
         assert!(dev <= 0.3 + 1e-6 && dev > 0.1, "deviation {dev}");
         assert!(f64::try_from(a.abs().max()).unwrap() <= 1.0);
@@ -440,7 +409,7 @@ mod tests {
         let mut algo = DdpgDqnClipped::new(&c, 3, 2, Device::Cpu);
         let snapshot = |algo: &DdpgDqnClipped| {
             (
-                export_flat(&algo.actor_target),
+                export_flat(&algo.policy.target),
                 export_flat(concat(&algo.critic_target)),
                 export_flat(concat(&algo.q_target)),
             )

@@ -1,6 +1,7 @@
 //! The algorithm seam. Adding an algorithm = one file here implementing [`Algorithm`] plus one
 //! line in [`build`].
 
+pub mod actor_critic;
 pub mod ddpg;
 pub mod ddpg_dqn_clipped;
 pub mod dqn;

@@ -17,25 +17,21 @@
 
 pub use shmrl_proto::config::Td3Config as Config;
 
+use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
+use crate::nets::{hard_update, polyak_update, Critic};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
 
 pub struct Td3 {
-    preactivation_l2: f64,
     policy_delay: u64,
     target_noise: f64,
     target_noise_clip: f64,
     target_update: TargetUpdate,
-    device: Device,
     updates: u64,
 
-    actor_vs: nn::VarStore,
-    actor: Mlp,
-    actor_target_vs: nn::VarStore,
-    actor_target: Mlp,
+    policy: ActorPolicy,
     critic1_vs: nn::VarStore,
     critic1: Critic,
     critic2_vs: nn::VarStore,
@@ -45,26 +41,10 @@ pub struct Td3 {
     critic2_target_vs: nn::VarStore,
     critic2_target: Critic,
 
-    actor_opt: nn::Optimizer,
     // One Adam per critic: Adam is per-element, so this equals CleanRL's single optimiser over
     // both critics' parameters.
     critic1_opt: nn::Optimizer,
     critic2_opt: nn::Optimizer,
-}
-
-fn critic_pair(
-    config: &Config,
-    obs_dim: usize,
-    action_dim: usize,
-    device: Device,
-) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
-    let online_vs = nn::VarStore::new(device);
-    let online = Critic::new(online_vs.root(), obs_dim, action_dim, &config.critic);
-    let mut target_vs = nn::VarStore::new(device);
-    let target = Critic::new(target_vs.root(), obs_dim, action_dim, &config.critic);
-    hard_update(&mut target_vs, &online_vs);
-    target_vs.freeze();
-    (online_vs, online, target_vs, target)
 }
 
 impl Td3 {
@@ -72,23 +52,23 @@ impl Td3 {
     /// Seed libtorch first (see [`super::build`]) for reproducible weights.
     pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Td3 {
         assert!(config.policy_delay >= 1, "policy_delay must be ≥ 1");
-        let actor_sizes = [&[obs_dim][..], &config.actor_hidden, &[action_dim]].concat();
-        let init = Some(config.actor_output_init);
-
-        let actor_vs = nn::VarStore::new(device);
-        let actor = Mlp::new(actor_vs.root(), &actor_sizes, true, init);
-        let mut actor_target_vs = nn::VarStore::new(device);
-        let actor_target = Mlp::new(actor_target_vs.root(), &actor_sizes, true, init);
-        hard_update(&mut actor_target_vs, &actor_vs);
-        actor_target_vs.freeze();
-
+        let policy = ActorPolicy::new(
+            obs_dim,
+            action_dim,
+            ActorSettings {
+                hidden: &config.actor_hidden,
+                output_init: config.actor_output_init,
+                lr: config.actor_lr,
+                preactivation_l2: config.actor_preactivation_l2,
+            },
+            device,
+        );
         let (critic1_vs, critic1, critic1_target_vs, critic1_target) =
-            critic_pair(config, obs_dim, action_dim, device);
+            critic_pair(obs_dim, action_dim, &config.critic, device);
         let (critic2_vs, critic2, critic2_target_vs, critic2_target) =
-            critic_pair(config, obs_dim, action_dim, device);
+            critic_pair(obs_dim, action_dim, &config.critic, device);
 
         let adam = nn::Adam::default();
-        let actor_opt = adam.build(&actor_vs, config.actor_lr).expect("actor Adam");
         let critic1_opt = adam
             .build(&critic1_vs, config.critic_lr)
             .expect("critic1 Adam");
@@ -97,17 +77,12 @@ impl Td3 {
             .expect("critic2 Adam");
 
         Td3 {
-            preactivation_l2: config.actor_preactivation_l2,
             policy_delay: config.policy_delay,
             target_noise: config.target_noise,
             target_noise_clip: config.target_noise_clip,
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
-            device,
             updates: 0,
-            actor_vs,
-            actor,
-            actor_target_vs,
-            actor_target,
+            policy,
             critic1_vs,
             critic1,
             critic2_vs,
@@ -116,7 +91,6 @@ impl Td3 {
             critic1_target,
             critic2_target_vs,
             critic2_target,
-            actor_opt,
             critic1_opt,
             critic2_opt,
         }
@@ -126,7 +100,7 @@ impl Td3 {
     /// With σ = 0 it is exactly μ'(s') (no random numbers drawn).
     pub fn target_action(&self, next_obs: &Tensor) -> Tensor {
         smoothed_target_action(
-            &self.actor_target,
+            &self.policy.target,
             next_obs,
             self.target_noise,
             self.target_noise_clip,
@@ -151,7 +125,7 @@ impl Td3 {
 
     fn update_targets(&mut self, n: u64, delayed_step: bool) {
         let pairs = [
-            (&mut self.actor_target_vs, &self.actor_vs),
+            (&mut self.policy.target_vs, &self.policy.vs),
             (&mut self.critic1_target_vs, &self.critic1_vs),
             (&mut self.critic2_target_vs, &self.critic2_vs),
         ];
@@ -200,20 +174,8 @@ impl Algorithm for Td3 {
         //    frozen so that no (unused) critic gradients are computed.
         let delayed_step = n.is_multiple_of(self.policy_delay);
         let actor_loss = delayed_step.then(|| {
-            self.critic1_vs.freeze();
-            let pre_tanh = self.actor.forward_pre_activation(&batch.obs);
-            let q_loss = -self
-                .critic1
-                .forward(&batch.obs, &pre_tanh.tanh())
-                .mean(None);
-            let loss = if self.preactivation_l2 > 0.0 {
-                q_loss + pre_tanh.square().mean(None) * self.preactivation_l2
-            } else {
-                q_loss
-            };
-            self.actor_opt.backward_step(&loss);
-            self.critic1_vs.unfreeze();
-            loss
+            self.policy
+                .improve(&batch.obs, &self.critic1, &mut self.critic1_vs)
         });
 
         // 4. Update the targets (Polyak on delayed steps, or hard copies every N updates).
@@ -250,21 +212,21 @@ impl Algorithm for Td3 {
     }
 
     fn act(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.actor.forward(&obs.to_device(self.device)))
+        self.policy.act(obs)
     }
 
     fn policy_flat(&self) -> Vec<f32> {
-        export_flat(&self.actor)
+        self.policy.flat()
     }
 
     fn policy_layer_sizes(&self) -> Vec<usize> {
-        self.actor.layer_sizes()
+        self.policy.layer_sizes()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         vec![
-            ("actor", &self.actor_vs),
-            ("actor_target", &self.actor_target_vs),
+            ("actor", &self.policy.vs),
+            ("actor_target", &self.policy.target_vs),
             ("critic1", &self.critic1_vs),
             ("critic2", &self.critic2_vs),
             ("critic1_target", &self.critic1_target_vs),
@@ -274,8 +236,8 @@ impl Algorithm for Td3 {
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         vec![
-            ("actor", &mut self.actor_vs),
-            ("actor_target", &mut self.actor_target_vs),
+            ("actor", &mut self.policy.vs),
+            ("actor_target", &mut self.policy.target_vs),
             ("critic1", &mut self.critic1_vs),
             ("critic2", &mut self.critic2_vs),
             ("critic1_target", &mut self.critic1_target_vs),
@@ -292,6 +254,7 @@ impl Algorithm for Td3 {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
 
     fn config(actor_hidden: Vec<usize>, critic_hidden: Vec<usize>) -> Config {
@@ -330,13 +293,14 @@ mod tests {
         c.policy_delay = 1;
         c.actor_lr = 1e-2;
         let mut td3 = Td3::new(&c, 2, 1, Device::Cpu);
-        set_layer(&td3.actor, 1, &[0.0; 8], &[6.0]); // tanh(6) ≈ 1: full action everywhere
+        set_layer(&td3.policy.net, 1, &[0.0; 8], &[6.0]); // tanh(6) ≈ 1: full action everywhere
         let batch = random_batch(64, 2, 1);
         for _ in 0..n {
             td3.update(&batch);
         }
         tch::no_grad(|| {
-            td3.actor
+            td3.policy
+                .net
                 .forward_pre_activation(&batch.obs)
                 .abs()
                 .mean(None)
@@ -370,8 +334,8 @@ mod tests {
             [0.9, 0.7],
             -0.2,
         );
-        set_layer(&td3.actor_target, 0, &aw0, &ab0);
-        set_layer(&td3.actor_target, 1, &aw1, &[ab1]);
+        set_layer(&td3.policy.target, 0, &aw0, &ab0);
+        set_layer(&td3.policy.target, 1, &aw1, &[ab1]);
         for (net, (w0, b0, w1, b1)) in [(&td3.critic1_target, c1), (&td3.critic2_target, c2)] {
             set_layer(concat(net), 0, &w0, &b0);
             set_layer(concat(net), 1, &w1, &[b1]);
@@ -425,7 +389,7 @@ mod tests {
         c.actor_output_init = 2.0; // large outputs so that the [−1, 1] clamp matters
         let td3 = Td3::new(&c, 3, 4, Device::Cpu);
         let next_obs = Tensor::randn([512, 3], (tch::Kind::Float, Device::Cpu)) * 3.0;
-        let mu = tch::no_grad(|| td3.actor_target.forward(&next_obs));
+        let mu = tch::no_grad(|| td3.policy.target.forward(&next_obs));
         let a = td3.target_action(&next_obs);
         let dev = f64::try_from((&a - &mu).abs().max()).unwrap();
         assert!(dev <= 0.3 + 1e-6, "deviation {dev} beyond clip");
@@ -437,7 +401,7 @@ mod tests {
         );
         // Without noise the target action is μ'(s') exactly.
         let td3 = Td3::new(&config(vec![16], vec![16]), 3, 4, Device::Cpu);
-        let mu = tch::no_grad(|| td3.actor_target.forward(&next_obs));
+        let mu = tch::no_grad(|| td3.policy.target.forward(&next_obs));
         assert!(td3.target_action(&next_obs).equal(&mu));
     }
 
@@ -445,14 +409,14 @@ mod tests {
     fn actor_and_targets_wait_for_policy_delay() {
         let mut td3 = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
         let actor0 = td3.policy_flat();
-        let target0 = export_flat(&td3.actor_target);
+        let target0 = export_flat(&td3.policy.target);
         let critic0 =
             Vec::<f32>::try_from(&td3.critic1_vs.variables()["l0.weight"].reshape([-1])).unwrap();
 
         let out1 = td3.update(&random_batch(16, 3, 2));
         assert_eq!(td3.policy_flat(), actor0, "actor unchanged after update 1");
         assert_eq!(
-            export_flat(&td3.actor_target),
+            export_flat(&td3.policy.target),
             target0,
             "targets unchanged after update 1"
         );
@@ -465,7 +429,7 @@ mod tests {
         let out2 = td3.update(&random_batch(16, 3, 2));
         assert_ne!(td3.policy_flat(), actor0, "actor changed after update 2");
         assert_ne!(
-            export_flat(&td3.actor_target),
+            export_flat(&td3.policy.target),
             target0,
             "targets moved on update 2"
         );

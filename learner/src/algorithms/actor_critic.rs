@@ -1,0 +1,111 @@
+//! What the actor–critics here (DDPG, TD3, the clipped DDPG variant) share, written once: the
+//! deterministic tanh actor μ with its target μ' and optimiser, the actor's step that maximises
+//! a critic, and the online/target critic pair.
+
+use crate::nets::{export_flat, hard_update, Critic, Mlp};
+use shmrl_proto::config::CriticShape;
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Tensor};
+
+pub struct ActorPolicy {
+    pub vs: nn::VarStore,
+    pub net: Mlp,
+    pub target_vs: nn::VarStore,
+    pub target: Mlp,
+    opt: nn::Optimizer,
+    /// Weight of the penalty on the pre-tanh action (0 = none).
+    preactivation_l2: f64,
+    device: Device,
+}
+
+/// The actor's shape and training settings.
+pub struct ActorSettings<'a> {
+    pub hidden: &'a [usize],
+    /// The last layer is drawn from U(±output_init) (DDPG paper: actions start near zero).
+    pub output_init: f64,
+    pub lr: f64,
+    pub preactivation_l2: f64,
+}
+
+impl ActorPolicy {
+    /// μ over `[obs_dim, hidden..., action_dim]` and μ' (an exact, frozen copy), with Adam.
+    pub fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        settings: ActorSettings,
+        device: Device,
+    ) -> ActorPolicy {
+        let sizes = [&[obs_dim][..], settings.hidden, &[action_dim]].concat();
+        let init = Some(settings.output_init);
+        let vs = nn::VarStore::new(device);
+        let net = Mlp::new(vs.root(), &sizes, true, init);
+        let mut target_vs = nn::VarStore::new(device);
+        let target = Mlp::new(target_vs.root(), &sizes, true, init);
+        hard_update(&mut target_vs, &vs);
+        target_vs.freeze();
+        let opt = nn::Adam::default()
+            .build(&vs, settings.lr)
+            .expect("actor Adam");
+        ActorPolicy {
+            vs,
+            net,
+            target_vs,
+            target,
+            opt,
+            preactivation_l2: settings.preactivation_l2,
+            device,
+        }
+    }
+
+    /// One step on −mean Q(s, μ(s)) (+ the pre-tanh penalty, which keeps the head out of
+    /// saturation where no gradient reaches it); the critic is frozen meanwhile so that no
+    /// (unused) critic gradients are computed. Returns the loss.
+    pub fn improve(
+        &mut self,
+        obs: &Tensor,
+        critic: &Critic,
+        critic_vs: &mut nn::VarStore,
+    ) -> Tensor {
+        critic_vs.freeze();
+        let pre_tanh = self.net.forward_pre_activation(obs);
+        let follow = -critic.forward(obs, &pre_tanh.tanh()).mean(None);
+        let loss = if self.preactivation_l2 > 0.0 {
+            follow + pre_tanh.square().mean(None) * self.preactivation_l2
+        } else {
+            follow
+        };
+        self.opt.backward_step(&loss);
+        critic_vs.unfreeze();
+        loss
+    }
+
+    /// Greedy actions for `obs`, without grad.
+    pub fn act(&self, obs: &Tensor) -> Tensor {
+        tch::no_grad(|| self.net.forward(&obs.to_device(self.device)))
+    }
+
+    /// μ's flat weights, as the actors read them.
+    pub fn flat(&self) -> Vec<f32> {
+        export_flat(&self.net)
+    }
+
+    pub fn layer_sizes(&self) -> Vec<usize> {
+        self.net.layer_sizes()
+    }
+}
+
+/// An online critic and its target, which starts as an exact copy and is frozen.
+pub fn critic_pair(
+    obs_dim: usize,
+    action_dim: usize,
+    shape: &CriticShape,
+    device: Device,
+) -> (nn::VarStore, Critic, nn::VarStore, Critic) {
+    let online_vs = nn::VarStore::new(device);
+    let online = Critic::new(online_vs.root(), obs_dim, action_dim, shape);
+    let mut target_vs = nn::VarStore::new(device);
+    let target = Critic::new(target_vs.root(), obs_dim, action_dim, shape);
+    hard_update(&mut target_vs, &online_vs);
+    target_vs.freeze();
+    (online_vs, online, target_vs, target)
+}

@@ -227,10 +227,13 @@ impl EnvLoop {
 mod tests {
     use super::*;
 
+    /// One handed-over step: env, obs, action, reward, next_obs, episode ended.
+    type Recorded = (usize, Vec<f32>, Vec<f32>, f64, Vec<f32>, bool);
+
     /// Records what the loop hands over.
     #[derive(Default)]
     struct Recorder {
-        transitions: Vec<(usize, Vec<f32>, Vec<f32>, f64, Vec<f32>, bool)>,
+        transitions: Vec<Recorded>,
         ends: Vec<(EpisodeEnd, u64)>,
     }
 

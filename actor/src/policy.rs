@@ -6,7 +6,7 @@ use crate::q_policy::QPolicy;
 use nalgebra::{DMatrix, DVector};
 use shmrl_envs::Space;
 use shmrl_proto::config::{AlgorithmConfig, ConfigError};
-use shmrl_proto::layout::PolicyLayout;
+use shmrl_proto::layout::{actor_tensor_name, PolicyLayout};
 use std::path::Path;
 
 pub trait Policy {
@@ -117,10 +117,7 @@ pub struct MlpPolicy {
     scratch: Vec<DMatrix<f32>>,
 }
 
-/// Number of parameters of an MLP with these layer sizes (weights plus biases).
-pub fn parameter_count(layer_sizes: &[usize]) -> usize {
-    layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
-}
+pub use shmrl_proto::layout::mlp_parameter_count as parameter_count;
 
 impl MlpPolicy {
     /// `flat` is laid out layer by layer: weight row-major `[out][in]` (torch's Linear), then bias.
@@ -172,16 +169,18 @@ impl MlpPolicy {
         let mut flat = Vec::new();
         let mut sizes = Vec::new();
         for i in 0.. {
-            let Ok(weight) = tensors.tensor(&format!("actor.l{i}.weight")) else {
+            let (weight_name, bias_name) =
+                (actor_tensor_name(i, "weight"), actor_tensor_name(i, "bias"));
+            let Ok(weight) = tensors.tensor(&weight_name) else {
                 break;
             };
             let bias = tensors
-                .tensor(&format!("actor.l{i}.bias"))
-                .map_err(|e| err(format!("actor.l{i}.bias: {e}")))?;
+                .tensor(&bias_name)
+                .map_err(|e| err(format!("{bias_name}: {e}")))?;
             let shape = weight.shape();
             if shape.len() != 2 || weight.dtype() != safetensors::Dtype::F32 {
                 return Err(err(format!(
-                    "actor.l{i}.weight: shape {shape:?} {:?}, expected a 2-D f32 matrix",
+                    "{weight_name}: shape {shape:?} {:?}, expected a 2-D f32 matrix",
                     weight.dtype()
                 )));
             }
@@ -189,7 +188,7 @@ impl MlpPolicy {
                 sizes.push(shape[1]);
             } else if sizes.last() != Some(&shape[1]) {
                 return Err(err(format!(
-                    "actor.l{i}.weight: input size {}, expected {}",
+                    "{weight_name}: input size {}, expected {}",
                     shape[1],
                     sizes.last().unwrap()
                 )));
@@ -199,7 +198,7 @@ impl MlpPolicy {
             flat.extend(f32s(bias.data()));
         }
         if sizes.is_empty() {
-            return Err(err("no tensor actor.l0.weight".into()));
+            return Err(err(format!("no tensor {}", actor_tensor_name(0, "weight"))));
         }
         MlpPolicy::from_flat(&sizes, &flat, true)
     }

@@ -230,7 +230,7 @@ pub fn polyak_update(target: &mut nn::VarStore, online: &nn::VarStore, tau: f64)
 /// Flat f32 parameters of an [`Mlp`], layer by layer: weight row-major `[out][in]` (torch's
 /// Linear layout), then bias `[out]`. Length = Σ (in·out + out).
 pub fn export_flat(mlp: &Mlp) -> Vec<f32> {
-    let total: usize = mlp.sizes.windows(2).map(|io| io[0] * io[1] + io[1]).sum();
+    let total = shmrl_proto::layout::mlp_parameter_count(&mlp.sizes);
     let mut out = vec![0f32; total];
     let mut at = 0;
     for layer in &mlp.layers {

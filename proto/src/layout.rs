@@ -304,9 +304,7 @@ impl PolicyLayout {
     /// Floats of the flat weights.
     pub fn parameter_count(&self) -> usize {
         match self {
-            PolicyLayout::TanhMlp { layer_sizes } => {
-                layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
-            }
+            PolicyLayout::TanhMlp { layer_sizes } => mlp_parameter_count(layer_sizes),
             PolicyLayout::QNetwork(q) => q
                 .tensors()
                 .iter()
@@ -334,6 +332,17 @@ impl PolicyLayout {
     pub fn describe(&self) -> String {
         serde_json::to_string(self).expect("layout serialises")
     }
+}
+
+/// Parameters of an MLP with these layer sizes `[in, hidden..., out]`: weights plus biases.
+pub fn mlp_parameter_count(layer_sizes: &[usize]) -> usize {
+    layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+}
+
+/// The checkpoint name of layer `i`'s `part` ("weight" or "bias") of the actor–critics' policy:
+/// `actor.l{i}.{part}` (torch's `nn.Linear` names under the `actor` var store).
+pub fn actor_tensor_name(i: usize, part: &str) -> String {
+    format!("actor.l{i}.{part}")
 }
 
 #[cfg(test)]

@@ -137,6 +137,9 @@ struct PublishArgs {
     /// Folder for actor-<index>.json at exit.
     #[arg(long)]
     run_dir: PathBuf,
+    /// The run's shape.json, as every process of a run gets it.
+    #[arg(long)]
+    shape: PathBuf,
     /// Stop by itself after this long even without SIGINT.
     #[arg(long, default_value_t = 300.0)]
     max_seconds: f64,
@@ -1401,10 +1404,7 @@ struct PublisherReport {
 
 fn publish(args: PublishArgs) -> Result<()> {
     let topo = Topology::load(&args.topology, &[])?;
-    let env = shmrl_envs::make(&topo.env.id, &topo.env.params)
-        .with_context(|| format!("env section of the topology (id {:?})", topo.env.id))?;
-    let rows = RowLayout::new(env.observation_space().dim(), env.action_space().dim());
-    drop(env);
+    let rows = shmrl_proto::shape::RunShape::load(&args.shape, &topo)?.rows();
     let spec = topo.run_spec(rows.obs_dim, rows.action_dim);
     let chunk_size = topo.actors.chunk_size;
     let chunk = synthetic_chunk(

@@ -734,6 +734,15 @@ impl Topology {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_run()?;
+        self.validate_actors()?;
+        self.validate_replay()?;
+        self.validate_learner()?;
+        self.validate_algorithm()
+    }
+
+    /// `[run]`: a name, and a budget in steps or updates.
+    fn validate_run(&self) -> Result<(), ConfigError> {
         let run = &self.run;
         if run.name.is_empty()
             || !run
@@ -757,6 +766,11 @@ impl Topology {
                  (run.max_train_seconds is only a safety cap)",
             ));
         }
+        Ok(())
+    }
+
+    /// `[actors]`: counts, chunk size and exploration.
+    fn validate_actors(&self) -> Result<(), ConfigError> {
         let a = &self.actors;
         if a.count == 0 || a.count > crate::wire::MAX_ACTORS {
             return Err(invalid(
@@ -797,6 +811,11 @@ impl Topology {
                 "a finite σ ≥ 0",
             ));
         }
+        Ok(())
+    }
+
+    /// `[replay]`: capacity and the sampler with its parameters.
+    fn validate_replay(&self) -> Result<(), ConfigError> {
         if self.replay.capacity < 1 {
             return Err(invalid("replay.capacity", self.replay.capacity, "≥ 1"));
         }
@@ -828,6 +847,11 @@ impl Topology {
                 "a finite ε > 0",
             ));
         }
+        Ok(())
+    }
+
+    /// `[learner]`: batch, warm-up against the replay capacity, cadences, threads and device.
+    fn validate_learner(&self) -> Result<(), ConfigError> {
         let l = &self.learner;
         if l.batch_size == 0 || l.batch_size > 65_536 {
             return Err(invalid("learner.batch_size", l.batch_size, "1..=65536"));
@@ -882,7 +906,7 @@ impl Topology {
                 "1..=16",
             ));
         }
-        self.validate_algorithm()
+        Ok(())
     }
 
     fn validate_algorithm(&self) -> Result<(), ConfigError> {

@@ -343,6 +343,14 @@ impl IntersectionConfig {
 
     /// Checks every value, naming the first offending field.
     pub fn validate(&self) -> Result<(), EnvError> {
+        self.validate_observation()?;
+        self.validate_action()?;
+        self.validate_simulation()?;
+        self.validate_episode_and_reward()
+    }
+
+    /// `observation`: kind, vehicle count, features, their ranges and order.
+    fn validate_observation(&self) -> Result<(), EnvError> {
         let o = &self.observation;
         if o.kind != "Kinematics" {
             return Err(config_error(
@@ -405,6 +413,11 @@ impl IntersectionConfig {
                 "\"sorted\" or \"shuffled\"",
             ));
         }
+        Ok(())
+    }
+
+    /// `action`: kind, the allowed axes and the target speeds.
+    fn validate_action(&self) -> Result<(), EnvError> {
         let a = &self.action;
         if a.kind != "DiscreteMetaAction" {
             return Err(config_error(
@@ -431,6 +444,11 @@ impl IntersectionConfig {
                 "at least 2 finite, increasing speeds",
             ));
         }
+        Ok(())
+    }
+
+    /// Frequencies, the other vehicles' type and the rendering window.
+    fn validate_simulation(&self) -> Result<(), EnvError> {
         if !(2..=1000).contains(&self.simulation_frequency) {
             return Err(config_error(
                 "simulation_frequency",
@@ -490,6 +508,11 @@ impl IntersectionConfig {
                 "false (no manual control here)",
             ));
         }
+        Ok(())
+    }
+
+    /// Duration, destination, traffic and the reward terms.
+    fn validate_episode_and_reward(&self) -> Result<(), EnvError> {
         if self.duration < 1 {
             return Err(config_error(
                 "duration",

@@ -83,20 +83,47 @@ pub fn from_layout(layout: &PolicyLayout, flat: &[f32]) -> Result<Box<dyn Policy
 /// The `policy_layout` recorded in `<stem>.json`, if the checkpoint has one (checkpoints of
 /// actor–critic runs written before layouts were recorded do not).
 pub fn checkpoint_layout(stem: &Path) -> Result<Option<PolicyLayout>, PolicyError> {
-    let path = stem.with_extension("json");
-    let err = |message: String| PolicyError::Checkpoint {
-        path: path.display().to_string(),
-        message,
-    };
-    let Ok(text) = std::fs::read_to_string(&path) else {
+    let Some(meta) = checkpoint_metadata(stem)? else {
         return Ok(None);
     };
-    let meta: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    let err = |message: String| PolicyError::Checkpoint {
+        path: stem.with_extension("json").display().to_string(),
+        message,
+    };
     match meta.get("policy_layout") {
         None => Ok(None),
         Some(v) => serde_json::from_value(v.clone())
             .map(Some)
             .map_err(|e| err(format!("policy_layout: {e}"))),
+    }
+}
+
+/// `<stem>.json` parsed, or None when there is no such file.
+fn checkpoint_metadata(stem: &Path) -> Result<Option<serde_json::Value>, PolicyError> {
+    let path = stem.with_extension("json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| PolicyError::Checkpoint {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
+}
+
+/// The checkpoint's `policy_prefix`, when its JSON names one.
+fn checkpoint_policy_prefix(stem: &Path) -> Result<Option<String>, PolicyError> {
+    let Some(meta) = checkpoint_metadata(stem)? else {
+        return Ok(None);
+    };
+    match meta.get("policy_prefix") {
+        None => Ok(None),
+        Some(serde_json::Value::String(prefix)) => Ok(Some(prefix.clone())),
+        Some(other) => Err(PolicyError::Checkpoint {
+            path: stem.with_extension("json").display().to_string(),
+            message: format!("policy_prefix is {other}, expected a string"),
+        }),
     }
 }
 
@@ -155,9 +182,11 @@ impl MlpPolicy {
         })
     }
 
-    /// Reads the actor of a checkpoint written by the learner (`<stem>.safetensors`, tensors
-    /// `actor.l{i}.weight` / `actor.l{i}.bias`), without libtorch.
+    /// Reads the evaluated actor of a checkpoint written by the learner (`<stem>.safetensors`,
+    /// tensors `<prefix>.l{i}.weight` / `<prefix>.l{i}.bias` with the prefix from `<stem>.json`'s
+    /// `policy_prefix`, `actor` without one), without libtorch.
     pub fn from_checkpoint(stem: &Path) -> Result<MlpPolicy, PolicyError> {
+        let prefix = checkpoint_policy_prefix(stem)?.unwrap_or_else(|| "actor".to_string());
         let path = stem.with_extension("safetensors");
         let err = |message: String| PolicyError::Checkpoint {
             path: path.display().to_string(),
@@ -169,8 +198,10 @@ impl MlpPolicy {
         let mut flat = Vec::new();
         let mut sizes = Vec::new();
         for i in 0.. {
-            let (weight_name, bias_name) =
-                (actor_tensor_name(i, "weight"), actor_tensor_name(i, "bias"));
+            let (weight_name, bias_name) = (
+                actor_tensor_name(&prefix, i, "weight"),
+                actor_tensor_name(&prefix, i, "bias"),
+            );
             let Ok(weight) = tensors.tensor(&weight_name) else {
                 break;
             };
@@ -198,7 +229,10 @@ impl MlpPolicy {
             flat.extend(f32s(bias.data()));
         }
         if sizes.is_empty() {
-            return Err(err(format!("no tensor {}", actor_tensor_name(0, "weight"))));
+            return Err(err(format!(
+                "no tensor {}",
+                actor_tensor_name(&prefix, 0, "weight")
+            )));
         }
         MlpPolicy::from_flat(&sizes, &flat, true)
     }

@@ -10,7 +10,9 @@
 //!   `actor.l0.weight`, `actor.l0.bias`, `actor.l1.weight`, ... up to
 //!   `actor.l{L-1}.bias` with `L = len(policy_layer_sizes) − 1`, readable without libtorch (any
 //!   safetensors reader) and with `safetensors.torch.load_file` in PyTorch. Its forward pass is
-//!   ReLU between layers and tanh at the output.
+//!   ReLU between layers and tanh at the output. With `actor_average_tau` > 0 the evaluated
+//!   policy is the averaged actor `actor_average.l*` (same layout) and the JSON's
+//!   `policy_prefix` says so; `actor.l*` is then the online actor the actors explore with.
 //! * Two-tower critics name their parts `state.l*`, `action.l*` and `head.l*`
 //!   (e.g. `critic1.state.l0.weight`); concat critics are `l*` directly (`critic.l0.weight`).
 //! * A Q-learner's online net is `q.*` and its target `q_target.*`, named as
@@ -248,6 +250,7 @@ mod tests {
             hard_update_every: 0,
             actor_output_init: 0.5,
             actor_preactivation_l2: 0.0,
+            actor_average_tau: 0.0,
             policy_delay: 2,
             target_noise: 0.2,
             target_noise_clip: 0.5,
@@ -397,6 +400,7 @@ mod tests {
             hard_update_every: 0,
             actor_output_init: 3e-3,
             actor_preactivation_l2: 0.0,
+            actor_average_tau: 0.0,
         });
         let mut c = build(&ddpg, 5, 3, Device::Cpu, 1);
         let err = load(c.as_mut(), &stem).unwrap_err().to_string();

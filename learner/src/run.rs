@@ -296,7 +296,7 @@ impl Learner {
             updates: algorithm.updates(),
             env_steps: self.total_inserted,
             wall_s: self.start.elapsed().as_secs_f64(),
-            weights: algorithm.policy_flat(),
+            weights: algorithm.evaluated_policy_flat(),
         })?;
         self.last_submitted_eval = Some(algorithm.updates());
         Ok(())

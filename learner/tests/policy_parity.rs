@@ -93,6 +93,47 @@ fn checkpoint_policy_read_without_libtorch_matches() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+#[test]
+fn a_checkpoint_with_an_averaged_actor_serves_the_average_to_shmrl_eval() {
+    let mut algorithm = build(
+        &config("name = \"td3\"\nactor_hidden = [16]\nactor_average_tau = 0.5\npolicy_delay = 1"),
+        5,
+        2,
+        Device::Cpu,
+        4,
+    );
+    let batch = shmrl_learner::batch::Batch {
+        obs: Tensor::randn([32, 5], (Kind::Float, Device::Cpu)),
+        actions: Tensor::rand([32, 2], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        rewards: Tensor::randn([32], (Kind::Float, Device::Cpu)),
+        next_obs: Tensor::randn([32, 5], (Kind::Float, Device::Cpu)),
+        terminated: Tensor::zeros([32], (Kind::Float, Device::Cpu)),
+        truncated: Tensor::zeros([32], (Kind::Float, Device::Cpu)),
+        discount: Tensor::full([32], 0.99, (Kind::Float, Device::Cpu)),
+        weights: Tensor::ones([32], (Kind::Float, Device::Cpu)),
+    };
+    for _ in 0..3 {
+        algorithm.update(&batch);
+    }
+    let (online, averaged) = (algorithm.policy_flat(), algorithm.evaluated_policy_flat());
+    assert_ne!(online, averaged);
+    let dir = std::env::temp_dir().join(format!("shmrl-average-{}", std::process::id()));
+    let stem = dir.join("last");
+    checkpoint::save(algorithm.as_ref(), &stem, &serde_json::Value::Null).unwrap();
+    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    let sizes = [5, 16, 2];
+    let mut expected = MlpPolicy::from_flat(&sizes, &averaged, true).unwrap();
+    let mut not_expected = MlpPolicy::from_flat(&sizes, &online, true).unwrap();
+    let obs: Vec<f32> = (0..5 * 8).map(|i| (i as f32 * 0.37).sin() * 2.0).collect();
+    let (mut a, mut b, mut c) = (vec![0.0f32; 16], vec![0.0f32; 16], vec![0.0f32; 16]);
+    loaded.act(&obs, 8, &mut a);
+    expected.act(&obs, 8, &mut b);
+    not_expected.act(&obs, 8, &mut c);
+    assert_eq!(a, b, "shmrl eval reads actor_average");
+    assert_ne!(a, c);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 fn q_layout(config: &AlgorithmConfig, obs_dim: usize, actions: usize) -> QNetworkLayout {
     match PolicyLayout::for_algorithm(config, obs_dim, actions).unwrap() {
         PolicyLayout::QNetwork(q) => q,

@@ -208,6 +208,11 @@ pub struct DdpgConfig {
     /// where its gradient vanishes and a saturated policy cannot recover (0 = off).
     #[serde(default)]
     pub actor_preactivation_l2: f64,
+    /// τ̄ of the evaluated policy: after every actor step μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ, and evaluation,
+    /// checkpoints' policy and `shmrl eval` use μ̄ while the actors explore with μ. 0 (default)
+    /// evaluates μ itself.
+    #[serde(default)]
+    pub actor_average_tau: f64,
 }
 
 /// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
@@ -238,6 +243,9 @@ pub struct Td3Config {
     /// Weight of `mean(pre_tanh²)` in the actor loss (see DDPG's).
     #[serde(default)]
     pub actor_preactivation_l2: f64,
+    /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
+    #[serde(default)]
+    pub actor_average_tau: f64,
     /// Actor and target updates happen every `policy_delay` critic updates.
     #[serde(default = "defaults::policy_delay")]
     pub policy_delay: u64,
@@ -285,6 +293,9 @@ pub struct DdpgDqnClippedConfig {
     pub actor_output_init: f64,
     #[serde(default)]
     pub actor_preactivation_l2: f64,
+    /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
+    #[serde(default)]
+    pub actor_average_tau: f64,
     /// σ of the Gaussian noise on the target action `a'` (action units).
     #[serde(default = "defaults::target_noise")]
     pub target_noise: f64,
@@ -928,6 +939,7 @@ impl Topology {
             gamma: f64,
             tau: f64,
             preactivation_l2: f64,
+            average_tau: f64,
         }
         let common = match &self.algorithm {
             AlgorithmConfig::Ddpg(c) => Common {
@@ -938,6 +950,7 @@ impl Topology {
                 gamma: c.gamma,
                 tau: c.tau,
                 preactivation_l2: c.actor_preactivation_l2,
+                average_tau: c.actor_average_tau,
             },
             AlgorithmConfig::Td3(c) => {
                 if c.policy_delay == 0 {
@@ -952,6 +965,7 @@ impl Topology {
                     gamma: c.gamma,
                     tau: c.tau,
                     preactivation_l2: c.actor_preactivation_l2,
+                    average_tau: c.actor_average_tau,
                 }
             }
             AlgorithmConfig::DdpgDqnClipped(c) => {
@@ -970,6 +984,7 @@ impl Topology {
                     gamma: c.gamma,
                     tau: c.tau,
                     preactivation_l2: c.actor_preactivation_l2,
+                    average_tau: c.actor_average_tau,
                 }
             }
             AlgorithmConfig::Dqn(c)
@@ -982,6 +997,14 @@ impl Topology {
                 "algorithm.actor_preactivation_l2",
                 l2,
                 "a finite weight ≥ 0",
+            ));
+        }
+        let average_tau = common.average_tau;
+        if !(0.0..=1.0).contains(&average_tau) {
+            return Err(invalid(
+                "algorithm.actor_average_tau",
+                average_tau,
+                "a weight in [0, 1] (0 = evaluate the online actor)",
             ));
         }
         check_layers("algorithm.actor_hidden", common.actor_hidden, false)?;

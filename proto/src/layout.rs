@@ -339,10 +339,11 @@ pub fn mlp_parameter_count(layer_sizes: &[usize]) -> usize {
     layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
 }
 
-/// The checkpoint name of layer `i`'s `part` ("weight" or "bias") of the actor–critics' policy:
-/// `actor.l{i}.{part}` (torch's `nn.Linear` names under the `actor` var store).
-pub fn actor_tensor_name(i: usize, part: &str) -> String {
-    format!("actor.l{i}.{part}")
+/// The checkpoint name of layer `i`'s `part` ("weight" or "bias") of an actor–critic's policy
+/// stored under `prefix` (a checkpoint's `policy_prefix`: `actor`, or `actor_average` for the
+/// averaged actor): `{prefix}.l{i}.{part}`, torch's `nn.Linear` names under that var store.
+pub fn actor_tensor_name(prefix: &str, i: usize, part: &str) -> String {
+    format!("{prefix}.l{i}.{part}")
 }
 
 #[cfg(test)]

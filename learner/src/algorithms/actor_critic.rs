@@ -1,8 +1,9 @@
 //! What the actor–critics here (DDPG, TD3, the clipped DDPG variant) share, written once: the
 //! deterministic tanh actor μ with its target μ' and optimiser, the actor's step that maximises
-//! a critic, and the online/target critic pair.
+//! a critic, the optional averaged actor μ̄ that evaluation judges, and the online/target
+//! critic pair.
 
-use crate::nets::{export_flat, hard_update, Critic, Mlp};
+use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
 use shmrl_proto::config::CriticShape;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Tensor};
@@ -15,7 +16,21 @@ pub struct ActorPolicy {
     opt: nn::Optimizer,
     /// Weight of the penalty on the pre-tanh action (0 = none).
     preactivation_l2: f64,
+    /// μ̄ and its τ̄ when `actor_average_tau` > 0.
+    average: Option<AveragedActor>,
     device: Device,
+}
+
+/// A Polyak average of μ's weights over its steps, μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ.
+///
+/// Why: on the quadrotor the online actor's greedy success swings by up to 0.4 between two
+/// evaluations 2 500 updates apart while the average of those policies stays good; μ̄ is what a
+/// run evaluates and ships, μ what the actors explore with (as a target network, μ̄ never feeds
+/// the gradient).
+pub struct AveragedActor {
+    pub vs: nn::VarStore,
+    pub net: Mlp,
+    tau: f64,
 }
 
 /// The actor's shape and training settings.
@@ -25,7 +40,12 @@ pub struct ActorSettings<'a> {
     pub output_init: f64,
     pub lr: f64,
     pub preactivation_l2: f64,
+    /// τ̄ of [`AveragedActor`]; 0 = none.
+    pub average_tau: f64,
 }
+
+/// Tensor prefix of the averaged actor in checkpoints (the policy's prefix when it exists).
+pub const AVERAGE_PREFIX: &str = "actor_average";
 
 impl ActorPolicy {
     /// μ over `[obs_dim, hidden..., action_dim]` and μ' (an exact, frozen copy), with Adam.
@@ -43,6 +63,17 @@ impl ActorPolicy {
         let target = Mlp::new(target_vs.root(), &sizes, true, init);
         hard_update(&mut target_vs, &vs);
         target_vs.freeze();
+        let average = (settings.average_tau > 0.0).then(|| {
+            let mut average_vs = nn::VarStore::new(device);
+            let average_net = Mlp::new(average_vs.root(), &sizes, true, init);
+            hard_update(&mut average_vs, &vs);
+            average_vs.freeze();
+            AveragedActor {
+                vs: average_vs,
+                net: average_net,
+                tau: settings.average_tau,
+            }
+        });
         let opt = nn::Adam::default()
             .build(&vs, settings.lr)
             .expect("actor Adam");
@@ -53,6 +84,7 @@ impl ActorPolicy {
             target,
             opt,
             preactivation_l2: settings.preactivation_l2,
+            average,
             device,
         }
     }
@@ -76,17 +108,58 @@ impl ActorPolicy {
         };
         self.opt.backward_step(&loss);
         critic_vs.unfreeze();
+        if let Some(average) = &mut self.average {
+            polyak_update(&mut average.vs, &self.vs, average.tau);
+        }
         loss
     }
 
-    /// Greedy actions for `obs`, without grad.
+    /// The policy evaluation judges: μ̄ when averaging, else μ.
+    fn evaluated_net(&self) -> &Mlp {
+        self.average.as_ref().map_or(&self.net, |a| &a.net)
+    }
+
+    /// Greedy actions of the evaluated policy for `obs`, without grad.
     pub fn act(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.net.forward(&obs.to_device(self.device)))
+        tch::no_grad(|| self.evaluated_net().forward(&obs.to_device(self.device)))
     }
 
     /// μ's flat weights, as the actors read them.
     pub fn flat(&self) -> Vec<f32> {
         export_flat(&self.net)
+    }
+
+    /// The evaluated policy's flat weights (μ̄ when averaging, else μ).
+    pub fn evaluated_flat(&self) -> Vec<f32> {
+        export_flat(self.evaluated_net())
+    }
+
+    /// Where the evaluated policy's tensors are in a checkpoint.
+    pub fn evaluated_prefix(&self) -> &'static str {
+        match self.average {
+            Some(_) => AVERAGE_PREFIX,
+            None => crate::checkpoint::POLICY_PREFIX,
+        }
+    }
+
+    /// The actor's var stores as checkpoints name them (μ, μ', and μ̄ when averaging).
+    pub fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        let mut stores = vec![("actor", &self.vs), ("actor_target", &self.target_vs)];
+        if let Some(average) = &self.average {
+            stores.push((AVERAGE_PREFIX, &average.vs));
+        }
+        stores
+    }
+
+    pub fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
+        let mut stores = vec![
+            ("actor", &mut self.vs),
+            ("actor_target", &mut self.target_vs),
+        ];
+        if let Some(average) = &mut self.average {
+            stores.push((AVERAGE_PREFIX, &mut average.vs));
+        }
+        stores
     }
 
     pub fn layer_sizes(&self) -> Vec<usize> {

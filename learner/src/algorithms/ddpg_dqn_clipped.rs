@@ -56,6 +56,7 @@ impl DdpgDqnClipped {
                 output_init: config.actor_output_init,
                 lr: config.actor_lr,
                 preactivation_l2: config.actor_preactivation_l2,
+                average_tau: config.actor_average_tau,
             },
             device,
         );
@@ -194,30 +195,38 @@ impl Algorithm for DdpgDqnClipped {
         self.policy.flat()
     }
 
+    fn evaluated_policy_flat(&self) -> Vec<f32> {
+        self.policy.evaluated_flat()
+    }
+
+    fn policy_prefix(&self) -> &'static str {
+        self.policy.evaluated_prefix()
+    }
+
     fn policy_layer_sizes(&self) -> Vec<usize> {
         self.policy.layer_sizes()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        vec![
-            ("actor", &self.policy.vs),
-            ("actor_target", &self.policy.target_vs),
+        let mut stores = self.policy.var_stores();
+        stores.extend([
             ("critic", &self.critic_vs),
             ("critic_target", &self.critic_target_vs),
             ("q_network", &self.q_vs),
             ("q_network_target", &self.q_target_vs),
-        ]
+        ]);
+        stores
     }
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        vec![
-            ("actor", &mut self.policy.vs),
-            ("actor_target", &mut self.policy.target_vs),
+        let mut stores = self.policy.var_stores_mut();
+        stores.extend([
             ("critic", &mut self.critic_vs),
             ("critic_target", &mut self.critic_target_vs),
             ("q_network", &mut self.q_vs),
             ("q_network_target", &mut self.q_target_vs),
-        ]
+        ]);
+        stores
     }
 
     fn set_updates(&mut self, n: u64) {
@@ -249,6 +258,7 @@ mod tests {
             hard_update_every: 0,
             actor_output_init: 3e-3,
             actor_preactivation_l2: 0.0,
+            actor_average_tau: 0.0,
             target_noise: 0.0,
             target_noise_clip: 0.5,
         }

@@ -48,6 +48,11 @@ pub trait Algorithm: Send {
     /// The online policy's flat weights in the order [`Algorithm::policy_layout`] describes
     /// ([`crate::nets::export_flat`] of the actor; the Q-network's tensors for a Q-learner).
     fn policy_flat(&self) -> Vec<f32>;
+    /// The flat weights evaluation judges and checkpoints name by [`Algorithm::policy_prefix`]:
+    /// the online policy unless overridden (an actor–critic's averaged actor μ̄).
+    fn evaluated_policy_flat(&self) -> Vec<f32> {
+        self.policy_flat()
+    }
     /// `[obs_dim, hidden..., action_dim]` of the online actor (a Q-learner:
     /// `[obs_dim, hidden..., actions]`, a summary; its layout is the full description).
     fn policy_layer_sizes(&self) -> Vec<usize>;
@@ -57,7 +62,8 @@ pub trait Algorithm: Send {
             layer_sizes: self.policy_layer_sizes(),
         }
     }
-    /// Name prefix of the policy's tensors in a checkpoint ("actor"; "q" for Q-learners).
+    /// Name prefix of the evaluated policy's tensors in a checkpoint ("actor", or
+    /// "actor_average" when averaging; "q" for Q-learners).
     fn policy_prefix(&self) -> &'static str {
         "actor"
     }

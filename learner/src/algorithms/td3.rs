@@ -60,6 +60,7 @@ impl Td3 {
                 output_init: config.actor_output_init,
                 lr: config.actor_lr,
                 preactivation_l2: config.actor_preactivation_l2,
+                average_tau: config.actor_average_tau,
             },
             device,
         );
@@ -219,30 +220,38 @@ impl Algorithm for Td3 {
         self.policy.flat()
     }
 
+    fn evaluated_policy_flat(&self) -> Vec<f32> {
+        self.policy.evaluated_flat()
+    }
+
+    fn policy_prefix(&self) -> &'static str {
+        self.policy.evaluated_prefix()
+    }
+
     fn policy_layer_sizes(&self) -> Vec<usize> {
         self.policy.layer_sizes()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        vec![
-            ("actor", &self.policy.vs),
-            ("actor_target", &self.policy.target_vs),
+        let mut stores = self.policy.var_stores();
+        stores.extend([
             ("critic1", &self.critic1_vs),
             ("critic2", &self.critic2_vs),
             ("critic1_target", &self.critic1_target_vs),
             ("critic2_target", &self.critic2_target_vs),
-        ]
+        ]);
+        stores
     }
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        vec![
-            ("actor", &mut self.policy.vs),
-            ("actor_target", &mut self.policy.target_vs),
+        let mut stores = self.policy.var_stores_mut();
+        stores.extend([
             ("critic1", &mut self.critic1_vs),
             ("critic2", &mut self.critic2_vs),
             ("critic1_target", &mut self.critic1_target_vs),
             ("critic2_target", &mut self.critic2_target_vs),
-        ]
+        ]);
+        stores
     }
 
     fn set_updates(&mut self, n: u64) {
@@ -272,6 +281,7 @@ mod tests {
             hard_update_every: 0,
             actor_output_init: 3e-3,
             actor_preactivation_l2: 0.0,
+            actor_average_tau: 0.0,
             policy_delay: 2,
             target_noise: 0.0,
             target_noise_clip: 0.5,
@@ -435,6 +445,44 @@ mod tests {
         );
         assert!(out2.metric("losses/actor_loss").unwrap().is_finite());
         assert_eq!(out2.td_errors.unwrap().len(), 16);
+    }
+
+    #[test]
+    fn the_averaged_actor_follows_each_actor_step_by_tau_and_is_what_evaluation_reads() {
+        let mut c = config(vec![8], vec![8]);
+        c.actor_average_tau = 0.25;
+        let mut td3 = Td3::new(&c, 3, 2, Device::Cpu);
+        let start = td3.policy_flat();
+        assert_eq!(td3.evaluated_policy_flat(), start, "μ̄ starts as μ");
+        assert_eq!(td3.policy_prefix(), "actor_average");
+        assert_eq!(td3.var_stores().len(), 7);
+
+        td3.update(&random_batch(16, 3, 2));
+        assert_eq!(
+            td3.evaluated_policy_flat(),
+            start,
+            "no actor step, no average step"
+        );
+        td3.update(&random_batch(16, 3, 2));
+        let stepped = td3.policy_flat();
+        assert_ne!(stepped, start);
+        let expected: Vec<f32> = start
+            .iter()
+            .zip(&stepped)
+            .map(|(a, b)| 0.75 * a + 0.25 * b)
+            .collect();
+        let averaged = td3.evaluated_policy_flat();
+        let worst = averaged
+            .iter()
+            .zip(&expected)
+            .map(|(a, e)| (a - e).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-6, "μ̄ = 0.75·μ0 + 0.25·μ1 within {worst}");
+        assert_eq!(td3.policy_flat(), stepped, "the actors still get μ");
+
+        let off = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
+        assert_eq!(off.policy_prefix(), "actor");
+        assert_eq!(off.var_stores().len(), 6);
     }
 
     #[test]

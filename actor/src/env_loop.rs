@@ -3,11 +3,11 @@
 //! steps produce goes to a [`StepSink`].
 
 use crate::exploration::{EpsilonGreedy, Exploration, GaussianSchedule};
-use crate::policy::{layout_for_env, DiscreteRandomPolicy, Policy, RandomPolicy};
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use shmrl_envs::{Env, Space, Step};
+use shmrl_policy::{layout_for_env, DiscreteRandomPolicy, Policy, RandomPolicy};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::spec::{derive_seed, episode_seed, SeedUse};
 use shmrl_proto::wire::RowLayout;

@@ -1,8 +1,8 @@
 //! The actor's copy of the policy: the newest broadcast weights of this run's layout.
 
-use crate::policy::{from_layout, Policy};
 use anyhow::{anyhow, Result};
 use iceoryx2::port::subscriber::Subscriber;
+use shmrl_policy::{from_layout, Policy};
 use shmrl_proto::channels::{Ipc, RunNode};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::wire::WeightsHeader;

@@ -4,12 +4,12 @@
 use anyhow::{anyhow, bail, Context, Result};
 use rand::SeedableRng;
 use serde_json::{json, Value};
-use shmrl_actor::eval::{eval_seeds, evaluate, EvalStats};
-use shmrl_actor::policy::{
+use shmrl_envs::{Env, Space};
+use shmrl_policy::eval::{eval_seeds, evaluate, EvalStats};
+use shmrl_policy::{
     checkpoint_layout, load_checkpoint, ConstantPolicy, DiscreteRandomPolicy, Policy, RandomPolicy,
 };
-use shmrl_actor::{MlpPolicy, QPolicy};
-use shmrl_envs::{Env, Space};
+use shmrl_policy::{MlpPolicy, QPolicy};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;

@@ -9,8 +9,8 @@
 use crate::launch::{self, LaunchOptions};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
-use shmrl_actor::eval::{eval_seeds, evaluate};
-use shmrl_actor::policy::load_checkpoint;
+use shmrl_policy::eval::{eval_seeds, evaluate};
+use shmrl_policy::load_checkpoint;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;
 use std::fmt::Write as _;
@@ -121,7 +121,7 @@ fn baseline_comparisons(results: &[RunResult], baseline: &Value) -> Value {
     let mut out = serde_json::Map::new();
     for key in RATES.iter().copied().chain(["mean_return"]) {
         let (mean, se) = mean_with_se(results, key);
-        let c = shmrl_actor::eval::compare(
+        let c = shmrl_policy::eval::compare(
             mean,
             se,
             num(baseline, key),

@@ -4,8 +4,8 @@
 
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
-use shmrl_actor::eval::{eval_seeds, evaluate};
-use shmrl_actor::policy::load_checkpoint;
+use shmrl_policy::eval::{eval_seeds, evaluate};
+use shmrl_policy::load_checkpoint;
 use shmrl_proto::reports::{self, ActorIngest, ActorReport, LearnerReport, ServerReport};
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;
@@ -174,7 +174,7 @@ fn final_eval(
     topo: &Topology,
     stem: &Path,
     record_episodes: usize,
-) -> Result<Option<(Value, shmrl_actor::eval::EvalStats)>> {
+) -> Result<Option<(Value, shmrl_policy::eval::EvalStats)>> {
     if !stem.with_extension("safetensors").exists() {
         return Ok(None);
     }

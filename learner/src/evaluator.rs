@@ -3,8 +3,8 @@
 //! runs on the actors' core when they are pinned (the envs are cheap beside the learner's math).
 
 use anyhow::{anyhow, Context, Result};
-use shmrl_actor::eval::{evaluate, EvalStats};
-use shmrl_actor::policy::from_layout;
+use shmrl_policy::eval::{evaluate, EvalStats};
+use shmrl_policy::from_layout;
 use shmrl_proto::config::EnvSection;
 use shmrl_proto::layout::PolicyLayout;
 use std::sync::mpsc;
@@ -155,7 +155,7 @@ fn pin_current_thread(cpu: usize) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shmrl_actor::eval::eval_seeds;
+    use shmrl_policy::eval::eval_seeds;
     use shmrl_proto::spec::SeedUse;
 
     #[test]
@@ -164,7 +164,7 @@ mod tests {
         let probe = shmrl_envs::make(&env.id, &env.params).unwrap();
         let algorithm: shmrl_proto::config::AlgorithmConfig =
             toml::from_str("name = \"td3\"\nactor_hidden = [8]").unwrap();
-        let layout = shmrl_actor::policy::layout_for_env(
+        let layout = shmrl_policy::layout_for_env(
             &algorithm,
             &env.id,
             probe.observation_space().dim(),

@@ -1,10 +1,10 @@
 //! The actors run the policy in nalgebra from broadcast weights; the learner trains it in tch.
 //! Both must compute the same function, and a checkpoint must carry the same policy.
 
-use shmrl_actor::{MlpPolicy, Policy, QPolicy};
 use shmrl_learner::algorithms::build;
 use shmrl_learner::algorithms::q_learning::QNets;
 use shmrl_learner::checkpoint;
+use shmrl_policy::{MlpPolicy, Policy, QPolicy};
 use shmrl_proto::config::{AlgorithmConfig, QNetworkKind};
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::{Device, Kind, Tensor};
@@ -84,7 +84,7 @@ fn checkpoint_policy_read_without_libtorch_matches() {
     let diff = max_difference(algorithm.as_ref(), &mut policy, 9, 2);
     assert!(diff < 1e-5, "max |tch − checkpoint policy| = {diff}");
     // The generic loader reads the same actor (its JSON records a tanh-MLP layout).
-    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    let mut loaded = shmrl_policy::load_checkpoint(&stem).unwrap();
     let obs = vec![0.3f32; 9 * 4];
     let (mut a, mut b) = (vec![0.0f32; 8], vec![0.0f32; 8]);
     policy.act(&obs, 4, &mut a);
@@ -120,7 +120,7 @@ fn a_checkpoint_with_an_averaged_actor_serves_the_average_to_shmrl_eval() {
     let dir = std::env::temp_dir().join(format!("shmrl-average-{}", std::process::id()));
     let stem = dir.join("last");
     checkpoint::save(algorithm.as_ref(), &stem, &serde_json::Value::Null).unwrap();
-    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    let mut loaded = shmrl_policy::load_checkpoint(&stem).unwrap();
     let sizes = [5, 16, 2];
     let mut expected = MlpPolicy::from_flat(&sizes, &averaged, true).unwrap();
     let mut not_expected = MlpPolicy::from_flat(&sizes, &online, true).unwrap();
@@ -379,7 +379,7 @@ fn q_checkpoint_round_trip(config: &AlgorithmConfig) {
         PolicyLayout::QNetwork(policy.layout().clone()),
         algorithm.policy_layout()
     );
-    let mut loaded = shmrl_actor::policy::load_checkpoint(&stem).unwrap();
+    let mut loaded = shmrl_policy::load_checkpoint(&stem).unwrap();
     tch::manual_seed(12);
     let obs = Tensor::randn([64, 105], (Kind::Float, Device::Cpu)) * 2.0;
     let expected: Vec<f32> = Vec::try_from(algorithm.act(&obs).flatten(0, -1)).unwrap();

@@ -2,7 +2,7 @@
 //! Used by the learner (periodic greedy evaluation), the launcher (final evaluation of the best
 //! checkpoint) and `shmrl eval` / `shmrl env rollout`.
 
-use crate::policy::Policy;
+use crate::mlp::Policy;
 use serde::Serialize;
 use shmrl_envs::{Env, EnvError, Space};
 use shmrl_proto::spec::{episode_seed, SeedUse};

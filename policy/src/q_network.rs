@@ -8,7 +8,7 @@
 //! embeds and projects every row of the batch in one product per layer; only the per-head
 //! softmax, over a handful of rows, is a loop.
 
-use crate::policy::{f32s, Policy, PolicyError};
+use crate::mlp::{f32s, Policy, PolicyError};
 use nalgebra::{DMatrix, DVector};
 use shmrl_proto::layout::{
     EgoAttentionTorso, PolicyLayout, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL,

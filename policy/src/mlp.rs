@@ -1,8 +1,8 @@
 //! Policies the actors run: a batch of observations in, a batch of actions out. The MLP runs on
 //! nalgebra so actor processes never load libtorch; a learner test holds it equal to tch.
-//! Q-networks (discrete actions) are in [`crate::q_policy`].
+//! Q-networks (discrete actions) are in [`crate::q_network`].
 
-use crate::q_policy::QPolicy;
+use crate::q_network::QPolicy;
 use nalgebra::{DMatrix, DVector};
 use shmrl_envs::Space;
 use shmrl_proto::config::{AlgorithmConfig, ConfigError};

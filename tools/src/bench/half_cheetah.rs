@@ -126,7 +126,7 @@ pub(super) fn env_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
 /// Env steps per second of the learning phase from a run's metrics.csv: from the first row
 /// with an update to the last training row (evaluation rows excluded).
 fn learning_phase_rate(metrics_csv: &Path) -> Result<(f64, u64, f64)> {
-    let training: Vec<(f64, u64)> = crate::metrics::read(metrics_csv)?
+    let training: Vec<(f64, u64)> = shmrl_launcher::metrics::read(metrics_csv)?
         .into_iter()
         .filter(|r| r.updates > 0 && !r.name.starts_with("eval/"))
         .map(|r| (r.wall_s, r.env_steps))

@@ -6,9 +6,9 @@
 //! Leaves `experiments/<name>-<time>/`: `results.json`, `results.md`, `curves.csv` (one row per
 //! run and training episode) and `learning_curve.png`, beside the run folders in `runs/`.
 
-use crate::launch::{self, LaunchOptions};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
+use shmrl_launcher::launch::{self, LaunchOptions};
 use shmrl_policy::eval::{eval_seeds, evaluate};
 use shmrl_policy::load_checkpoint;
 use shmrl_proto::spec::SeedUse;
@@ -75,7 +75,7 @@ struct RunResult {
 }
 
 fn training_returns(metrics_csv: &Path) -> Result<Vec<f64>> {
-    Ok(crate::metrics::read(metrics_csv)?
+    Ok(shmrl_launcher::metrics::read(metrics_csv)?
         .into_iter()
         .filter(|r| r.name == "charts/episodic_return")
         .map(|r| r.value)
@@ -179,7 +179,7 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         }
     }
     std::fs::write(out.join("curves.csv"), csv)?;
-    crate::summary::plot_script(
+    shmrl_launcher::summary::plot_script(
         "plot_experiment.py",
         &[out.join("curves.csv"), out.join("learning_curve.png")],
         &format!("{name} ({} runs)", opts.runs),

@@ -186,7 +186,7 @@ fn final_eval(
     );
     let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, record_episodes)?;
-    let mut json = crate::envtools::stats_json(&stats);
+    let mut json = serde_json::to_value(&stats).expect("evaluation statistics are plain numbers");
     json["checkpoint_updates"] =
         json!(read_json(&stem.with_extension("json")).map_or(0, |m| u(&m, "updates")));
     Ok(Some((json, stats)))
@@ -202,6 +202,7 @@ fn plot(dir: &Path) {
 pub fn plot_script(script: &str, args: &[std::path::PathBuf], title: &str) {
     // deploy/env.sh names the project's venv; without it, use the venv beside the sources.
     let venv = concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python");
+    let deploy = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy");
     let python = std::env::var("SHMRL_PYTHON").unwrap_or_else(|_| {
         if Path::new(venv).exists() {
             venv.to_string()
@@ -209,7 +210,7 @@ pub fn plot_script(script: &str, args: &[std::path::PathBuf], title: &str) {
             "python3".to_string()
         }
     });
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join(script);
+    let script = Path::new(deploy).join(script);
     let mut cmd = std::process::Command::new(&python);
     cmd.arg(&script).args(args);
     if !title.is_empty() {

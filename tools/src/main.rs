@@ -1,6 +1,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use shmrl_deploy::{envtools, launch};
+use shmrl_launcher::launch;
+use shmrl_tools::envtools;
 use std::path::PathBuf;
 
 /// shmrl: actor–learner reinforcement learning over shared memory.
@@ -215,7 +216,7 @@ fn main() -> Result<()> {
             out_dir,
             quiet,
         } => {
-            shmrl_deploy::experiment::run(shmrl_deploy::experiment::ExperimentOptions {
+            shmrl_tools::experiment::run(shmrl_tools::experiment::ExperimentOptions {
                 experiment,
                 runs,
                 episodes,
@@ -239,7 +240,7 @@ fn main() -> Result<()> {
                 None => println!("{}", serde_json::to_string_pretty(&shape)?),
             }
         }
-        Cmd::Bench { args } => shmrl_deploy::bench::main(args)?,
+        Cmd::Bench { args } => shmrl_tools::bench::main(args)?,
         Cmd::Env { command } => match command {
             EnvCmd::Trace {
                 env,

@@ -990,7 +990,7 @@ fn run_fleet(
     std::fs::write(&topo_path, topology_text)?;
     let topology = Topology::parse(topology_text, &topo_path.display().to_string(), &[])?;
     let shape_path = dir.join("shape.json");
-    crate::launch::resolve_shape(&topology)?.save(&shape_path)?;
+    shmrl_launcher::launch::resolve_shape(&topology)?.save(&shape_path)?;
     let run_id = format!("bench-{name}-{}", std::process::id());
     let node = RunNode::create(&run_id, "bench")?;
     let stats = node

@@ -1,0 +1,15 @@
+//! The launcher role (`shmrl run`): reads a topology, resolves the run's shape once, starts the
+//! replay server, the learner and the actors pinned to their CPUs, supervises them, shows live
+//! progress, evaluates the `best` and `last` checkpoints on unseen seeds and writes the run's
+//! reconciled `summary.json`.
+//!
+//! - [`launch`]: `RunFolder` (the run's folder, topology and shape), `Watch` (the statistics
+//!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
+//! - [`progress`]: the live progress line.
+//! - [`summary`]: reconciliation per actor, final evaluations, `summary.json`, plots.
+//! - [`metrics`]: reading a run's `metrics.csv`.
+
+pub mod launch;
+pub mod metrics;
+pub mod progress;
+pub mod summary;

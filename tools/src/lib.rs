@@ -1,0 +1,12 @@
+//! The tooling around runs (the `shmrl` binary's other commands): the benchmarks
+//! (`shmrl bench`, `deploy/bench`), the multi-seed experiments with their baselines
+//! (`shmrl experiment`, `deploy/experiment`) and the env and evaluation tools (`shmrl env
+//! trace|rollout`, `shmrl eval`). Launching a run is the `shmrl-launcher` crate's.
+//!
+//! - [`bench`]: every benchmark stage, each against a baseline measured in the same run.
+//! - [`experiment`]: train on seeds, test on unseen seeds, compare with baselines, write tables.
+//! - [`envtools`]: traces against Gymnasium, rollouts, `shmrl eval`, baseline policies.
+
+pub mod bench;
+pub mod envtools;
+pub mod experiment;

@@ -246,6 +246,44 @@ pub fn export_flat(mlp: &Mlp) -> Vec<f32> {
     out
 }
 
+
+/// Adam with its configured learning rate kept, so a schedule can scale it
+/// ([`Adam::scale_lr`]); everything else is the optimiser's own (`Deref`).
+pub struct Adam {
+    optimizer: nn::Optimizer,
+    lr: f64,
+}
+
+impl Adam {
+    /// Adam (torch's defaults: β = (0.9, 0.999), ε = 1e-8) over `vs` at `lr`; `what` names
+    /// the net in the panic message should libtorch refuse.
+    pub fn new(vs: &nn::VarStore, lr: f64, what: &str) -> Adam {
+        use nn::OptimizerConfig;
+        let optimizer = nn::Adam::default()
+            .build(vs, lr)
+            .unwrap_or_else(|e| panic!("{what} Adam: {e}"));
+        Adam { optimizer, lr }
+    }
+
+    /// Sets the learning rate to `factor` × the configured one.
+    pub fn scale_lr(&mut self, factor: f64) {
+        self.optimizer.set_lr(self.lr * factor);
+    }
+}
+
+impl std::ops::Deref for Adam {
+    type Target = nn::Optimizer;
+    fn deref(&self) -> &nn::Optimizer {
+        &self.optimizer
+    }
+}
+
+impl std::ops::DerefMut for Adam {
+    fn deref_mut(&mut self) -> &mut nn::Optimizer {
+        &mut self.optimizer
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -22,6 +22,7 @@ use shmrl_policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
+use shmrl_proto::config::LrSchedule;
 pub use shmrl_proto::reports::{EvalPoint, LearnerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::SeedUse;
@@ -193,6 +194,16 @@ impl Learner {
         RateLimit::of(&self.topology).updates_earned(inserted)
     }
 
+    /// The updates the run's budget plans for: `run.learner_updates`, or what `run.env_steps`
+    /// earn (0 when neither is set).
+    fn planned_updates(&self) -> u64 {
+        let budget = &self.topology.run;
+        match budget.learner_updates {
+            0 if budget.env_steps > 0 => self.updates_earned(budget.env_steps),
+            updates => updates,
+        }
+    }
+
     /// Why the run ends now, if it does: a budget reached or the safety cap hit.
     fn stop_reason(&self) -> Option<String> {
         let budget = &self.topology.run;
@@ -235,6 +246,11 @@ impl Learner {
     /// One update on `received`, then whatever falls due at the new update count.
     pub fn step(&mut self, received: ReceivedBatch) -> Result<()> {
         self.total_inserted = self.total_inserted.max(received.total_inserted);
+        let schedule = self.topology.learner.lr_schedule;
+        let lr_factor = schedule.factor(self.algorithm.updates(), self.planned_updates());
+        if schedule != LrSchedule::Constant {
+            self.algorithm.scale_learning_rates(lr_factor);
+        }
         let out = self.algorithm.update(&received.batch);
         let updates = self.algorithm.updates();
         if let (Some(sink), Some(sampled)) = (&mut self.priorities, &received.sampled) {
@@ -252,6 +268,11 @@ impl Learner {
         if updates.is_multiple_of(100) {
             for (name, value) in &out.metrics {
                 self.metrics.log(updates, self.total_inserted, name, *value);
+            }
+            if schedule != LrSchedule::Constant {
+                let inserted = self.total_inserted;
+                self.metrics
+                    .log(updates, inserted, "charts/learning_rate_factor", lr_factor);
             }
             self.log_rates(updates);
         }

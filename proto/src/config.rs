@@ -568,6 +568,31 @@ pub struct LearnerConfig {
     pub requests_in_flight: usize,
     #[serde(default)]
     pub cpu: Option<usize>,
+    /// How every learning rate of the algorithm moves over the run: `constant` (default) or
+    /// `linear`, from its configured value at update 0 down to 0 at the run's planned updates
+    /// (`run.learner_updates`, or the updates `run.env_steps` earn), so the last policy is the
+    /// settled end of training rather than a snapshot of a still-moving one.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    Linear,
+}
+
+impl LrSchedule {
+    /// The factor on the configured learning rates after `updates` of `planned`.
+    pub fn factor(self, updates: u64, planned: u64) -> f64 {
+        match self {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Linear if planned == 0 => 1.0,
+            LrSchedule::Linear => (1.0 - updates as f64 / planned as f64).max(0.0),
+        }
+    }
 }
 
 impl Default for LearnerConfig {
@@ -1232,6 +1257,22 @@ mod tests {
         [algorithm]
         name = "td3"
     "#;
+
+    #[test]
+    fn a_linear_schedule_falls_from_one_to_zero_over_the_planned_updates() {
+        let linear = LrSchedule::Linear;
+        assert_eq!(linear.factor(0, 1000), 1.0);
+        assert_eq!(linear.factor(250, 1000), 0.75);
+        assert_eq!(linear.factor(1000, 1000), 0.0);
+        assert_eq!(linear.factor(1200, 1000), 0.0, "never negative");
+        assert_eq!(LrSchedule::Constant.factor(900, 1000), 1.0);
+        let text = MINIMAL.replace("[algorithm]", "[learner]\nlr_schedule = \"linear\"\n[algorithm]");
+        let topology = Topology::parse(&text, "test", &[]).unwrap();
+        assert_eq!(topology.learner.lr_schedule, LrSchedule::Linear);
+        let text = MINIMAL.replace("[algorithm]", "[learner]\nlr_schedule = \"cosine\"\n[algorithm]");
+        let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
+        assert!(err.contains("cosine") && err.contains("linear"), "{err}");
+    }
 
     #[test]
     fn a_budget_in_seconds_alone_is_refused() {

@@ -3,9 +3,9 @@
 //! a critic, the optional averaged actor μ̄ that evaluation judges, and the online/target
 //! critic pair.
 
-use crate::nets::{export_flat, hard_update, polyak_update, Critic, Mlp};
+use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
 use shmrl_proto::config::CriticShape;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Tensor};
 
 pub struct ActorPolicy {
@@ -13,7 +13,7 @@ pub struct ActorPolicy {
     pub net: Mlp,
     pub target_vs: nn::VarStore,
     pub target: Mlp,
-    opt: nn::Optimizer,
+    opt: Adam,
     /// Weight of the penalty on the pre-tanh action (0 = none).
     preactivation_l2: f64,
     /// μ̄ and its τ̄ when `actor_average_tau` > 0.
@@ -74,9 +74,7 @@ impl ActorPolicy {
                 tau: settings.average_tau,
             }
         });
-        let opt = nn::Adam::default()
-            .build(&vs, settings.lr)
-            .expect("actor Adam");
+        let opt = Adam::new(&vs, settings.lr, "actor");
         ActorPolicy {
             vs,
             net,
@@ -112,6 +110,11 @@ impl ActorPolicy {
             polyak_update(&mut average.vs, &self.vs, average.tau);
         }
         loss
+    }
+
+    /// The actor's learning rate at `factor` × its configured value.
+    pub fn scale_lr(&mut self, factor: f64) {
+        self.opt.scale_lr(factor);
     }
 
     /// The policy evaluation judges: μ̄ when averaging, else μ.

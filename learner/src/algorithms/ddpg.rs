@@ -17,8 +17,8 @@ pub use shmrl_proto::config::DdpgConfig as Config;
 use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{hard_update, polyak_update, Critic};
-use tch::nn::{self, OptimizerConfig};
+use crate::nets::{hard_update, polyak_update, Adam, Critic};
+use tch::nn;
 use tch::{Device, Tensor};
 
 pub struct Ddpg {
@@ -31,7 +31,7 @@ pub struct Ddpg {
     critic_target_vs: nn::VarStore,
     critic_target: Critic,
 
-    critic_opt: nn::Optimizer,
+    critic_opt: Adam,
 }
 
 impl Ddpg {
@@ -52,9 +52,7 @@ impl Ddpg {
         );
         let (critic_vs, critic, critic_target_vs, critic_target) =
             critic_pair(obs_dim, action_dim, &config.critic, device);
-        let critic_opt = nn::Adam::default()
-            .build(&critic_vs, config.critic_lr)
-            .expect("critic Adam");
+        let critic_opt = Adam::new(&critic_vs, config.critic_lr, "critic");
 
         Ddpg {
             target_update: TargetUpdate::new(config.tau, config.hard_update_every),
@@ -178,6 +176,11 @@ impl Algorithm for Ddpg {
             ("critic_target", &mut self.critic_target_vs),
         ]);
         stores
+    }
+
+    fn scale_learning_rates(&mut self, factor: f64) {
+        self.policy.scale_lr(factor);
+        self.critic_opt.scale_lr(factor);
     }
 
     fn set_updates(&mut self, n: u64) {

@@ -20,8 +20,8 @@ pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{hard_update, polyak_update, Critic};
-use tch::nn::{self, OptimizerConfig};
+use crate::nets::{hard_update, polyak_update, Adam, Critic};
+use tch::nn;
 use tch::{Device, Tensor};
 
 pub struct DdpgDqnClipped {
@@ -40,8 +40,8 @@ pub struct DdpgDqnClipped {
     q_target_vs: nn::VarStore,
     q_target: Critic,
 
-    critic_opt: nn::Optimizer,
-    q_opt: nn::Optimizer,
+    critic_opt: Adam,
+    q_opt: Adam,
 }
 
 impl DdpgDqnClipped {
@@ -66,9 +66,8 @@ impl DdpgDqnClipped {
         let (q_vs, q, q_target_vs, q_target) =
             critic_pair(obs_dim, action_dim, config.q_network_shape(), device);
 
-        let adam = |vs: &nn::VarStore, lr: f64| nn::Adam::default().build(vs, lr).expect("Adam");
-        let critic_opt = adam(&critic_vs, config.critic_lr);
-        let q_opt = adam(&q_vs, config.q_learning_rate());
+        let critic_opt = Adam::new(&critic_vs, config.critic_lr, "critic");
+        let q_opt = Adam::new(&q_vs, config.q_learning_rate(), "Q-network");
 
         DdpgDqnClipped {
             target_noise: config.target_noise,
@@ -227,6 +226,12 @@ impl Algorithm for DdpgDqnClipped {
             ("q_network_target", &mut self.q_target_vs),
         ]);
         stores
+    }
+
+    fn scale_learning_rates(&mut self, factor: f64) {
+        self.policy.scale_lr(factor);
+        self.critic_opt.scale_lr(factor);
+        self.q_opt.scale_lr(factor);
     }
 
     fn set_updates(&mut self, n: u64) {

@@ -133,6 +133,10 @@ impl Algorithm for Dqn {
         self.nets.var_stores_mut()
     }
 
+    fn scale_learning_rates(&mut self, factor: f64) {
+        self.nets.scale_lr(factor);
+    }
+
     fn set_updates(&mut self, n: u64) {
         self.updates = n;
     }

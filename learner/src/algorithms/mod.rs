@@ -71,6 +71,9 @@ pub trait Algorithm: Send {
     /// name prefix of its tensors in a checkpoint ("actor", "actor_target", "critic", ...).
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)>;
+    /// Sets every learning rate to `factor` × its configured value (a schedule's step; 1 at
+    /// the start).
+    fn scale_learning_rates(&mut self, factor: f64);
     /// Restores the update counter (after loading a checkpoint); it drives the delayed and
     /// periodic schedules.
     fn set_updates(&mut self, n: u64);

@@ -10,13 +10,13 @@
 
 use super::{scalar, TargetUpdate};
 use crate::batch::Batch;
-use crate::nets::{hard_update, polyak_update};
+use crate::nets::{hard_update, polyak_update, Adam};
 use shmrl_proto::config::{QLearningConfig, QLoss};
 use shmrl_proto::layout::{
     EgoAttentionTorso, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL,
 };
 use std::collections::BTreeSet;
-use tch::nn::{self, Init, Module, ModuleT, OptimizerConfig};
+use tch::nn::{self, Init, Module, ModuleT};
 use tch::{Device, Kind, Tensor};
 
 /// PyTorch's default initialisation of Linear and Conv2d: weight and bias ~ U(±1/√fan_in).
@@ -321,7 +321,7 @@ pub struct QNets {
     pub online: QNetwork,
     pub target_vs: nn::VarStore,
     pub target: QNetwork,
-    opt: nn::Optimizer,
+    opt: Adam,
     loss: QLoss,
     huber_delta: f64,
     max_grad_norm: f64,
@@ -330,6 +330,11 @@ pub struct QNets {
 }
 
 impl QNets {
+    /// The optimiser's learning rate at `factor` × its configured value.
+    pub fn scale_lr(&mut self, factor: f64) {
+        self.opt.scale_lr(factor);
+    }
+
     /// Builds both nets from `layout` (the target starts as an exact copy).
     pub fn new(config: &QLearningConfig, layout: &QNetworkLayout, device: Device) -> QNets {
         let online_vs = nn::VarStore::new(device);
@@ -341,9 +346,7 @@ impl QNets {
         assert_eq!(built, described, "Q-network variables vs its layout");
         hard_update(&mut target_vs, &online_vs);
         target_vs.freeze();
-        let opt = nn::Adam::default()
-            .build(&online_vs, config.lr)
-            .expect("Q-network Adam");
+        let opt = Adam::new(&online_vs, config.lr, "Q-network");
         QNets {
             online_vs,
             online,

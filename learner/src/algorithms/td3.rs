@@ -20,8 +20,8 @@ pub use shmrl_proto::config::Td3Config as Config;
 use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
-use crate::nets::{hard_update, polyak_update, Critic};
-use tch::nn::{self, OptimizerConfig};
+use crate::nets::{hard_update, polyak_update, Adam, Critic};
+use tch::nn;
 use tch::{Device, Tensor};
 
 pub struct Td3 {
@@ -43,8 +43,8 @@ pub struct Td3 {
 
     // One Adam per critic: Adam is per-element, so this equals CleanRL's single optimiser over
     // both critics' parameters.
-    critic1_opt: nn::Optimizer,
-    critic2_opt: nn::Optimizer,
+    critic1_opt: Adam,
+    critic2_opt: Adam,
 }
 
 impl Td3 {
@@ -69,13 +69,8 @@ impl Td3 {
         let (critic2_vs, critic2, critic2_target_vs, critic2_target) =
             critic_pair(obs_dim, action_dim, &config.critic, device);
 
-        let adam = nn::Adam::default();
-        let critic1_opt = adam
-            .build(&critic1_vs, config.critic_lr)
-            .expect("critic1 Adam");
-        let critic2_opt = adam
-            .build(&critic2_vs, config.critic_lr)
-            .expect("critic2 Adam");
+        let critic1_opt = Adam::new(&critic1_vs, config.critic_lr, "critic1");
+        let critic2_opt = Adam::new(&critic2_vs, config.critic_lr, "critic2");
 
         Td3 {
             policy_delay: config.policy_delay,
@@ -252,6 +247,12 @@ impl Algorithm for Td3 {
             ("critic2_target", &mut self.critic2_target_vs),
         ]);
         stores
+    }
+
+    fn scale_learning_rates(&mut self, factor: f64) {
+        self.policy.scale_lr(factor);
+        self.critic1_opt.scale_lr(factor);
+        self.critic2_opt.scale_lr(factor);
     }
 
     fn set_updates(&mut self, n: u64) {
@@ -483,6 +484,26 @@ mod tests {
         let off = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
         assert_eq!(off.policy_prefix(), "actor");
         assert_eq!(off.var_stores().len(), 6);
+    }
+
+    #[test]
+    fn learning_rates_scaled_to_zero_freeze_every_net_and_back_to_one_move_them() {
+        let mut td3 = Td3::new(&config(vec![8], vec![8]), 3, 2, Device::Cpu);
+        let critic = |t: &Td3| {
+            Vec::<f32>::try_from(&t.critic2_vs.variables()["l0.weight"].reshape([-1])).unwrap()
+        };
+        let (actor0, critic0) = (td3.policy_flat(), critic(&td3));
+        td3.scale_learning_rates(0.0);
+        for _ in 0..4 {
+            td3.update(&random_batch(16, 3, 2));
+        }
+        assert_eq!(td3.policy_flat(), actor0, "lr 0: the actor stays");
+        assert_eq!(critic(&td3), critic0, "lr 0: the critics stay");
+        td3.scale_learning_rates(1.0);
+        td3.update(&random_batch(16, 3, 2));
+        td3.update(&random_batch(16, 3, 2));
+        assert_ne!(td3.policy_flat(), actor0);
+        assert_ne!(critic(&td3), critic0);
     }
 
     #[test]

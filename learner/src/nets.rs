@@ -246,7 +246,6 @@ pub fn export_flat(mlp: &Mlp) -> Vec<f32> {
     out
 }
 
-
 /// Adam with its configured learning rate kept, so a schedule can scale it
 /// ([`Adam::scale_lr`]); everything else is the optimiser's own (`Deref`).
 pub struct Adam {

@@ -1212,36 +1212,16 @@ fn check_layers(field: &str, layers: &[usize], nonempty: bool) -> Result<(), Con
     Ok(())
 }
 
-/// `a.b.c=value`: the value is read as TOML (number, bool, array, quoted string) and falls back
-/// to a bare string.
+/// `a.b.c=value` (`seed` is short for `run.seed`): the value is read as TOML (number, bool,
+/// array, quoted string) and falls back to a bare string.
 pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
     let err = |message: String| ConfigError::Override {
         assignment: assignment.to_string(),
         message,
     };
-    let (key, raw) = assignment
-        .split_once('=')
-        .ok_or_else(|| err("expected key=value".into()))?;
-    let key = key.trim();
+    let (key, value) = shmrl_dotted::parse_assignment(assignment).map_err(err)?;
     let key = if key == "seed" { "run.seed" } else { key };
-    let parts: Vec<&str> = key.split('.').collect();
-    if parts.iter().any(|p| p.is_empty()) {
-        return Err(err(format!("key {key:?} has an empty part")));
-    }
-    let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-        Ok(mut t) => t.remove("v").expect("parsed key"),
-        Err(_) => toml::Value::String(raw.to_string()),
-    };
-    let mut current = table;
-    for part in &parts[..parts.len() - 1] {
-        current = current
-            .entry(part.to_string())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-            .as_table_mut()
-            .ok_or_else(|| err(format!("{part:?} is not a table")))?;
-    }
-    current.insert(parts[parts.len() - 1].to_string(), value);
-    Ok(())
+    shmrl_dotted::set(table, key, value).map_err(err)
 }
 
 #[cfg(test)]
@@ -1266,10 +1246,16 @@ mod tests {
         assert_eq!(linear.factor(1000, 1000), 0.0);
         assert_eq!(linear.factor(1200, 1000), 0.0, "never negative");
         assert_eq!(LrSchedule::Constant.factor(900, 1000), 1.0);
-        let text = MINIMAL.replace("[algorithm]", "[learner]\nlr_schedule = \"linear\"\n[algorithm]");
+        let text = MINIMAL.replace(
+            "[algorithm]",
+            "[learner]\nlr_schedule = \"linear\"\n[algorithm]",
+        );
         let topology = Topology::parse(&text, "test", &[]).unwrap();
         assert_eq!(topology.learner.lr_schedule, LrSchedule::Linear);
-        let text = MINIMAL.replace("[algorithm]", "[learner]\nlr_schedule = \"cosine\"\n[algorithm]");
+        let text = MINIMAL.replace(
+            "[algorithm]",
+            "[learner]\nlr_schedule = \"cosine\"\n[algorithm]",
+        );
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(err.contains("cosine") && err.contains("linear"), "{err}");
     }

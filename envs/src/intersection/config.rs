@@ -579,42 +579,6 @@ impl IntersectionConfig {
     }
 }
 
-/// Every leaf of a table as (dotted path, value).
-fn leaves(table: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
-    for (k, v) in table {
-        let path = if prefix.is_empty() {
-            k.clone()
-        } else {
-            format!("{prefix}.{k}")
-        };
-        match v {
-            toml::Value::Table(t) if !t.is_empty() && path != "observation.features_range" => {
-                leaves(t, &path, out)
-            }
-            _ => out.push((path, v.clone())),
-        }
-    }
-}
-
-/// Sets `value` at a dotted path of `table` (tables along the way are created or replaced).
-fn set_path(table: &mut toml::Table, path: &str, value: toml::Value) {
-    let mut parts = path.split('.').peekable();
-    let mut current = table;
-    while let Some(part) = parts.next() {
-        if parts.peek().is_none() {
-            current.insert(part.to_string(), value);
-            return;
-        }
-        let entry = current
-            .entry(part.to_string())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        if !entry.is_table() {
-            *entry = toml::Value::Table(toml::Table::new());
-        }
-        current = entry.as_table_mut().expect("made a table");
-    }
-}
-
 /// `base` with `overrides` merged over it; a failure names the key that fails on its own.
 fn parse_over(
     base: &IntersectionConfig,
@@ -629,11 +593,13 @@ fn parse_over(
             .try_into::<IntersectionConfig>()
             .map_err(|e| e.message().trim().to_string())
     };
-    let mut paths = Vec::new();
-    leaves(overrides, "", &mut paths);
+    // `features_range` is one value (a table of ranges), not a table of settings.
+    let paths = shmrl_dotted::leaves(overrides, &["observation.features_range"]);
     let mut merged = base_table.clone();
     for (path, value) in &paths {
-        set_path(&mut merged, path, value.clone());
+        shmrl_dotted::set(&mut merged, path, value.clone()).map_err(|message| {
+            config_error(path, value, format!("a path through tables ({message})"))
+        })?;
     }
     let message = match parse(merged) {
         Ok(config) => return Ok(config),
@@ -641,7 +607,7 @@ fn parse_over(
     };
     for (path, value) in &paths {
         let mut single = base_table.clone();
-        set_path(&mut single, path, value.clone());
+        shmrl_dotted::set(&mut single, path, value.clone()).expect("it set in the merge");
         if let Err(key_message) = parse(single) {
             let expected = if key_message.contains("unknown field") {
                 format!("a known field ({key_message})")

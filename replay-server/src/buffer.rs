@@ -51,17 +51,26 @@ impl RingBuffer {
 
     /// Appends whole rows, overwriting the oldest once full. Returns the slot of each row in
     /// order through `on_slot` (samplers track per-slot state such as priorities).
+    ///
+    /// The rows go in with one copy per contiguous run of slots (two when the chunk wraps), not
+    /// one per row.
     pub fn insert_rows(&mut self, rows: &[f32], mut on_slot: impl FnMut(usize)) {
         debug_assert_eq!(rows.len() % self.row_len, 0);
-        for row in rows.chunks_exact(self.row_len) {
+        let mut rest = rows;
+        while !rest.is_empty() {
+            let count = (rest.len() / self.row_len).min(self.capacity - self.next);
+            let (run, after) = rest.split_at(count * self.row_len);
             let start = self.next * self.row_len;
-            self.data[start..start + self.row_len].copy_from_slice(row);
-            // Wraps after 2^32 writes into one slot; equality is all a staleness check needs.
-            self.generations[self.next] = self.generations[self.next].wrapping_add(1);
-            on_slot(self.next);
-            self.next = (self.next + 1) % self.capacity;
-            self.len = (self.len + 1).min(self.capacity);
-            self.total_inserted += 1;
+            self.data[start..start + run.len()].copy_from_slice(run);
+            for slot in self.next..self.next + count {
+                // Wraps after 2^32 writes into one slot; equality is all a staleness check needs.
+                self.generations[slot] = self.generations[slot].wrapping_add(1);
+                on_slot(slot);
+            }
+            self.next = (self.next + count) % self.capacity;
+            self.len = (self.len + count).min(self.capacity);
+            self.total_inserted += count as u64;
+            rest = after;
         }
     }
 
@@ -118,6 +127,36 @@ mod tests {
             (b.generation(0), b.generation(1), b.generation(2)),
             (2, 1, 1)
         );
+    }
+
+    #[test]
+    fn whole_chunk_copies_equal_row_by_row_inserts_for_every_chunk_size_and_wrap() {
+        let (capacity, row_len) = (7, 3);
+        let mut whole = RingBuffer::new(capacity, row_len);
+        let mut by_row = RingBuffer::new(capacity, row_len);
+        let (mut slots_whole, mut slots_by_row) = (Vec::new(), Vec::new());
+        let mut value = 0.0f32;
+        // Chunks shorter than, equal to and longer than the ring (17 rows wrap it twice).
+        for rows in [1, 3, 5, 7, 2, 17, 4, 6] {
+            let chunk: Vec<f32> = (0..rows * row_len)
+                .map(|_| {
+                    value += 1.0;
+                    value
+                })
+                .collect();
+            whole.insert_rows(&chunk, |s| slots_whole.push(s));
+            for row in chunk.chunks_exact(row_len) {
+                by_row.insert_rows(row, |s| slots_by_row.push(s));
+            }
+            assert_eq!(slots_whole, slots_by_row, "after a chunk of {rows}");
+            assert_eq!(whole.data, by_row.data);
+            assert_eq!(whole.generations, by_row.generations);
+            assert_eq!(
+                (whole.len(), whole.next, whole.total_inserted()),
+                (by_row.len(), by_row.next, by_row.total_inserted())
+            );
+        }
+        assert_eq!(whole.total_inserted(), 45);
     }
 
     #[test]

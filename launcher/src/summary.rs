@@ -141,6 +141,12 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         "seed": topo.run.seed,
         "env_steps": env_steps,
         "learner_updates": learner.as_ref().map(|l| l.updates),
+        "learner_updates_per_second": learner.as_ref().map(|l| l.updates_per_second),
+        // Where the learner's loop spent its time, and the share outside the update's math.
+        "learner_loop_seconds": learner.as_ref().map(|l| l.loop_seconds),
+        "learner_outside_update_share": learner
+            .as_ref()
+            .map(|l| l.loop_seconds.outside_update_share()),
         "wall_seconds": input.started.elapsed().as_secs_f64(),
         "train_seconds": input.train_seconds,
         "stop_reason": stop_reason,

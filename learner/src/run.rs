@@ -23,7 +23,7 @@ use shmrl_proto::channels::RunNode;
 use shmrl_proto::config::LrSchedule;
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
-pub use shmrl_proto::reports::{EvalPoint, LearnerReport};
+pub use shmrl_proto::reports::{EvalPoint, LearnerReport, LoopSeconds};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::wire::{LearnerStatus, RowLayout};
@@ -107,6 +107,8 @@ pub struct Learner {
     last_submitted_eval: Option<u64>,
     eval_summary: EvalSummary,
     rate_mark: (Instant, u64),
+    /// Where the loop's time went (the report's `loop_seconds`).
+    pub clock: LoopSeconds,
 }
 
 impl Learner {
@@ -186,6 +188,7 @@ impl Learner {
             last_submitted_eval: None,
             eval_summary: EvalSummary::default(),
             rate_mark: (Instant::now(), 0),
+            clock: LoopSeconds::default(),
         };
         Ok(learner)
     }
@@ -251,7 +254,10 @@ impl Learner {
         if schedule != LrSchedule::Constant {
             self.algorithm.scale_learning_rates(lr_factor);
         }
+        let math = Instant::now();
         let out = self.algorithm.update(&received.batch);
+        self.clock.update += math.elapsed().as_secs_f64();
+        let bookkeeping = Instant::now();
         let updates = self.algorithm.updates();
         if let (Some(sink), Some(sampled)) = (&mut self.priorities, &received.sampled) {
             sink.send(
@@ -286,6 +292,7 @@ impl Learner {
             self.checkpointer
                 .save_last(self.algorithm.as_ref(), self.total_inserted)?;
         }
+        self.clock.bookkeeping += bookkeeping.elapsed().as_secs_f64();
         Ok(())
     }
 
@@ -429,26 +436,43 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let mut learner = Learner::connect(&args, &node)?;
     learner.variables.broadcast(learner.algorithm.as_ref())?;
     learner.start = Instant::now();
+    let mut mark = Instant::now();
     let stop_reason = loop {
         if !node.keep_running() {
             break "interrupted".to_string();
         }
         learner.exchange_telemetry(false);
+        learner.clock.telemetry += lap(&mut mark);
         if let Some(reason) = learner.stop_reason() {
             break reason;
         }
         learner.request_batches()?;
         let received = learner.stream.receive()?;
         let worked = received.is_some();
+        match worked {
+            true => learner.clock.batches += lap(&mut mark),
+            false => learner.clock.waiting += lap(&mut mark),
+        }
         if let Some(received) = received {
             learner.step(received)?;
+            mark = Instant::now();
         }
         learner.collect_evaluations(false)?;
+        learner.clock.bookkeeping += lap(&mut mark);
         if !worked && !node.wait(Duration::from_micros(100)) {
             break "interrupted".to_string();
         }
+        learner.clock.waiting += lap(&mut mark);
     };
     finish(learner, stop_reason, &args)
+}
+
+/// Seconds since `mark`, which moves to now.
+fn lap(mark: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let seconds = now.duration_since(*mark).as_secs_f64();
+    *mark = now;
+    seconds
 }
 
 /// The last evaluation and checkpoint, the priority handshake, the final status and report.
@@ -490,6 +514,7 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
         priority_updates_sent: sent,
         priority_messages_sent: messages,
         priorities_acknowledged,
+        loop_seconds: learner.clock,
     };
     shmrl_proto::reports::write(&args.run_dir.join("learner.json"), &report)?;
     Ok(report)

@@ -98,6 +98,42 @@ pub struct LearnerReport {
     pub priority_updates_sent: u64,
     pub priority_messages_sent: u64,
     pub priorities_acknowledged: bool,
+    /// Where the learner's loop spent its training seconds.
+    pub loop_seconds: LoopSeconds,
+}
+
+/// The learner loop's wall time by part, in seconds; the parts add up to the loop's time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopSeconds {
+    /// `Algorithm::update`: forward, backward and optimiser steps (the math).
+    pub update: f64,
+    /// Taking a batch that arrived and making its tensors; sending sample requests.
+    pub batches: f64,
+    /// After an update: priorities out, metrics, weight broadcasts, evaluation hand-off and
+    /// checkpoints; collecting evaluation results.
+    pub bookkeeping: f64,
+    /// Replay counters, episodes and the status channel.
+    pub telemetry: f64,
+    /// Waiting with nothing to do: no batch had arrived (the samples-per-insert limit, or the
+    /// replay server still drawing).
+    pub waiting: f64,
+}
+
+impl LoopSeconds {
+    pub fn total(&self) -> f64 {
+        self.update + self.batches + self.bookkeeping + self.telemetry + self.waiting
+    }
+
+    /// The share of the loop's time outside the update's math (0 when nothing ran).
+    pub fn outside_update_share(&self) -> f64 {
+        let total = self.total();
+        if total > 0.0 {
+            1.0 - self.update / total
+        } else {
+            0.0
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

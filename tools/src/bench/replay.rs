@@ -10,6 +10,10 @@
 //! - `replay_priority_update_<n>`: priority messages of 256 entries applied per second (the
 //!   server's checks, generation comparison and two O(log n) tree updates per entry), against
 //!   PER batches/s at the same size: ≥ 1× means updates keep up with sampling.
+//! - `replay_ring_insert_<n>`: transitions/s written into a full ring, a 64-row chunk at a time
+//!   (`RingBuffer::insert_rows` with the uniform sampler, as the server stores a chunk), against
+//!   a plain `copy_from_slice` of the same chunk into a flat buffer of the ring's size (the
+//!   memory bound).
 //! - `replay_per_insert_<n>`: transitions/s written into a full ring with the prioritized
 //!   sampler's insert (one tree update per row), against the uniform ring insert.
 //!
@@ -164,6 +168,23 @@ pub(super) fn replay_stage(seconds: f64, report: &mut Report) -> Result<()> {
         let chunk: Vec<f32> = (0..64 * ROW_LEN).map(|_| rng.gen::<f32>()).collect();
         let mut plain_ring = filled_ring(n, &mut rng, |_| {});
         let uniform_insert = 64.0 * rate(seconds, || plain_ring.insert_rows(&chunk, |_| {}));
+        let mut flat = vec![0f32; n * ROW_LEN];
+        let mut at = 0;
+        let plain_copy = 64.0
+            * rate(seconds, || {
+                if at + chunk.len() > flat.len() {
+                    at = 0;
+                }
+                flat[at..at + chunk.len()].copy_from_slice(&chunk);
+                at += chunk.len();
+            });
+        report.push(Row::new(
+            &format!("replay_ring_insert_{label}"),
+            uniform_insert,
+            "transitions/CPU-s",
+            "plain copy of the same 64-row chunk",
+            Some(plain_copy),
+        ));
         let mut per_ring = ring;
         let per_insert = 64.0
             * rate(seconds, || {

@@ -75,6 +75,25 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
     let learner = read_json(&run_dir.join("learner.json"));
     assert_eq!(u(&learner, "priority_messages_sent"), 0);
     assert_eq!(u(&summary["replay"]["priority_updates"], "messages"), 0);
+    // The loop's parts cover its training time (the parts are laps of one clock) and the math
+    // is one of them.
+    let parts = &learner["loop_seconds"];
+    let total: f64 = ["update", "batches", "bookkeeping", "telemetry", "waiting"]
+        .iter()
+        .map(|part| {
+            parts[part]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{part} in {parts}"))
+        })
+        .sum();
+    let train = learner["train_seconds"].as_f64().unwrap();
+    assert!(
+        total <= train && total > 0.95 * train,
+        "{total} of {train}: {parts}"
+    );
+    assert!(parts["update"].as_f64().unwrap() > 0.0, "{parts}");
+    let share = summary["learner_outside_update_share"].as_f64().unwrap();
+    assert!((0.0..1.0).contains(&share), "{share}");
 }
 
 #[test]

@@ -102,8 +102,9 @@ struct SuiteArgs {
     /// Transitions per chunk in the actor_env_steps stage (local-2core.toml has 32).
     #[arg(long, default_value_t = 32)]
     actor_chunk_size: usize,
-    /// Learner stage: runs of each side, alternating; the best of each is tabled.
-    #[arg(long, default_value_t = 2)]
+    /// Learner stage: runs of each side, interleaved; the median of each is tabled, with the
+    /// spread of the run-by-run ratios.
+    #[arg(long, default_value_t = 3)]
     repeats: usize,
 }
 
@@ -1273,6 +1274,18 @@ fn transport_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // learner stage
 
+/// The run with the median `updates_per_s` (the lower middle one of an even count).
+fn median_run(runs: &[serde_json::Value]) -> Result<Option<serde_json::Value>> {
+    let mut ranked = runs
+        .iter()
+        .map(|v| Ok((num(v, "updates_per_s")?, v)))
+        .collect::<Result<Vec<_>>>()?;
+    ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(ranked
+        .get(ranked.len().saturating_sub(1) / 2)
+        .map(|(_, v)| (*v).clone()))
+}
+
 fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     let dir = ctx.scratch.join("learner");
     std::fs::create_dir_all(&dir)?;
@@ -1305,8 +1318,9 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             "--threads".into(),
             "1".into(),
         ];
-        // The two sides alternate (tch, PyTorch, tch, …), never concurrently; each side's best
-        // run counts, which keeps a busy neighbour on the shared cores from deciding the ratio.
+        // The two sides are interleaved (tch, PyTorch, tch, …), never concurrent; each side's
+        // median run is tabled and the ratios of the runs side by side give the spread, so one
+        // run disturbed by a neighbour on the shared cores decides nothing.
         let mut rust_runs = Vec::new();
         let mut torch_runs = Vec::new();
         let mut torch_error = None;
@@ -1323,18 +1337,8 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
                 }
             }
         }
-        let best = |runs: &[serde_json::Value]| -> Result<Option<serde_json::Value>> {
-            let mut best: Option<(f64, &serde_json::Value)> = None;
-            for v in runs {
-                let x = num(v, "updates_per_s")?;
-                if best.is_none_or(|(b, _)| x > b) {
-                    best = Some((x, v));
-                }
-            }
-            Ok(best.map(|(_, v)| v.clone()))
-        };
-        let rust = best(&rust_runs)?.ok_or_else(|| anyhow!("no tch run"))?;
-        let torch = match (best(&torch_runs)?, torch_error) {
+        let rust = median_run(&rust_runs)?.ok_or_else(|| anyhow!("no tch run"))?;
+        let torch = match (median_run(&torch_runs)?, torch_error) {
             (Some(v), _) => Ok(v),
             (None, Some(e)) => Err(e),
             (None, None) => Err(anyhow!("no PyTorch run")),
@@ -1345,8 +1349,18 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
                 .collect::<Result<Vec<_>>>()
                 .map(|v| v.join(", "))
         };
+        let mut ratios = rust_runs
+            .iter()
+            .zip(&torch_runs)
+            .map(|(r, t)| Ok(num(r, "updates_per_s")? / num(t, "updates_per_s")?))
+            .collect::<Result<Vec<f64>>>()?;
+        ratios.sort_by(f64::total_cmp);
+        let spread = match (ratios.first(), ratios.last()) {
+            (Some(lo), Some(hi)) => format!("; run-by-run ratios {lo:.2}× to {hi:.2}×"),
+            _ => String::new(),
+        };
         report.note(format!(
-            "{stage}: updates/s of each run — tch [{}], PyTorch [{}]; the best of each is tabled",
+            "{stage}: updates/s of each run in order — tch [{}], PyTorch [{}]; the median of each is tabled{spread}",
             all(&rust_runs)?,
             all(&torch_runs)?
         ));
@@ -1375,7 +1389,7 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             Err(_) => String::new(),
         };
         report.note(format!(
-            "{stage}: best tch run {} updates in {:.2} s{cpu_ratio}",
+            "{stage}: median tch run {} updates in {:.2} s{cpu_ratio}",
             num(&rust, "updates")?,
             num(&rust, "seconds")?
         ));

@@ -36,9 +36,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
 
-/// Prefix of an actor–critic policy's tensors ([`Algorithm::policy_prefix`] by default).
-pub const POLICY_PREFIX: &str = "actor";
-
 fn with_ext(stem: &Path, ext: &str) -> PathBuf {
     let mut s = stem.as_os_str().to_owned();
     s.push(".");

@@ -1,12 +1,12 @@
 //! Policies the actors run: a batch of observations in, a batch of actions out. The MLP runs on
 //! nalgebra so actor processes never load libtorch; a learner test holds it equal to tch.
-//! Q-networks (discrete actions) are in [`crate::q_network`].
+//! Q-networks (discrete actions) are in [`crate::q_network`]; [`crate::load`] picks between
+//! them.
 
-use crate::q_network::QPolicy;
 use nalgebra::{DMatrix, DVector};
 use shmrl_envs::Space;
 use shmrl_proto::config::{AlgorithmConfig, ConfigError};
-use shmrl_proto::layout::{actor_tensor_name, PolicyLayout};
+use shmrl_proto::layout::{actor_tensor_name, PolicyLayout, ACTOR_PREFIX};
 use std::path::Path;
 
 pub trait Policy {
@@ -70,16 +70,6 @@ pub fn layout_for_env(
     Ok(PolicyLayout::for_algorithm(algorithm, obs_dim, outputs)?)
 }
 
-/// The policy of `layout` from its flat weights: a tanh MLP or a greedy Q-network.
-pub fn from_layout(layout: &PolicyLayout, flat: &[f32]) -> Result<Box<dyn Policy>, PolicyError> {
-    Ok(match layout {
-        PolicyLayout::TanhMlp { layer_sizes } => {
-            Box::new(MlpPolicy::from_flat(layer_sizes, flat, true)?)
-        }
-        PolicyLayout::QNetwork(q) => Box::new(QPolicy::from_flat(q, flat)?),
-    })
-}
-
 /// The `policy_layout` recorded in `<stem>.json`, if the checkpoint has one (checkpoints of
 /// actor–critic runs written before layouts were recorded do not).
 pub fn checkpoint_layout(stem: &Path) -> Result<Option<PolicyLayout>, PolicyError> {
@@ -99,7 +89,7 @@ pub fn checkpoint_layout(stem: &Path) -> Result<Option<PolicyLayout>, PolicyErro
 }
 
 /// `<stem>.json` parsed, or None when there is no such file.
-fn checkpoint_metadata(stem: &Path) -> Result<Option<serde_json::Value>, PolicyError> {
+pub(crate) fn checkpoint_metadata(stem: &Path) -> Result<Option<serde_json::Value>, PolicyError> {
     let path = stem.with_extension("json");
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(None);
@@ -124,14 +114,6 @@ fn checkpoint_policy_prefix(stem: &Path) -> Result<Option<String>, PolicyError> 
             path: stem.with_extension("json").display().to_string(),
             message: format!("policy_prefix is {other}, expected a string"),
         }),
-    }
-}
-
-/// The greedy policy of a learner checkpoint, whichever kind it holds.
-pub fn load_checkpoint(stem: &Path) -> Result<Box<dyn Policy>, PolicyError> {
-    match checkpoint_layout(stem)? {
-        Some(PolicyLayout::QNetwork(_)) => Ok(Box::new(QPolicy::from_checkpoint(stem)?)),
-        _ => Ok(Box::new(MlpPolicy::from_checkpoint(stem)?)),
     }
 }
 
@@ -186,7 +168,7 @@ impl MlpPolicy {
     /// tensors `<prefix>.l{i}.weight` / `<prefix>.l{i}.bias` with the prefix from `<stem>.json`'s
     /// `policy_prefix`, `actor` without one), without libtorch.
     pub fn from_checkpoint(stem: &Path) -> Result<MlpPolicy, PolicyError> {
-        let prefix = checkpoint_policy_prefix(stem)?.unwrap_or_else(|| "actor".to_string());
+        let prefix = checkpoint_policy_prefix(stem)?.unwrap_or_else(|| ACTOR_PREFIX.to_string());
         let path = stem.with_extension("safetensors");
         let err = |message: String| PolicyError::Checkpoint {
             path: path.display().to_string(),

@@ -339,6 +339,12 @@ pub fn mlp_parameter_count(layer_sizes: &[usize]) -> usize {
     layer_sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
 }
 
+/// Checkpoint prefix of an actor–critic's online actor μ (its var store's name).
+pub const ACTOR_PREFIX: &str = "actor";
+/// Checkpoint prefix of the averaged actor μ̄ (`algorithm.actor_average_tau` > 0), which is
+/// then the evaluated policy.
+pub const ACTOR_AVERAGE_PREFIX: &str = "actor_average";
+
 /// The checkpoint name of layer `i`'s `part` ("weight" or "bias") of an actor–critic's policy
 /// stored under `prefix` (a checkpoint's `policy_prefix`: `actor`, or `actor_average` for the
 /// averaged actor): `{prefix}.l{i}.{part}`, torch's `nn.Linear` names under that var store.

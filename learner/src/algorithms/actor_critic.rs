@@ -5,6 +5,7 @@
 
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
 use shmrl_proto::config::CriticShape;
+use shmrl_proto::layout::{ACTOR_AVERAGE_PREFIX, ACTOR_PREFIX};
 use tch::nn;
 use tch::{Device, Tensor};
 
@@ -43,9 +44,6 @@ pub struct ActorSettings<'a> {
     /// τ̄ of [`AveragedActor`]; 0 = none.
     pub average_tau: f64,
 }
-
-/// Tensor prefix of the averaged actor in checkpoints (the policy's prefix when it exists).
-pub const AVERAGE_PREFIX: &str = "actor_average";
 
 impl ActorPolicy {
     /// μ over `[obs_dim, hidden..., action_dim]` and μ' (an exact, frozen copy), with Adam.
@@ -140,27 +138,27 @@ impl ActorPolicy {
     /// Where the evaluated policy's tensors are in a checkpoint.
     pub fn evaluated_prefix(&self) -> &'static str {
         match self.average {
-            Some(_) => AVERAGE_PREFIX,
-            None => crate::checkpoint::POLICY_PREFIX,
+            Some(_) => ACTOR_AVERAGE_PREFIX,
+            None => ACTOR_PREFIX,
         }
     }
 
     /// The actor's var stores as checkpoints name them (μ, μ', and μ̄ when averaging).
     pub fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        let mut stores = vec![("actor", &self.vs), ("actor_target", &self.target_vs)];
+        let mut stores = vec![(ACTOR_PREFIX, &self.vs), ("actor_target", &self.target_vs)];
         if let Some(average) = &self.average {
-            stores.push((AVERAGE_PREFIX, &average.vs));
+            stores.push((ACTOR_AVERAGE_PREFIX, &average.vs));
         }
         stores
     }
 
     pub fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         let mut stores = vec![
-            ("actor", &mut self.vs),
+            (ACTOR_PREFIX, &mut self.vs),
             ("actor_target", &mut self.target_vs),
         ];
         if let Some(average) = &mut self.average {
-            stores.push((AVERAGE_PREFIX, &mut average.vs));
+            stores.push((ACTOR_AVERAGE_PREFIX, &mut average.vs));
         }
         stores
     }

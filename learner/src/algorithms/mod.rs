@@ -65,7 +65,7 @@ pub trait Algorithm: Send {
     /// Name prefix of the evaluated policy's tensors in a checkpoint ("actor", or
     /// "actor_average" when averaging; "q" for Q-learners).
     fn policy_prefix(&self) -> &'static str {
-        "actor"
+        shmrl_proto::layout::ACTOR_PREFIX
     }
     /// Every VarStore to save (online and target nets; no optimiser state), each with the
     /// name prefix of its tensors in a checkpoint ("actor", "actor_target", "critic", ...).

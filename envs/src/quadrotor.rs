@@ -194,6 +194,15 @@ pub struct QuadrotorConfig {
     /// Observation frame: "state" (default, the notebook's), "error" (relative to the target) or
     /// "box-error" (relative, positions in box half-widths).
     pub observation: ObservationFrame,
+    /// `quadrotor`: physics steps of `dt_s` per env step, the action held throughout (1, the
+    /// notebook's, by default). The env step's reward is the sum over them; it ends early on a
+    /// terminal state or at `max_steps` physics steps, which still bound the episode's time.
+    ///
+    /// Why: one action's effect on the return shrinks with the time it is held (an action gap
+    /// of order `dt`, Tallec, Blier & Ollivier 2019, "Making Deep Q-learning Methods Robust to
+    /// Time Discretization"); at 0.01 s the critic's error is larger than the differences it
+    /// must rank, and TD3's greedy policy drifted between hovering beside the box and arriving.
+    pub action_repeat: u32,
 }
 
 impl Default for QuadrotorConfig {
@@ -227,6 +236,7 @@ impl Default for QuadrotorConfig {
             reward: RewardPreset::Arrival,
             velocity_check: VelocityCheck::Abs,
             observation: ObservationFrame::State,
+            action_repeat: 1,
         }
     }
 }
@@ -278,6 +288,13 @@ impl QuadrotorConfig {
         positive("dt_s", self.dt_s)?;
         if self.max_steps < 1 {
             return Err(config_error("max_steps", self.max_steps, "an integer ≥ 1"));
+        }
+        if !(1..=self.max_steps).contains(&self.action_repeat) {
+            return Err(config_error(
+                "action_repeat",
+                self.action_repeat,
+                format!("an integer in 1..={} (max_steps)", self.max_steps),
+            ));
         }
         positive("target_box_m", self.target_box_m)?;
         positive("fly_off_m", self.fly_off_m)?;
@@ -546,6 +563,24 @@ impl Quadrotor {
     pub fn config(&self) -> &QuadrotorConfig {
         &self.core.config
     }
+
+    /// One explicit Euler step of `dt_s` under this thrust and torque.
+    fn integrate(&mut self, thrust_n: f64, torque_nm: f64) {
+        let c = &self.core.config;
+        let s = &mut self.core.state;
+        let [y, z, phi, vy, vz, omega] = [s[0], s[1], s[2], s[3], s[4], s[5]];
+        let thrust_per_mass = thrust_n / c.mass_kg;
+        let ay = -thrust_per_mass * phi.sin();
+        let az = thrust_per_mass * phi.cos() - c.gravity_m_s2;
+        let alpha = torque_nm / c.ixx_kg_m2;
+        let dt = c.dt_s;
+        s[0] = y + dt * vy;
+        s[1] = z + dt * vz;
+        s[2] = phi + dt * omega;
+        s[3] = vy + dt * ay;
+        s[4] = vz + dt * az;
+        s[5] = omega + dt * alpha;
+    }
 }
 
 impl Default for Quadrotor {
@@ -589,22 +624,18 @@ impl Env for Quadrotor {
         let thrust_n = (a_thrust + 1.0) / 2.0 * self.thrust_max_n;
         let torque_nm = a_torque * self.torque_max_nm;
 
-        let c = &self.core.config;
-        let s = &mut self.core.state;
-        let [y, z, phi, vy, vz, omega] = [s[0], s[1], s[2], s[3], s[4], s[5]];
-        let thrust_per_mass = thrust_n / c.mass_kg;
-        let ay = -thrust_per_mass * phi.sin();
-        let az = thrust_per_mass * phi.cos() - c.gravity_m_s2;
-        let alpha = torque_nm / c.ixx_kg_m2;
-        let dt = c.dt_s;
-        s[0] = y + dt * vy;
-        s[1] = z + dt * vz;
-        s[2] = phi + dt * omega;
-        s[3] = vy + dt * ay;
-        s[4] = vz + dt * az;
-        s[5] = omega + dt * alpha;
-
-        let mut outcome = self.core.finish_step();
+        let (mut reward, mut held) = (0.0, 0);
+        let mut outcome = loop {
+            self.integrate(thrust_n, torque_nm);
+            let outcome = self.core.finish_step();
+            reward += outcome.step.reward;
+            held += 1;
+            let ended = outcome.step.terminated || outcome.step.truncated;
+            if ended || held == self.core.config.action_repeat {
+                break outcome;
+            }
+        };
+        outcome.step.reward = reward;
         self.core.write_obs(obs);
         outcome.step.info.values = vec![
             ("distance_m", outcome.distance_m),

@@ -768,3 +768,77 @@ fn box_error_frame_measures_the_position_error_in_box_half_widths() {
     assert_eq!(o[2], (0.1f64 - 0.25) as f32);
     assert_eq!(&o[3..], &[0.2, -0.3, 0.05, 1.0, 12.0, 0.25]);
 }
+
+#[test]
+fn an_action_held_for_four_physics_steps_equals_four_single_steps_with_rewards_summed() {
+    let start = [0.9, 9.5, 0.05, 0.3, 0.2, -0.1, 0.0, 10.0, 0.0];
+    let action = [0.2f32, -0.1];
+    let mut single = quad(QuadrotorConfig {
+        observation: ObservationFrame::BoxError,
+        ..Default::default()
+    });
+    let mut held = quad(QuadrotorConfig {
+        observation: ObservationFrame::BoxError,
+        action_repeat: 4,
+        ..Default::default()
+    });
+    let (mut o1, mut o4) = (obs(), obs());
+    single.set_state(&start, &mut o1).unwrap();
+    held.set_state(&start, &mut o4).unwrap();
+    let mut reward = 0.0;
+    for _ in 0..4 {
+        reward += single.step(&action, &mut o1).unwrap().reward;
+    }
+    let step = held.step(&action, &mut o4).unwrap();
+    assert_eq!(held.state(), single.state(), "same physics");
+    assert_eq!(o4, o1, "same observation");
+    assert!(
+        (step.reward - reward).abs() < 1e-12,
+        "{} vs {reward}",
+        step.reward
+    );
+    assert!(!step.terminated && !step.truncated);
+}
+
+#[test]
+fn a_held_action_stops_at_the_terminal_state_and_at_the_step_limit() {
+    // 0.05 m below the box edge, rising at 2 m/s: inside the box after 3 of the 8 steps.
+    let mut env = quad(QuadrotorConfig {
+        action_repeat: 8,
+        ..Default::default()
+    });
+    let mut o = obs();
+    env.set_state(&[0.0, 9.85, 0.0, 0.0, 2.0, 0.0, 0.0, 10.0, 0.0], &mut o)
+        .unwrap();
+    let step = env.step(&[0.0, 0.0], &mut o).unwrap();
+    assert!(step.terminated && step.info.success, "{step:?}");
+    let z = env.state()[1];
+    assert!((9.9..9.93).contains(&z), "stopped on entering, z = {z}");
+
+    // The limit counts physics steps: 10 of them end a held episode after 3 env steps.
+    let mut env = quad(QuadrotorConfig {
+        action_repeat: 4,
+        max_steps: 10,
+        ..Default::default()
+    });
+    env.set_state(&[3.0, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0], &mut o)
+        .unwrap();
+    let ends: Vec<bool> = (0..3)
+        .map(|_| env.step(&[0.0, 0.0], &mut o).unwrap().truncated)
+        .collect();
+    assert_eq!(ends, [false, false, true]);
+}
+
+#[test]
+fn an_action_repeat_beyond_the_step_limit_is_refused_by_name() {
+    let err = Quadrotor::new(QuadrotorConfig {
+        action_repeat: 0,
+        ..Default::default()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("action_repeat") && err.contains("1..=500"),
+        "{err}"
+    );
+}

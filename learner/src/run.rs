@@ -34,7 +34,7 @@ use std::time::{Duration, Instant};
 pub struct LearnerArgs {
     pub run_id: String,
     pub topology: Topology,
-    /// The launcher's run shape, checked against the learner's env (None: not checked).
+    /// The launcher's run shape (None: the learner builds one env to find it).
     pub shape: Option<RunShape>,
     pub run_dir: PathBuf,
 }
@@ -60,7 +60,7 @@ fn device(name: &str) -> Result<tch::Device> {
     Ok(device)
 }
 
-/// Sizes of the run's data and networks, read from one env built for the purpose.
+/// Sizes of the run's data and networks.
 struct Shape {
     rows: RowLayout,
     layout: PolicyLayout,
@@ -68,23 +68,35 @@ struct Shape {
     policy_outputs: usize,
 }
 
-fn probe_shape(topo: &Topology) -> Result<Shape> {
-    let probe = shmrl_envs::make(&topo.env.id, &topo.env.params)
-        .with_context(|| format!("env section (id {:?})", topo.env.id))?;
-    let (obs_dim, act_dim) = (probe.observation_space().dim(), probe.action_space().dim());
+/// The shape from the launcher's `RunShape` when there is one, else from one env built for the
+/// purpose (a learner started by hand).
+fn resolve_shape(topo: &Topology, run_shape: Option<&RunShape>) -> Result<Shape> {
+    let (obs_dim, action_dim, action_space) = match run_shape {
+        Some(shape) => {
+            let space = match shape.discrete_actions {
+                Some(n) => shmrl_envs::Space::Discrete(n),
+                None => shmrl_envs::Space::Box {
+                    low: vec![-1.0; shape.action_dim],
+                    high: vec![1.0; shape.action_dim],
+                },
+            };
+            (shape.obs_dim, shape.action_dim, space)
+        }
+        None => {
+            let probe = shmrl_envs::make(&topo.env.id, &topo.env.params)
+                .with_context(|| format!("env section (id {:?})", topo.env.id))?;
+            let (obs, act) = (probe.observation_space().dim(), probe.action_space().dim());
+            (obs, act, probe.action_space())
+        }
+    };
     // What the actors will run; also refuses an algorithm that does not fit the action space.
-    let layout = layout_for_env(
-        &topo.algorithm,
-        &topo.env.id,
-        obs_dim,
-        &probe.action_space(),
-    )?;
+    let layout = layout_for_env(&topo.algorithm, &topo.env.id, obs_dim, &action_space)?;
     let policy_outputs = match &layout {
         PolicyLayout::QNetwork(q) => q.actions,
-        _ => act_dim,
+        _ => action_dim,
     };
     Ok(Shape {
-        rows: RowLayout::new(obs_dim, act_dim),
+        rows: RowLayout::new(obs_dim, action_dim),
         layout,
         policy_outputs,
     })
@@ -118,10 +130,7 @@ impl Learner {
         tch::set_num_threads(cfg.threads as i32);
         tch::set_num_interop_threads(1);
         let device = device(&cfg.device)?;
-        let shape = probe_shape(topo)?;
-        if let Some(run_shape) = &args.shape {
-            run_shape.check(shape.rows)?;
-        }
+        let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();
         let algorithm = build(

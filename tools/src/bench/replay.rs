@@ -164,39 +164,7 @@ pub(super) fn replay_stage(seconds: f64, report: &mut Report) -> Result<()> {
             Some(per_rate),
         ));
 
-        // Inserts into the full ring, a 64-row chunk at a time (the actors' chunk size).
-        let chunk: Vec<f32> = (0..64 * ROW_LEN).map(|_| rng.gen::<f32>()).collect();
-        let mut plain_ring = filled_ring(n, &mut rng, |_| {});
-        let uniform_insert = 64.0 * rate(seconds, || plain_ring.insert_rows(&chunk, |_| {}));
-        let mut flat = vec![0f32; n * ROW_LEN];
-        let mut at = 0;
-        let plain_copy = 64.0
-            * rate(seconds, || {
-                if at + chunk.len() > flat.len() {
-                    at = 0;
-                }
-                flat[at..at + chunk.len()].copy_from_slice(&chunk);
-                at += chunk.len();
-            });
-        report.push(Row::new(
-            &format!("replay_ring_insert_{label}"),
-            uniform_insert,
-            "transitions/CPU-s",
-            "plain copy of the same 64-row chunk",
-            Some(plain_copy),
-        ));
-        let mut per_ring = ring;
-        let per_insert = 64.0
-            * rate(seconds, || {
-                per_ring.insert_rows(&chunk, |slot| per.on_insert(slot));
-            });
-        report.push(Row::new(
-            &format!("replay_per_insert_{label}"),
-            per_insert,
-            "transitions/CPU-s",
-            "uniform ring insert",
-            Some(uniform_insert),
-        ));
+        let per_insert = insert_stage(n, label, seconds, ring, &mut per, &mut rng, report);
         for (i, r) in [
             plain_rate,
             uniform_rate,
@@ -210,7 +178,60 @@ pub(super) fn replay_stage(seconds: f64, report: &mut Report) -> Result<()> {
             costs[i].1.push(1.0 / r);
         }
     }
-    for (name, seconds_per) in &costs {
+    note_growth(&costs, report);
+    Ok(())
+}
+
+/// Inserts into a full ring of `n` rows, a 64-row chunk at a time (the actors' chunk size):
+/// the uniform ring against a plain copy, the prioritized one against the uniform. Returns the
+/// prioritized insert's transitions/CPU-s.
+fn insert_stage(
+    n: usize,
+    label: &str,
+    seconds: f64,
+    ring: RingBuffer,
+    per: &mut PrioritizedSampler,
+    rng: &mut ChaCha8Rng,
+    report: &mut Report,
+) -> f64 {
+    let chunk: Vec<f32> = (0..64 * ROW_LEN).map(|_| rng.gen::<f32>()).collect();
+    let mut plain_ring = filled_ring(n, rng, |_| {});
+    let uniform_insert = 64.0 * rate(seconds, || plain_ring.insert_rows(&chunk, |_| {}));
+    let mut flat = vec![0f32; n * ROW_LEN];
+    let mut at = 0;
+    let plain_copy = 64.0
+        * rate(seconds, || {
+            if at + chunk.len() > flat.len() {
+                at = 0;
+            }
+            flat[at..at + chunk.len()].copy_from_slice(&chunk);
+            at += chunk.len();
+        });
+    report.push(Row::new(
+        &format!("replay_ring_insert_{label}"),
+        uniform_insert,
+        "transitions/CPU-s",
+        "plain copy of the same 64-row chunk",
+        Some(plain_copy),
+    ));
+    let mut per_ring = ring;
+    let per_insert = 64.0
+        * rate(seconds, || {
+            per_ring.insert_rows(&chunk, |slot| per.on_insert(slot));
+        });
+    report.push(Row::new(
+        &format!("replay_per_insert_{label}"),
+        per_insert,
+        "transitions/CPU-s",
+        "uniform ring insert",
+        Some(uniform_insert),
+    ));
+    per_insert
+}
+
+/// The cost per call at each size and its growth per 10×, one note per measured operation.
+fn note_growth(costs: &[(&str, Vec<f64>)], report: &mut Report) {
+    for (name, seconds_per) in costs {
         let per_call: Vec<String> = seconds_per
             .iter()
             .map(|s| format!("{:.2} µs", s * 1e6))
@@ -230,7 +251,6 @@ pub(super) fn replay_stage(seconds: f64, report: &mut Report) -> Result<()> {
             growth.join(", ")
         ));
     }
-    Ok(())
 }
 
 /// The goals: ≥ 20 k uniform and ≥ 5 k PER batches of 256 per second at 1 M.

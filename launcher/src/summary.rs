@@ -192,7 +192,7 @@ fn final_eval(
     );
     let make_env = || shmrl_envs::make(&topo.env.id, &topo.env.params);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, record_episodes)?;
-    let mut json = serde_json::to_value(&stats).expect("evaluation statistics are plain numbers");
+    let mut json = stats.to_json();
     json["checkpoint_updates"] =
         json!(read_json(&stem.with_extension("json")).map_or(0, |m| u(&m, "updates")));
     Ok(Some((json, stats)))

@@ -32,6 +32,13 @@ pub struct EvalStats {
     pub trajectories: Vec<Vec<Vec<f32>>>,
 }
 
+impl EvalStats {
+    /// The statistics as JSON, as every report and CLI output writes them.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("evaluation statistics are plain numbers")
+    }
+}
+
 /// Runs one episode per seed with `policy` (actions clipped to the env's Box bounds).
 pub fn evaluate(
     make_env: &dyn Fn() -> Result<Box<dyn Env>, EnvError>,

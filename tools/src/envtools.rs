@@ -5,7 +5,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use rand::SeedableRng;
 use serde_json::{json, Value};
 use shmrl_envs::{Env, Space};
-use shmrl_policy::eval::{eval_seeds, evaluate, EvalStats};
+use shmrl_policy::eval::{eval_seeds, evaluate};
 use shmrl_policy::{
     checkpoint_layout, load_checkpoint, ConstantPolicy, DiscreteRandomPolicy, Policy, RandomPolicy,
 };
@@ -134,10 +134,6 @@ pub fn trace(
     Ok(Value::Array(out))
 }
 
-pub fn stats_json(stats: &EvalStats) -> Value {
-    serde_json::to_value(stats).expect("evaluation statistics are plain numbers")
-}
-
 /// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…`, the name of a
 /// discrete action (`idle`, `slower`, `faster`, `lane_left`, … as the env names them: always that
 /// action), or a checkpoint.
@@ -264,7 +260,7 @@ pub fn rollout(
     let mut policy = make_policy(policy_spec, probe.as_ref(), seed)?;
     let seeds = eval_seeds(seed, SeedUse::Rollout, episodes);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
-    let mut out = stats_json(&stats);
+    let mut out = stats.to_json();
     if env_id == shmrl_envs::intersection::INTERSECTION_ID {
         out["arrived_rate"] = json!(stats.success_rate);
         out["arrived_without_crash_rate"] = json!(stats.success_without_crash_rate);
@@ -402,7 +398,7 @@ pub fn eval(target: &Path, episodes: usize, seed: Option<u64>) -> Result<Value> 
     let seed = seed.unwrap_or(topology.run.seed);
     let seeds = eval_seeds(seed, SeedUse::FinalEval, episodes);
     let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
-    let mut out = stats_json(&stats);
+    let mut out = stats.to_json();
     out["checkpoint"] = json!(stem.display().to_string());
     out["env"] = json!(topology.env.id);
     out["updates"] = meta["updates"].clone();

@@ -250,7 +250,7 @@ impl Plan<'_> {
         let seeds = test_seeds(topology, opts.test_episodes);
         let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
         let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
-        let test = crate::envtools::stats_json(&stats);
+        let test = stats.to_json();
         Ok(RunResult {
             seed,
             run_dir: outcome.run_dir.clone(),
@@ -274,7 +274,7 @@ impl Plan<'_> {
                 let env = make_env()?;
                 let mut policy = crate::envtools::make_policy(spec, env.as_ref(), seed)?;
                 let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
-                let mut v = crate::envtools::stats_json(&stats);
+                let mut v = stats.to_json();
                 v["policy"] = json!(spec);
                 v
             }

@@ -10,7 +10,7 @@ use shmrl_envs::{Env, Space, Step};
 use shmrl_policy::{layout_for_env, DiscreteRandomPolicy, Policy, RandomPolicy};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::spec::{derive_seed, episode_seed, SeedUse};
-use shmrl_proto::wire::RowLayout;
+use shmrl_proto::wire::{RowLayout, MAX_ACTORS};
 use shmrl_proto::Topology;
 
 /// A finished episode, as the env loop saw it.
@@ -70,8 +70,11 @@ pub struct EnvLoop {
 }
 
 impl EnvLoop {
-    /// Actor `index`'s envs, each reset with its own training seed.
-    pub fn new(topo: &Topology, index: usize) -> Result<EnvLoop> {
+    /// Actor `index`'s envs in its life `life`, each reset with its own training seed: a
+    /// restarted actor does not replay the episodes of its earlier lives.
+    pub fn new(topo: &Topology, index: usize, life: u32) -> Result<EnvLoop> {
+        // Life 0 keeps the seeds of an actor that never restarts.
+        let stream = life as usize * MAX_ACTORS + index;
         let k = topo.actors.envs_per_actor;
         let envs = (0..k)
             .map(|_| {
@@ -101,7 +104,7 @@ impl EnvLoop {
                 };
                 let mut obs = vec![0.0; obs_dim];
                 let seed =
-                    episode_seed(topo.run.seed, SeedUse::Training, (index * 4096 + e) as u64);
+                    episode_seed(topo.run.seed, SeedUse::Training, (stream * 4096 + e) as u64);
                 env.reset(Some(seed), &mut obs);
                 Slot {
                     env,
@@ -113,7 +116,7 @@ impl EnvLoop {
             })
             .collect();
         let random_rng =
-            ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor-random", index as u64));
+            ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor-random", stream as u64));
         let random: Box<dyn Policy> = match &action_space {
             Space::Discrete(n) => Box::new(DiscreteRandomPolicy {
                 n: *n,
@@ -133,7 +136,7 @@ impl EnvLoop {
             low,
             high,
             random,
-            rng: ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor", index as u64)),
+            rng: ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "actor", stream as u64)),
             batch_obs: vec![0.0; k * obs_dim],
             actions: vec![0.0; k * act_dim],
             next_obs: vec![0.0; obs_dim],
@@ -283,7 +286,7 @@ mod tests {
 
     #[test]
     fn each_env_s_transitions_chain_and_episode_returns_add_up() {
-        let mut envs = EnvLoop::new(&topology(), 1).unwrap();
+        let mut envs = EnvLoop::new(&topology(), 1, 0).unwrap();
         let mut sink = Recorder::default();
         for _ in 0..400 {
             envs.step(None, &mut sink).unwrap();
@@ -317,7 +320,7 @@ mod tests {
     #[test]
     fn the_same_topology_and_index_repeat_and_another_index_differs() {
         let run = |index| {
-            let mut envs = EnvLoop::new(&topology(), index).unwrap();
+            let mut envs = EnvLoop::new(&topology(), index, 0).unwrap();
             let mut sink = Recorder::default();
             for _ in 0..50 {
                 envs.step(None, &mut sink).unwrap();

@@ -11,6 +11,9 @@ struct Cli {
     /// This actor's index (0-based).
     #[arg(long)]
     index: usize,
+    /// Which life of this actor this is (the launcher counts its restarts).
+    #[arg(long, default_value_t = 0)]
+    life: u32,
     /// Fault injection: corrupt every Nth chunk with a NaN reward (0 = never).
     #[arg(long, default_value_t = 0)]
     inject_nan_every: u64,
@@ -29,6 +32,7 @@ fn main() -> Result<()> {
         topology,
         shape,
         index: cli.index,
+        life: cli.life,
         run_dir: cli.process.run_dir,
         inject_nan_every: cli.inject_nan_every,
     })?;

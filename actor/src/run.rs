@@ -16,6 +16,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
 use shmrl_envs::Step;
 use shmrl_proto::channels::{Ipc, RunNode};
+use shmrl_proto::ledger::{read_lives, LedgerWriter};
 use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::ActorReport;
 use shmrl_proto::shape::RunShape;
@@ -35,7 +36,9 @@ pub struct ActorArgs {
     /// The launcher's run shape, checked against this actor's envs (None: not checked).
     pub shape: Option<RunShape>,
     pub index: usize,
-    /// Where `actor-<index>.json` goes at exit.
+    /// 0 for the first start, k after the launcher's k-th restart of this actor.
+    pub life: u32,
+    /// Where `actor-<index>.json` goes at exit, and the lives' ledgers (`ledger/`).
     pub run_dir: Option<PathBuf>,
     /// Fault injection for tests: every Nth chunk carries a NaN reward.
     pub inject_nan_every: u64,
@@ -149,7 +152,23 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             topo.actors.count
         );
     }
-    let mut envs = EnvLoop::new(topo, index)?;
+    let life = args.life;
+    let mut envs = EnvLoop::new(topo, index, life)?;
+    // A restarted actor goes on where its earlier lives stopped: the same step budget, random
+    // phase and exploration schedules, counted from their ledgers.
+    let (ledger, earlier_steps) = match &args.run_dir {
+        Some(dir) => {
+            let earlier = read_lives(dir, index)?;
+            let steps: u64 = earlier
+                .iter()
+                .filter(|l| l.life < life)
+                .map(|l| l.env_steps)
+                .sum();
+            (Some(LedgerWriter::create(dir, index, life)?), steps)
+        }
+        None => (None, 0),
+    };
+    envs.env_steps = earlier_steps;
     let rows = envs.rows();
     if let Some(shape) = &args.shape {
         shape.check(rows)?;
@@ -159,7 +178,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let node = RunNode::create(&args.run_id, &format!("actor-{index}"))?;
     // An episode's end flushes up to n rows at once onto a chunk one row short of full.
     let max_rows = topo.actors.chunk_size + n_step - 1;
-    let publisher = TransitionPublisher::connect(&node, index, &spec, rows, max_rows)?;
+    let publisher =
+        TransitionPublisher::connect(&node, index, life, ledger, &spec, rows, max_rows)?;
     let mut outbox = Outbox {
         adder: Adder::new(rows, envs.envs(), n_step, topo.algorithm.gamma()),
         rows,
@@ -218,6 +238,9 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             continue;
         }
         envs.step(variables.policy(), &mut outbox)?;
+        if let Some(ledger) = outbox.publisher.ledger() {
+            ledger.set_env_steps(envs.env_steps - earlier_steps);
+        }
     }
     outbox.send_chunk()?;
     let acknowledged = outbox
@@ -228,7 +251,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         published_chunks: outbox.publisher.published_chunks,
         published: outbox.publisher.published,
         nan_chunks_injected: outbox.nan_chunks_injected,
-        env_steps: envs.env_steps,
+        env_steps: envs.env_steps - earlier_steps,
         episodes: envs.episodes,
         weight_version: variables.version,
         weight_updates: variables.updates,
@@ -236,6 +259,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     };
     if let Some(dir) = &args.run_dir {
         shmrl_proto::reports::write(&dir.join(format!("actor-{index}.json")), &report)?;
+    }
+    if let Some(ledger) = outbox.publisher.ledger() {
+        ledger.set_env_steps(envs.env_steps - earlier_steps);
+        ledger.finish();
     }
     Ok(report)
 }

@@ -1,12 +1,13 @@
-//! Rows to the replay server: the handshake before the first chunk, chunks under per-actor
-//! sequence numbers, and the wait for the server's count at the end. The actor and the
-//! publishing benchmark both go through it.
+//! Rows to the replay server: the handshake before the first chunk, chunks under per-life
+//! sequence numbers (each counted in the life's ledger before it leaves), and the wait for the
+//! server's count at the end. The actor and the publishing benchmark both go through it.
 
 use anyhow::{anyhow, bail, Result};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shmrl_proto::channels::{latest, Ipc, RunNode, SliceService};
+use shmrl_proto::ledger::LedgerWriter;
 use shmrl_proto::spec::spec_text_str;
 use shmrl_proto::wire::{ReplayStats, RowLayout, TransitionHeader};
 use shmrl_proto::RunSpec;
@@ -18,16 +19,21 @@ pub struct TransitionPublisher {
     header: TransitionHeader,
     row_len: usize,
     actor: usize,
+    life: u32,
+    /// Where each chunk is counted before it is sent (None: not counted outside the process).
+    ledger: Option<LedgerWriter>,
     /// Chunks and rows sent so far; the next chunk's sequence number is `published_chunks`.
     pub published_chunks: u64,
     pub published: u64,
 }
 
 impl TransitionPublisher {
-    /// `max_rows`: the most rows one chunk will hold.
+    /// `max_rows`: the most rows one chunk will hold; `life`: which life of the actor this is.
     pub fn connect(
         node: &RunNode,
         actor: usize,
+        life: u32,
+        ledger: Option<LedgerWriter>,
         spec: &RunSpec,
         rows: RowLayout,
         max_rows: usize,
@@ -49,9 +55,13 @@ impl TransitionPublisher {
                 sequence: 0,
                 obs_dim: rows.obs_dim as u32,
                 action_dim: rows.action_dim as u32,
+                life,
+                _pad: 0,
             },
             row_len: rows.row_len(),
             actor,
+            life,
+            ledger,
             published_chunks: 0,
             published: 0,
         })
@@ -108,6 +118,11 @@ impl TransitionPublisher {
             sequence: self.published_chunks,
             ..self.header
         };
+        // Counted before it leaves: a process killed from here on leaves the chunk counted as
+        // published and, if it never arrives, as lost.
+        if let Some(ledger) = &self.ledger {
+            ledger.count_chunk(count as u64);
+        }
         // A signal arriving while a send waits on a full queue (back-pressure) returns without
         // delivering: send the chunk again under the same sequence number.
         let mut attempt = 0;
@@ -132,6 +147,10 @@ impl TransitionPublisher {
         Ok(())
     }
 
+    pub fn ledger(&self) -> Option<&LedgerWriter> {
+        self.ledger.as_ref()
+    }
+
     /// A publisher that goes away discards what its subscriber has not taken yet: waits until
     /// the replay server has counted (received or refused) every chunk sent, up to `patience`.
     pub fn await_acknowledgement(
@@ -143,7 +162,9 @@ impl TransitionPublisher {
         while Instant::now() < deadline {
             if let Some(s) = latest(replay_stats) {
                 let c = &s.actors[self.actor];
-                if c.chunks + c.refused_chunks >= self.published_chunks {
+                if c.life == u64::from(self.life)
+                    && c.chunks + c.refused_chunks >= self.published_chunks
+                {
                     return true;
                 }
             }

@@ -46,9 +46,19 @@ struct Proc {
     child: Child,
     restarts: u32,
     status: Option<ExitStatus>,
+    /// How each life ended, in life order (the running life is not in it yet).
+    ended: Vec<String>,
+    /// When the exited process starts its next life.
+    restart_due: Option<Instant>,
 }
 
 const MAX_ACTOR_RESTARTS: u32 = 3;
+
+/// The wait before an actor's next life: 0.25 s, then doubling (0.5 s, 1 s), so a crash loop
+/// does not spin while one crash is back within well under 2 s.
+fn restart_backoff(restarts: u32) -> Duration {
+    Duration::from_millis(250 << restarts.min(3))
+}
 
 impl Proc {
     fn spawn(
@@ -68,6 +78,8 @@ impl Proc {
             child,
             restarts: 0,
             status: None,
+            ended: Vec::new(),
+            restart_due: None,
         })
     }
 
@@ -77,7 +89,17 @@ impl Proc {
                 self.status = Some(status);
             }
         }
+        if let Some(status) = self.status {
+            self.note_end(status);
+        }
         self.status
+    }
+
+    /// Records how the running life ended, once.
+    fn note_end(&mut self, status: ExitStatus) {
+        if self.ended.len() == self.restarts as usize {
+            self.ended.push(status.to_string());
+        }
     }
 
     fn signal(&self, signal: i32) {
@@ -106,13 +128,18 @@ impl Proc {
         let _ = self.child.kill();
         let s = self.child.wait().expect("wait on killed child");
         self.status = Some(s);
+        self.note_end(s);
         s
     }
 
+    /// Starts the next life, which knows its number (`--life`).
     fn restart(&mut self) -> Result<()> {
         self.restarts += 1;
-        self.child = spawn_child(&self.binary, &self.args, self.cpu, &self.log)?;
+        let life = ["--life".to_string(), self.restarts.to_string()];
+        let args = [self.args.as_slice(), &life].concat();
+        self.child = spawn_child(&self.binary, &args, self.cpu, &self.log)?;
         self.status = None;
+        self.restart_due = None;
         Ok(())
     }
 
@@ -398,6 +425,12 @@ impl Fleet {
             ))));
         }
         for actor in self.actors.iter_mut() {
+            if let Some(due) = actor.restart_due {
+                if Instant::now() >= due {
+                    actor.restart()?;
+                }
+                continue;
+            }
             let Some(status) = actor.poll() else {
                 continue;
             };
@@ -409,12 +442,13 @@ impl Fleet {
                     actor.log_tail()
                 ))));
             }
+            let wait = restart_backoff(actor.restarts);
             progress.note(&format!(
-                "{} exited ({status}); restarting it ({} of {MAX_ACTOR_RESTARTS})",
+                "{} exited ({status}); restarting it in {wait:?} ({} of {MAX_ACTOR_RESTARTS})",
                 actor.role,
                 actor.restarts + 1
             ));
-            actor.restart()?;
+            actor.restart_due = Some(Instant::now() + wait);
         }
         Ok(None)
     }
@@ -472,12 +506,12 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let failure = fleet.stop(failure);
     let train_end = Instant::now();
 
-    let restarts: Vec<u32> = fleet.actors.iter().map(|a| a.restarts).collect();
+    let lives_ended: Vec<Vec<String>> = fleet.actors.iter().map(|a| a.ended.clone()).collect();
     let summary = summary::write(&summary::SummaryInput {
         run_id: &folder.run_id,
         run_dir: &folder.dir,
         topology: &topology,
-        restarts: &restarts,
+        lives_ended: &lives_ended,
         interrupted,
         failure: failure.as_deref(),
         train_seconds: train_end.duration_since(started).as_secs_f64(),

@@ -6,10 +6,12 @@
 //! - [`launch`]: `RunFolder` (the run's folder, topology and shape), `Watch` (the statistics
 //!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
 //! - [`progress`]: the live progress line.
-//! - [`summary`]: reconciliation per actor, final evaluations, `summary.json`, plots.
+//! - [`reconcile`]: each actor's lives, its ledgers against the replay server's counts.
+//! - [`summary`]: final evaluations, `summary.json`, plots.
 //! - [`metrics`]: reading a run's `metrics.csv`.
 
 pub mod launch;
 pub mod metrics;
 pub mod progress;
+pub mod reconcile;
 pub mod summary;

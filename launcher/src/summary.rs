@@ -2,11 +2,13 @@
 //! or refused, evaluate the best checkpoint on seeds never used in training, write
 //! `summary.json` and `trajectories.json`, and draw the plots.
 
+use crate::reconcile::reconcile_actor;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use shmrl_policy::eval::{eval_seeds, evaluate};
 use shmrl_policy::load_checkpoint;
-use shmrl_proto::reports::{self, ActorIngest, ActorReport, LearnerReport, ServerReport};
+use shmrl_proto::ledger::read_lives;
+use shmrl_proto::reports::{self, ActorReport, LearnerReport, ServerReport};
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;
 use std::path::Path;
@@ -16,7 +18,8 @@ pub struct SummaryInput<'a> {
     pub run_id: &'a str,
     pub run_dir: &'a Path,
     pub topology: &'a Topology,
-    pub restarts: &'a [u32],
+    /// How each life of each actor ended, as the launcher saw it.
+    pub lives_ended: &'a [Vec<String>],
     pub interrupted: bool,
     pub failure: Option<&'a str>,
     pub train_seconds: f64,
@@ -33,42 +36,6 @@ fn u(v: &Value, key: &str) -> u64 {
     v.get(key).and_then(Value::as_u64).unwrap_or(0)
 }
 
-/// One actor's line: its own counts beside what the replay server took from it. Where a report
-/// is missing (its process never wrote it), the counts it would give are null and so is `lost`.
-fn reconcile_actor(
-    id: usize,
-    report: Option<&ActorReport>,
-    ingest: Option<&ActorIngest>,
-    restarts: u32,
-) -> Value {
-    let lost = match (report, ingest) {
-        (Some(r), Some(g)) => json!(r.published as i64 - g.received as i64 - g.refused as i64),
-        _ => Value::Null,
-    };
-    let missing: Vec<&str> = [
-        report.is_none().then_some("actor report"),
-        ingest.is_none().then_some("replay server's count"),
-    ]
-    .into_iter()
-    .flatten()
-    .collect();
-    json!({
-        "id": id,
-        "published": report.map(|r| r.published),
-        "received": ingest.map(|g| g.received),
-        "refused": ingest.map(|g| g.refused),
-        "lost": lost,
-        "restarts": restarts,
-        "published_chunks": report.map(|r| r.published_chunks),
-        "gap_chunks": ingest.map(|g| g.gap_chunks),
-        "episodes": report.map(|r| r.episodes),
-        "weight_version": report.map(|r| r.weight_version),
-        "weight_updates": report.map(|r| r.weight_updates),
-        "acknowledged": report.is_some_and(|r| r.acknowledged),
-        "missing": missing,
-    })
-}
-
 pub fn write(input: &SummaryInput) -> Result<Value> {
     let dir = input.run_dir;
     let topo = input.topology;
@@ -81,10 +48,17 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         let ingest = replay
             .as_ref()
             .and_then(|r| r.actors.iter().find(|a| a.id == i));
-        env_steps += report.as_ref().map_or(0, |r| r.env_steps);
-        let restarts = input.restarts.get(i).copied().unwrap_or(0);
-        actors.push(reconcile_actor(i, report.as_ref(), ingest, restarts));
+        let ledgers = read_lives(dir, i)?;
+        let ended = input.lives_ended.get(i).map_or(&[][..], Vec::as_slice);
+        let line = reconcile_actor(i, &ledgers, ended, report.as_ref(), ingest);
+        env_steps += match ledgers.is_empty() {
+            true => report.as_ref().map_or(0, |r| r.env_steps),
+            false => line.env_steps,
+        };
+        actors.push(line);
     }
+    let reconciled = actors.iter().all(|a| a.reconciled);
+    let lost: i64 = actors.iter().filter_map(|a| a.lost).sum();
 
     let best = dir.join("checkpoints").join("best");
     let eval = match final_eval(topo, &best, 5)? {
@@ -151,6 +125,10 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         "train_seconds": input.train_seconds,
         "stop_reason": stop_reason,
         "budget_reached": budget_reached,
+        // Every actor's lives reconcile (published = received + refused + lost, counted apart),
+        // and the rows lost in all (in flight when a process was killed).
+        "reconciled": reconciled,
+        "lost": lost,
         "actors": actors,
         "replay": replay.as_ref().map(|r| json!({
             "total_inserted": r.total_inserted,

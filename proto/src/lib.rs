@@ -4,6 +4,7 @@
 pub mod channels;
 pub mod config;
 pub mod layout;
+pub mod ledger;
 pub mod process;
 pub mod rate;
 pub mod reports;

@@ -21,7 +21,7 @@ pub struct ActorReport {
     pub acknowledged: bool,
 }
 
-/// What the replay server took from one actor.
+/// What the replay server took from one actor: the sums over its lives, then each life.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActorIngest {
@@ -31,6 +31,35 @@ pub struct ActorIngest {
     pub refused_chunks: u64,
     pub refused: u64,
     pub gap_chunks: u64,
+    pub lives: Vec<LifeIngest>,
+}
+
+/// What the replay server took from one life of an actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LifeIngest {
+    pub life: u32,
+    pub received_chunks: u64,
+    pub received: u64,
+    pub refused_chunks: u64,
+    pub refused: u64,
+    pub gap_chunks: u64,
+}
+
+impl ActorIngest {
+    /// Actor `id`'s line from its lives' counts.
+    pub fn from_lives(id: usize, lives: Vec<LifeIngest>) -> ActorIngest {
+        let sum = |f: fn(&LifeIngest) -> u64| lives.iter().map(f).sum();
+        ActorIngest {
+            id,
+            received_chunks: sum(|l| l.received_chunks),
+            received: sum(|l| l.received),
+            refused_chunks: sum(|l| l.refused_chunks),
+            refused: sum(|l| l.refused),
+            gap_chunks: sum(|l| l.gap_chunks),
+            lives,
+        }
+    }
 }
 
 /// Counts of priority entries (one per batch row) and of messages.

@@ -15,10 +15,14 @@ pub struct TransitionHeader {
     pub spec_hash: u64,
     pub actor_id: u32,
     pub count: u32,
-    /// Per-actor chunk sequence number, starting at 0 and without gaps.
+    /// Per-life chunk sequence number, starting at 0 and without gaps.
     pub sequence: u64,
     pub obs_dim: u32,
     pub action_dim: u32,
+    /// Which life of the actor sent it: 0 for its first start, k after its k-th restart. Each
+    /// life is counted apart, on both sides (see [`crate::ledger`]).
+    pub life: u32,
+    pub _pad: u32,
 }
 
 /// Where each field of one transition row sits: `[obs, action, reward, next_obs, terminated,
@@ -257,6 +261,8 @@ pub struct ActorCounts {
     /// Chunks whose sequence number skipped ahead: a gap means chunks never arrived.
     pub gap_chunks: u64,
     pub next_sequence: u64,
+    /// The life these counts belong to: the newest the replay server has heard from.
+    pub life: u64,
 }
 
 /// Replay-server statistics, published periodically; actors read their counts from it to

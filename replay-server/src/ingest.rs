@@ -1,10 +1,12 @@
 //! Ingestion checks: a chunk from another run spec or of the wrong shape is refused whole; a
 //! row holding NaN/Inf, a flag other than 0/1 or a discount outside [0, 1] is refused alone, so
-//! the good rows of the same chunk are kept. Every refusal is counted per actor and logged once
-//! per kind.
+//! the good rows of the same chunk are kept. Every refusal is counted per actor and life and
+//! logged once per kind. Each life of an actor (see `shmrl_proto::ledger`) has its own counts
+//! and its own sequence numbers; the newest life's counts are the ones published for the
+//! actor's acknowledgement, earlier lives' are kept for the report.
 
 use shmrl_proto::wire::{ActorCounts, RowLayout, TransitionHeader, MAX_ACTORS};
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Refusal {
@@ -31,7 +33,10 @@ pub struct Accepted {
 pub struct Ingest {
     spec_hash: u64,
     layout: RowLayout,
+    /// Each actor's newest life.
     pub counts: [ActorCounts; MAX_ACTORS],
+    /// Each actor's earlier lives, by life.
+    earlier: Vec<BTreeMap<u64, ActorCounts>>,
     pub refused_wrong_spec: u64,
     logged: HashSet<&'static str>,
 }
@@ -42,9 +47,37 @@ impl Ingest {
             spec_hash,
             layout: RowLayout::new(obs_dim, action_dim),
             counts: [ActorCounts::default(); MAX_ACTORS],
+            earlier: vec![BTreeMap::new(); MAX_ACTORS],
             refused_wrong_spec: 0,
             logged: HashSet::new(),
         }
+    }
+
+    /// The counts of `actor`'s life `life`. A newer life retires the current one; a chunk of an
+    /// earlier life (still queued when its process died) goes to that life's counts.
+    fn life_counts(&mut self, actor: usize, life: u64) -> &mut ActorCounts {
+        let current = self.counts[actor].life;
+        if life > current {
+            self.earlier[actor].insert(current, self.counts[actor]);
+            self.counts[actor] = ActorCounts {
+                life,
+                ..ActorCounts::default()
+            };
+        }
+        if life < current {
+            return self.earlier[actor].entry(life).or_insert(ActorCounts {
+                life,
+                ..ActorCounts::default()
+            });
+        }
+        &mut self.counts[actor]
+    }
+
+    /// Every life of `actor` heard from (the first life even when silent), in life order.
+    pub fn lives(&self, actor: usize) -> Vec<ActorCounts> {
+        let mut lives: Vec<ActorCounts> = self.earlier[actor].values().copied().collect();
+        lives.push(self.counts[actor]);
+        lives
     }
 
     fn log_once(&mut self, kind: &'static str, message: &str) {
@@ -101,7 +134,7 @@ impl Ingest {
         } else {
             None
         };
-        let counts = &mut self.counts[actor as usize];
+        let counts = self.life_counts(actor as usize, u64::from(header.life));
         if header.sequence > counts.next_sequence {
             counts.gap_chunks += header.sequence - counts.next_sequence;
         }
@@ -147,7 +180,7 @@ impl Ingest {
                 }
             }
         }
-        let counts = &mut self.counts[actor as usize];
+        let counts = self.life_counts(actor as usize, u64::from(header.life));
         counts.chunks += 1;
         counts.transitions += accepted.rows.len() as u64;
         counts.refused_transitions += accepted.refused_rows as u64;
@@ -171,6 +204,8 @@ mod tests {
             sequence,
             obs_dim: 1,
             action_dim: 1,
+            life: 0,
+            _pad: 0,
         }
     }
 
@@ -249,5 +284,38 @@ mod tests {
         ing.check(&header(1, 3), &[0.; 7]).unwrap();
         assert_eq!(ing.counts[1].gap_chunks, 2);
         assert_eq!(ing.counts[1].next_sequence, 4);
+    }
+
+    #[test]
+    fn each_life_is_counted_apart_with_its_own_sequence() {
+        let mut ing = Ingest::new(7, 1, 1);
+        ing.check(&header(1, 0), &[0.; 7]).unwrap();
+        ing.check(&header(1, 1), &[0.; 7]).unwrap();
+        // The restarted actor starts its sequence again at 0: no gap, a new life.
+        let mut h = header(2, 0);
+        h.life = 1;
+        ing.check(&h, &[0.; 14]).unwrap();
+        // A chunk of life 0 still queued when it died arrives late, after a gap.
+        ing.check(&header(1, 3), &[0.; 7]).unwrap();
+        let lives = ing.lives(1);
+        assert_eq!(lives.len(), 2);
+        let (a, b) = (lives[0], lives[1]);
+        assert_eq!(
+            (a.life, a.chunks, a.transitions, a.gap_chunks),
+            (0, 3, 3, 1)
+        );
+        assert_eq!(
+            (b.life, b.chunks, b.transitions, b.gap_chunks),
+            (1, 1, 2, 0)
+        );
+        assert_eq!(
+            ing.counts[1].life, 1,
+            "the newest life is the one published"
+        );
+        assert_eq!(
+            ing.lives(0).len(),
+            1,
+            "a silent actor still has its first life"
+        );
     }
 }

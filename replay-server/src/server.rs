@@ -17,7 +17,7 @@ use anyhow::{anyhow, Result};
 use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
 use shmrl_proto::channels::{Ipc, RunNode};
-pub use shmrl_proto::reports::{ActorIngest, ServerReport};
+pub use shmrl_proto::reports::{ActorIngest, LifeIngest, ServerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::{derive_seed, spec_text};
 use shmrl_proto::wire::{ReplayStats, MAX_ACTORS};
@@ -168,17 +168,21 @@ impl Server {
             beta: self.store.sampler.beta(),
             priority_updates: self.priorities.ingest.counts,
             actors: (0..MAX_ACTORS)
-                .filter(|&i| ingest.counts[i].next_sequence > 0 || i < topo.actors.count)
+                .filter(|&i| {
+                    ingest.counts[i].next_sequence > 0
+                        || ingest.counts[i].life > 0
+                        || i < topo.actors.count
+                })
                 .map(|i| {
-                    let c = ingest.counts[i];
-                    ActorIngest {
-                        id: i,
+                    let lives = ingest.lives(i).into_iter().map(|c| LifeIngest {
+                        life: c.life as u32,
                         received_chunks: c.chunks,
                         received: c.transitions,
                         refused_chunks: c.refused_chunks,
                         refused: c.refused_transitions,
                         gap_chunks: c.gap_chunks,
-                    }
+                    });
+                    ActorIngest::from_lives(i, lives.collect())
                 })
                 .collect(),
         }

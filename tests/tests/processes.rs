@@ -413,6 +413,92 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
+#[test]
+fn an_actor_killed_mid_run_is_restarted_and_each_of_its_lives_reconciles() {
+    use shmrl_proto::ledger::{ledger_path, read_life};
+    let _shm = shared_memory_shared();
+    let dir = scratch("kill-actor");
+    let runs = dir.join("runs");
+    let launcher = Command::new(binary("shmrl"))
+        .args([
+            "run",
+            QUICK,
+            "--quiet",
+            "--no-plots",
+            "--run-id",
+            "kill-actor",
+        ])
+        .args(["--runs-dir", runs.to_str().unwrap()])
+        .args(["--set", "run.learner_updates=4000"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_dir = runs.join("kill-actor");
+    // Kill actor 0 once its first life has sent a few dozen chunks and the learner trains.
+    let first_life = ledger_path(&run_dir, 0, 0);
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let victim = loop {
+        let training = std::fs::read_to_string(run_dir.join("metrics.csv"))
+            .unwrap_or_default()
+            .contains("losses/qf1_loss");
+        match read_life(&first_life) {
+            Ok(l) if training && l.chunks >= 40 => break l,
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "actor 0 never got going");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(unsafe { libc::kill(victim.pid as i32, libc::SIGKILL) }, 0);
+    let out = launcher.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(summary["budget_reached"], true, "{summary}");
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    let actors = summary["actors"].as_array().unwrap();
+    let killed = &actors[0];
+    assert_eq!(u(killed, "restarts"), 1, "{killed}");
+    let lives = killed["lives"].as_array().unwrap();
+    assert_eq!(lives.len(), 2, "{killed}");
+    let (dead, second) = (&lives[0], &lives[1]);
+    assert_eq!(dead["ended"], "signal: 9 (SIGKILL)", "{dead}");
+    assert_eq!(dead["finished"], false);
+    assert!(u(dead, "published_chunks") >= victim.chunks, "{dead}");
+    // Each side counted apart: what the dead life published and what the server took from it
+    // differ by its loss, which is never negative and at most what can be in flight (the
+    // subscriber's queue and the chunk being sent).
+    let lost_chunks = dead["lost_chunks"].as_i64().unwrap();
+    let queue = shmrl_proto::channels::TRANSITION_QUEUE as i64;
+    assert!((0..=queue + 1).contains(&lost_chunks), "{dead}");
+    assert_eq!(
+        u(dead, "published") as i64,
+        (u(dead, "received") + u(dead, "refused")) as i64 + dead["lost"].as_i64().unwrap()
+    );
+    assert_eq!(second["ended"], "exit status: 0", "{second}");
+    assert_eq!(second["finished"], true);
+    assert!(
+        u(second, "received") > 0,
+        "the second life sent rows: {second}"
+    );
+    assert_eq!(second["lost"].as_i64(), Some(0), "{second}");
+    // The actor's line is the sum of its lives; the untouched actor has one life and no loss.
+    assert_eq!(
+        u(killed, "received"),
+        u(dead, "received") + u(second, "received")
+    );
+    assert_eq!(killed["lost"], dead["lost"]);
+    assert_eq!(u(&actors[1], "restarts"), 0);
+    assert_eq!(actors[1]["lost"].as_i64(), Some(0));
+    let received: u64 = actors.iter().map(|a| u(a, "received")).sum();
+    assert_eq!(u(&summary["replay"], "total_inserted"), received);
+    assert_eq!(summary["lost"], killed["lost"]);
+}
+
 fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
     let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
     args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);

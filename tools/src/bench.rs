@@ -1429,7 +1429,8 @@ fn publish(args: PublishArgs) -> Result<()> {
     );
 
     let node = RunNode::create(&args.run_id, &format!("bench-publisher-{}", args.index))?;
-    let mut publisher = TransitionPublisher::connect(&node, args.index, &spec, rows, chunk_size)?;
+    let mut publisher =
+        TransitionPublisher::connect(&node, args.index, 0, None, &spec, rows, chunk_size)?;
     let stats_sub = node
         .replay_stats()?
         .subscriber_builder()

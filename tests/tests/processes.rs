@@ -414,7 +414,7 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
 }
 
 #[test]
-fn an_actor_killed_mid_run_is_restarted_and_each_of_its_lives_reconciles() {
+fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run_is_untouched() {
     use shmrl_proto::ledger::{ledger_path, read_life};
     let _shm = shared_memory_shared();
     let dir = scratch("kill-actor");
@@ -435,6 +435,9 @@ fn an_actor_killed_mid_run_is_restarted_and_each_of_its_lives_reconciles() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // A second run on the machine at the same time, under another run id: it must never see
+    // the first run's data (its channels are named by run id).
+    let neighbour = std::thread::spawn(|| run_topology("kill-actor-neighbour", QUICK, &[]));
     let run_dir = runs.join("kill-actor");
     // Kill actor 0 once its first life has sent a few dozen chunks and the learner trains.
     let first_life = ledger_path(&run_dir, 0, 0);
@@ -497,6 +500,16 @@ fn an_actor_killed_mid_run_is_restarted_and_each_of_its_lives_reconciles() {
     let received: u64 = actors.iter().map(|a| u(a, "received")).sum();
     assert_eq!(u(&summary["replay"], "total_inserted"), received);
     assert_eq!(summary["lost"], killed["lost"]);
+    let (other, _) = neighbour.join().unwrap();
+    assert_eq!(other["reconciled"], true, "{other}");
+    let others = other["actors"].as_array().unwrap();
+    assert!(others
+        .iter()
+        .all(|a| u(a, "restarts") == 0 && a["lost"] == 0));
+    let received: u64 = others.iter().map(|a| u(a, "received")).sum();
+    assert_eq!(u(&other["replay"], "total_inserted"), received);
+    assert_eq!(u(&other["replay"], "refused_wrong_spec"), 0);
+    assert_eq!(u(&summary["replay"], "refused_wrong_spec"), 0);
 }
 
 fn rollout_success(policy: &str, extra: &[&str]) -> f64 {

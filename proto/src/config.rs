@@ -5,6 +5,32 @@
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// A config section whose every field has a default, written beside the field as
+/// `pub name: Type = value,`: the struct gets `#[serde(default)]` and an `impl Default` of
+/// exactly those values, so a key left out reads as its default.
+macro_rules! section {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident {
+            $($(#[$field_meta:meta])* pub $field:ident: $ty:ty = $value:expr,)*
+        }
+    ) => {
+        $(#[$meta])*
+        #[serde(default)]
+        pub struct $name {
+            $($(#[$field_meta])* pub $field: $ty,)*
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                $name {
+                    $($field: $value,)*
+                }
+            }
+        }
+    };
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read topology {path}: {source}")]
@@ -56,7 +82,7 @@ pub struct RunConfig {
     /// Name used in run ids (`<name>-<seed>-<time>`).
     pub name: String,
     /// Root seed; every random stream derives from it, the process role and its index.
-    #[serde(default = "defaults::seed")]
+    #[serde(default = "RunConfig::default_seed")]
     pub seed: u64,
     /// Stop once the learner has done this many updates (0 = no limit).
     #[serde(default)]
@@ -69,8 +95,17 @@ pub struct RunConfig {
     #[serde(default)]
     pub max_train_seconds: u64,
     /// Episodes of the final evaluation of the best checkpoint (seeds disjoint from training).
-    #[serde(default = "defaults::final_eval_episodes")]
+    #[serde(default = "RunConfig::default_final_eval_episodes")]
     pub final_eval_episodes: u32,
+}
+
+impl RunConfig {
+    fn default_seed() -> u64 {
+        1
+    }
+    fn default_final_eval_episodes() -> u32 {
+        100
+    }
 }
 
 /// The env's id plus its own parameters, which the env crate parses (and validates).
@@ -176,132 +211,98 @@ impl Default for CriticShape {
     }
 }
 
-/// DDPG (Lillicrap et al. 2015) with Gymnasium's terminated/truncated split.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DdpgConfig {
-    /// Hidden sizes of the actor (ReLU), followed by a tanh head.
-    #[serde(default = "defaults::hidden")]
-    pub actor_hidden: Vec<usize>,
-    #[serde(default)]
-    pub critic: CriticShape,
-    #[serde(default = "defaults::lr")]
-    pub actor_lr: f64,
-    #[serde(default = "defaults::lr")]
-    pub critic_lr: f64,
-    #[serde(default = "defaults::gamma")]
-    pub gamma: f64,
-    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-    #[serde(default = "defaults::n_step")]
-    pub n_step: usize,
-    /// Polyak factor of the target networks after every update (ignored when hard copies are set).
-    #[serde(default = "defaults::tau")]
-    pub tau: f64,
-    /// Copy the online networks into the targets every N updates instead of Polyak (0 = Polyak).
-    #[serde(default)]
-    pub hard_update_every: u64,
-    /// The actor's last layer is drawn from U(±init): keeps first actions near zero (DDPG paper).
-    #[serde(default = "defaults::output_init")]
-    pub actor_output_init: f64,
-    /// Weight of `mean(pre_tanh²)` in the actor loss: keeps the tanh head out of saturation,
-    /// where its gradient vanishes and a saturated policy cannot recover (0 = off).
-    #[serde(default)]
-    pub actor_preactivation_l2: f64,
-    /// τ̄ of the evaluated policy: after every actor step μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ, and evaluation,
-    /// checkpoints' policy and `shmrl eval` use μ̄ while the actors explore with μ. 0 (default)
-    /// evaluates μ itself.
-    #[serde(default)]
-    pub actor_average_tau: f64,
+section! {
+    /// DDPG (Lillicrap et al. 2015) with Gymnasium's terminated/truncated split.
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct DdpgConfig {
+        /// Hidden sizes of the actor (ReLU), followed by a tanh head.
+        pub actor_hidden: Vec<usize> = vec![256, 256],
+        pub critic: CriticShape = CriticShape::default(),
+        pub actor_lr: f64 = 1e-3,
+        pub critic_lr: f64 = 1e-3,
+        pub gamma: f64 = 0.99,
+        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+        pub n_step: usize = 1,
+        /// Polyak factor of the target networks after every update (ignored when hard copies are set).
+        pub tau: f64 = 0.005,
+        /// Copy the online networks into the targets every N updates instead of Polyak (0 = Polyak).
+        pub hard_update_every: u64 = 0,
+        /// The actor's last layer is drawn from U(±init): keeps first actions near zero (DDPG paper).
+        pub actor_output_init: f64 = 3e-3,
+        /// Weight of `mean(pre_tanh²)` in the actor loss: keeps the tanh head out of saturation,
+        /// where its gradient vanishes and a saturated policy cannot recover (0 = off).
+        pub actor_preactivation_l2: f64 = 0.0,
+        /// τ̄ of the evaluated policy: after every actor step μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ, and evaluation,
+        /// checkpoints' policy and `shmrl eval` use μ̄ while the actors explore with μ. 0 (default)
+        /// evaluates μ itself.
+        pub actor_average_tau: f64 = 0.0,
+    }
 }
 
-/// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
-/// delayed actor and target updates.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Td3Config {
-    #[serde(default = "defaults::hidden")]
-    pub actor_hidden: Vec<usize>,
-    #[serde(default)]
-    pub critic: CriticShape,
-    #[serde(default = "defaults::lr")]
-    pub actor_lr: f64,
-    #[serde(default = "defaults::lr")]
-    pub critic_lr: f64,
-    #[serde(default = "defaults::gamma")]
-    pub gamma: f64,
-    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-    #[serde(default = "defaults::n_step")]
-    pub n_step: usize,
-    #[serde(default = "defaults::tau")]
-    pub tau: f64,
-    #[serde(default)]
-    pub hard_update_every: u64,
-    #[serde(default = "defaults::output_init")]
-    pub actor_output_init: f64,
-    /// Weight of `mean(pre_tanh²)` in the actor loss (see DDPG's).
-    #[serde(default)]
-    pub actor_preactivation_l2: f64,
-    /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
-    #[serde(default)]
-    pub actor_average_tau: f64,
-    /// Actor and target updates happen every `policy_delay` critic updates.
-    #[serde(default = "defaults::policy_delay")]
-    pub policy_delay: u64,
-    /// σ of the smoothing noise added to the target action (action units, [-1, 1] scale).
-    #[serde(default = "defaults::target_noise")]
-    pub target_noise: f64,
-    #[serde(default = "defaults::target_noise_clip")]
-    pub target_noise_clip: f64,
+section! {
+    /// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
+    /// delayed actor and target updates.
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Td3Config {
+        pub actor_hidden: Vec<usize> = vec![256, 256],
+        pub critic: CriticShape = CriticShape::default(),
+        pub actor_lr: f64 = 1e-3,
+        pub critic_lr: f64 = 1e-3,
+        pub gamma: f64 = 0.99,
+        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+        pub n_step: usize = 1,
+        pub tau: f64 = 0.005,
+        pub hard_update_every: u64 = 0,
+        pub actor_output_init: f64 = 3e-3,
+        /// Weight of `mean(pre_tanh²)` in the actor loss (see DDPG's).
+        pub actor_preactivation_l2: f64 = 0.0,
+        /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
+        pub actor_average_tau: f64 = 0.0,
+        /// Actor and target updates happen every `policy_delay` critic updates.
+        pub policy_delay: u64 = 2,
+        /// σ of the smoothing noise added to the target action (action units, [-1, 1] scale).
+        pub target_noise: f64 = 0.2,
+        pub target_noise_clip: f64 = 0.5,
+    }
 }
 
-/// The HalfCheetah report's "clipped double Q" DDPG: a DDPG actor and critic plus a separate
-/// state–action Q network; both critics regress to `r + γ·(1 − terminated)·min(Q'(s', a'),
-/// Q_dqn'(s', a'))` with `a'` the target actor's action plus clipped Gaussian noise; the actor
-/// follows the DDPG critic only.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DdpgDqnClippedConfig {
-    #[serde(default = "defaults::hidden")]
-    pub actor_hidden: Vec<usize>,
-    /// The DDPG critic, which the actor follows.
-    #[serde(default)]
-    pub critic: CriticShape,
-    /// The separate Q network (absent → the critic's shape).
-    #[serde(default)]
-    pub q_network: Option<CriticShape>,
-    #[serde(default = "defaults::lr")]
-    pub actor_lr: f64,
-    #[serde(default = "defaults::lr")]
-    pub critic_lr: f64,
-    /// Learning rate of the Q network (absent → `critic_lr`).
-    #[serde(default)]
-    pub q_lr: Option<f64>,
-    #[serde(default = "defaults::gamma")]
-    pub gamma: f64,
-    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-    #[serde(default = "defaults::n_step")]
-    pub n_step: usize,
-    #[serde(default = "defaults::tau")]
-    pub tau: f64,
-    /// Exact target copies every N updates (the report: 800); 0 = Polyak with `tau`.
-    #[serde(default)]
-    pub hard_update_every: u64,
-    #[serde(default = "defaults::output_init")]
-    pub actor_output_init: f64,
-    #[serde(default)]
-    pub actor_preactivation_l2: f64,
-    /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
-    #[serde(default)]
-    pub actor_average_tau: f64,
-    /// σ of the Gaussian noise on the target action `a'` (action units).
-    #[serde(default = "defaults::target_noise")]
-    pub target_noise: f64,
-    /// The noise is clipped to ±this; `a'` is then clamped to [−1, 1].
-    #[serde(default = "defaults::target_noise_clip")]
-    pub target_noise_clip: f64,
+section! {
+    /// The HalfCheetah report's "clipped double Q" DDPG: a DDPG actor and critic plus a separate
+    /// state–action Q network; both critics regress to `r + γ·(1 − terminated)·min(Q'(s', a'),
+    /// Q_dqn'(s', a'))` with `a'` the target actor's action plus clipped Gaussian noise; the actor
+    /// follows the DDPG critic only.
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct DdpgDqnClippedConfig {
+        pub actor_hidden: Vec<usize> = vec![256, 256],
+        /// The DDPG critic, which the actor follows.
+        pub critic: CriticShape = CriticShape::default(),
+        /// The separate Q network (absent → the critic's shape).
+        pub q_network: Option<CriticShape> = None,
+        pub actor_lr: f64 = 1e-3,
+        pub critic_lr: f64 = 1e-3,
+        /// Learning rate of the Q network (absent → `critic_lr`).
+        pub q_lr: Option<f64> = None,
+        pub gamma: f64 = 0.99,
+        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+        pub n_step: usize = 1,
+        pub tau: f64 = 0.005,
+        /// Exact target copies every N updates (the report: 800); 0 = Polyak with `tau`.
+        pub hard_update_every: u64 = 0,
+        pub actor_output_init: f64 = 3e-3,
+        pub actor_preactivation_l2: f64 = 0.0,
+        /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
+        pub actor_average_tau: f64 = 0.0,
+        /// σ of the Gaussian noise on the target action `a'` (action units).
+        pub target_noise: f64 = 0.2,
+        /// The noise is clipped to ±this; `a'` is then clamped to [−1, 1].
+        pub target_noise_clip: f64 = 0.5,
+    }
 }
 
 impl DdpgDqnClippedConfig {
@@ -313,69 +314,56 @@ impl DdpgDqnClippedConfig {
     }
 }
 
-/// The DQN family over discrete actions: `dqn` (Mnih et al. 2015), `double-dqn` (van Hasselt,
-/// Guez & Silver 2016: the online net picks the next action, the target net values it) and
-/// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
-/// DQN target as in that paper). Defaults are the intersection tutorial's (DESIGN.md, third
-/// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct QLearningConfig {
-    /// "mlp": dense layers over the flat observation; "cnn": conv blocks over the observation
-    /// as a one-channel `obs_shape` image, then the dense layers; "ego-attention": the
-    /// observation as `obs_shape` = vehicles × features (row 0 the ego), each row embedded by a
-    /// shared MLP, the ego's embedding attending over all present rows, then the dense layers.
-    #[serde(default)]
-    pub network: QNetworkKind,
-    /// Dense hidden layers (ReLU after each), after the conv blocks for "cnn" or the attention
-    /// for "ego-attention" (whose Social Attention configuration uses [64, 64]).
-    #[serde(default = "defaults::q_hidden")]
-    pub hidden: Vec<usize>,
-    /// Output channels of each conv block (3×3 conv, padding 1 → batch norm → ReLU → 3×3
-    /// stride-1 max-pool). Three blocks over 15×7 leave 9×1 per channel.
-    #[serde(default = "defaults::cnn_channels")]
-    pub cnn_channels: Vec<usize>,
-    /// `[rows, cols]` of the observation for "cnn" (row-major; rows × cols = observation size,
-    /// checked when the run starts). Intersection: 15 vehicles × 7 features.
-    #[serde(default = "defaults::obs_shape")]
-    pub obs_shape: Vec<usize>,
-    /// "ego-attention": the embedding MLP every vehicle row goes through (ReLU after each layer,
-    /// the last included). Its last width is the attention's feature size.
-    #[serde(default = "defaults::attention_embedding")]
-    pub attention_embedding: Vec<usize>,
-    /// "ego-attention": attention heads; they split the feature size (the last
-    /// `attention_embedding` width) evenly, so they must divide it.
-    #[serde(default = "defaults::attention_heads")]
-    pub attention_heads: usize,
-    /// "ego-attention": the column of `obs_shape` holding presence (1 = a vehicle, 0 = an empty
-    /// row); rows with presence < 0.5 are left out of the attention (the ego never is).
-    #[serde(default)]
-    pub attention_presence_column: usize,
-    #[serde(default = "defaults::lr")]
-    pub lr: f64,
-    #[serde(default = "defaults::gamma")]
-    pub gamma: f64,
-    /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-    /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-    #[serde(default = "defaults::n_step")]
-    pub n_step: usize,
-    /// Copy the online net into the target every N updates (0 = Polyak with `tau` after
-    /// every update).
-    #[serde(default = "defaults::target_update_every")]
-    pub target_update_every: u64,
-    #[serde(default = "defaults::tau")]
-    pub tau: f64,
-    /// Per-row TD loss: "mse" (δ²) or "huber" (δ²/2 within ±huber_delta, linear beyond).
-    #[serde(default)]
-    pub loss: QLoss,
-    #[serde(default = "defaults::one")]
-    pub huber_delta: f64,
-    /// Clip the global L2 norm of the gradient to this (0 = off; SB3's DQN uses 10).
-    #[serde(default = "defaults::max_grad_norm")]
-    pub max_grad_norm: f64,
-    /// ε-greedy exploration on the actors (evaluation is greedy).
-    #[serde(default)]
-    pub epsilon: EpsilonConfig,
+section! {
+    /// The DQN family over discrete actions: `dqn` (Mnih et al. 2015), `double-dqn` (van Hasselt,
+    /// Guez & Silver 2016: the online net picks the next action, the target net values it) and
+    /// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
+    /// DQN target as in that paper). Defaults are the intersection tutorial's (DESIGN.md, third
+    /// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct QLearningConfig {
+        /// "mlp": dense layers over the flat observation; "cnn": conv blocks over the observation
+        /// as a one-channel `obs_shape` image, then the dense layers; "ego-attention": the
+        /// observation as `obs_shape` = vehicles × features (row 0 the ego), each row embedded by a
+        /// shared MLP, the ego's embedding attending over all present rows, then the dense layers.
+        pub network: QNetworkKind = QNetworkKind::default(),
+        /// Dense hidden layers (ReLU after each), after the conv blocks for "cnn" or the attention
+        /// for "ego-attention" (whose Social Attention configuration uses [64, 64]).
+        pub hidden: Vec<usize> = vec![1024, 512],
+        /// Output channels of each conv block (3×3 conv, padding 1 → batch norm → ReLU → 3×3
+        /// stride-1 max-pool). Three blocks over 15×7 leave 9×1 per channel.
+        pub cnn_channels: Vec<usize> = vec![32, 64, 64],
+        /// `[rows, cols]` of the observation for "cnn" (row-major; rows × cols = observation size,
+        /// checked when the run starts). Intersection: 15 vehicles × 7 features.
+        pub obs_shape: Vec<usize> = vec![15, 7],
+        /// "ego-attention": the embedding MLP every vehicle row goes through (ReLU after each layer,
+        /// the last included). Its last width is the attention's feature size.
+        // rl-agents' `ego_attention_2h` for the intersection: embedding [64, 64], 2 heads.
+        pub attention_embedding: Vec<usize> = vec![64, 64],
+        /// "ego-attention": attention heads; they split the feature size (the last
+        /// `attention_embedding` width) evenly, so they must divide it.
+        pub attention_heads: usize = 2,
+        /// "ego-attention": the column of `obs_shape` holding presence (1 = a vehicle, 0 = an empty
+        /// row); rows with presence < 0.5 are left out of the attention (the ego never is).
+        pub attention_presence_column: usize = 0,
+        pub lr: f64 = 1e-3,
+        pub gamma: f64 = 0.99,
+        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
+        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+        pub n_step: usize = 1,
+        /// Copy the online net into the target every N updates (0 = Polyak with `tau` after
+        /// every update).
+        pub target_update_every: u64 = 10,
+        pub tau: f64 = 0.005,
+        /// Per-row TD loss: "mse" (δ²) or "huber" (δ²/2 within ±huber_delta, linear beyond).
+        pub loss: QLoss = QLoss::default(),
+        pub huber_delta: f64 = 1.0,
+        /// Clip the global L2 norm of the gradient to this (0 = off; SB3's DQN uses 10).
+        pub max_grad_norm: f64 = 10.0,
+        /// ε-greedy exploration on the actors (evaluation is greedy).
+        pub epsilon: EpsilonConfig = EpsilonConfig::default(),
+    }
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -403,123 +391,116 @@ pub enum QLoss {
 pub enum EpsilonConfig {
     /// ε falls linearly from `start` to `end` over `decay_steps`, then stays at `end`.
     Linear {
-        #[serde(default = "defaults::one")]
+        #[serde(default = "EpsilonConfig::default_start")]
         start: f64,
-        #[serde(default = "defaults::epsilon_end")]
+        #[serde(default = "EpsilonConfig::default_end")]
         end: f64,
-        #[serde(default = "defaults::epsilon_decay_steps")]
+        #[serde(default = "EpsilonConfig::default_decay_steps")]
         decay_steps: u64,
     },
     /// ε = end + (start − end)·exp(−steps / decay_steps).
     Exponential {
-        #[serde(default = "defaults::one")]
+        #[serde(default = "EpsilonConfig::default_start")]
         start: f64,
-        #[serde(default = "defaults::epsilon_end")]
+        #[serde(default = "EpsilonConfig::default_end")]
         end: f64,
-        #[serde(default = "defaults::epsilon_decay_steps")]
+        #[serde(default = "EpsilonConfig::default_decay_steps")]
         decay_steps: u64,
     },
     /// Ape-X (Horgan et al. 2018): a fixed ε per env, ε_i = base^(1 + alpha·i/(N − 1)), i over
     /// every env of the fleet (actor a's env e is i = a·envs_per_actor + e, N = actors.count ·
     /// envs_per_actor; N = 1 gives ε = base).
     Apex {
-        #[serde(default = "defaults::apex_base")]
+        #[serde(default = "EpsilonConfig::default_apex_base")]
         base: f64,
-        #[serde(default = "defaults::apex_alpha")]
+        #[serde(default = "EpsilonConfig::default_apex_alpha")]
         alpha: f64,
     },
+}
+
+/// The variants' defaults: ε from 1 to 0.05 over 10 k fleet steps; Ape-X's base 0.4 and α 7.
+impl EpsilonConfig {
+    fn default_start() -> f64 {
+        1.0
+    }
+    fn default_end() -> f64 {
+        0.05
+    }
+    fn default_decay_steps() -> u64 {
+        10_000
+    }
+    fn default_apex_base() -> f64 {
+        0.4
+    }
+    fn default_apex_alpha() -> f64 {
+        7.0
+    }
 }
 
 impl Default for EpsilonConfig {
     fn default() -> Self {
         EpsilonConfig::Linear {
             start: 1.0,
-            end: defaults::epsilon_end(),
-            decay_steps: defaults::epsilon_decay_steps(),
+            end: EpsilonConfig::default_end(),
+            decay_steps: EpsilonConfig::default_decay_steps(),
         }
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ExplorationConfig {
-    /// σ of the Gaussian action noise at the start (action units, [-1, 1] scale).
-    #[serde(default = "defaults::sigma_start")]
-    pub sigma_start: f64,
-    /// σ is multiplied by this after every episode of an env.
-    #[serde(default = "defaults::one")]
-    pub sigma_decay: f64,
-    #[serde(default = "defaults::sigma_floor")]
-    pub sigma_floor: f64,
-}
-
-impl Default for ExplorationConfig {
-    fn default() -> Self {
-        ExplorationConfig {
-            sigma_start: defaults::sigma_start(),
-            sigma_decay: 1.0,
-            sigma_floor: defaults::sigma_floor(),
-        }
+section! {
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct ExplorationConfig {
+        /// σ of the Gaussian action noise at the start (action units, [-1, 1] scale).
+        pub sigma_start: f64 = 0.1,
+        /// σ is multiplied by this after every episode of an env.
+        pub sigma_decay: f64 = 1.0,
+        pub sigma_floor: f64 = 0.01,
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActorsConfig {
-    /// Actor processes.
-    #[serde(default = "defaults::actor_count")]
-    pub count: usize,
-    /// Envs stepped together (one batched policy call) in each actor process.
-    #[serde(default = "defaults::envs_per_actor")]
-    pub envs_per_actor: usize,
-    /// Transitions per published chunk.
-    #[serde(default = "defaults::chunk_size")]
-    pub chunk_size: usize,
-    /// Uniformly random actions for this many env steps per actor before using the policy.
-    #[serde(default = "defaults::random_steps")]
-    pub random_steps: u64,
-    #[serde(default)]
-    pub exploration: ExplorationConfig,
-    /// An actor pauses when the fleet is this many env steps ahead of what the learner's
-    /// `updates_per_insert` would consume (keeps the data fresh; 0 = never pause).
-    #[serde(default = "defaults::max_steps_ahead")]
-    pub max_steps_ahead: u64,
-    /// CPU of actor i is `cpus[i % len]` (empty = no pinning).
-    #[serde(default)]
-    pub cpus: Vec<usize>,
-}
-
-impl Default for ActorsConfig {
-    fn default() -> Self {
-        toml::from_str("").expect("defaults parse")
+section! {
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct ActorsConfig {
+        /// Actor processes.
+        pub count: usize = 2,
+        /// Envs stepped together (one batched policy call) in each actor process.
+        pub envs_per_actor: usize = 4,
+        /// Transitions per published chunk.
+        pub chunk_size: usize = 64,
+        /// Uniformly random actions for this many env steps per actor before using the policy.
+        pub random_steps: u64 = 2_500,
+        pub exploration: ExplorationConfig = ExplorationConfig::default(),
+        /// An actor pauses when the fleet is this many env steps ahead of what the learner's
+        /// `updates_per_insert` would consume (keeps the data fresh; 0 = never pause).
+        pub max_steps_ahead: u64 = 5_000,
+        /// CPU of actor i is `cpus[i % len]` (empty = no pinning).
+        pub cpus: Vec<usize> = Vec::new(),
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ReplayConfig {
-    #[serde(default = "defaults::capacity")]
-    pub capacity: usize,
-    /// "uniform", or "prioritized": proportional prioritized replay (Schaul et al. 2016,
-    /// arXiv:1511.05952) — P(i) = p_i^α / Σ_k p_k^α with p_i = |δ_i| + ε from the learner's
-    /// latest TD error, new transitions at the largest priority seen so far, IS weights
-    /// (N·P(i))^(−β) normalised by their largest value over the stored transitions.
-    #[serde(default = "defaults::sampler")]
-    pub sampler: String,
-    /// Prioritization exponent α (0 = uniform, 1 = fully proportional).
-    #[serde(default = "defaults::alpha")]
-    pub alpha: f64,
-    /// IS-correction exponent β at the first batch; it grows linearly to 1.
-    #[serde(default = "defaults::beta0")]
-    pub beta0: f64,
-    /// Sampled batches over which β goes from `beta0` to 1 (then stays at 1).
-    #[serde(default = "defaults::beta_steps")]
-    pub beta_steps: u64,
-    /// ε added to |δ| so that no transition's priority reaches 0 (it would never be replayed).
-    #[serde(default = "defaults::priority_eps")]
-    pub priority_eps: f64,
-    #[serde(default)]
-    pub cpu: Option<usize>,
+section! {
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct ReplayConfig {
+        pub capacity: usize = 100_000,
+        /// "uniform", or "prioritized": proportional prioritized replay (Schaul et al. 2016,
+        /// arXiv:1511.05952) — P(i) = p_i^α / Σ_k p_k^α with p_i = |δ_i| + ε from the learner's
+        /// latest TD error, new transitions at the largest priority seen so far, IS weights
+        /// (N·P(i))^(−β) normalised by their largest value over the stored transitions.
+        pub sampler: String = "uniform".to_string(),
+        /// Prioritization exponent α (0 = uniform, 1 = fully proportional).
+        // Schaul et al. 2016, proportional variant (also the highway-env tutorial's α).
+        pub alpha: f64 = 0.6,
+        /// IS-correction exponent β at the first batch; it grows linearly to 1.
+        pub beta0: f64 = 0.4,
+        /// Sampled batches over which β goes from `beta0` to 1 (then stays at 1).
+        pub beta_steps: u64 = 100_000,
+        /// ε added to |δ| so that no transition's priority reaches 0 (it would never be replayed).
+        pub priority_eps: f64 = 1e-6,
+        pub cpu: Option<usize> = None,
+    }
 }
 
 impl ReplayConfig {
@@ -528,52 +509,36 @@ impl ReplayConfig {
     }
 }
 
-impl Default for ReplayConfig {
-    fn default() -> Self {
-        toml::from_str("").expect("defaults parse")
+section! {
+    #[derive(Debug, Clone, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct LearnerConfig {
+        pub batch_size: usize = 256,
+        /// No update before the buffer holds this many transitions.
+        pub learning_starts: u64 = 5_000,
+        /// Samples-per-insert limit expressed as updates per inserted transition: the learner
+        /// waits rather than over-sample a young buffer.
+        pub updates_per_insert: f64 = 1.0,
+        /// Broadcast the policy weights every N updates.
+        pub broadcast_every: u64 = 50,
+        /// Evaluate the greedy policy every N updates on fixed seeds; keep the best checkpoint.
+        pub eval_every: u64 = 5_000,
+        pub eval_episodes: u32 = 20,
+        /// Save the last checkpoint every N updates (and always at the end).
+        pub checkpoint_every: u64 = 10_000,
+        /// libtorch intra-op threads (1 on a shared 2-core machine; see docs/design.md).
+        pub threads: usize = 1,
+        /// "cpu", "cuda" or "cuda:N".
+        pub device: String = "cpu".to_string(),
+        /// Sample requests kept in flight so the learner never waits for a round trip.
+        pub requests_in_flight: usize = 2,
+        pub cpu: Option<usize> = None,
+        /// How every learning rate of the algorithm moves over the run: `constant` (default) or
+        /// `linear`, from its configured value at update 0 down to 0 at the run's planned updates
+        /// (`run.learner_updates`, or the updates `run.env_steps` earn), so the last policy is the
+        /// settled end of training rather than a snapshot of a still-moving one.
+        pub lr_schedule: LrSchedule = LrSchedule::default(),
     }
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LearnerConfig {
-    #[serde(default = "defaults::batch_size")]
-    pub batch_size: usize,
-    /// No update before the buffer holds this many transitions.
-    #[serde(default = "defaults::learning_starts")]
-    pub learning_starts: u64,
-    /// Samples-per-insert limit expressed as updates per inserted transition: the learner
-    /// waits rather than over-sample a young buffer.
-    #[serde(default = "defaults::one")]
-    pub updates_per_insert: f64,
-    /// Broadcast the policy weights every N updates.
-    #[serde(default = "defaults::broadcast_every")]
-    pub broadcast_every: u64,
-    /// Evaluate the greedy policy every N updates on fixed seeds; keep the best checkpoint.
-    #[serde(default = "defaults::eval_every")]
-    pub eval_every: u64,
-    #[serde(default = "defaults::eval_episodes")]
-    pub eval_episodes: u32,
-    /// Save the last checkpoint every N updates (and always at the end).
-    #[serde(default = "defaults::checkpoint_every")]
-    pub checkpoint_every: u64,
-    /// libtorch intra-op threads (1 on a shared 2-core machine; see DESIGN.md pitfalls).
-    #[serde(default = "defaults::threads")]
-    pub threads: usize,
-    /// "cpu", "cuda" or "cuda:N".
-    #[serde(default = "defaults::device")]
-    pub device: String,
-    /// Sample requests kept in flight so the learner never waits for a round trip.
-    #[serde(default = "defaults::requests_in_flight")]
-    pub requests_in_flight: usize,
-    #[serde(default)]
-    pub cpu: Option<usize>,
-    /// How every learning rate of the algorithm moves over the run: `constant` (default) or
-    /// `linear`, from its configured value at update 0 down to 0 at the run's planned updates
-    /// (`run.learner_updates`, or the updates `run.env_steps` earn), so the last policy is the
-    /// settled end of training rather than a snapshot of a still-moving one.
-    #[serde(default)]
-    pub lr_schedule: LrSchedule,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -592,152 +557,6 @@ impl LrSchedule {
             LrSchedule::Linear if planned == 0 => 1.0,
             LrSchedule::Linear => (1.0 - updates as f64 / planned as f64).max(0.0),
         }
-    }
-}
-
-impl Default for LearnerConfig {
-    fn default() -> Self {
-        toml::from_str("").expect("defaults parse")
-    }
-}
-
-mod defaults {
-    pub fn seed() -> u64 {
-        1
-    }
-    pub fn final_eval_episodes() -> u32 {
-        100
-    }
-    pub fn hidden() -> Vec<usize> {
-        vec![256, 256]
-    }
-    pub fn lr() -> f64 {
-        1e-3
-    }
-    pub fn n_step() -> usize {
-        1
-    }
-    pub fn gamma() -> f64 {
-        0.99
-    }
-    pub fn tau() -> f64 {
-        0.005
-    }
-    pub fn output_init() -> f64 {
-        3e-3
-    }
-    pub fn policy_delay() -> u64 {
-        2
-    }
-    pub fn target_noise() -> f64 {
-        0.2
-    }
-    pub fn target_noise_clip() -> f64 {
-        0.5
-    }
-    pub fn sigma_start() -> f64 {
-        0.1
-    }
-    pub fn sigma_floor() -> f64 {
-        0.01
-    }
-    pub fn one() -> f64 {
-        1.0
-    }
-    pub fn actor_count() -> usize {
-        2
-    }
-    pub fn envs_per_actor() -> usize {
-        4
-    }
-    pub fn chunk_size() -> usize {
-        64
-    }
-    pub fn random_steps() -> u64 {
-        2_500
-    }
-    pub fn max_steps_ahead() -> u64 {
-        5_000
-    }
-    pub fn capacity() -> usize {
-        100_000
-    }
-    pub fn sampler() -> String {
-        "uniform".into()
-    }
-    // Schaul et al. 2016, proportional variant (also the highway-env tutorial's α).
-    pub fn alpha() -> f64 {
-        0.6
-    }
-    pub fn beta0() -> f64 {
-        0.4
-    }
-    pub fn beta_steps() -> u64 {
-        100_000
-    }
-    pub fn priority_eps() -> f64 {
-        1e-6
-    }
-    pub fn batch_size() -> usize {
-        256
-    }
-    pub fn learning_starts() -> u64 {
-        5_000
-    }
-    pub fn broadcast_every() -> u64 {
-        50
-    }
-    pub fn eval_every() -> u64 {
-        5_000
-    }
-    pub fn eval_episodes() -> u32 {
-        20
-    }
-    pub fn checkpoint_every() -> u64 {
-        10_000
-    }
-    pub fn threads() -> usize {
-        1
-    }
-    pub fn device() -> String {
-        "cpu".into()
-    }
-    pub fn requests_in_flight() -> usize {
-        2
-    }
-    pub fn q_hidden() -> Vec<usize> {
-        vec![1024, 512]
-    }
-    pub fn cnn_channels() -> Vec<usize> {
-        vec![32, 64, 64]
-    }
-    pub fn obs_shape() -> Vec<usize> {
-        vec![15, 7]
-    }
-    /// rl-agents' `ego_attention_2h` for the intersection: embedding [64, 64], 2 heads.
-    pub fn attention_embedding() -> Vec<usize> {
-        vec![64, 64]
-    }
-    pub fn attention_heads() -> usize {
-        2
-    }
-    pub fn target_update_every() -> u64 {
-        10
-    }
-    pub fn max_grad_norm() -> f64 {
-        10.0
-    }
-    pub fn epsilon_end() -> f64 {
-        0.05
-    }
-    pub fn epsilon_decay_steps() -> u64 {
-        10_000
-    }
-    pub fn apex_base() -> f64 {
-        0.4
-    }
-    pub fn apex_alpha() -> f64 {
-        7.0
     }
 }
 

@@ -8,7 +8,7 @@
 //! - `"five-action"`: the tutorial's custom env — actions {0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT,
 //!   3 FASTER, 4 SLOWER} (`action.lateral = true`), collision −10, high speed +2, arrived +5,
 //!   reward_speed_range [7, 9].
-//! - `"tutorial"`: the tutorial's three-action config (DESIGN.md): duration 13,
+//! - `"tutorial"`: the tutorial's three-action config: duration 13,
 //!   initial_vehicle_count 10, spawn_probability 0.6, reward_speed_range [7, 10], arrived +2.
 
 use std::collections::BTreeMap;

@@ -168,18 +168,27 @@ fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -
         .stdout(out.try_clone()?)
         .stderr(out)
         .process_group(0);
-    if let Some(cpu) = cpu {
-        // SAFETY: only async-signal-safe libc calls between fork and exec.
-        unsafe {
-            cmd.pre_exec(move || {
+    let launcher = std::process::id() as libc::pid_t;
+    // SAFETY: only async-signal-safe libc calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            // A launcher that dies (kill -9 included) takes its run down cleanly: each process
+            // gets the SIGINT of Ctrl-C, so the learner still writes its last checkpoint.
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGINT) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != launcher {
+                libc::raise(libc::SIGINT);
+            }
+            if let Some(cpu) = cpu {
                 let mut set: libc::cpu_set_t = std::mem::zeroed();
                 libc::CPU_SET(cpu, &mut set);
                 if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
                     return Err(std::io::Error::last_os_error());
                 }
-                Ok(())
-            });
-        }
+            }
+            Ok(())
+        });
     }
     cmd.spawn()
         .with_context(|| format!("starting {} (pinned to cpu {cpu:?})", binary.display()))

@@ -413,6 +413,109 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
+/// The children of `pid` (every thread's), from /proc.
+fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for task in std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .flatten()
+    {
+        let list = std::fs::read_to_string(task.path().join("children")).unwrap_or_default();
+        out.extend(list.split_whitespace().map(|c| c.parse::<u32>().unwrap()));
+    }
+    out
+}
+
+/// Inodes of the sockets `pid` holds open.
+fn socket_inodes(pid: u32) -> std::collections::BTreeSet<u64> {
+    std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .map(|d| {
+            d.flatten()
+                .filter_map(|fd| std::fs::read_link(fd.path()).ok())
+                .filter_map(|link| {
+                    let l = link.to_string_lossy().into_owned();
+                    l.strip_prefix("socket:[")?.strip_suffix(']')?.parse().ok()
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Inodes of every TCP and UDP socket (v4 and v6) on the machine.
+fn internet_socket_inodes() -> std::collections::BTreeSet<u64> {
+    let mut out = std::collections::BTreeSet::new();
+    for table in ["tcp", "tcp6", "udp", "udp6"] {
+        let text = std::fs::read_to_string(format!("/proc/net/{table}")).unwrap_or_default();
+        for line in text.lines().skip(1) {
+            if let Some(inode) = line.split_whitespace().nth(9) {
+                out.insert(inode.parse().unwrap_or(0));
+            }
+        }
+    }
+    out.remove(&0);
+    out
+}
+
+#[test]
+fn a_killed_launcher_takes_its_processes_down_cleanly() {
+    let _shm = shared_memory_shared();
+    let dir = scratch("kill-launcher");
+    let runs = dir.join("runs");
+    let mut launcher = Command::new(binary("shmrl"))
+        .args([
+            "run",
+            QUICK,
+            "--quiet",
+            "--no-plots",
+            "--run-id",
+            "kill-launcher",
+        ])
+        .args(["--runs-dir", runs.to_str().unwrap()])
+        .args(["--set", "run.learner_updates=1000000"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run_dir = runs.join("kill-launcher");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .unwrap_or_default()
+        .contains("losses/qf1_loss")
+    {
+        assert!(Instant::now() < deadline, "the learner never started");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let pids = children(launcher.id());
+    assert_eq!(pids.len(), 4, "replay server, learner, 2 actors: {pids:?}");
+    launcher.kill().unwrap();
+    launcher.wait().unwrap();
+    // Orphans would train on for a million updates; each process gets SIGINT instead and
+    // leaves through its own shutdown path.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let alive = |pid: &u32| std::path::Path::new(&format!("/proc/{pid}")).exists();
+    while pids.iter().any(alive) {
+        assert!(
+            Instant::now() < deadline,
+            "processes left running after the launcher died: {:?}",
+            pids.iter().filter(|p| alive(p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    for f in [
+        "learner.json",
+        "replay.json",
+        "checkpoints/last.safetensors",
+    ] {
+        assert!(
+            run_dir.join(f).exists(),
+            "{f} missing: not a clean shutdown"
+        );
+    }
+    let report = read_json(&run_dir.join("learner.json"));
+    assert!(u(&report, "updates") < 1_000_000, "{report}");
+}
+
 #[test]
 fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run_is_untouched() {
     use shmrl_proto::ledger::{ledger_path, read_life};
@@ -453,6 +556,38 @@ fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run
         assert!(Instant::now() < deadline, "actor 0 never got going");
         std::thread::sleep(Duration::from_millis(50));
     };
+    // Meanwhile: the run's shared memory is its owner's alone, and no process of it holds an
+    // internet socket.
+    let pids = [vec![launcher.id()], children(launcher.id())].concat();
+    assert_eq!(
+        pids.len(),
+        5,
+        "launcher, replay server, learner, 2 actors: {pids:?}"
+    );
+    let internet = internet_socket_inodes();
+    for &pid in &pids {
+        let held: Vec<_> = socket_inodes(pid)
+            .intersection(&internet)
+            .copied()
+            .collect();
+        assert!(
+            held.is_empty(),
+            "process {pid} holds internet sockets {held:?}"
+        );
+    }
+    for segment in iceoryx_segments() {
+        let Ok(meta) = std::fs::metadata(format!("/dev/shm/{segment}")) else {
+            continue;
+        };
+        // iceoryx2's machine-wide node-id counter is writable by every user by design (any
+        // user's node draws a unique id from it); it holds that counter and no run data.
+        if segment.ends_with(".global_mgmt") {
+            assert!(meta.len() <= 64, "{segment}: {} bytes", meta.len());
+            continue;
+        }
+        let mode = std::os::unix::fs::PermissionsExt::mode(&meta.permissions());
+        assert_eq!(mode & 0o077, 0, "/dev/shm/{segment} has mode {mode:o}");
+    }
     assert_eq!(unsafe { libc::kill(victim.pid as i32, libc::SIGKILL) }, 0);
     let out = launcher.wait_with_output().unwrap();
     assert!(

@@ -457,6 +457,50 @@ fn internet_socket_inodes() -> std::collections::BTreeSet<u64> {
 }
 
 #[test]
+fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
+    let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx_segments();
+    let dir = scratch("crashed");
+    let runs = dir.join("runs");
+    let mut launcher = Command::new(binary("shmrl"))
+        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", "crashed"])
+        .args(["--runs-dir", runs.to_str().unwrap()])
+        .args(["--set", "run.learner_updates=1000000"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run_dir = runs.join("crashed");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .unwrap_or_default()
+        .contains("losses/qf1_loss")
+    {
+        assert!(Instant::now() < deadline, "the learner never started");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // A crash of the whole run: every process killed at once, none cleaning up.
+    for pid in children(launcher.id()) {
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    }
+    launcher.kill().unwrap();
+    launcher.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let stale: std::collections::BTreeSet<String> =
+        iceoryx_segments().difference(&before).cloned().collect();
+    assert!(
+        !stale.is_empty(),
+        "a killed run leaves shared memory behind"
+    );
+    // The next run, under another id, starts, learns and ends as usual, and removes them.
+    let (summary, _) = run_topology("after-crash", QUICK, &[]);
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    let left: Vec<_> = stale.intersection(&iceoryx_segments()).cloned().collect();
+    assert!(left.is_empty(), "stale shared memory not cleaned: {left:?}");
+}
+
+#[test]
 fn a_killed_launcher_takes_its_processes_down_cleanly() {
     let _shm = shared_memory_shared();
     let dir = scratch("kill-launcher");

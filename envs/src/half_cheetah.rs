@@ -105,12 +105,16 @@ impl HalfCheetahConfig {
         Ok(config)
     }
 
-    /// `model_path`, else `$SHMRL_HALF_CHEETAH_XML`; the file must exist.
+    /// `model_path`, else `$SHMRL_HALF_CHEETAH_XML`, else the file in the project's own
+    /// `.venv` (so a fresh shell needs no `deploy/env.sh`); the file must exist.
     pub fn resolved_model_path(&self) -> Result<PathBuf, EnvError> {
         let path = match &self.model_path {
             Some(p) => p.clone(),
             None => match std::env::var_os(MODEL_PATH_VAR) {
                 Some(p) if !p.is_empty() => PathBuf::from(p),
+                _ if project_venv_model().is_some() => {
+                    project_venv_model().expect("checked just above")
+                }
                 _ => {
                     return Err(config_error(
                         "model_path",
@@ -132,6 +136,20 @@ impl HalfCheetahConfig {
         }
         Ok(path)
     }
+}
+
+/// gymnasium's `half_cheetah.xml` in the `.venv` that `deploy/setup` makes beside the sources.
+fn project_venv_model() -> Option<PathBuf> {
+    let lib = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/lib");
+    std::fs::read_dir(lib)
+        .ok()?
+        .flatten()
+        .map(|python| {
+            python
+                .path()
+                .join("site-packages/gymnasium/envs/mujoco/assets/half_cheetah.xml")
+        })
+        .find(|xml| xml.is_file())
 }
 
 /// Warnings and errors only: MuJoCo also reports compile timings at info level on every load.

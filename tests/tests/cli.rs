@@ -306,3 +306,27 @@ fn env_trace_refuses_an_unknown_action_dtype_by_name() {
         "{stderr}"
     );
 }
+
+#[test]
+fn half_cheetah_needs_no_sourced_env_file_in_a_fresh_shell() {
+    // Only the variables a fresh login shell has: none of deploy/env.sh's.
+    let out = std::process::Command::new(shmrl_tests::binary("shmrl"))
+        .args(["env", "rollout", "--env", "half-cheetah", "--episodes", "1"])
+        .args(["--policy", "zero"])
+        .env_clear()
+        .env("PATH", "/usr/bin:/bin")
+        .current_dir("/")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(stats["episodes"], 1);
+    assert_eq!(
+        stats["timeout_rate"], 1.0,
+        "1000 steps, then truncated: {stats}"
+    );
+}

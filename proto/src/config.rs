@@ -560,6 +560,40 @@ impl LrSchedule {
     }
 }
 
+/// A typed-deserialization error as `field `<dotted path>`: <what>`. The algorithm table is an
+/// internally tagged enum, whose fields serde reads from a buffer that loses their path, so an
+/// error there is found again by reading the table as its variant's own struct.
+fn field_error(table: &toml::Table, e: serde_path_to_error::Error<toml::de::Error>) -> String {
+    let path = e.path().to_string();
+    let inner = e.into_inner();
+    if path == "algorithm" {
+        if let Some(message) = table.get("algorithm").and_then(algorithm_field_error) {
+            return message;
+        }
+    }
+    format!("field `{path}`: {}", inner.message())
+}
+
+fn algorithm_field_error(algorithm: &toml::Value) -> Option<String> {
+    fn as_struct<T: serde::de::DeserializeOwned>(fields: toml::Table) -> Option<String> {
+        serde_path_to_error::deserialize::<_, T>(toml::Value::Table(fields))
+            .err()
+            .map(|e| {
+                let path = e.path().to_string();
+                format!("field `algorithm.{path}`: {}", e.into_inner().message())
+            })
+    }
+    let mut fields = algorithm.as_table()?.clone();
+    let name = fields.remove("name")?;
+    match name.as_str()? {
+        "ddpg" => as_struct::<DdpgConfig>(fields),
+        "td3" => as_struct::<Td3Config>(fields),
+        "ddpg-dqn-clipped" => as_struct::<DdpgDqnClippedConfig>(fields),
+        "dqn" | "double-dqn" | "dueling-dqn" => as_struct::<QLearningConfig>(fields),
+        _ => None,
+    }
+}
+
 impl Topology {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Topology, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -580,9 +614,11 @@ impl Topology {
             apply_override(&mut value, assignment)?;
         }
         let topology: Topology =
-            Topology::deserialize(toml::Value::Table(value)).map_err(|e| ConfigError::Parse {
-                path: origin.to_string(),
-                message: e.to_string(),
+            serde_path_to_error::deserialize(toml::Value::Table(value.clone())).map_err(|e| {
+                ConfigError::Parse {
+                    path: origin.to_string(),
+                    message: field_error(&value, e),
+                }
             })?;
         topology.validate()?;
         Ok(topology)
@@ -1108,6 +1144,23 @@ mod tests {
             }
         }
         assert!(checked >= 13, "{checked} files");
+    }
+
+    #[test]
+    fn a_value_of_the_wrong_type_names_its_field_even_inside_the_algorithm() {
+        let err = |set: &str| {
+            Topology::parse(MINIMAL, "test", &[set.into()])
+                .unwrap_err()
+                .to_string()
+        };
+        assert_eq!(
+            err("algorithm.n_step=-1"),
+            "topology test: field `algorithm.n_step`: invalid value: integer `-1`, expected usize"
+        );
+        assert_eq!(
+            err("actors.count=\"two\""),
+            "topology test: field `actors.count`: invalid type: string \"two\", expected usize"
+        );
     }
 
     #[test]

@@ -318,4 +318,85 @@ mod tests {
             "a silent actor still has its first life"
         );
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 512,
+            failure_persistence: None,
+            ..Default::default()
+        })]
+
+        /// Arbitrary headers and payloads (NaN, ±inf, huge values, wrong lengths, foreign
+        /// specs, unknown actors, any sequence or life): never a panic; a refused chunk names
+        /// its field; every row of an accepted chunk is kept or refused; the counts add up.
+        #[test]
+        fn arbitrary_chunks_are_refused_by_name_or_counted_row_by_row(
+            chunks in proptest::collection::vec(
+                (
+                    proptest::prop_oneof![proptest::strategy::Just(7u64), proptest::prelude::any::<u64>()],
+                    0u32..40,
+                    0u32..6,
+                    0u64..12,
+                    proptest::prop_oneof![proptest::strategy::Just(1u32), 0u32..4],
+                    proptest::prop_oneof![proptest::strategy::Just(1u32), 0u32..4],
+                    0u32..3,
+                    proptest::collection::vec(
+                        proptest::prop_oneof![
+                            proptest::strategy::Just(0.0f32),
+                            proptest::strategy::Just(1.0f32),
+                            proptest::strategy::Just(f32::NAN),
+                            proptest::strategy::Just(f32::INFINITY),
+                            proptest::strategy::Just(f32::MAX),
+                            -2.0f32..2.0,
+                        ],
+                        0..50,
+                    ),
+                ),
+                1..20,
+            )
+        ) {
+            let mut ing = Ingest::new(7, 1, 1);
+            let mut offered = [0u64; MAX_ACTORS];
+            for (spec_hash, actor_id, count, sequence, obs_dim, action_dim, life, payload) in chunks {
+                let header = TransitionHeader {
+                    spec_hash,
+                    actor_id,
+                    count,
+                    sequence,
+                    obs_dim,
+                    action_dim,
+                    life,
+                    _pad: 0,
+                };
+                match ing.check(&header, &payload) {
+                    Ok(accepted) => {
+                        proptest::prop_assert_eq!(
+                            accepted.rows.len() + accepted.refused_rows,
+                            count as usize
+                        );
+                        offered[actor_id as usize] += u64::from(count);
+                    }
+                    Err(Refusal::UnknownActor(a)) => proptest::prop_assert!(a as usize >= MAX_ACTORS),
+                    Err(r) => {
+                        let message = r.to_string();
+                        proptest::prop_assert!(
+                            ["run spec hash", "obs_dim", "action_dim", "payload length"]
+                                .iter()
+                                .any(|f| message.contains(f)),
+                            "{}", message
+                        );
+                        offered[actor_id as usize] += u64::from(count);
+                    }
+                }
+            }
+            for (actor, &rows) in offered.iter().enumerate() {
+                let counted: u64 = ing
+                    .lives(actor)
+                    .iter()
+                    .map(|c| c.transitions + c.refused_transitions)
+                    .sum();
+                proptest::prop_assert_eq!(counted, rows, "actor {}", actor);
+            }
+        }
+    }
 }

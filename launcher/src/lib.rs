@@ -7,6 +7,7 @@
 //!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
 //! - [`progress`]: the live progress line.
 //! - [`reconcile`]: each actor's lives, its ledgers against the replay server's counts.
+//! - [`status`]: `shmrl status`, a running topology's live counters from its channels.
 //! - [`summary`]: final evaluations, `summary.json`, plots.
 //! - [`metrics`]: reading a run's `metrics.csv`.
 
@@ -14,4 +15,5 @@ pub mod launch;
 pub mod metrics;
 pub mod progress;
 pub mod reconcile;
+pub mod status;
 pub mod summary;

@@ -532,6 +532,34 @@ fn a_killed_launcher_takes_its_processes_down_cleanly() {
     }
     let pids = children(launcher.id());
     assert_eq!(pids.len(), 4, "replay server, learner, 2 actors: {pids:?}");
+    // The live counters of the running topology, from its own channels.
+    let out = shmrl(&["status", "kill-launcher", "--json", "--every", "0.5"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let status: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(status["run_id"], "kill-launcher");
+    assert!(
+        u(&status, "updates") > 0 && u(&status, "total_inserted") > 0,
+        "{status}"
+    );
+    assert_eq!(u(&status, "capacity"), 50_000);
+    assert!(
+        status["updates_per_second"].as_f64().unwrap() > 0.0,
+        "{status}"
+    );
+    let actors = status["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 2, "{status}");
+    let received: u64 = actors.iter().map(|a| u(a, "received")).sum();
+    assert!(received <= u(&status, "total_inserted"), "{status}");
+    for a in actors {
+        assert!(
+            u(a, "weight_version") <= u(&status, "weight_version"),
+            "{a}"
+        );
+    }
     launcher.kill().unwrap();
     launcher.wait().unwrap();
     // Orphans would train on for a million updates; each process gets SIGINT instead and

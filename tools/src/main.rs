@@ -1,6 +1,6 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use shmrl_launcher::launch;
+use shmrl_launcher::{launch, status};
 use shmrl_tools::envtools;
 use std::path::PathBuf;
 
@@ -38,6 +38,18 @@ enum Cmd {
         /// Extra arguments for one actor: INDEX:ARG,ARG… (fault injection).
         #[arg(long = "actor-args", hide = true)]
         actor_args: Vec<String>,
+    },
+    /// Live counters of a running topology from its statistics channels: buffer, rates,
+    /// weights, evaluations, each actor's counts and weight staleness; refreshed until Ctrl-C.
+    Status {
+        /// The run id (as `shmrl run` prints it) or its folder, runs/<run-id>.
+        run: PathBuf,
+        /// Print one sample as JSON and exit.
+        #[arg(long)]
+        json: bool,
+        /// Seconds each sample spans (its rates are measured over it).
+        #[arg(long, default_value_t = 1.0)]
+        every: f64,
     },
     /// Deterministic evaluation of a run's best checkpoint (or a checkpoint), as JSON.
     Eval {
@@ -196,6 +208,26 @@ fn main() -> Result<()> {
             })?;
             println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
             eprintln!("run folder: {}", outcome.run_dir.display());
+        }
+        Cmd::Status { run, json, every } => {
+            // A folder names its run by its last component.
+            let run_id = run
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let reader = status::StatusReader::connect(&run_id)?;
+            let window = std::time::Duration::from_secs_f64(every.max(0.05));
+            if json {
+                println!("{}", serde_json::to_string_pretty(&reader.sample(window)?)?);
+            } else {
+                while reader.keep_running() {
+                    let table = status::table(&reader.sample(window)?);
+                    // Clear the screen and redraw from the top.
+                    print!("\x1b[2J\x1b[H{table}");
+                    use std::io::Write;
+                    std::io::stdout().flush()?;
+                }
+            }
         }
         Cmd::Eval {
             target,

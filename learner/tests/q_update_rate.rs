@@ -46,7 +46,14 @@ fn cpu_seconds() -> f64 {
 #[test]
 #[ignore]
 fn q_update_rate_at_batch_64() {
-    tch::set_num_threads(1);
+    // Intra-op threads (default 1, the shipped setting): `Q_UPDATE_THREADS=2` measures both
+    // cores doing the math.
+    let threads: i32 = std::env::var("Q_UPDATE_THREADS")
+        .ok()
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(1);
+    tch::set_num_threads(threads);
+    eprintln!("libtorch intra-op threads: {threads}");
     let b = batch();
     for (label, text) in [
         (

@@ -456,14 +456,12 @@ fn internet_socket_inodes() -> std::collections::BTreeSet<u64> {
     out
 }
 
-#[test]
-fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
-    let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());
-    let before = iceoryx_segments();
-    let dir = scratch("crashed");
-    let runs = dir.join("runs");
-    let mut launcher = Command::new(binary("shmrl"))
-        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", "crashed"])
+/// Starts `shmrl run` of the quick topology as `run_id` with a budget it will not reach, and
+/// waits until its learner trains; returns the launcher and the run folder.
+fn start_long_run(run_id: &str) -> (std::process::Child, std::path::PathBuf) {
+    let runs = scratch(run_id).join("runs");
+    let launcher = Command::new(binary("shmrl"))
+        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", run_id])
         .args(["--runs-dir", runs.to_str().unwrap()])
         .args(["--set", "run.learner_updates=1000000"])
         .current_dir(shmrl_tests::root())
@@ -471,15 +469,26 @@ fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let run_dir = runs.join("crashed");
+    let run_dir = runs.join(run_id);
     let deadline = Instant::now() + Duration::from_secs(90);
     while !std::fs::read_to_string(run_dir.join("metrics.csv"))
         .unwrap_or_default()
         .contains("losses/qf1_loss")
     {
-        assert!(Instant::now() < deadline, "the learner never started");
+        assert!(
+            Instant::now() < deadline,
+            "{run_id}: the learner never started"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
+    (launcher, run_dir)
+}
+
+#[test]
+fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
+    let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx_segments();
+    let (mut launcher, _) = start_long_run("crashed");
     // A crash of the whole run: every process killed at once, none cleaning up.
     for pid in children(launcher.id()) {
         unsafe { libc::kill(pid as i32, libc::SIGKILL) };
@@ -503,33 +512,7 @@ fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
 #[test]
 fn a_killed_launcher_takes_its_processes_down_cleanly() {
     let _shm = shared_memory_shared();
-    let dir = scratch("kill-launcher");
-    let runs = dir.join("runs");
-    let mut launcher = Command::new(binary("shmrl"))
-        .args([
-            "run",
-            QUICK,
-            "--quiet",
-            "--no-plots",
-            "--run-id",
-            "kill-launcher",
-        ])
-        .args(["--runs-dir", runs.to_str().unwrap()])
-        .args(["--set", "run.learner_updates=1000000"])
-        .current_dir(shmrl_tests::root())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let run_dir = runs.join("kill-launcher");
-    let deadline = Instant::now() + Duration::from_secs(90);
-    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
-        .unwrap_or_default()
-        .contains("losses/qf1_loss")
-    {
-        assert!(Instant::now() < deadline, "the learner never started");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (mut launcher, run_dir) = start_long_run("kill-launcher");
     let pids = children(launcher.id());
     assert_eq!(pids.len(), 4, "replay server, learner, 2 actors: {pids:?}");
     // The live counters of the running topology, from its own channels.

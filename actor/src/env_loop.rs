@@ -67,6 +67,22 @@ pub struct EnvLoop {
     /// Env steps taken by this actor (all its envs).
     pub env_steps: u64,
     pub episodes: u64,
+    /// Steps whose continuous action left the box and was clipped into it before the env saw
+    /// it (so the stored row holds the action the env applied).
+    pub clipped_actions: u64,
+}
+
+/// Clips a finite action into `[low, high]`; true if any component was outside. A NaN is left
+/// for the env to refuse by name.
+fn clip_into(action: &mut [f32], low: &[f32], high: &[f32]) -> bool {
+    let mut clipped = false;
+    for ((a, &lo), &hi) in action.iter_mut().zip(low).zip(high) {
+        if *a < lo || *a > hi {
+            *a = a.clamp(lo, hi);
+            clipped = true;
+        }
+    }
+    clipped
 }
 
 impl EnvLoop {
@@ -144,6 +160,7 @@ impl EnvLoop {
             random_steps: topo.actors.random_steps,
             env_steps: 0,
             episodes: 0,
+            clipped_actions: 0,
         })
     }
 
@@ -193,6 +210,19 @@ impl EnvLoop {
                 }
             }
             _ => self.random.act(&self.batch_obs, k, &mut self.actions),
+        }
+        if matches!(self.action_space, Space::Box { .. }) {
+            for action in self.actions.chunks_exact_mut(act_dim) {
+                if clip_into(action, &self.low, &self.high) {
+                    if self.clipped_actions == 0 {
+                        tracing::warn!(
+                            "an action left the action box and was clipped into it \
+                             (logged once, counted in clipped_actions)"
+                        );
+                    }
+                    self.clipped_actions += 1;
+                }
+            }
         }
         for (e, slot) in self.slots.iter_mut().enumerate() {
             let action = &self.actions[e * act_dim..(e + 1) * act_dim];
@@ -329,5 +359,19 @@ mod tests {
         };
         assert_eq!(run(0), run(0));
         assert_ne!(run(0), run(1));
+    }
+
+    #[test]
+    fn actions_outside_the_box_are_clipped_and_counted_nan_is_left_alone() {
+        let (low, high) = ([-1.0f32, 0.0], [1.0f32, 2.0]);
+        let mut inside = [0.5f32, 2.0];
+        assert!(!clip_into(&mut inside, &low, &high));
+        assert_eq!(inside, [0.5, 2.0]);
+        let mut outside = [-3.0f32, 2.5];
+        assert!(clip_into(&mut outside, &low, &high));
+        assert_eq!(outside, [-1.0, 2.0]);
+        let mut nan = [f32::NAN, 1.0];
+        assert!(!clip_into(&mut nan, &low, &high));
+        assert!(nan[0].is_nan());
     }
 }

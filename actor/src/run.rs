@@ -251,6 +251,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         published_chunks: outbox.publisher.published_chunks,
         published: outbox.publisher.published,
         nan_chunks_injected: outbox.nan_chunks_injected,
+        clipped_actions: envs.clipped_actions,
         env_steps: envs.env_steps - earlier_steps,
         episodes: envs.episodes,
         weight_version: variables.version,

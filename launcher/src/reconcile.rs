@@ -44,6 +44,8 @@ pub struct ActorLine {
     pub miscounts: Vec<String>,
     pub reconciled: bool,
     pub episodes: Option<u64>,
+    /// The last life's steps whose action was clipped into the action box.
+    pub clipped_actions: Option<u64>,
     pub weight_version: Option<u64>,
     pub weight_updates: Option<u64>,
     pub acknowledged: bool,
@@ -155,6 +157,7 @@ pub fn reconcile_actor(
         miscounts,
         lives,
         episodes: report.map(|r| r.episodes),
+        clipped_actions: report.map(|r| r.clipped_actions),
         weight_version: report.map(|r| r.weight_version),
         weight_updates: report.map(|r| r.weight_updates),
         acknowledged: report.is_some_and(|r| r.acknowledged),

@@ -13,6 +13,8 @@ pub struct ActorReport {
     pub published_chunks: u64,
     pub published: u64,
     pub nan_chunks_injected: u64,
+    /// Steps whose continuous action was clipped into the action box.
+    pub clipped_actions: u64,
     pub env_steps: u64,
     pub episodes: u64,
     pub weight_version: u64,

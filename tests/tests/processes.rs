@@ -32,6 +32,8 @@ fn counts_reconcile_weights_advance_and_nan_is_refused() {
         assert_eq!(a["lost"].as_i64(), Some(0), "{a}");
         assert_eq!(a["acknowledged"], true, "{a}");
         assert_eq!(u(a, "gap_chunks"), 0, "{a}");
+        // A tanh policy plus clamped exploration never leaves the action box.
+        assert_eq!(u(a, "clipped_actions"), 0, "{a}");
         // Weights were broadcast every 20 updates over 1500 updates: many versions reached it.
         assert!(u(a, "weight_version") > 10, "weights did not advance: {a}");
         assert!(u(a, "weight_updates") > 5, "{a}");

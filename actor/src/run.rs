@@ -221,6 +221,9 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             outbox.weight_version = variables.version;
             outbox.update_connections();
             pacer.poll();
+            if let Some(ledger) = outbox.publisher.ledger() {
+                ledger.set_env_steps(envs.env_steps - earlier_steps);
+            }
         }
         if envs.env_steps >= budget {
             outbox.flush(&envs)?;
@@ -238,10 +241,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             continue;
         }
         envs.step(variables.policy(), &mut outbox)?;
-        if let Some(ledger) = outbox.publisher.ledger() {
-            ledger.set_env_steps(envs.env_steps - earlier_steps);
-        }
     }
+    let own_steps = envs.env_steps - earlier_steps;
     outbox.send_chunk()?;
     let acknowledged = outbox
         .publisher
@@ -252,7 +253,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         published: outbox.publisher.published,
         nan_chunks_injected: outbox.nan_chunks_injected,
         clipped_actions: envs.clipped_actions,
-        env_steps: envs.env_steps - earlier_steps,
+        env_steps: own_steps,
         episodes: envs.episodes,
         weight_version: variables.version,
         weight_updates: variables.updates,
@@ -262,7 +263,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         shmrl_proto::reports::write(&dir.join(format!("actor-{index}.json")), &report)?;
     }
     if let Some(ledger) = outbox.publisher.ledger() {
-        ledger.set_env_steps(envs.env_steps - earlier_steps);
+        ledger.set_env_steps(own_steps);
         ledger.finish();
     }
     Ok(report)

@@ -51,9 +51,11 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         let ledgers = read_lives(dir, i)?;
         let ended = input.lives_ended.get(i).map_or(&[][..], Vec::as_slice);
         let line = reconcile_actor(i, &ledgers, ended, report.as_ref(), ingest);
-        env_steps += match ledgers.is_empty() {
-            true => report.as_ref().map_or(0, |r| r.env_steps),
-            false => line.env_steps,
+        // The ledgers cover every life; a run without them has only the last life's report.
+        env_steps += if ledgers.is_empty() {
+            report.as_ref().map_or(0, |r| r.env_steps)
+        } else {
+            line.env_steps
         };
         actors.push(line);
     }

@@ -15,6 +15,16 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 const MAGIC: u64 = u64::from_le_bytes(*b"shmrlLED");
 const VERSION: u64 = 1;
+// The words of the file, in order.
+const W_MAGIC: usize = 0;
+const W_VERSION: usize = 1;
+const W_ACTOR: usize = 2;
+const W_LIFE: usize = 3;
+const W_PID: usize = 4;
+const W_CHUNKS: usize = 5;
+const W_ROWS: usize = 6;
+const W_ENV_STEPS: usize = 7;
+const W_FINISHED: usize = 8;
 const WORDS: usize = 9;
 const FILE_LEN: usize = 64 * 2;
 
@@ -90,14 +100,16 @@ impl LedgerWriter {
             words: ptr.cast(),
             path,
         };
-        writer.word(1).store(VERSION, Ordering::Relaxed);
-        writer.word(2).store(actor as u64, Ordering::Relaxed);
-        writer.word(3).store(u64::from(life), Ordering::Relaxed);
+        writer.word(W_VERSION).store(VERSION, Ordering::Relaxed);
+        writer.word(W_ACTOR).store(actor as u64, Ordering::Relaxed);
         writer
-            .word(4)
+            .word(W_LIFE)
+            .store(u64::from(life), Ordering::Relaxed);
+        writer
+            .word(W_PID)
             .store(u64::from(std::process::id()), Ordering::Relaxed);
         // The magic last: a reader never takes a half-written header for a ledger.
-        writer.word(0).store(MAGIC, Ordering::Release);
+        writer.word(W_MAGIC).store(MAGIC, Ordering::Release);
         Ok(writer)
     }
 
@@ -109,17 +121,17 @@ impl LedgerWriter {
 
     /// Counts one chunk of `rows` rows, before it is sent.
     pub fn count_chunk(&self, rows: u64) {
-        self.word(5).fetch_add(1, Ordering::Relaxed);
-        self.word(6).fetch_add(rows, Ordering::Release);
+        self.word(W_CHUNKS).fetch_add(1, Ordering::Relaxed);
+        self.word(W_ROWS).fetch_add(rows, Ordering::Release);
     }
 
     pub fn set_env_steps(&self, env_steps: u64) {
-        self.word(7).store(env_steps, Ordering::Relaxed);
+        self.word(W_ENV_STEPS).store(env_steps, Ordering::Relaxed);
     }
 
     /// The life exits through its own shutdown path.
     pub fn finish(&self) {
-        self.word(8).store(1, Ordering::Release);
+        self.word(W_FINISHED).store(1, Ordering::Release);
     }
 
     pub fn path(&self) -> &Path {
@@ -157,26 +169,32 @@ pub fn read_life(path: &Path) -> Result<LifeLedger, LedgerError> {
         .chunks_exact(8)
         .map(|c| u64::from_ne_bytes(c.try_into().expect("8 bytes")))
         .collect();
-    if w[0] != MAGIC {
+    if w[W_MAGIC] != MAGIC {
         return Err(corrupt(format!(
             "magic {:#018x}, expected {MAGIC:#018x} (not an actor ledger)",
-            w[0]
+            w[W_MAGIC]
         )));
     }
-    if w[1] != VERSION {
-        return Err(corrupt(format!("version {}, expected {VERSION}", w[1])));
+    if w[W_VERSION] != VERSION {
+        return Err(corrupt(format!(
+            "version {}, expected {VERSION}",
+            w[W_VERSION]
+        )));
     }
-    if w[8] > 1 {
-        return Err(corrupt(format!("finished flag {}, expected 0 or 1", w[8])));
+    if w[W_FINISHED] > 1 {
+        return Err(corrupt(format!(
+            "finished flag {}, expected 0 or 1",
+            w[W_FINISHED]
+        )));
     }
     Ok(LifeLedger {
-        actor: w[2] as usize,
-        life: w[3] as u32,
-        pid: w[4] as u32,
-        chunks: w[5],
-        rows: w[6],
-        env_steps: w[7],
-        finished: w[8] == 1,
+        actor: w[W_ACTOR] as usize,
+        life: w[W_LIFE] as u32,
+        pid: w[W_PID] as u32,
+        chunks: w[W_CHUNKS],
+        rows: w[W_ROWS],
+        env_steps: w[W_ENV_STEPS],
+        finished: w[W_FINISHED] == 1,
     })
 }
 

@@ -12,4 +12,5 @@ pub mod nets;
 pub mod priority_sink;
 pub mod run;
 pub mod telemetry;
+pub mod tensorboard;
 pub mod variable_source;

@@ -1,6 +1,9 @@
 //! `metrics.csv`: one long-format schema (`wall_s,updates,env_steps,name,value`) for every
-//! scalar the learner logs, so any new metric needs no new column.
+//! scalar the learner logs, so any new metric needs no new column. Every row also goes, as a
+//! scalar of the same name and value at step `env_steps`, into a TensorBoard event file in
+//! `tb/` beside it (`tensorboard --logdir runs/`).
 
+use crate::tensorboard::{unix_now, EventWriter};
 use anyhow::{Context, Result};
 use shmrl_proto::wire::EpisodeRecord;
 use std::io::{BufWriter, Write};
@@ -9,7 +12,13 @@ use std::time::Instant;
 
 pub struct Metrics {
     out: BufWriter<std::fs::File>,
+    /// `tb/events.out.tfevents.*` beside the CSV: the same scalars, for TensorBoard.
+    tb: EventWriter,
+    /// The first failed event write, returned by [`Metrics::flush`].
+    tb_error: Option<anyhow::Error>,
     start: Instant,
+    /// Unix time at `start`: an event's wall time is this plus the row's `wall_s`.
+    start_unix: f64,
     /// The episode record's exploration level: `charts/epsilon` for ε-greedy actors (CleanRL's
     /// name), `charts/exploration_sigma` for Gaussian noise.
     exploration_metric: &'static str,
@@ -21,9 +30,14 @@ impl Metrics {
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::new(file);
         writeln!(out, "wall_s,updates,env_steps,name,value")?;
+        let tb_dir = path.parent().unwrap_or(Path::new("")).join("tb");
+        let tb = EventWriter::create(&tb_dir)?;
         Ok(Metrics {
             out,
+            tb,
+            tb_error: None,
             start: Instant::now(),
+            start_unix: unix_now(),
             exploration_metric: if epsilon_greedy {
                 "charts/epsilon"
             } else {
@@ -33,11 +47,15 @@ impl Metrics {
     }
 
     pub fn log(&mut self, updates: u64, env_steps: u64, name: &str, value: f64) {
-        let _ = writeln!(
-            self.out,
-            "{:.3},{updates},{env_steps},{name},{value}",
-            self.start.elapsed().as_secs_f64()
-        );
+        let wall_s = self.start.elapsed().as_secs_f64();
+        let _ = writeln!(self.out, "{wall_s:.3},{updates},{env_steps},{name},{value}");
+        let step = i64::try_from(env_steps).unwrap_or(i64::MAX);
+        let written = self
+            .tb
+            .add_scalar(name, value as f32, step, self.start_unix + wall_s);
+        if let Err(e) = written {
+            self.tb_error.get_or_insert(e);
+        }
     }
 
     /// One finished training episode, as an actor reported it.
@@ -53,8 +71,17 @@ impl Metrics {
         }
     }
 
+    /// Flushes the CSV and the event file; an event write that failed since the last flush is
+    /// reported here.
     pub fn flush(&mut self) -> Result<()> {
-        Ok(self.out.flush()?)
+        let csv = self.out.flush();
+        let tb = self.tb.flush();
+        csv?;
+        tb?;
+        match self.tb_error.take() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
     }
 }
 
@@ -94,5 +121,48 @@ mod tests {
             ]
         );
         assert!(rows.iter().all(|r| r[1] == "3" && r[2] == "40"));
+    }
+
+    #[test]
+    fn every_row_also_goes_to_a_tensorboard_event_file_in_tb_beside_the_csv() {
+        use crate::tensorboard::tests::{fields, records, varint};
+        let dir = std::env::temp_dir().join(format!("shmrl-metrics-tb-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut m = Metrics::create(&dir.join("metrics.csv"), false).unwrap();
+        m.log(5, 1234, "losses/qf1_loss", 0.1);
+        m.log(6, 1300, "eval/success_rate", 1.0);
+        m.flush().unwrap();
+        let files: Vec<_> = std::fs::read_dir(dir.join("tb"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        assert_eq!(files.len(), 1, "{files:?}");
+        let name = files[0].file_name().unwrap().to_str().unwrap();
+        assert!(name.starts_with("events.out.tfevents."), "{name}");
+        let recs = records(&std::fs::read(&files[0]).unwrap());
+        assert_eq!(recs.len(), 3, "the file version, then one event per row");
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        let rows: Vec<Vec<&str>> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        let now = crate::tensorboard::unix_now();
+        let mut offsets = Vec::new();
+        for (rec, row) in recs[1..].iter().zip(&rows) {
+            let f = fields(rec);
+            let wall = f64::from_le_bytes(f[0].1.clone().try_into().unwrap());
+            assert!(wall <= now && wall > now - 60.0, "{wall} vs {now}");
+            offsets.push(wall - row[0].parse::<f64>().unwrap());
+            assert_eq!(varint(&f[1].1, &mut 0), row[2].parse::<u64>().unwrap());
+            let value = fields(&fields(&f[2].1)[0].1);
+            assert_eq!(value[0].1, row[3].as_bytes());
+            let v = f32::from_le_bytes(value[1].1.clone().try_into().unwrap());
+            assert_eq!(v, row[4].parse::<f64>().unwrap() as f32);
+        }
+        // Both wall clocks come from one reading: they differ by the start's Unix time.
+        assert!((offsets[0] - offsets[1]).abs() < 0.002, "{offsets:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -722,8 +722,17 @@ fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
 fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
     let _shm = shared_memory_shared();
     // The same env config as tests/topologies/learn.toml, measured in this run.
-    let random = rollout_success("random", &["--set", "target_box_m=0.3"]);
-    let zero = rollout_success("zero", &["--set", "target_box_m=0.3"]);
+    let env = [
+        "target_box_m=0.3",
+        "reward=arrival",
+        "observation=box-error",
+        "action_repeat=4",
+        "attitude_penalty=1.0",
+        "angular_rate_penalty=0.01",
+    ];
+    let env_args: Vec<&str> = env.iter().flat_map(|kv| ["--set", *kv]).collect();
+    let random = rollout_success("random", &env_args);
+    let zero = rollout_success("zero", &env_args);
     assert!(
         random < 0.2 && zero < 0.2,
         "baselines moved: random {random}, zero {zero}"
@@ -734,7 +743,7 @@ fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
     assert_eq!(u(eval, "episodes"), 100);
     // A learner that does not learn keeps the initial near-zero action (≈ zero's rate) or
     // crashes; 0.15 above the better baseline is 5 σ of a 100-episode rate out of its reach.
-    // Measured here: 0.25–0.97 after 50 k updates, so the budget is 80 k.
+    // Measured here: 0.99 at the end of the budget on seeds 1 and 2.
     assert!(
         learned >= random.max(zero) + 0.15,
         "learned {learned} vs random {random}, zero {zero}"

@@ -10,3 +10,4 @@
 pub mod bench;
 pub mod envtools;
 pub mod experiment;
+pub mod oracle;

@@ -142,6 +142,27 @@ enum EnvCmd {
         #[arg(long = "set")]
         params: Vec<String>,
     },
+    /// Intersection with perfect foresight: for each of the experiment test seeds of run seed
+    /// SEED, whether any action sequence arrives without a crash (a bound on every policy).
+    Oracle {
+        #[arg(long, default_value_t = 200)]
+        episodes: usize,
+        /// The run seed whose experiment test seeds are searched (`shmrl experiment`'s).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Env steps searched per episode before it is called undecided.
+        #[arg(long, default_value_t = 200_000)]
+        budget: u64,
+        /// Print only the totals, not every seed.
+        #[arg(long)]
+        totals: bool,
+        /// A policy (a checkpoint, idle, …) whose greedy episode on each seed is set beside the
+        /// verdict.
+        #[arg(long)]
+        policy: Option<String>,
+        #[arg(long = "set")]
+        params: Vec<String>,
+    },
     /// Draw one intersection episode: DIR/frame_NNNN.png per simulation frame and DIR/episode.gif.
     Render {
         #[arg(long, default_value = "intersection")]
@@ -299,6 +320,26 @@ fn main() -> Result<()> {
                     episodes,
                     seed,
                 )?;
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+            EnvCmd::Oracle {
+                episodes,
+                seed,
+                budget,
+                totals,
+                policy,
+                params,
+            } => {
+                let mut out = shmrl_tools::oracle::oracle(
+                    &envtools::env_params(&params)?,
+                    seed,
+                    episodes,
+                    budget,
+                    policy.as_deref(),
+                )?;
+                if totals {
+                    out.as_object_mut().map(|o| o.remove("per_seed"));
+                }
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
             EnvCmd::Render {

@@ -194,6 +194,12 @@ impl Intersection {
         self.steps
     }
 
+    /// How far the env's random stream has been drawn: two clones that took different actions
+    /// and drew the same number of words face the same future spawns.
+    pub fn rng_word_pos(&self) -> u128 {
+        self.rng.get_word_pos()
+    }
+
     /// The fraction of `duration` left, in [0, 1]: the time column of the observation
     /// (`observation.time_feature`).
     pub fn time_left(&self) -> f64 {

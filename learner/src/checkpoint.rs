@@ -25,8 +25,14 @@
 //!   actors run, as JSON), `"policy_prefix"` (`"actor"`, or `"q"` for a Q-learner), and
 //!   `"algorithm"`/`"updates"` unless the caller set them.
 //!
-//! Both files are written to temporary names, synced, then renamed into place, so a crash never
-//! leaves a torn file under the final name. Optimiser state is not saved.
+//! * The optimisers' state goes to a third file, `<stem>.optimizer.safetensors`, as
+//!   `"<optimiser>.exp_avg.<var name>"` and `".exp_avg_sq."` (the optimiser named as its var
+//!   store: `actor`, `critic1`, `q`, ...), with each one's step count in the JSON's
+//!   `"optimizer_steps"`. Evaluating a policy never needs it; resuming training does
+//!   ([`load_training_state`]).
+//!
+//! Every file is written to a temporary name, synced, then renamed into place, so a crash never
+//! leaves a torn file under the final name.
 
 use crate::algorithms::Algorithm;
 use anyhow::{anyhow, bail, Context, Result};
@@ -51,6 +57,11 @@ pub fn tensors_path(stem: &Path) -> PathBuf {
 /// `<stem>.json`
 pub fn metadata_path(stem: &Path) -> PathBuf {
     with_ext(stem, "json")
+}
+
+/// `<stem>.optimizer.safetensors`
+pub fn optimizer_path(stem: &Path) -> PathBuf {
+    with_ext(stem, "optimizer.safetensors")
 }
 
 fn sync_file(path: &Path) -> Result<()> {
@@ -104,6 +115,18 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
         .or_insert_with(|| Value::from(algorithm.name()));
     json.entry("updates")
         .or_insert_with(|| Value::from(algorithm.updates()));
+    let mut optimizer_state: Vec<(String, Tensor)> = Vec::new();
+    let mut optimizer_steps = serde_json::Map::new();
+    for (name, adam) in algorithm.optimizers() {
+        optimizer_steps.insert(name.into(), Value::from(adam.steps()));
+        for (key, t) in adam.state() {
+            optimizer_state.push((
+                format!("{name}.{key}"),
+                t.to_device(Device::Cpu).contiguous(),
+            ));
+        }
+    }
+    json.insert("optimizer_steps".into(), Value::Object(optimizer_steps));
 
     let tensors_final = tensors_path(path_stem);
     let json_final = metadata_path(path_stem);
@@ -113,6 +136,13 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
     Tensor::write_safetensors(&named, &tensors_tmp)
         .with_context(|| format!("writing {}", tensors_tmp.display()))?;
     sync_file(&tensors_tmp)?;
+    let optimizer_final = optimizer_path(path_stem);
+    let optimizer_tmp = with_ext(path_stem, "optimizer.safetensors.tmp");
+    if !optimizer_state.is_empty() {
+        Tensor::write_safetensors(&optimizer_state, &optimizer_tmp)
+            .with_context(|| format!("writing {}", optimizer_tmp.display()))?;
+        sync_file(&optimizer_tmp)?;
+    }
     {
         let mut f = std::fs::File::create(&json_tmp)
             .with_context(|| format!("creating {}", json_tmp.display()))?;
@@ -123,6 +153,10 @@ pub fn save(algorithm: &dyn Algorithm, path_stem: &Path, metadata: &Value) -> Re
     }
     std::fs::rename(&tensors_tmp, &tensors_final)
         .with_context(|| format!("renaming to {}", tensors_final.display()))?;
+    if !optimizer_state.is_empty() {
+        std::fs::rename(&optimizer_tmp, &optimizer_final)
+            .with_context(|| format!("renaming to {}", optimizer_final.display()))?;
+    }
     std::fs::rename(&json_tmp, &json_final)
         .with_context(|| format!("renaming to {}", json_final.display()))?;
     Ok(())
@@ -153,6 +187,10 @@ pub fn promote(from: &Path, to: &Path, key: &str, value: Value) -> Result<()> {
     let tensors_to = tensors_path(to);
     std::fs::rename(tensors_path(from), &tensors_to)
         .with_context(|| format!("renaming to {}", tensors_to.display()))?;
+    if optimizer_path(from).exists() {
+        std::fs::rename(optimizer_path(from), optimizer_path(to))
+            .with_context(|| format!("renaming to {}", optimizer_path(to).display()))?;
+    }
     std::fs::rename(&json_tmp, metadata_path(to))
         .with_context(|| format!("renaming to {}", metadata_path(to).display()))?;
     remove(from)
@@ -160,7 +198,11 @@ pub fn promote(from: &Path, to: &Path, key: &str, value: Value) -> Result<()> {
 
 /// Deletes `<stem>.safetensors` and `<stem>.json` where they exist.
 pub fn remove(stem: &Path) -> Result<()> {
-    for path in [tensors_path(stem), metadata_path(stem)] {
+    for path in [
+        tensors_path(stem),
+        metadata_path(stem),
+        optimizer_path(stem),
+    ] {
         match std::fs::remove_file(&path) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
                 return Err(e).with_context(|| format!("removing {}", path.display()))
@@ -221,6 +263,70 @@ pub fn load(algorithm: &mut dyn Algorithm, path_stem: &Path) -> Result<Value> {
         }
         Ok(())
     })?;
+    Ok(metadata)
+}
+
+/// [`load`], then what resuming training needs beyond the weights: the update counter and
+/// every optimiser's step count and moments from `<stem>.optimizer.safetensors`. The optimiser
+/// state is checked in full before the weights are loaded, and the weights in full before
+/// anything is copied, so a refused checkpoint leaves the algorithm untouched; a checkpoint
+/// without optimiser state is refused, naming the file.
+pub fn load_training_state(algorithm: &mut dyn Algorithm, path_stem: &Path) -> Result<Value> {
+    let file = optimizer_path(path_stem);
+    let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&file)
+        .with_context(|| {
+            format!(
+                "reading optimiser state {} (needed to resume)",
+                file.display()
+            )
+        })?
+        .into_iter()
+        .collect();
+    let json_path = metadata_path(path_stem);
+    let text = std::fs::read_to_string(&json_path)
+        .with_context(|| format!("reading checkpoint metadata {}", json_path.display()))?;
+    let peek: Value = serde_json::from_str(&text)
+        .with_context(|| format!("parsing checkpoint metadata {}", json_path.display()))?;
+    let steps_of = |name: &str| peek["optimizer_steps"][name].as_u64();
+    let updates = peek["updates"]
+        .as_u64()
+        .ok_or_else(|| anyhow!("{}: \"updates\" missing", json_path.display()))?;
+    let mut problems = Vec::new();
+    for (name, adam) in algorithm.optimizers() {
+        if steps_of(name).is_none() {
+            problems.push(format!("optimizer_steps.{name}: missing"));
+        }
+        let get = |key: &str| {
+            stored
+                .get(&format!("{name}.{key}"))
+                .map(|t| t.shallow_clone())
+        };
+        problems.extend(
+            adam.state_problems(get)
+                .into_iter()
+                .map(|p| format!("{name}: {p}")),
+        );
+    }
+    if !problems.is_empty() {
+        bail!(
+            "optimiser state {} does not fit this {} model: {}",
+            file.display(),
+            algorithm.name(),
+            problems.join("; ")
+        );
+    }
+    let metadata = load(algorithm, path_stem)?;
+    for (name, adam) in algorithm.optimizers_mut() {
+        let get = |key: &str| {
+            stored
+                .get(&format!("{name}.{key}"))
+                .map(|t| t.shallow_clone())
+        };
+        let steps = steps_of(name).expect("checked above");
+        adam.load_state(steps, get)
+            .map_err(|p| anyhow!("{name}: {}", p.join("; ")))?;
+    }
+    algorithm.set_updates(updates);
     Ok(metadata)
 }
 
@@ -402,6 +508,126 @@ mod tests {
         let mut c = build(&ddpg, 5, 3, Device::Cpu, 1);
         let err = load(c.as_mut(), &stem).unwrap_err().to_string();
         assert!(err.contains("missing tensor critic.l0.weight"), "{err}");
+        std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
+    }
+
+    /// `updates` updates of `a` on batches drawn from a generator seeded with `seed`, not from
+    /// libtorch's global one, which tests running beside this one draw from too.
+    fn train(a: &mut dyn Algorithm, updates: usize, seed: u64) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut v = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect() };
+        for _ in 0..updates {
+            // (obs, action, reward, next_obs) of 32 transitions
+            type Columns = (Vec<f32>, Vec<f32>, f32, Vec<f32>);
+            let columns: Vec<Columns> = (0..32).map(|_| (v(5), v(3), v(1)[0], v(5))).collect();
+            let rows: Vec<crate::algorithms::test_util::Row> = columns
+                .iter()
+                .map(|(o, a, r, o2)| (&o[..], &a[..], *r, &o2[..], 0.0, 0.0))
+                .collect();
+            let batch = crate::algorithms::test_util::batch(&rows, 0.99);
+            a.update(&batch);
+        }
+    }
+
+    fn all_weights(a: &dyn Algorithm) -> Vec<(String, Vec<f32>)> {
+        let mut out = Vec::new();
+        for (prefix, vs) in a.var_stores() {
+            let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+            vars.sort_by(|x, y| x.0.cmp(&y.0));
+            for (name, t) in vars {
+                let flat: Vec<f32> = Vec::try_from(t.flatten(0, -1)).unwrap();
+                out.push((format!("{prefix}.{name}"), flat));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_resumed_learner_continues_bit_for_bit_and_a_weights_only_one_does_not() {
+        let stem = temp_stem("resume");
+        // no target noise: it would draw from libtorch's global generator
+        let mut config = td3(vec![16, 16]);
+        if let AlgorithmConfig::Td3(c) = &mut config {
+            c.target_noise = 0.0;
+        }
+        let mut uninterrupted = build(&config, 5, 3, Device::Cpu, 1);
+        train(uninterrupted.as_mut(), 11, 7);
+        save(uninterrupted.as_ref(), &stem, &serde_json::json!({})).unwrap();
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(metadata_path(&stem)).unwrap()).unwrap();
+        // the actor steps every policy_delay = 2 updates: 5 of 11
+        assert_eq!(meta["optimizer_steps"]["actor"], 5);
+        assert_eq!(meta["optimizer_steps"]["critic1"], 11);
+        train(uninterrupted.as_mut(), 9, 8);
+
+        let mut resumed = build(&config, 5, 3, Device::Cpu, 2);
+        load_training_state(resumed.as_mut(), &stem).unwrap();
+        assert_eq!(resumed.updates(), 11);
+        train(resumed.as_mut(), 9, 8);
+        assert_eq!(
+            all_weights(resumed.as_ref()),
+            all_weights(uninterrupted.as_ref())
+        );
+
+        // weights and counter alone: Adam restarts with zero moments and bias corrections of
+        // step 1, so the next updates differ
+        let mut cold = build(&config, 5, 3, Device::Cpu, 2);
+        let meta = load(cold.as_mut(), &stem).unwrap();
+        cold.set_updates(meta["updates"].as_u64().unwrap());
+        train(cold.as_mut(), 9, 8);
+        assert_ne!(
+            all_weights(cold.as_ref()),
+            all_weights(uninterrupted.as_ref())
+        );
+        std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn resuming_without_optimiser_state_or_from_another_shape_names_the_problem() {
+        let stem = temp_stem("resume-refused");
+        let a = build(&td3(vec![16, 16]), 5, 3, Device::Cpu, 1);
+        save(a.as_ref(), &stem, &serde_json::json!({})).unwrap();
+
+        let mut other = build(&td3(vec![8, 8]), 5, 3, Device::Cpu, 2);
+        let before = all_weights(other.as_ref());
+        let err = load_training_state(other.as_mut(), &stem).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("actor: tensor exp_avg.l0.weight: stored shape [16, 5], expected [8, 5]"),
+            "{msg}"
+        );
+        assert_eq!(
+            all_weights(other.as_ref()),
+            before,
+            "a refused resume changes nothing"
+        );
+
+        std::fs::remove_file(optimizer_path(&stem)).unwrap();
+        let mut same = build(&td3(vec![16, 16]), 5, 3, Device::Cpu, 2);
+        let msg = format!(
+            "{:#}",
+            load_training_state(same.as_mut(), &stem).unwrap_err()
+        );
+        assert!(
+            msg.contains("best.optimizer.safetensors (needed to resume)"),
+            "{msg}"
+        );
+        std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn promote_and_remove_carry_the_optimiser_state() {
+        let stem = temp_stem("promote-optimizer");
+        let best = stem.with_file_name("best2");
+        let a = build(&td3(vec![16, 16]), 5, 3, Device::Cpu, 1);
+        save(a.as_ref(), &stem, &serde_json::json!({})).unwrap();
+        assert!(optimizer_path(&stem).exists());
+        promote(&stem, &best, "eval", serde_json::json!(1)).unwrap();
+        assert!(!optimizer_path(&stem).exists());
+        assert!(optimizer_path(&best).exists());
+        remove(&best).unwrap();
+        assert!(!optimizer_path(&best).exists());
         std::fs::remove_dir_all(stem.parent().unwrap().parent().unwrap()).ok();
     }
 }

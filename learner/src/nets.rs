@@ -246,40 +246,157 @@ pub fn export_flat(mlp: &Mlp) -> Vec<f32> {
     out
 }
 
-/// Adam with its configured learning rate kept, so a schedule can scale it
-/// ([`Adam::scale_lr`]); everything else is the optimiser's own (`Deref`).
+/// Adam as torch computes it (β = (0.9, 0.999), ε = 1e-8, no weight decay), written here so
+/// that its state — the step count and both moment estimates — can be saved with a checkpoint
+/// and restored (libtorch's optimiser keeps them out of reach). The configured learning rate
+/// is kept so a schedule can scale it ([`Adam::scale_lr`]).
 pub struct Adam {
-    optimizer: nn::Optimizer,
+    /// The trainable variables by name, sorted (the names of the state in a checkpoint).
+    params: Vec<(String, Tensor)>,
+    exp_avg: Vec<Tensor>,
+    exp_avg_sq: Vec<Tensor>,
+    steps: u64,
+    configured_lr: f64,
     lr: f64,
 }
 
+const ADAM_BETA1: f64 = 0.9;
+const ADAM_BETA2: f64 = 0.999;
+const ADAM_EPS: f64 = 1e-8;
+
 impl Adam {
-    /// Adam (torch's defaults: β = (0.9, 0.999), ε = 1e-8) over `vs` at `lr`; `what` names
-    /// the net in the panic message should libtorch refuse.
+    /// Adam over the trainable variables of `vs` at `lr`; `what` names the net in the panic
+    /// message should it have nothing to train.
     pub fn new(vs: &nn::VarStore, lr: f64, what: &str) -> Adam {
-        use nn::OptimizerConfig;
-        let optimizer = nn::Adam::default()
-            .build(vs, lr)
-            .unwrap_or_else(|e| panic!("{what} Adam: {e}"));
-        Adam { optimizer, lr }
+        let mut params: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
+        assert!(!params.is_empty(), "{what} Adam: no trainable variables");
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let zeros = || -> Vec<Tensor> {
+            params
+                .iter()
+                .map(|(_, p)| tch::no_grad(|| p.zeros_like()))
+                .collect()
+        };
+        Adam {
+            exp_avg: zeros(),
+            exp_avg_sq: zeros(),
+            params,
+            steps: 0,
+            configured_lr: lr,
+            lr,
+        }
     }
 
     /// Sets the learning rate to `factor` × the configured one.
     pub fn scale_lr(&mut self, factor: f64) {
-        self.optimizer.set_lr(self.lr * factor);
+        self.lr = self.configured_lr * factor;
     }
-}
 
-impl std::ops::Deref for Adam {
-    type Target = nn::Optimizer;
-    fn deref(&self) -> &nn::Optimizer {
-        &self.optimizer
+    pub fn zero_grad(&mut self) {
+        for (_, p) in &mut self.params {
+            p.zero_grad();
+        }
     }
-}
 
-impl std::ops::DerefMut for Adam {
-    fn deref_mut(&mut self) -> &mut nn::Optimizer {
-        &mut self.optimizer
+    /// One Adam step from the gradients now in the variables (a variable without one is
+    /// skipped, as torch does).
+    pub fn step(&mut self) {
+        self.steps += 1;
+        let t = self.steps as i32;
+        let bias1 = 1.0 - ADAM_BETA1.powi(t);
+        let bias2_sqrt = (1.0 - ADAM_BETA2.powi(t)).sqrt();
+        // p −= lr/b1 · m / (√v/√b2 + ε), with √b2 moved out of the denominator: one pass over
+        // each tensor fewer (7 in all), the same value up to rounding
+        let step_size = self.lr * bias2_sqrt / bias1;
+        let eps = ADAM_EPS * bias2_sqrt;
+        tch::no_grad(|| {
+            let moments = self.exp_avg.iter_mut().zip(self.exp_avg_sq.iter_mut());
+            for ((_, p), (m, v)) in self.params.iter_mut().zip(moments) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = m.lerp_(&g, 1.0 - ADAM_BETA1);
+                let _ = v.lerp_(&g.square(), 1.0 - ADAM_BETA2);
+                let mut denom = v.sqrt();
+                let _ = denom.g_add_scalar_(eps);
+                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+            }
+        });
+    }
+
+    pub fn backward_step(&mut self, loss: &Tensor) {
+        self.zero_grad();
+        loss.backward();
+        self.step();
+    }
+
+    /// Steps taken so far (the bias corrections depend on it).
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// The moment estimates as `(exp_avg.<var>, tensor)` and `(exp_avg_sq.<var>, tensor)`.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.params.len());
+        for ((name, _), (m, v)) in self
+            .params
+            .iter()
+            .zip(self.exp_avg.iter().zip(&self.exp_avg_sq))
+        {
+            out.push((format!("exp_avg.{name}"), m.shallow_clone()));
+            out.push((format!("exp_avg_sq.{name}"), v.shallow_clone()));
+        }
+        out
+    }
+
+    /// What keeps `get` (a state tensor by its [`Adam::state`] name) from being restored:
+    /// each missing tensor or wrong shape, named.
+    pub fn state_problems(&self, get: impl Fn(&str) -> Option<Tensor>) -> Vec<String> {
+        let mut problems = Vec::new();
+        for (name, p) in &self.params {
+            for kind in ["exp_avg", "exp_avg_sq"] {
+                let key = format!("{kind}.{name}");
+                match get(&key) {
+                    None => problems.push(format!("missing tensor {key}")),
+                    Some(t) if t.size() != p.size() => problems.push(format!(
+                        "tensor {key}: stored shape {:?}, expected {:?}",
+                        t.size(),
+                        p.size()
+                    )),
+                    Some(_) => {}
+                }
+            }
+        }
+        problems
+    }
+
+    /// Restores [`Adam::state`] and the step count; nothing is copied unless
+    /// [`Adam::state_problems`] finds none, which are returned otherwise.
+    pub fn load_state(
+        &mut self,
+        steps: u64,
+        get: impl Fn(&str) -> Option<Tensor>,
+    ) -> Result<(), Vec<String>> {
+        let problems = self.state_problems(&get);
+        if !problems.is_empty() {
+            return Err(problems);
+        }
+        tch::no_grad(|| {
+            let moments = self.exp_avg.iter_mut().zip(self.exp_avg_sq.iter_mut());
+            for ((name, _), (m, v)) in self.params.iter().zip(moments) {
+                for (kind, dst) in [("exp_avg", m), ("exp_avg_sq", v)] {
+                    let t = get(&format!("{kind}.{name}")).expect("checked above");
+                    dst.copy_(&t);
+                }
+            }
+        });
+        self.steps = steps;
+        Ok(())
     }
 }
 
@@ -435,5 +552,68 @@ mod tests {
             &Tensor::ones([5, 2], (Kind::Float, Device::Cpu)),
         );
         assert_eq!(q.size(), vec![5]);
+    }
+
+    #[test]
+    fn adam_follows_libtorch_s_adam() {
+        use nn::OptimizerConfig;
+        tch::manual_seed(3);
+        let ours_vs = nn::VarStore::new(Device::Cpu);
+        let ours_net = Mlp::new(ours_vs.root(), &[4, 8, 2], false, None);
+        let mut theirs_vs = nn::VarStore::new(Device::Cpu);
+        let theirs_net = Mlp::new(theirs_vs.root(), &[4, 8, 2], false, None);
+        hard_update(&mut theirs_vs, &ours_vs);
+        let mut ours = Adam::new(&ours_vs, 1e-2, "test");
+        let mut theirs = nn::Adam::default().build(&theirs_vs, 1e-2).unwrap();
+        for _ in 0..200 {
+            let x = Tensor::randn([16, 4], (Kind::Float, Device::Cpu));
+            let y = Tensor::randn([16, 2], (Kind::Float, Device::Cpu));
+            ours.backward_step(&(ours_net.forward(&x) - &y).square().mean(Kind::Float));
+            theirs.backward_step(&(theirs_net.forward(&x) - &y).square().mean(Kind::Float));
+        }
+        assert_eq!(ours.steps(), 200);
+        let theirs_vars = theirs_vs.variables();
+        for (name, t) in ours_vs.variables() {
+            let diff = (&t - &theirs_vars[&name]).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "{name}: {diff}");
+        }
+    }
+
+    /// `cargo test --release -p shmrl-learner --lib adam_step_time -- --ignored --nocapture`:
+    /// this Adam's step against libtorch's on a HalfCheetah-sized critic (23 → 256 → 256 → 1),
+    /// interleaved so that a busy machine slows both alike. Prints the ratio; asserts nothing.
+    #[test]
+    #[ignore]
+    fn adam_step_time() {
+        use nn::OptimizerConfig;
+        tch::set_num_threads(1);
+        let ours_vs = nn::VarStore::new(Device::Cpu);
+        let ours_net = Mlp::new(ours_vs.root(), &[23, 256, 256, 1], false, None);
+        let theirs_vs = nn::VarStore::new(Device::Cpu);
+        let theirs_net = Mlp::new(theirs_vs.root(), &[23, 256, 256, 1], false, None);
+        let mut ours = Adam::new(&ours_vs, 1e-3, "test");
+        let mut theirs = nn::Adam::default().build(&theirs_vs, 1e-3).unwrap();
+        let x = Tensor::randn([256, 23], (Kind::Float, Device::Cpu));
+        ours_net.forward(&x).mean(Kind::Float).backward();
+        theirs_net.forward(&x).mean(Kind::Float).backward();
+        let (mut t_ours, mut t_theirs) = (0.0, 0.0);
+        for _ in 0..20 {
+            let t = std::time::Instant::now();
+            for _ in 0..200 {
+                ours.step();
+            }
+            t_ours += t.elapsed().as_secs_f64();
+            let t = std::time::Instant::now();
+            for _ in 0..200 {
+                theirs.step();
+            }
+            t_theirs += t.elapsed().as_secs_f64();
+        }
+        println!(
+            "Adam step: this {:.1} µs, libtorch {:.1} µs, ratio {:.2}",
+            t_ours / 4000.0 * 1e6,
+            t_theirs / 4000.0 * 1e6,
+            t_ours / t_theirs
+        );
     }
 }

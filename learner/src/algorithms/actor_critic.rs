@@ -166,6 +166,14 @@ impl ActorPolicy {
     pub fn layer_sizes(&self) -> Vec<usize> {
         self.net.layer_sizes()
     }
+
+    pub fn optimizer(&self) -> (&'static str, &Adam) {
+        (ACTOR_PREFIX, &self.opt)
+    }
+
+    pub fn optimizer_mut(&mut self) -> (&'static str, &mut Adam) {
+        (ACTOR_PREFIX, &mut self.opt)
+    }
 }
 
 /// An online critic and its target, which starts as an exact copy and is frozen.

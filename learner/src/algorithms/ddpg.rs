@@ -178,6 +178,17 @@ impl Algorithm for Ddpg {
         stores
     }
 
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        vec![self.policy.optimizer(), ("critic", &self.critic_opt)]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            self.policy.optimizer_mut(),
+            ("critic", &mut self.critic_opt),
+        ]
+    }
+
     fn scale_learning_rates(&mut self, factor: f64) {
         self.policy.scale_lr(factor);
         self.critic_opt.scale_lr(factor);

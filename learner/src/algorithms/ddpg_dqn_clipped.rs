@@ -228,6 +228,22 @@ impl Algorithm for DdpgDqnClipped {
         stores
     }
 
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        vec![
+            self.policy.optimizer(),
+            ("critic", &self.critic_opt),
+            ("q_network", &self.q_opt),
+        ]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            self.policy.optimizer_mut(),
+            ("critic", &mut self.critic_opt),
+            ("q_network", &mut self.q_opt),
+        ]
+    }
+
     fn scale_learning_rates(&mut self, factor: f64) {
         self.policy.scale_lr(factor);
         self.critic_opt.scale_lr(factor);

@@ -26,6 +26,7 @@ pub use shmrl_proto::config::QLearningConfig as Config;
 use super::q_learning::{double_next_value, max_next_value, td_target, QNets};
 use super::{Algorithm, UpdateOut};
 use crate::batch::Batch;
+use crate::nets::Adam;
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::nn;
 use tch::{Device, Tensor};
@@ -131,6 +132,14 @@ impl Algorithm for Dqn {
 
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         self.nets.var_stores_mut()
+    }
+
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        self.nets.optimizers()
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        self.nets.optimizers_mut()
     }
 
     fn scale_learning_rates(&mut self, factor: f64) {

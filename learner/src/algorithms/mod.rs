@@ -9,6 +9,7 @@ pub mod q_learning;
 pub mod td3;
 
 use crate::batch::Batch;
+use crate::nets::Adam;
 use shmrl_proto::config::AlgorithmConfig;
 use shmrl_proto::layout::PolicyLayout;
 use tch::nn;
@@ -71,6 +72,9 @@ pub trait Algorithm: Send {
     /// name prefix of its tensors in a checkpoint ("actor", "actor_target", "critic", ...).
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
     fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)>;
+    /// Every optimiser, named as its var store is, so a checkpoint can hold its state.
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)>;
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)>;
     /// Sets every learning rate to `factor` × its configured value (a schedule's step; 1 at
     /// the start).
     fn scale_learning_rates(&mut self, factor: f64);

@@ -462,6 +462,14 @@ impl QNets {
             ("q_target", &mut self.target_vs),
         ]
     }
+
+    pub fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        vec![("q", &self.opt)]
+    }
+
+    pub fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![("q", &mut self.opt)]
+    }
 }
 
 /// The Q-network layout of `config` for these dims; panics with the configuration error when

@@ -249,6 +249,22 @@ impl Algorithm for Td3 {
         stores
     }
 
+    fn optimizers(&self) -> Vec<(&'static str, &Adam)> {
+        vec![
+            self.policy.optimizer(),
+            ("critic1", &self.critic1_opt),
+            ("critic2", &self.critic2_opt),
+        ]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        vec![
+            self.policy.optimizer_mut(),
+            ("critic1", &mut self.critic1_opt),
+            ("critic2", &mut self.critic2_opt),
+        ]
+    }
+
     fn scale_learning_rates(&mut self, factor: f64) {
         self.policy.scale_lr(factor);
         self.critic1_opt.scale_lr(factor);

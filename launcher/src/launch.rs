@@ -53,6 +53,8 @@ struct Proc {
 }
 
 const MAX_ACTOR_RESTARTS: u32 = 3;
+/// A learner killed by a signal is restarted from its last checkpoint at most this often.
+const MAX_LEARNER_RESTARTS: u32 = 3;
 
 /// The wait before an actor's next life: 0.25 s, then doubling (0.5 s, 1 s), so a crash loop
 /// does not spin while one crash is back within well under 2 s.
@@ -422,10 +424,29 @@ impl Fleet {
     /// One look at every process: None while the run goes on, Some(failure or None) once it
     /// ends. An actor that exits is restarted up to MAX_ACTOR_RESTARTS times.
     fn check(&mut self, progress: &mut Progress) -> Result<Option<Option<String>>> {
-        if let Some(status) = self.learner.poll() {
-            return Ok(Some((!status.success()).then(|| {
-                format!("learner failed ({status}):\n{}", self.learner.log_tail())
-            })));
+        if let Some(due) = self.learner.restart_due {
+            if Instant::now() >= due {
+                self.learner.restart()?;
+            }
+        } else if let Some(status) = self.learner.poll() {
+            if status.success() {
+                return Ok(Some(None));
+            }
+            // Killed (a signal): the next life resumes from `checkpoints/last` while the actors
+            // act on the weights they hold. An error exit would only repeat itself.
+            use std::os::unix::process::ExitStatusExt;
+            if status.signal().is_none() || self.learner.restarts >= MAX_LEARNER_RESTARTS {
+                return Ok(Some(Some(format!(
+                    "learner failed ({status}):\n{}",
+                    self.learner.log_tail()
+                ))));
+            }
+            let wait = restart_backoff(self.learner.restarts);
+            progress.note(&format!(
+                "learner exited ({status}); restarting it from its last checkpoint in {wait:?} ({} of {MAX_LEARNER_RESTARTS})",
+                self.learner.restarts + 1
+            ));
+            self.learner.restart_due = Some(Instant::now() + wait);
         }
         if let Some(status) = self.replay.poll() {
             return Ok(Some(Some(format!(
@@ -521,6 +542,7 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         run_dir: &folder.dir,
         topology: &topology,
         lives_ended: &lives_ended,
+        learner_lives_ended: &fleet.learner.ended,
         interrupted,
         failure: failure.as_deref(),
         train_seconds: train_end.duration_since(started).as_secs_f64(),

@@ -29,6 +29,30 @@ impl Checkpointer {
         })
     }
 
+    /// A restarted learner's view of the folder: `best` as the life before left it (its
+    /// evaluation the one to beat), and no candidates that life was still evaluating.
+    pub fn resume(&mut self) -> Result<()> {
+        let best = checkpoint::metadata_path(&self.dir.join("best"));
+        if best.exists() {
+            let text = std::fs::read_to_string(&best)
+                .with_context(|| format!("reading {}", best.display()))?;
+            let json: Value = serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", best.display()))?;
+            let point: EvalPoint = serde_json::from_value(json["eval"].clone())
+                .with_context(|| format!("{}: \"eval\"", best.display()))?;
+            self.evals.push(point.clone());
+            self.best = Some(point);
+        }
+        for entry in std::fs::read_dir(&self.dir)? {
+            let path = entry?.path();
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            if stem.starts_with("eval-") {
+                checkpoint::remove(&path.with_extension(""))?;
+            }
+        }
+        Ok(())
+    }
+
     fn metadata(&self, updates: u64, env_steps: u64, eval: Option<&EvalPoint>) -> Value {
         let mut json = self.run_metadata.clone();
         json.insert("updates".into(), updates.into());
@@ -144,6 +168,39 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(dir.join("last.json")).unwrap()).unwrap();
         assert_eq!(last["eval"]["updates"], 30);
         assert_eq!(last["updates"], 30);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_resumed_checkpointer_keeps_the_best_to_beat_and_drops_unjudged_candidates() {
+        let dir =
+            std::env::temp_dir().join(format!("shmrl-checkpointer-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config: AlgorithmConfig = toml::from_str("name = \"td3\"\nactor_hidden = [4]").unwrap();
+        let mut algorithm = build(&config, 3, 1, tch::Device::Cpu, 1);
+        let mut first = Checkpointer::create(&dir, Map::new()).unwrap();
+        algorithm.set_updates(10);
+        first.save_candidate(algorithm.as_ref(), 20).unwrap();
+        first.record(point(10, 0.5, 1.0)).unwrap();
+        // the life dies while its next candidate is being evaluated
+        algorithm.set_updates(20);
+        first.save_candidate(algorithm.as_ref(), 40).unwrap();
+
+        let mut next = Checkpointer::create(&dir, Map::new()).unwrap();
+        next.resume().unwrap();
+        assert_eq!(next.best, Some(point(10, 0.5, 1.0)));
+        assert_eq!(next.evals.len(), 1);
+        for file in [
+            "eval-20.json",
+            "eval-20.safetensors",
+            "eval-20.optimizer.safetensors",
+        ] {
+            assert!(!dir.join(file).exists(), "{file} left behind");
+        }
+        // the next life's candidate must beat the first life's best
+        algorithm.set_updates(30);
+        next.save_candidate(algorithm.as_ref(), 60).unwrap();
+        assert!(!next.record(point(30, 0.5, 0.5)).unwrap());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

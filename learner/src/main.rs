@@ -8,6 +8,10 @@ use shmrl_proto::process::{init_logging, ProcessArgs};
 struct Cli {
     #[command(flatten)]
     process: ProcessArgs,
+    /// Which life of the learner this is: 0 at the start of a run; the launcher restarts a
+    /// learner killed mid-run with 1, 2, …, and a later life resumes from `checkpoints/last`.
+    #[arg(long, default_value_t = 0)]
+    life: u32,
 }
 
 fn main() -> Result<()> {
@@ -28,6 +32,7 @@ fn main() -> Result<()> {
         topology,
         shape,
         run_dir,
+        life: cli.life,
     })?;
     tracing::info!(
         "learner done: {} updates ({:.0}/s), stop: {}",

@@ -26,10 +26,24 @@ pub struct Metrics {
 
 impl Metrics {
     pub fn create(path: &Path, epsilon_greedy: bool) -> Result<Metrics> {
-        let file =
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        Self::open(path, epsilon_greedy, false)
+    }
+
+    /// [`Metrics::create`], or with `append` (a restarted learner) the rows go after those of
+    /// the lives before; each life's `wall_s` counts from its own start.
+    pub fn open(path: &Path, epsilon_greedy: bool, append: bool) -> Result<Metrics> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let empty = file.metadata().map(|m| m.len() == 0).unwrap_or(true);
         let mut out = BufWriter::new(file);
-        writeln!(out, "wall_s,updates,env_steps,name,value")?;
+        if empty {
+            writeln!(out, "wall_s,updates,env_steps,name,value")?;
+        }
         let tb_dir = path.parent().unwrap_or(Path::new("")).join("tb");
         let tb = EventWriter::create(&tb_dir)?;
         Ok(Metrics {
@@ -88,6 +102,34 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_restarted_learner_appends_to_the_csv_under_its_one_header() {
+        let dir = std::env::temp_dir().join(format!("shmrl-metrics-append-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.csv");
+        let mut first = Metrics::open(&path, false, false).unwrap();
+        first.log(1, 10, "a", 1.0);
+        first.flush().unwrap();
+        drop(first);
+        let mut next = Metrics::open(&path, false, true).unwrap();
+        next.log(2, 20, "a", 2.0);
+        next.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3, "{text}");
+        assert_eq!(lines[0], "wall_s,updates,env_steps,name,value");
+        assert!(
+            lines[1].ends_with(",1,10,a,1") && lines[2].ends_with(",2,20,a,2"),
+            "{text}"
+        );
+        // a new run (no append) starts the file over
+        drop(Metrics::open(&path, false, false).unwrap());
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text.lines().count(), 1, "{text}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn episodes_write_four_rows_under_the_actor_kind_s_exploration_name() {

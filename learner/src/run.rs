@@ -10,6 +10,7 @@
 
 use crate::algorithms::{build, Algorithm};
 use crate::batch_stream::{BatchStream, BatchStreamConfig, ReceivedBatch};
+use crate::checkpoint;
 use crate::checkpointer::Checkpointer;
 use crate::evaluator::{EvalJob, EvalResult, Evaluator};
 use crate::metrics::Metrics;
@@ -28,7 +29,7 @@ use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::wire::{LearnerStatus, RowLayout};
 use shmrl_proto::Topology;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 pub struct LearnerArgs {
@@ -37,6 +38,8 @@ pub struct LearnerArgs {
     /// The launcher's run shape (None: the learner builds one env to find it).
     pub shape: Option<RunShape>,
     pub run_dir: PathBuf,
+    /// 0, or the life of a learner restarted after a crash (it resumes from `checkpoints/last`).
+    pub life: u32,
 }
 
 fn device(name: &str) -> Result<tch::Device> {
@@ -115,6 +118,8 @@ pub struct Learner {
     spec_hash: u64,
     start: Instant,
     total_inserted: u64,
+    life: u32,
+    resumed_from_updates: Option<u64>,
     replay_priorities_received: u64,
     last_submitted_eval: Option<u64>,
     eval_summary: EvalSummary,
@@ -133,7 +138,7 @@ impl Learner {
         let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();
-        let algorithm = build(
+        let mut algorithm = build(
             &topo.algorithm,
             shape.rows.obs_dim,
             shape.policy_outputs,
@@ -171,28 +176,46 @@ impl Learner {
             true => Some(PrioritySink::connect(node, spec_hash, cfg.batch_size)?),
             false => None,
         };
+        let checkpoints = args.run_dir.join("checkpoints");
+        let resumed = match args.life {
+            0 => None,
+            _ => resume(algorithm.as_mut(), &checkpoints)?,
+        };
+        let resumed_env_steps = resumed.as_ref().and_then(|m| m["env_steps"].as_u64());
+        let resumed_updates = algorithm.updates();
+        let mut checkpointer = Checkpointer::create(&checkpoints, run_metadata)?;
+        if args.life > 0 {
+            checkpointer.resume()?;
+        }
+        let mut variables = VariableSource::connect(
+            node,
+            spec_hash,
+            shape.layout.hash(),
+            shape.layout.parameter_count(),
+        )?;
+        // Actors take only versions above the one they hold, and the last life may have sent
+        // any number after its checkpoint: each life counts in its own range.
+        variables.version = u64::from(args.life) << 32;
         let learner = Learner {
-            variables: VariableSource::connect(
-                node,
-                spec_hash,
-                shape.layout.hash(),
-                shape.layout.parameter_count(),
-            )?,
+            variables,
             telemetry: Telemetry::connect(node)?,
             priorities,
             // Last: it waits for the replay server, and every other port must exist by then.
             stream: BatchStream::connect(node, stream_config)?,
             evaluator: Evaluator::spawn(topo.env.clone(), shape.layout, seeds, eval_cpu)?,
-            checkpointer: Checkpointer::create(&args.run_dir.join("checkpoints"), run_metadata)?,
-            metrics: Metrics::create(
+            checkpointer,
+            metrics: Metrics::open(
                 &args.run_dir.join("metrics.csv"),
                 topo.algorithm.q_learning().is_some(),
+                args.life > 0,
             )?,
             algorithm,
             topology: topo.clone(),
             spec_hash,
             start: Instant::now(),
-            total_inserted: 0,
+            total_inserted: resumed_env_steps.unwrap_or(0),
+            life: args.life,
+            resumed_from_updates: resumed.map(|_| resumed_updates),
             replay_priorities_received: 0,
             last_submitted_eval: None,
             eval_summary: EvalSummary::default(),
@@ -440,6 +463,28 @@ impl Learner {
     }
 }
 
+/// A restarted learner's starting point: `checkpoints/last` with its optimiser state, when the
+/// life before saved one (None: it died before its first checkpoint, and training starts over
+/// on the data the replay server kept).
+fn resume(algorithm: &mut dyn Algorithm, checkpoints: &Path) -> Result<Option<serde_json::Value>> {
+    let last = checkpoints.join("last");
+    if !checkpoint::optimizer_path(&last).exists() {
+        tracing::warn!(
+            "no {} yet: this life trains from the start",
+            checkpoint::optimizer_path(&last).display()
+        );
+        return Ok(None);
+    }
+    let metadata = checkpoint::load_training_state(algorithm, &last)
+        .with_context(|| format!("resuming from {}", last.display()))?;
+    tracing::info!(
+        "resumed from {} at {} updates",
+        last.display(),
+        algorithm.updates()
+    );
+    Ok(Some(metadata))
+}
+
 pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
     let node = RunNode::create(&args.run_id, "learner")?;
     let mut learner = Learner::connect(&args, &node)?;
@@ -524,6 +569,8 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
         priority_messages_sent: messages,
         priorities_acknowledged,
         loop_seconds: learner.clock,
+        life: learner.life,
+        resumed_from_updates: learner.resumed_from_updates,
     };
     shmrl_proto::reports::write(&args.run_dir.join("learner.json"), &report)?;
     Ok(report)

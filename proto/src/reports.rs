@@ -131,6 +131,12 @@ pub struct LearnerReport {
     pub priorities_acknowledged: bool,
     /// Where the learner's loop spent its training seconds.
     pub loop_seconds: LoopSeconds,
+    /// The learner's life (0 unless the launcher restarted it after a crash) and, for a later
+    /// life, the update count of the checkpoint it resumed from (None: none was there yet).
+    #[serde(default)]
+    pub life: u32,
+    #[serde(default)]
+    pub resumed_from_updates: Option<u64>,
 }
 
 /// The learner loop's wall time by part, in seconds; the parts add up to the loop's time.

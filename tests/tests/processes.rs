@@ -704,6 +704,90 @@ fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run
     assert_eq!(u(&summary["replay"], "refused_wrong_spec"), 0);
 }
 
+#[test]
+fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches_its_budget() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("kill-learner").join("runs");
+    let launcher = Command::new(binary("shmrl"))
+        .args([
+            "run",
+            QUICK,
+            "--quiet",
+            "--no-plots",
+            "--run-id",
+            "kill-learner",
+        ])
+        .args(["--runs-dir", runs.to_str().unwrap()])
+        .args(["--set", "run.learner_updates=3000"])
+        .args(["--set", "learner.checkpoint_every=500"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_dir = runs.join("kill-learner");
+    let checkpoints = run_dir.join("checkpoints");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !checkpoints.join("last.optimizer.safetensors").exists() {
+        assert!(
+            Instant::now() < deadline,
+            "no checkpoint with optimiser state"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let saved = u(&read_json(&checkpoints.join("last.json")), "updates");
+    let learner = children(launcher.id())
+        .into_iter()
+        .find(|pid| {
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            let argv0 = cmdline.split(|&b| b == 0).next().unwrap_or_default();
+            argv0.ends_with(b"/learner")
+        })
+        .expect("the learner is the launcher's child");
+    unsafe { libc::kill(learner as i32, libc::SIGKILL) };
+    let out = launcher.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(
+        summary["stop_reason"], "learner_updates 3000 reached",
+        "{summary}"
+    );
+    assert_eq!(
+        summary["learner_lives_ended"],
+        serde_json::json!(["signal: 9 (SIGKILL)", "exit status: 0"])
+    );
+    assert_eq!(summary["learner_life"], 1);
+    assert_eq!(u(&summary, "learner_updates"), 3000);
+    // the second life went on from the last checkpoint the first one saved
+    let resumed = u(&summary, "learner_resumed_from_updates");
+    assert!(
+        resumed >= saved && resumed.is_multiple_of(500) && resumed < 3000,
+        "{resumed}, {saved}"
+    );
+    // nothing the actors sent was lost while the learner was down, and they act on the new
+    // life's weights (its versions count from 2^32)
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    assert_eq!(summary["lost"], 0, "{summary}");
+    for actor in summary["actors"].as_array().unwrap() {
+        assert!(u(actor, "weight_version") > 1 << 32, "{actor}");
+    }
+    // one learning curve across both lives: one header, updates past the resume point
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    assert_eq!(csv.matches("wall_s,updates,env_steps").count(), 1);
+    let max_updates = csv
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(1)?.parse::<u64>().ok())
+        .max()
+        .unwrap();
+    assert_eq!(max_updates, 3000);
+}
+
 fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
     let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
     args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);

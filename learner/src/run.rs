@@ -118,6 +118,8 @@ pub struct Learner {
     spec_hash: u64,
     start: Instant,
     total_inserted: u64,
+    /// The replay buffer's fill (rows held / capacity) in its latest statistics.
+    buffer_fill: f64,
     life: u32,
     resumed_from_updates: Option<u64>,
     replay_priorities_received: u64,
@@ -214,6 +216,7 @@ impl Learner {
             spec_hash,
             start: Instant::now(),
             total_inserted: resumed_env_steps.unwrap_or(0),
+            buffer_fill: 0.0,
             life: args.life,
             resumed_from_updates: resumed.map(|_| resumed_updates),
             replay_priorities_received: 0,
@@ -334,6 +337,12 @@ impl Learner {
         let sps = self.total_inserted as f64 / elapsed;
         self.metrics
             .log(updates, self.total_inserted, "charts/SPS", sps);
+        self.metrics.log(
+            updates,
+            self.total_inserted,
+            "charts/buffer_fill",
+            self.buffer_fill,
+        );
         let dt = mark.elapsed().as_secs_f64();
         if dt > 0.0 {
             let rate = (updates - marked_updates) as f64 / dt;
@@ -424,10 +433,19 @@ impl Learner {
         if let Some(s) = self.telemetry.replay_stats() {
             self.total_inserted = self.total_inserted.max(s.total_inserted);
             self.replay_priorities_received = priorities_received(&s);
+            self.buffer_fill = s.buffer_len as f64 / s.capacity.max(1) as f64;
         }
         let (updates, env_steps) = (self.algorithm.updates(), self.total_inserted);
+        let newest = self.variables.version;
         for ep in self.telemetry.episodes() {
             self.metrics.log_episode(updates, env_steps, &ep);
+            // versions behind the newest broadcast when the episode ended; weights of an
+            // earlier learner life count in another range and are not compared
+            if ep.weight_version >> 32 == newest >> 32 {
+                let behind = newest.saturating_sub(ep.weight_version) as f64;
+                let name = format!("charts/weight_staleness/actor-{}", ep.actor_id);
+                self.metrics.log(updates, env_steps, &name, behind);
+            }
         }
         let status = LearnerStatus {
             spec_hash: self.spec_hash,

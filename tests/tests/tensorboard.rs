@@ -150,6 +150,11 @@ fn tensorboard_s_reader_gets_every_scalar_of_metrics_csv_from_the_event_file() {
         "losses/qf1_loss",
         "losses/actor_loss",
         "eval/success_rate",
+        "charts/SPS",
+        "charts/updates_per_second",
+        "charts/buffer_fill",
+        "charts/weight_staleness/actor-0",
+        "charts/weight_staleness/actor-1",
     ] {
         assert!(
             csv.contains_key(name),

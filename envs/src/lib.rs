@@ -124,6 +124,13 @@ const ENV_IDS: &[&str] = &[
     intersection::INTERSECTION_ID,
 ];
 
+/// Whether episodes of env `id` can succeed (reach a goal): the quadrotor's box and the
+/// intersection's exit do; HalfCheetah only runs, so its rates are always 0 and its returns
+/// are what to watch.
+pub fn defines_success(id: &str) -> bool {
+    id != half_cheetah::HALF_CHEETAH_ID
+}
+
 /// Every env id this crate knows: `["quadrotor", "quadrotor-lqr", "half-cheetah", "intersection"]`.
 pub fn env_ids() -> &'static [&'static str] {
     ENV_IDS

@@ -20,6 +20,9 @@ pub struct Progress {
     replay: Option<ReplayStats>,
     learner: Option<LearnerStatus>,
     budget: String,
+    /// Success rates mean something for this env (not for HalfCheetah): else the line shows
+    /// the greedy evaluation's return.
+    success_defined: bool,
     interactive: bool,
     enabled: bool,
 }
@@ -54,6 +57,7 @@ impl Progress {
             replay: None,
             learner: None,
             budget: budget.join(" / "),
+            success_defined: shmrl_envs::defines_success(&topology.env.id),
             interactive,
             enabled,
         }
@@ -90,25 +94,29 @@ impl Progress {
         let n = self.recent.len().max(1) as f64;
         let mean_return = self.recent.iter().map(|r| r.0).sum::<f64>() / n;
         let success = self.recent.iter().filter(|r| r.1).count() as f64 / n;
-        let eval = self.learner.map_or(String::from("-"), |l| {
-            if l.evals == 0 {
-                "-".into()
-            } else {
-                format!(
-                    "{:.2} (best {:.2})",
-                    l.last_eval_success, l.best_eval_success
-                )
-            }
+        let eval = self.learner.map_or(String::from("-"), |l| match l.evals {
+            0 => "-".into(),
+            _ if self.success_defined => format!(
+                "{:.2} (best {:.2})",
+                l.last_eval_success, l.best_eval_success
+            ),
+            _ => format!(
+                "return {:.1} (best {:.1})",
+                l.last_eval_return, l.best_eval_return
+            ),
         });
+        let success = match self.success_defined {
+            true => format!(" | success {success:.2}"),
+            false => String::new(),
+        };
         format!(
-            "[{:>5.0}s] env {:>8} ({:>6.0}/s) | updates {:>7} ({:>5.0}/s) | return {:>8.1} | success {:.2} | eval {} | buffer {:.0}% | budget {}",
+            "[{:>5.0}s] env {:>8} ({:>6.0}/s) | updates {:>7} ({:>5.0}/s) | return {:>8.1}{success} | eval {} | buffer {:.0}% | budget {}",
             self.start.elapsed().as_secs_f64(),
             steps,
             self.rates.0,
             updates,
             self.rates.1,
             mean_return,
-            success,
             eval,
             fill,
             self.budget
@@ -148,5 +156,42 @@ impl Progress {
         } else if self.enabled {
             eprintln!("{}", self.line());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line_for(env: &str) -> String {
+        let text = format!(
+            "[run]\nname = \"t\"\nenv_steps = 1000\n[env]\nid = \"{env}\"\n[algorithm]\nname = \"td3\"\n"
+        );
+        let topology = Topology::parse(&text, "test", &[]).unwrap();
+        let mut progress = Progress::new(&topology, false);
+        progress.learner(&LearnerStatus {
+            evals: 2,
+            last_eval_success: 0.25,
+            best_eval_success: 0.5,
+            last_eval_return: 1234.5,
+            best_eval_return: 2000.0,
+            ..Default::default()
+        });
+        progress.line()
+    }
+
+    #[test]
+    fn the_line_shows_success_where_the_env_has_it_and_returns_where_it_does_not() {
+        let quadrotor = line_for("quadrotor");
+        assert!(
+            quadrotor.contains("| success 0.00 | eval 0.25 (best 0.50) |"),
+            "{quadrotor}"
+        );
+        let half_cheetah = line_for("half-cheetah");
+        assert!(
+            half_cheetah.contains("| eval return 1234.5 (best 2000.0) |"),
+            "{half_cheetah}"
+        );
+        assert!(!half_cheetah.contains("success"), "{half_cheetah}");
     }
 }

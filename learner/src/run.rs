@@ -419,6 +419,7 @@ impl Learner {
             last_success: stats.success_rate,
             last_return: stats.mean_return,
             best_success: best.map_or(f64::NAN, |b| b.success_rate),
+            best_return: best.map_or(f64::NAN, |b| b.mean_return),
             evals: self.checkpointer.evals.len() as u64,
         };
         tracing::info!(

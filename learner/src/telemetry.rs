@@ -22,6 +22,7 @@ pub struct EvalSummary {
     pub last_success: f64,
     pub last_return: f64,
     pub best_success: f64,
+    pub best_return: f64,
     pub evals: u64,
 }
 
@@ -31,6 +32,7 @@ impl Default for EvalSummary {
             last_success: f64::NAN,
             last_return: f64::NAN,
             best_success: f64::NAN,
+            best_return: f64::NAN,
             evals: 0,
         }
     }
@@ -84,6 +86,7 @@ impl Telemetry {
         status.last_eval_success = eval.last_success;
         status.last_eval_return = eval.last_return;
         status.best_eval_success = eval.best_success;
+        status.best_eval_return = eval.best_return;
         status.evals = eval.evals;
         let _ = self.status.send_copy(status);
         self.last_status = Instant::now();

@@ -321,6 +321,8 @@ pub struct LearnerStatus {
     pub last_eval_success: f64,
     pub last_eval_return: f64,
     pub best_eval_success: f64,
+    /// The best evaluation's mean return (the best is chosen on success, then return).
+    pub best_eval_return: f64,
     pub evals: u64,
     pub finished: u8,
     pub _pad: [u8; 7],

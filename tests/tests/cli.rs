@@ -330,3 +330,49 @@ fn half_cheetah_needs_no_sourced_env_file_in_a_fresh_shell() {
         "1000 steps, then truncated: {stats}"
     );
 }
+
+#[test]
+fn plot_draws_several_runs_in_one_png_and_names_a_folder_without_metrics() {
+    let dir = scratch("plot");
+    let mut runs = Vec::new();
+    for (k, slope) in [(1, 1.0), (2, 2.0)] {
+        let run = dir.join(format!("run-{k}"));
+        std::fs::create_dir_all(&run).unwrap();
+        let mut csv = String::from("wall_s,updates,env_steps,name,value\n");
+        for i in 0..60u64 {
+            let ret = slope * i as f64;
+            csv += &format!("0.0,{i},{},charts/episodic_return,{ret}\n", 100 * i);
+            if i % 10 == 0 {
+                csv += &format!(
+                    "0.0,{i},{},eval/success_rate,{}\n",
+                    100 * i,
+                    i as f64 / 60.0
+                );
+            }
+        }
+        std::fs::write(run.join("metrics.csv"), csv).unwrap();
+        runs.push(run.display().to_string());
+    }
+    let png = dir.join("curves.png");
+    let png_arg = png.display().to_string();
+    let out = shmrl(&[
+        "plot", &runs[0], &runs[1], "--out", &png_arg, "--title", "two",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(
+        bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000,
+        "{} bytes",
+        bytes.len()
+    );
+
+    let missing = dir.join("not-a-run").display().to_string();
+    let out = shmrl(&["plot", &runs[0], &missing, "--out", &png_arg]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not-a-run: no metrics.csv there"), "{err}");
+}

@@ -11,3 +11,4 @@ pub mod bench;
 pub mod envtools;
 pub mod experiment;
 pub mod oracle;
+pub mod plot;

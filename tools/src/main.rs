@@ -51,6 +51,16 @@ enum Cmd {
         #[arg(long, default_value_t = 1.0)]
         every: f64,
     },
+    /// Learning curves of one or more runs in one PNG (several: their mean with a ± se band).
+    Plot {
+        /// Run folders (runs/<run-id>).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
+        #[arg(long)]
+        title: Option<String>,
+    },
     /// Deterministic evaluation of a run's best checkpoint (or a checkpoint), as JSON.
     Eval {
         target: PathBuf,
@@ -249,6 +259,10 @@ fn main() -> Result<()> {
                     std::io::stdout().flush()?;
                 }
             }
+        }
+        Cmd::Plot { runs, out, title } => {
+            shmrl_tools::plot::plot(&runs, &out, title.as_deref())?;
+            println!("{}", out.display());
         }
         Cmd::Eval {
             target,

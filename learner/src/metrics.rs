@@ -1,27 +1,79 @@
 //! `metrics.csv`: one long-format schema (`wall_s,updates,env_steps,name,value`) for every
 //! scalar the learner logs, so any new metric needs no new column. Every row also goes, as a
 //! scalar of the same name and value at step `env_steps`, into a TensorBoard event file in
-//! `tb/` beside it (`tensorboard --logdir runs/`).
+//! `tb/` beside it (`tensorboard --logdir runs/`). A thread of its own formats and writes both;
+//! the learner's loop only queues rows.
 
 use crate::tensorboard::{unix_now, EventWriter};
-use anyhow::{Context, Result};
+use anyhow::{anyhow, Context, Result};
 use shmrl_proto::wire::EpisodeRecord;
 use std::io::{BufWriter, Write};
 use std::path::Path;
+use std::sync::mpsc::{channel, Sender};
+use std::thread::JoinHandle;
 use std::time::Instant;
 
+/// What the learner hands the writer thread.
+enum Message {
+    Row {
+        wall_s: f64,
+        updates: u64,
+        env_steps: u64,
+        name: String,
+        value: f64,
+    },
+    /// Write out everything so far, and answer with the first error since the last flush.
+    Flush(Sender<Result<(), String>>),
+}
+
 pub struct Metrics {
-    out: BufWriter<std::fs::File>,
-    /// `tb/events.out.tfevents.*` beside the CSV: the same scalars, for TensorBoard.
-    tb: EventWriter,
-    /// The first failed event write, returned by [`Metrics::flush`].
-    tb_error: Option<anyhow::Error>,
+    /// Rows go to a thread of their own that formats and writes them, so the learner's loop
+    /// only queues them.
+    rows: Sender<Message>,
+    writer: Option<JoinHandle<()>>,
     start: Instant,
-    /// Unix time at `start`: an event's wall time is this plus the row's `wall_s`.
-    start_unix: f64,
     /// The episode record's exploration level: `charts/epsilon` for ε-greedy actors (CleanRL's
     /// name), `charts/exploration_sigma` for Gaussian noise.
     exploration_metric: &'static str,
+}
+
+/// The writer thread's side: the CSV and `tb/events.out.tfevents.*` beside it.
+struct Files {
+    csv: BufWriter<std::fs::File>,
+    tb: EventWriter,
+    /// Unix time at the learner's start: an event's wall time is this plus the row's `wall_s`.
+    start_unix: f64,
+    first_error: Option<String>,
+}
+
+impl Files {
+    fn write(&mut self, wall_s: f64, updates: u64, env_steps: u64, name: &str, value: f64) {
+        let csv = writeln!(self.csv, "{wall_s:.3},{updates},{env_steps},{name},{value}")
+            .map_err(anyhow::Error::from);
+        let step = i64::try_from(env_steps).unwrap_or(i64::MAX);
+        let tb = self
+            .tb
+            .add_scalar(name, value as f32, step, self.start_unix + wall_s);
+        for result in [csv, tb] {
+            if let Err(e) = result {
+                self.first_error.get_or_insert(format!("{e:#}"));
+            }
+        }
+    }
+
+    fn flush(&mut self) -> Result<(), String> {
+        let csv = self.csv.flush().map_err(anyhow::Error::from);
+        let tb = self.tb.flush();
+        for result in [csv, tb] {
+            if let Err(e) = result {
+                self.first_error.get_or_insert(format!("{e:#}"));
+            }
+        }
+        match self.first_error.take() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
 }
 
 impl Metrics {
@@ -40,18 +92,42 @@ impl Metrics {
             .open(path)
             .with_context(|| format!("opening {}", path.display()))?;
         let empty = file.metadata().map(|m| m.len() == 0).unwrap_or(true);
-        let mut out = BufWriter::new(file);
+        let mut csv = BufWriter::new(file);
         if empty {
-            writeln!(out, "wall_s,updates,env_steps,name,value")?;
+            writeln!(csv, "wall_s,updates,env_steps,name,value")?;
         }
         let tb_dir = path.parent().unwrap_or(Path::new("")).join("tb");
-        let tb = EventWriter::create(&tb_dir)?;
-        Ok(Metrics {
-            out,
-            tb,
-            tb_error: None,
-            start: Instant::now(),
+        let mut files = Files {
+            csv,
+            tb: EventWriter::create(&tb_dir)?,
             start_unix: unix_now(),
+            first_error: None,
+        };
+        let (rows, inbox) = channel::<Message>();
+        let writer = std::thread::Builder::new()
+            .name("metrics".into())
+            .spawn(move || {
+                for message in inbox {
+                    match message {
+                        Message::Row {
+                            wall_s,
+                            updates,
+                            env_steps,
+                            name,
+                            value,
+                        } => files.write(wall_s, updates, env_steps, &name, value),
+                        Message::Flush(answer) => {
+                            let _ = answer.send(files.flush());
+                        }
+                    }
+                }
+                let _ = files.flush();
+            })
+            .context("starting the metrics writer thread")?;
+        Ok(Metrics {
+            rows,
+            writer: Some(writer),
+            start: Instant::now(),
             exploration_metric: if epsilon_greedy {
                 "charts/epsilon"
             } else {
@@ -61,15 +137,13 @@ impl Metrics {
     }
 
     pub fn log(&mut self, updates: u64, env_steps: u64, name: &str, value: f64) {
-        let wall_s = self.start.elapsed().as_secs_f64();
-        let _ = writeln!(self.out, "{wall_s:.3},{updates},{env_steps},{name},{value}");
-        let step = i64::try_from(env_steps).unwrap_or(i64::MAX);
-        let written = self
-            .tb
-            .add_scalar(name, value as f32, step, self.start_unix + wall_s);
-        if let Err(e) = written {
-            self.tb_error.get_or_insert(e);
-        }
+        let _ = self.rows.send(Message::Row {
+            wall_s: self.start.elapsed().as_secs_f64(),
+            updates,
+            env_steps,
+            name: name.to_string(),
+            value,
+        });
     }
 
     /// One finished training episode, as an actor reported it.
@@ -85,16 +159,27 @@ impl Metrics {
         }
     }
 
-    /// Flushes the CSV and the event file; an event write that failed since the last flush is
-    /// reported here.
+    /// Waits until every row logged so far is in the CSV and the event file; the first write
+    /// that failed since the last flush is reported here.
     pub fn flush(&mut self) -> Result<()> {
-        let csv = self.out.flush();
-        let tb = self.tb.flush();
-        csv?;
-        tb?;
-        match self.tb_error.take() {
-            Some(e) => Err(e),
-            None => Ok(()),
+        let (answer, reply) = channel();
+        self.rows
+            .send(Message::Flush(answer))
+            .map_err(|_| anyhow!("the metrics writer thread has stopped"))?;
+        reply
+            .recv()
+            .map_err(|_| anyhow!("the metrics writer thread has stopped"))?
+            .map_err(|e| anyhow!("writing metrics: {e}"))
+    }
+}
+
+impl Drop for Metrics {
+    /// The writer drains its queue and flushes when the queue closes.
+    fn drop(&mut self) {
+        let (closed, _) = channel();
+        drop(std::mem::replace(&mut self.rows, closed));
+        if let Some(writer) = self.writer.take() {
+            let _ = writer.join();
         }
     }
 }

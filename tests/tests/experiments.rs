@@ -98,7 +98,16 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
             // each actor stops at its share of the budget, overshooting by less than its envs
             let steps = u(&summary, "env_steps");
             assert!((700..708).contains(&steps), "{name}: {steps} env steps");
-            assert_eq!(u(&summary, "learner_updates"), 100, "{name}: {summary}");
+            // the 100 env steps past learning_starts earn updates at the file's own rate
+            let file = shmrl_tests::root().join(format!("deploy/experiments/{name}.toml"));
+            let topology: toml::Table =
+                toml::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+            let per_insert = topology["learner"]
+                .get("updates_per_insert")
+                .and_then(|v| v.as_float())
+                .unwrap_or(1.0);
+            let earned = (100.0 * per_insert).round() as u64;
+            assert_eq!(u(&summary, "learner_updates"), earned, "{name}: {summary}");
             assert!(episodes >= 700 / 13, "{name}: {episodes} training episodes");
             let baseline = &results["baseline"];
             assert_eq!(baseline["policy"], "idle", "{name}");

@@ -77,3 +77,27 @@ pub fn u(v: &Value, key: &str) -> u64 {
         .as_u64()
         .unwrap_or_else(|| panic!("{key} missing in {v}"))
 }
+
+/// The project venv's python, checked to import `imports` (from a folder outside the sources,
+/// so an installed package is what is imported); `installs` says what `deploy/setup` puts there,
+/// for the failure message.
+pub fn venv_python(imports: &str, installs: &str) -> PathBuf {
+    let python = root().join(".venv").join("bin").join("python");
+    assert!(
+        python.exists(),
+        "{} missing: run deploy/setup (it creates .venv and {installs})",
+        python.display()
+    );
+    let out = Command::new(&python)
+        .args(["-c", &format!("import {imports}")])
+        .current_dir(std::env::temp_dir())
+        .output()
+        .expect("start the venv's python");
+    assert!(
+        out.status.success(),
+        "{imports} not importable from {}: run deploy/setup (it {installs})\n{}",
+        python.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    python
+}

@@ -3,31 +3,14 @@
 //! steps like single envs, and a bad config key or value is a `ValueError` naming the field.
 
 use serde_json::{json, Value};
-use shmrl_tests::root;
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
-/// The venv's python, with `shmrl` importable from it.
 fn venv_python() -> PathBuf {
-    let python = root().join(".venv").join("bin").join("python");
-    assert!(
-        python.exists(),
-        "{} missing: run deploy/setup (it creates .venv and builds and installs the shmrl wheel)",
-        python.display()
-    );
-    let out = Command::new(&python)
-        .args(["-c", "import shmrl, gymnasium; print(shmrl.__file__)"])
-        .current_dir(std::env::temp_dir())
-        .output()
-        .expect("start the venv's python");
-    assert!(
-        out.status.success(),
-        "the shmrl module is not importable from {}: run deploy/setup (it builds the wheel \
-         from python/ and installs it into .venv)\n{}",
-        python.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    python
+    shmrl_tests::venv_python(
+        "shmrl, gymnasium",
+        "builds the shmrl wheel from python/ and installs it into .venv",
+    )
 }
 
 /// Runs `script` with `args` (from a folder outside the sources, so that `import shmrl` is the

@@ -2,7 +2,7 @@
 //! reader and compared, scalar by scalar, with `metrics.csv`.
 
 use serde_json::Value;
-use shmrl_tests::{root, run_topology, u};
+use shmrl_tests::{run_topology, u};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -60,24 +60,7 @@ print(json.dumps({
 "#;
 
 fn venv_python() -> PathBuf {
-    let python = root().join(".venv").join("bin").join("python");
-    assert!(
-        python.exists(),
-        "{} missing: run deploy/setup (it creates .venv and installs tensorboard==2.21.0)",
-        python.display()
-    );
-    let out = Command::new(&python)
-        .args(["-c", "import tensorboard; print(tensorboard.__version__)"])
-        .output()
-        .expect("start the venv's python");
-    assert!(
-        out.status.success(),
-        "tensorboard is not importable from {}: run deploy/setup (it installs \
-         tensorboard==2.21.0)\n{}",
-        python.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    python
+    shmrl_tests::venv_python("tensorboard", "installs tensorboard==2.21.0")
 }
 
 /// One scalar: (step, wall seconds, the value's f32 bits).

@@ -308,66 +308,72 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Bench { args } => shmrl_tools::bench::main(args)?,
-        Cmd::Env { command } => match command {
-            EnvCmd::Trace {
-                env,
-                init,
-                actions,
-                action_dtype,
-                params,
-            } => {
-                let params = envtools::env_params(&params)?;
-                let out = envtools::trace(&env, &params, &init, &actions, action_dtype)?;
-                println!("{}", serde_json::to_string(&out)?);
-            }
-            EnvCmd::Rollout {
-                env,
-                policy,
+        Cmd::Env { command } => env_command(command)?,
+    }
+    Ok(())
+}
+
+/// `shmrl env …`: the env tools.
+fn env_command(command: EnvCmd) -> Result<()> {
+    match command {
+        EnvCmd::Trace {
+            env,
+            init,
+            actions,
+            action_dtype,
+            params,
+        } => {
+            let params = envtools::env_params(&params)?;
+            let out = envtools::trace(&env, &params, &init, &actions, action_dtype)?;
+            println!("{}", serde_json::to_string(&out)?);
+        }
+        EnvCmd::Rollout {
+            env,
+            policy,
+            episodes,
+            seed,
+            params,
+        } => {
+            let out = envtools::rollout(
+                &env,
+                &envtools::env_params(&params)?,
+                &policy,
                 episodes,
                 seed,
-                params,
-            } => {
-                let out = envtools::rollout(
-                    &env,
-                    &envtools::env_params(&params)?,
-                    &policy,
-                    episodes,
-                    seed,
-                )?;
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            }
-            EnvCmd::Oracle {
-                episodes,
+            )?;
+            println!("{}", serde_json::to_string_pretty(&out)?);
+        }
+        EnvCmd::Oracle {
+            episodes,
+            seed,
+            budget,
+            totals,
+            policy,
+            params,
+        } => {
+            let mut out = shmrl_tools::oracle::oracle(
+                &envtools::env_params(&params)?,
                 seed,
+                episodes,
                 budget,
-                totals,
-                policy,
-                params,
-            } => {
-                let mut out = shmrl_tools::oracle::oracle(
-                    &envtools::env_params(&params)?,
-                    seed,
-                    episodes,
-                    budget,
-                    policy.as_deref(),
-                )?;
-                if totals {
-                    out.as_object_mut().map(|o| o.remove("per_seed"));
-                }
-                println!("{}", serde_json::to_string_pretty(&out)?);
+                policy.as_deref(),
+            )?;
+            if totals {
+                out.as_object_mut().map(|o| o.remove("per_seed"));
             }
-            EnvCmd::Render {
-                env,
-                seed,
-                out,
-                policy,
-                params,
-            } => {
-                let summary =
-                    envtools::render(&env, &envtools::env_params(&params)?, &policy, seed, &out)?;
-                println!("{}", serde_json::to_string_pretty(&summary)?);
-            }
-        },
+            println!("{}", serde_json::to_string_pretty(&out)?);
+        }
+        EnvCmd::Render {
+            env,
+            seed,
+            out,
+            policy,
+            params,
+        } => {
+            let summary =
+                envtools::render(&env, &envtools::env_params(&params)?, &policy, seed, &out)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
     }
     Ok(())
 }

@@ -367,19 +367,12 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     let before = iceoryx_segments();
     let dir = scratch("ctrl-c");
     let runs = dir.join("runs");
-    let mut launcher = Command::new(binary("shmrl"))
-        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", "ctrl-c"])
-        .args([
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--set",
-            "run.learner_updates=1000000",
-        ])
-        .current_dir(shmrl_tests::root())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut launcher = spawn_quick_run(
+        "ctrl-c",
+        &runs,
+        &["run.learner_updates=1000000"],
+        Stdio::piped(),
+    );
     let run_dir = runs.join("ctrl-c");
     // Wait until the learner is training (its first metrics rows appear every 100 updates).
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -458,19 +451,39 @@ fn internet_socket_inodes() -> std::collections::BTreeSet<u64> {
     out
 }
 
+/// `shmrl run` of the quick topology as `run_id` in `runs`, with `sets` as `--set` overrides,
+/// in the background; stderr piped (for a failure message) or dropped.
+fn spawn_quick_run(
+    run_id: &str,
+    runs: &std::path::Path,
+    sets: &[&str],
+    stderr: Stdio,
+) -> std::process::Child {
+    let mut command = Command::new(binary("shmrl"));
+    command
+        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", run_id])
+        .args(["--runs-dir", runs.to_str().unwrap()]);
+    for set in sets {
+        command.args(["--set", set]);
+    }
+    command
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
 /// Starts `shmrl run` of the quick topology as `run_id` with a budget it will not reach, and
 /// waits until its learner trains; returns the launcher and the run folder.
 fn start_long_run(run_id: &str) -> (std::process::Child, std::path::PathBuf) {
     let runs = scratch(run_id).join("runs");
-    let launcher = Command::new(binary("shmrl"))
-        .args(["run", QUICK, "--quiet", "--no-plots", "--run-id", run_id])
-        .args(["--runs-dir", runs.to_str().unwrap()])
-        .args(["--set", "run.learner_updates=1000000"])
-        .current_dir(shmrl_tests::root())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let launcher = spawn_quick_run(
+        run_id,
+        &runs,
+        &["run.learner_updates=1000000"],
+        Stdio::null(),
+    );
     let run_dir = runs.join(run_id);
     let deadline = Instant::now() + Duration::from_secs(90);
     while !std::fs::read_to_string(run_dir.join("metrics.csv"))
@@ -579,22 +592,12 @@ fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run
     let _shm = shared_memory_shared();
     let dir = scratch("kill-actor");
     let runs = dir.join("runs");
-    let launcher = Command::new(binary("shmrl"))
-        .args([
-            "run",
-            QUICK,
-            "--quiet",
-            "--no-plots",
-            "--run-id",
-            "kill-actor",
-        ])
-        .args(["--runs-dir", runs.to_str().unwrap()])
-        .args(["--set", "run.learner_updates=4000"])
-        .current_dir(shmrl_tests::root())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let launcher = spawn_quick_run(
+        "kill-actor",
+        &runs,
+        &["run.learner_updates=4000"],
+        Stdio::piped(),
+    );
     // A second run on the machine at the same time, under another run id: it must never see
     // the first run's data (its channels are named by run id).
     let neighbour = std::thread::spawn(|| run_topology("kill-actor-neighbour", QUICK, &[]));
@@ -708,23 +711,12 @@ fn an_actor_killed_mid_run_is_restarted_each_life_reconciles_and_a_neighbour_run
 fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches_its_budget() {
     let _shm = shared_memory_shared();
     let runs = scratch("kill-learner").join("runs");
-    let launcher = Command::new(binary("shmrl"))
-        .args([
-            "run",
-            QUICK,
-            "--quiet",
-            "--no-plots",
-            "--run-id",
-            "kill-learner",
-        ])
-        .args(["--runs-dir", runs.to_str().unwrap()])
-        .args(["--set", "run.learner_updates=3000"])
-        .args(["--set", "learner.checkpoint_every=500"])
-        .current_dir(shmrl_tests::root())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let launcher = spawn_quick_run(
+        "kill-learner",
+        &runs,
+        &["run.learner_updates=3000", "learner.checkpoint_every=500"],
+        Stdio::piped(),
+    );
     let run_dir = runs.join("kill-learner");
     let checkpoints = run_dir.join("checkpoints");
     let deadline = Instant::now() + Duration::from_secs(90);

@@ -138,37 +138,36 @@ impl AlgorithmConfig {
             AlgorithmConfig::DuelingDqn(_) => "dueling-dqn",
         }
     }
-    /// Hidden sizes of the policy the actors run (a Q-learner's dense `hidden` layers).
-    pub fn actor_hidden(&self) -> &[usize] {
+    /// The algorithm's family with the settings its members share.
+    pub fn family(&self) -> AlgorithmFamily<'_> {
         match self {
-            AlgorithmConfig::Ddpg(c) => &c.actor_hidden,
-            AlgorithmConfig::Td3(c) => &c.actor_hidden,
-            AlgorithmConfig::DdpgDqnClipped(c) => &c.actor_hidden,
+            AlgorithmConfig::Ddpg(c) => AlgorithmFamily::ActorCritic(c.shared()),
+            AlgorithmConfig::Td3(c) => AlgorithmFamily::ActorCritic(c.shared()),
+            AlgorithmConfig::DdpgDqnClipped(c) => AlgorithmFamily::ActorCritic(c.shared()),
             AlgorithmConfig::Dqn(c)
             | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => &c.hidden,
+            | AlgorithmConfig::DuelingDqn(c) => AlgorithmFamily::QLearning(c),
+        }
+    }
+    /// Hidden sizes of the policy the actors run (a Q-learner's dense `hidden` layers).
+    pub fn actor_hidden(&self) -> &[usize] {
+        match self.family() {
+            AlgorithmFamily::ActorCritic(ac) => ac.actor_hidden,
+            AlgorithmFamily::QLearning(q) => &q.hidden,
         }
     }
     /// The discount γ of the TD targets.
     pub fn gamma(&self) -> f64 {
-        match self {
-            AlgorithmConfig::Ddpg(c) => c.gamma,
-            AlgorithmConfig::Td3(c) => c.gamma,
-            AlgorithmConfig::DdpgDqnClipped(c) => c.gamma,
-            AlgorithmConfig::Dqn(c)
-            | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => c.gamma,
+        match self.family() {
+            AlgorithmFamily::ActorCritic(ac) => ac.gamma,
+            AlgorithmFamily::QLearning(q) => q.gamma,
         }
     }
     /// Steps per n-step return (`algorithm.n_step`, ≥ 1).
     pub fn n_step(&self) -> usize {
-        match self {
-            AlgorithmConfig::Ddpg(c) => c.n_step,
-            AlgorithmConfig::Td3(c) => c.n_step,
-            AlgorithmConfig::DdpgDqnClipped(c) => c.n_step,
-            AlgorithmConfig::Dqn(c)
-            | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => c.n_step,
+        match self.family() {
+            AlgorithmFamily::ActorCritic(ac) => ac.n_step,
+            AlgorithmFamily::QLearning(q) => q.n_step,
         }
     }
     /// The Q-learning settings of a DQN-family algorithm (discrete actions); `None` for the
@@ -211,57 +210,107 @@ impl Default for CriticShape {
     }
 }
 
-section! {
+/// Continuous-action actor–critics or discrete-action Q-learners, each with what its members
+/// share.
+#[derive(Debug, Clone, Copy)]
+pub enum AlgorithmFamily<'a> {
+    ActorCritic(ActorCriticShared<'a>),
+    QLearning(&'a QLearningConfig),
+}
+
+/// What DDPG, TD3 and the clipped variant share, read from any of their configs by `shared()`.
+#[derive(Debug, Clone, Copy)]
+pub struct ActorCriticShared<'a> {
+    pub actor_hidden: &'a [usize],
+    pub critic: &'a CriticShape,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub gamma: f64,
+    pub n_step: usize,
+    pub tau: f64,
+    pub hard_update_every: u64,
+    pub actor_output_init: f64,
+    pub actor_preactivation_l2: f64,
+    pub actor_average_tau: f64,
+}
+
+/// An actor–critic's config section: the fields of [`ActorCriticShared`] (same keys, same
+/// defaults in every actor–critic, documented here once) followed by the algorithm's own.
+macro_rules! actor_critic_section {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident {
+            $($(#[$field_meta:meta])* pub $field:ident: $ty:ty = $value:expr,)*
+        }
+    ) => {
+        section! {
+            $(#[$meta])*
+            pub struct $name {
+                /// Hidden sizes of the actor (ReLU), followed by a tanh head.
+                pub actor_hidden: Vec<usize> = vec![256, 256],
+                /// The critic the actor follows (TD3: each of the twins).
+                pub critic: CriticShape = CriticShape::default(),
+                pub actor_lr: f64 = 1e-3,
+                pub critic_lr: f64 = 1e-3,
+                pub gamma: f64 = 0.99,
+                /// Rewards summed per transition row (n-step returns, computed by the actors;
+                /// the target bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
+                pub n_step: usize = 1,
+                /// Polyak factor of the target networks after every eligible update (ignored
+                /// when hard copies are set).
+                pub tau: f64 = 0.005,
+                /// Copy the online networks into the targets every N updates instead of Polyak
+                /// (0 = Polyak; the HalfCheetah report's clipped variant: 800).
+                pub hard_update_every: u64 = 0,
+                /// The actor's last layer is drawn from U(±init): keeps first actions near zero
+                /// (DDPG paper).
+                pub actor_output_init: f64 = 3e-3,
+                /// Weight of `mean(pre_tanh²)` in the actor loss: keeps the tanh head out of
+                /// saturation, where its gradient vanishes and a saturated policy cannot recover
+                /// (0 = off).
+                pub actor_preactivation_l2: f64 = 0.0,
+                /// τ̄ of the evaluated policy: after every actor step μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ, and
+                /// evaluation, checkpoints' policy and `shmrl eval` use μ̄ while the actors
+                /// explore with μ. 0 (default) evaluates μ itself.
+                pub actor_average_tau: f64 = 0.0,
+                $($(#[$field_meta])* pub $field: $ty = $value,)*
+            }
+        }
+
+        impl $name {
+            /// The fields every actor–critic shares.
+            pub fn shared(&self) -> ActorCriticShared<'_> {
+                ActorCriticShared {
+                    actor_hidden: &self.actor_hidden,
+                    critic: &self.critic,
+                    actor_lr: self.actor_lr,
+                    critic_lr: self.critic_lr,
+                    gamma: self.gamma,
+                    n_step: self.n_step,
+                    tau: self.tau,
+                    hard_update_every: self.hard_update_every,
+                    actor_output_init: self.actor_output_init,
+                    actor_preactivation_l2: self.actor_preactivation_l2,
+                    actor_average_tau: self.actor_average_tau,
+                }
+            }
+        }
+    };
+}
+
+actor_critic_section! {
     /// DDPG (Lillicrap et al. 2015) with Gymnasium's terminated/truncated split.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
-    pub struct DdpgConfig {
-        /// Hidden sizes of the actor (ReLU), followed by a tanh head.
-        pub actor_hidden: Vec<usize> = vec![256, 256],
-        pub critic: CriticShape = CriticShape::default(),
-        pub actor_lr: f64 = 1e-3,
-        pub critic_lr: f64 = 1e-3,
-        pub gamma: f64 = 0.99,
-        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-        pub n_step: usize = 1,
-        /// Polyak factor of the target networks after every update (ignored when hard copies are set).
-        pub tau: f64 = 0.005,
-        /// Copy the online networks into the targets every N updates instead of Polyak (0 = Polyak).
-        pub hard_update_every: u64 = 0,
-        /// The actor's last layer is drawn from U(±init): keeps first actions near zero (DDPG paper).
-        pub actor_output_init: f64 = 3e-3,
-        /// Weight of `mean(pre_tanh²)` in the actor loss: keeps the tanh head out of saturation,
-        /// where its gradient vanishes and a saturated policy cannot recover (0 = off).
-        pub actor_preactivation_l2: f64 = 0.0,
-        /// τ̄ of the evaluated policy: after every actor step μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ, and evaluation,
-        /// checkpoints' policy and `shmrl eval` use μ̄ while the actors explore with μ. 0 (default)
-        /// evaluates μ itself.
-        pub actor_average_tau: f64 = 0.0,
-    }
+    pub struct DdpgConfig {}
 }
 
-section! {
+actor_critic_section! {
     /// TD3 (Fujimoto et al. 2018): twin critics, clipped double-Q target, target policy smoothing,
     /// delayed actor and target updates.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
     pub struct Td3Config {
-        pub actor_hidden: Vec<usize> = vec![256, 256],
-        pub critic: CriticShape = CriticShape::default(),
-        pub actor_lr: f64 = 1e-3,
-        pub critic_lr: f64 = 1e-3,
-        pub gamma: f64 = 0.99,
-        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-        pub n_step: usize = 1,
-        pub tau: f64 = 0.005,
-        pub hard_update_every: u64 = 0,
-        pub actor_output_init: f64 = 3e-3,
-        /// Weight of `mean(pre_tanh²)` in the actor loss (see DDPG's).
-        pub actor_preactivation_l2: f64 = 0.0,
-        /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
-        pub actor_average_tau: f64 = 0.0,
         /// Actor and target updates happen every `policy_delay` critic updates.
         pub policy_delay: u64 = 2,
         /// σ of the smoothing noise added to the target action (action units, [-1, 1] scale).
@@ -270,34 +319,18 @@ section! {
     }
 }
 
-section! {
+actor_critic_section! {
     /// The HalfCheetah report's "clipped double Q" DDPG: a DDPG actor and critic plus a separate
     /// state–action Q network; both critics regress to `r + γ·(1 − terminated)·min(Q'(s', a'),
     /// Q_dqn'(s', a'))` with `a'` the target actor's action plus clipped Gaussian noise; the actor
-    /// follows the DDPG critic only.
+    /// follows the DDPG critic (`critic`) only.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
     pub struct DdpgDqnClippedConfig {
-        pub actor_hidden: Vec<usize> = vec![256, 256],
-        /// The DDPG critic, which the actor follows.
-        pub critic: CriticShape = CriticShape::default(),
         /// The separate Q network (absent → the critic's shape).
         pub q_network: Option<CriticShape> = None,
-        pub actor_lr: f64 = 1e-3,
-        pub critic_lr: f64 = 1e-3,
         /// Learning rate of the Q network (absent → `critic_lr`).
         pub q_lr: Option<f64> = None,
-        pub gamma: f64 = 0.99,
-        /// Rewards summed per transition row (n-step returns, computed by the actors; the target
-        /// bootstraps with γ^m from m ≤ n steps later). 1 = one-step TD.
-        pub n_step: usize = 1,
-        pub tau: f64 = 0.005,
-        /// Exact target copies every N updates (the report: 800); 0 = Polyak with `tau`.
-        pub hard_update_every: u64 = 0,
-        pub actor_output_init: f64 = 3e-3,
-        pub actor_preactivation_l2: f64 = 0.0,
-        /// τ̄ of the evaluated, averaged policy (see DDPG's); 0 = off.
-        pub actor_average_tau: f64 = 0.0,
         /// σ of the Gaussian noise on the target action `a'` (action units).
         pub target_noise: f64 = 0.2,
         /// The noise is clipped to ±this; `a'` is then clamped to [−1, 1].
@@ -811,42 +844,12 @@ impl Topology {
                 ),
             ));
         }
-        struct Common<'a> {
-            actor_hidden: &'a [usize],
-            critic: &'a CriticShape,
-            actor_lr: f64,
-            critic_lr: f64,
-            gamma: f64,
-            tau: f64,
-            preactivation_l2: f64,
-            average_tau: f64,
-        }
-        let common = match &self.algorithm {
-            AlgorithmConfig::Ddpg(c) => Common {
-                actor_hidden: &c.actor_hidden,
-                critic: &c.critic,
-                actor_lr: c.actor_lr,
-                critic_lr: c.critic_lr,
-                gamma: c.gamma,
-                tau: c.tau,
-                preactivation_l2: c.actor_preactivation_l2,
-                average_tau: c.actor_average_tau,
-            },
+        match &self.algorithm {
             AlgorithmConfig::Td3(c) => {
                 if c.policy_delay == 0 {
                     return Err(invalid("algorithm.policy_delay", 0, "≥ 1"));
                 }
                 check_target_noise(c.target_noise, c.target_noise_clip)?;
-                Common {
-                    actor_hidden: &c.actor_hidden,
-                    critic: &c.critic,
-                    actor_lr: c.actor_lr,
-                    critic_lr: c.critic_lr,
-                    gamma: c.gamma,
-                    tau: c.tau,
-                    preactivation_l2: c.actor_preactivation_l2,
-                    average_tau: c.actor_average_tau,
-                }
             }
             AlgorithmConfig::DdpgDqnClipped(c) => {
                 check_target_noise(c.target_noise, c.target_noise_clip)?;
@@ -856,22 +859,14 @@ impl Topology {
                 if let Some(lr) = c.q_lr {
                     check_learning_rate("algorithm.q_lr", lr)?;
                 }
-                Common {
-                    actor_hidden: &c.actor_hidden,
-                    critic: &c.critic,
-                    actor_lr: c.actor_lr,
-                    critic_lr: c.critic_lr,
-                    gamma: c.gamma,
-                    tau: c.tau,
-                    preactivation_l2: c.actor_preactivation_l2,
-                    average_tau: c.actor_average_tau,
-                }
             }
-            AlgorithmConfig::Dqn(c)
-            | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => return validate_q_learning(c),
+            _ => {}
+        }
+        let common = match self.algorithm.family() {
+            AlgorithmFamily::ActorCritic(common) => common,
+            AlgorithmFamily::QLearning(q) => return validate_q_learning(q),
         };
-        let l2 = common.preactivation_l2;
+        let l2 = common.actor_preactivation_l2;
         if !(l2 >= 0.0 && l2.is_finite()) {
             return Err(invalid(
                 "algorithm.actor_preactivation_l2",
@@ -879,7 +874,7 @@ impl Topology {
                 "a finite weight ≥ 0",
             ));
         }
-        let average_tau = common.average_tau;
+        let average_tau = common.actor_average_tau;
         if !(0.0..=1.0).contains(&average_tau) {
             return Err(invalid(
                 "algorithm.actor_average_tau",

@@ -4,7 +4,7 @@
 //! critic pair.
 
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
-use shmrl_proto::config::CriticShape;
+use shmrl_proto::config::{ActorCriticShared, CriticShape};
 use shmrl_proto::layout::{ACTOR_AVERAGE_PREFIX, ACTOR_PREFIX};
 use tch::nn;
 use tch::{Device, Tensor};
@@ -19,7 +19,6 @@ pub struct ActorPolicy {
     preactivation_l2: f64,
     /// μ̄ and its τ̄ when `actor_average_tau` > 0.
     average: Option<AveragedActor>,
-    device: Device,
 }
 
 /// A Polyak average of μ's weights over its steps, μ̄ ← (1 − τ̄)·μ̄ + τ̄·μ.
@@ -34,34 +33,24 @@ pub struct AveragedActor {
     tau: f64,
 }
 
-/// The actor's shape and training settings.
-pub struct ActorSettings<'a> {
-    pub hidden: &'a [usize],
-    /// The last layer is drawn from U(±output_init) (DDPG paper: actions start near zero).
-    pub output_init: f64,
-    pub lr: f64,
-    pub preactivation_l2: f64,
-    /// τ̄ of [`AveragedActor`]; 0 = none.
-    pub average_tau: f64,
-}
-
 impl ActorPolicy {
-    /// μ over `[obs_dim, hidden..., action_dim]` and μ' (an exact, frozen copy), with Adam.
+    /// μ over `[obs_dim, actor_hidden..., action_dim]` and μ' (an exact, frozen copy), with
+    /// Adam at `actor_lr`; μ̄ as well when `actor_average_tau` > 0.
     pub fn new(
         obs_dim: usize,
         action_dim: usize,
-        settings: ActorSettings,
+        settings: &ActorCriticShared,
         device: Device,
     ) -> ActorPolicy {
-        let sizes = [&[obs_dim][..], settings.hidden, &[action_dim]].concat();
-        let init = Some(settings.output_init);
+        let sizes = [&[obs_dim][..], settings.actor_hidden, &[action_dim]].concat();
+        let init = Some(settings.actor_output_init);
         let vs = nn::VarStore::new(device);
         let net = Mlp::new(vs.root(), &sizes, true, init);
         let mut target_vs = nn::VarStore::new(device);
         let target = Mlp::new(target_vs.root(), &sizes, true, init);
         hard_update(&mut target_vs, &vs);
         target_vs.freeze();
-        let average = (settings.average_tau > 0.0).then(|| {
+        let average = (settings.actor_average_tau > 0.0).then(|| {
             let mut average_vs = nn::VarStore::new(device);
             let average_net = Mlp::new(average_vs.root(), &sizes, true, init);
             hard_update(&mut average_vs, &vs);
@@ -69,19 +58,18 @@ impl ActorPolicy {
             AveragedActor {
                 vs: average_vs,
                 net: average_net,
-                tau: settings.average_tau,
+                tau: settings.actor_average_tau,
             }
         });
-        let opt = Adam::new(&vs, settings.lr, "actor");
+        let opt = Adam::new(&vs, settings.actor_lr, "actor");
         ActorPolicy {
             vs,
             net,
             target_vs,
             target,
             opt,
-            preactivation_l2: settings.preactivation_l2,
+            preactivation_l2: settings.actor_preactivation_l2,
             average,
-            device,
         }
     }
 
@@ -122,7 +110,7 @@ impl ActorPolicy {
 
     /// Greedy actions of the evaluated policy for `obs`, without grad.
     pub fn act(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.evaluated_net().forward(&obs.to_device(self.device)))
+        tch::no_grad(|| self.evaluated_net().forward(obs))
     }
 
     /// μ's flat weights, as the actors read them.

@@ -17,7 +17,7 @@
 
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
-use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
+use super::actor_critic::{critic_pair, ActorPolicy};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -48,18 +48,7 @@ impl DdpgDqnClipped {
     /// Builds the six nets and the three Adam optimisers. Seed libtorch first (see
     /// [`super::build`]) for reproducible weights.
     pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Self {
-        let policy = ActorPolicy::new(
-            obs_dim,
-            action_dim,
-            ActorSettings {
-                hidden: &config.actor_hidden,
-                output_init: config.actor_output_init,
-                lr: config.actor_lr,
-                preactivation_l2: config.actor_preactivation_l2,
-                average_tau: config.actor_average_tau,
-            },
-            device,
-        );
+        let policy = ActorPolicy::new(obs_dim, action_dim, &config.shared(), device);
 
         let (critic_vs, critic, critic_target_vs, critic_target) =
             critic_pair(obs_dim, action_dim, &config.critic, device);

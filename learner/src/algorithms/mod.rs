@@ -44,7 +44,9 @@ pub trait Algorithm: Send {
     fn updates(&self) -> u64;
     /// Greedy actions for `obs` `[B, obs_dim]` (no noise, no grad), on the algorithm's
     /// device: `[B, action_dim]` in [−1, 1] for an actor–critic; `[B, 1]` holding the index of
-    /// the best action as a float for a Q-learner.
+    /// the best action as a float for a Q-learner. The learner's loop never asks (it ships
+    /// weights; the actors and the evaluator act with them): the parity tests hold the actors'
+    /// pure-Rust forward to this one.
     fn act(&self, obs: &Tensor) -> Tensor;
     /// The online policy's flat weights in the order [`Algorithm::policy_layout`] describes
     /// ([`crate::nets::export_flat`] of the actor; the Q-network's tensors for a Q-learner).

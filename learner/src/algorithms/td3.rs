@@ -17,7 +17,7 @@
 
 pub use shmrl_proto::config::Td3Config as Config;
 
-use super::actor_critic::{critic_pair, ActorPolicy, ActorSettings};
+use super::actor_critic::{critic_pair, ActorPolicy};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -52,18 +52,7 @@ impl Td3 {
     /// Seed libtorch first (see [`super::build`]) for reproducible weights.
     pub fn new(config: &Config, obs_dim: usize, action_dim: usize, device: Device) -> Td3 {
         assert!(config.policy_delay >= 1, "policy_delay must be ≥ 1");
-        let policy = ActorPolicy::new(
-            obs_dim,
-            action_dim,
-            ActorSettings {
-                hidden: &config.actor_hidden,
-                output_init: config.actor_output_init,
-                lr: config.actor_lr,
-                preactivation_l2: config.actor_preactivation_l2,
-                average_tau: config.actor_average_tau,
-            },
-            device,
-        );
+        let policy = ActorPolicy::new(obs_dim, action_dim, &config.shared(), device);
         let (critic1_vs, critic1, critic1_target_vs, critic1_target) =
             critic_pair(obs_dim, action_dim, &config.critic, device);
         let (critic2_vs, critic2, critic2_target_vs, critic2_target) =

@@ -9,6 +9,42 @@ use shmrl_proto::layout::{ACTOR_AVERAGE_PREFIX, ACTOR_PREFIX};
 use tch::nn;
 use tch::{Device, Tensor};
 
+/// The [`super::Algorithm`] methods every actor–critic answers from its `policy: ActorPolicy`
+/// and `updates: u64` fields, written once; each algorithm file writes the rest (its update,
+/// and its critics' var stores and optimisers, which differ).
+macro_rules! actor_policy_methods {
+    () => {
+        fn updates(&self) -> u64 {
+            self.updates
+        }
+
+        fn set_updates(&mut self, n: u64) {
+            self.updates = n;
+        }
+
+        fn act(&self, obs: &Tensor) -> Tensor {
+            self.policy.act(obs)
+        }
+
+        fn policy_flat(&self) -> Vec<f32> {
+            self.policy.flat()
+        }
+
+        fn evaluated_policy_flat(&self) -> Vec<f32> {
+            self.policy.evaluated_flat()
+        }
+
+        fn policy_prefix(&self) -> &'static str {
+            self.policy.evaluated_prefix()
+        }
+
+        fn policy_layer_sizes(&self) -> Vec<usize> {
+            self.policy.layer_sizes()
+        }
+    };
+}
+pub(crate) use actor_policy_methods;
+
 pub struct ActorPolicy {
     pub vs: nn::VarStore,
     pub net: Mlp,

@@ -17,7 +17,7 @@
 
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
-use super::actor_critic::{critic_pair, ActorPolicy};
+use super::actor_critic::{actor_policy_methods, critic_pair, ActorPolicy};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -171,29 +171,7 @@ impl Algorithm for DdpgDqnClipped {
         }
     }
 
-    fn updates(&self) -> u64 {
-        self.updates
-    }
-
-    fn act(&self, obs: &Tensor) -> Tensor {
-        self.policy.act(obs)
-    }
-
-    fn policy_flat(&self) -> Vec<f32> {
-        self.policy.flat()
-    }
-
-    fn evaluated_policy_flat(&self) -> Vec<f32> {
-        self.policy.evaluated_flat()
-    }
-
-    fn policy_prefix(&self) -> &'static str {
-        self.policy.evaluated_prefix()
-    }
-
-    fn policy_layer_sizes(&self) -> Vec<usize> {
-        self.policy.layer_sizes()
-    }
+    actor_policy_methods!();
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         let mut stores = self.policy.var_stores();
@@ -237,10 +215,6 @@ impl Algorithm for DdpgDqnClipped {
         self.policy.scale_lr(factor);
         self.critic_opt.scale_lr(factor);
         self.q_opt.scale_lr(factor);
-    }
-
-    fn set_updates(&mut self, n: u64) {
-        self.updates = n;
     }
 }
 

@@ -532,6 +532,13 @@ section! {
         pub beta_steps: u64 = 100_000,
         /// ε added to |δ| so that no transition's priority reaches 0 (it would never be replayed).
         pub priority_eps: f64 = 1e-6,
+        /// Seconds between snapshots of the whole buffer into `runs/<id>/replay/snapshot.bin`,
+        /// written beside the serving loop (0 = none while running): what a restarted replay
+        /// server starts from.
+        pub snapshot_every_seconds: u64 = 300,
+        /// One more snapshot after the last chunk was taken in: what `shmrl run --resume`
+        /// starts from.
+        pub snapshot_at_exit: bool = true,
         pub cpu: Option<usize> = None,
     }
 }

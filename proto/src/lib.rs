@@ -3,6 +3,7 @@
 
 pub mod channels;
 pub mod config;
+pub mod crc32c;
 pub mod layout;
 pub mod ledger;
 pub mod process;

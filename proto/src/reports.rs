@@ -98,6 +98,40 @@ pub struct ServerReport {
     /// refused entries add up to what it sent.
     pub priority_updates: PriorityCounts,
     pub actors: Vec<ActorIngest>,
+    /// The snapshot this server started from (a restart or a resumed run), if any.
+    pub restored: Option<RestoredSnapshot>,
+    pub snapshots: SnapshotCounts,
+}
+
+/// What a replay server took from the snapshot it started from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestoredSnapshot {
+    pub path: String,
+    /// Rows put back into the buffer, and the insert count they continue.
+    pub rows: u64,
+    pub total_inserted: u64,
+    pub batches_served: u64,
+    pub file_bytes: u64,
+    pub read_seconds: f64,
+}
+
+/// The snapshots a replay server wrote (periodic and at exit).
+#[derive(Debug, Default, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SnapshotCounts {
+    /// Where they go (empty: snapshots off, no run folder).
+    pub path: String,
+    pub written: u64,
+    pub failed: u64,
+    /// Periodic snapshots not taken because the previous one was still being written.
+    pub skipped_busy: u64,
+    pub last_rows: u64,
+    pub last_bytes: u64,
+    /// Longest time the serving loop stopped to copy the buffer for a snapshot (the encoding
+    /// and the write run on a thread of their own), and the last write's own time.
+    pub max_copy_ms: f64,
+    pub last_write_seconds: f64,
 }
 
 /// One periodic greedy evaluation of the learner's policy.

@@ -74,6 +74,39 @@ impl RingBuffer {
         }
     }
 
+    /// Slots held, the next slot written, and copies of the held rows and their generations
+    /// (slots `0..len`, in slot order) for a snapshot.
+    pub fn copy_held(&self) -> (usize, usize, Vec<f32>, Vec<u32>) {
+        (
+            self.len,
+            self.next,
+            self.data[..self.len * self.row_len].to_vec(),
+            self.generations[..self.len].to_vec(),
+        )
+    }
+
+    /// Puts back what [`Self::copy_held`] took (and the insert count); the caller checked the
+    /// lengths against this buffer's capacity and row length.
+    pub fn restore(
+        &mut self,
+        len: usize,
+        next: usize,
+        total_inserted: u64,
+        rows: &[f32],
+        generations: &[u32],
+    ) {
+        assert!(len <= self.capacity && next < self.capacity.max(1));
+        assert_eq!(rows.len(), len * self.row_len);
+        assert_eq!(generations.len(), len);
+        self.data[..rows.len()].copy_from_slice(rows);
+        self.data[rows.len()..].fill(0.0);
+        self.generations[..len].copy_from_slice(generations);
+        self.generations[len..].fill(0);
+        self.len = len;
+        self.next = next;
+        self.total_inserted = total_inserted;
+    }
+
     pub fn row(&self, slot: usize) -> &[f32] {
         &self.data[slot * self.row_len..(slot + 1) * self.row_len]
     }
@@ -172,5 +205,25 @@ mod tests {
         let ids = shmrl_proto::wire::read_sampled_slots(&flat, 3, 2);
         let pairs: Vec<(u32, u32)> = ids.iter().map(|s| (s.slot, s.generation)).collect();
         assert_eq!(pairs, vec![(0, 2), (2, 1), (0, 2)]);
+    }
+
+    #[test]
+    fn restore_puts_back_rows_generations_and_the_write_position() {
+        let mut b = RingBuffer::new(3, 2);
+        b.insert_rows(&[1., 1., 2., 2., 3., 3., 4., 4.], |_| {});
+        let (len, next, rows, generations) = b.copy_held();
+        assert_eq!((len, next), (3, 1));
+        assert_eq!(generations, vec![2, 1, 1]);
+        let mut c = RingBuffer::new(3, 2);
+        c.restore(len, next, b.total_inserted(), &rows, &generations);
+        assert_eq!(c.total_inserted(), 4);
+        for slot in 0..3 {
+            assert_eq!(
+                (c.row(slot), c.generation(slot)),
+                (b.row(slot), b.generation(slot))
+            );
+        }
+        c.insert_rows(&[5., 5.], |slot| assert_eq!(slot, 1));
+        assert_eq!((c.row(1), c.generation(1)), (&[5.0, 5.0][..], 2));
     }
 }

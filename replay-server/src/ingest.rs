@@ -80,6 +80,27 @@ impl Ingest {
         lives
     }
 
+    /// Every actor's lives (see [`Self::lives`]) for a snapshot, by actor index.
+    pub fn all_lives(&self) -> Vec<Vec<ActorCounts>> {
+        (0..MAX_ACTORS).map(|actor| self.lives(actor)).collect()
+    }
+
+    /// Continues the counts of a snapshot's [`Self::all_lives`] (and its wrong-spec count):
+    /// chunks that follow carry on each life's sequence numbers.
+    pub fn restore(&mut self, lives: &[Vec<ActorCounts>], refused_wrong_spec: u64) {
+        for (actor, actor_lives) in lives.iter().enumerate().take(MAX_ACTORS) {
+            self.earlier[actor].clear();
+            let Some((newest, earlier)) = actor_lives.split_last() else {
+                continue;
+            };
+            for counts in earlier {
+                self.earlier[actor].insert(counts.life, *counts);
+            }
+            self.counts[actor] = *newest;
+        }
+        self.refused_wrong_spec = refused_wrong_spec;
+    }
+
     fn log_once(&mut self, kind: &'static str, message: &str) {
         if self.logged.insert(kind) {
             tracing::warn!("refused ({kind}; logged once, counted always): {message}");

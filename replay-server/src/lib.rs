@@ -9,4 +9,6 @@ pub mod intake;
 pub mod priorities;
 pub mod sampler;
 pub mod server;
+pub mod snapshot;
+pub mod snapshotter;
 pub mod sum_tree;

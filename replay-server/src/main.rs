@@ -8,6 +8,9 @@ use shmrl_replay::server::{run, ServerArgs};
 struct Cli {
     #[command(flatten)]
     process: ProcessArgs,
+    /// Start from this replay snapshot (`runs/<id>/replay/snapshot.bin`).
+    #[arg(long)]
+    restore: Option<std::path::PathBuf>,
 }
 
 fn main() -> Result<()> {
@@ -20,6 +23,7 @@ fn main() -> Result<()> {
         topology,
         shape,
         run_dir: cli.process.run_dir,
+        restore: cli.restore,
     })?;
     tracing::info!(
         "replay server done: {} transitions inserted, {} batches served",

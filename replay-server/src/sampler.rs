@@ -2,7 +2,9 @@
 //! (proportional prioritized replay, Schaul et al. 2016, "Prioritized Experience Replay",
 //! arXiv:1511.05952).
 
+use crate::snapshot::{RngState, SamplerState};
 use crate::sum_tree::SumTree;
+use anyhow::{bail, Result};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use shmrl_proto::config::ReplayConfig;
@@ -26,6 +28,10 @@ pub trait Sampler: Send {
     fn beta(&self) -> Option<f64> {
         None
     }
+    /// What a snapshot keeps of this sampler, for slots `0..len`.
+    fn state(&self, len: usize) -> SamplerState;
+    /// Continues from a snapshot's state; a state of the other kind is refused.
+    fn restore(&mut self, state: &SamplerState) -> Result<()>;
 }
 
 /// Builds the sampler `replay.sampler` names (the topology was validated: uniform or
@@ -50,6 +56,24 @@ impl UniformSampler {
 
 impl Sampler for UniformSampler {
     fn on_insert(&mut self, _slot: usize) {}
+
+    fn state(&self, _len: usize) -> SamplerState {
+        SamplerState::Uniform {
+            rng: RngState::of(&self.rng),
+        }
+    }
+
+    fn restore(&mut self, state: &SamplerState) -> Result<()> {
+        match state {
+            SamplerState::Uniform { rng } => {
+                self.rng = rng.rng();
+                Ok(())
+            }
+            SamplerState::Prioritized { .. } => {
+                bail!("it holds a prioritized sampler's state, and replay.sampler is \"uniform\"")
+            }
+        }
+    }
 
     fn sample(&mut self, len: usize, batch: usize, slots: &mut Vec<usize>, weights: &mut Vec<f32>) {
         slots.clear();
@@ -185,6 +209,44 @@ impl Sampler for PrioritizedSampler {
 
     fn beta(&self) -> Option<f64> {
         Some(self.current_beta())
+    }
+
+    fn state(&self, len: usize) -> SamplerState {
+        SamplerState::Prioritized {
+            leaves: (0..len).map(|slot| self.tree.get(slot)).collect(),
+            max_priority: self.max_priority,
+            max_leaf: self.max_leaf,
+            batches_sampled: self.batches_sampled,
+            rng: RngState::of(&self.rng),
+        }
+    }
+
+    fn restore(&mut self, state: &SamplerState) -> Result<()> {
+        let SamplerState::Prioritized {
+            leaves,
+            max_priority,
+            max_leaf,
+            batches_sampled,
+            rng,
+        } = state
+        else {
+            bail!("it holds a uniform sampler's state, and replay.sampler is \"prioritized\"");
+        };
+        if leaves.len() > self.tree.capacity() {
+            bail!(
+                "{} priorities, more than replay.capacity {}",
+                leaves.len(),
+                self.tree.capacity()
+            );
+        }
+        self.tree = SumTree::new(self.tree.capacity());
+        let updates: Vec<(usize, f64)> = leaves.iter().copied().enumerate().collect();
+        self.tree.set_many(&updates, &mut self.nodes);
+        self.max_priority = *max_priority;
+        self.max_leaf = *max_leaf;
+        self.batches_sampled = *batches_sampled;
+        self.rng = rng.rng();
+        Ok(())
     }
 }
 
@@ -367,5 +429,46 @@ mod tests {
         s.sample(3, 6, &mut slots, &mut weights);
         assert_eq!(slots, vec![0, 0, 1, 1, 2, 2], "one per sixth of the mass");
         assert!(weights.iter().all(|&w| w == 1.0));
+    }
+
+    #[test]
+    fn a_restored_sampler_draws_what_the_original_draws_next() {
+        let c = config(0.6, 0.4, 1000, 1e-6);
+        let mut original = per(40, &c);
+        for slot in 0..30 {
+            original.on_insert(slot);
+        }
+        let (mut slots, mut weights) = (Vec::new(), Vec::new());
+        original.sample(30, 8, &mut slots, &mut weights);
+        original.update_priorities(&[(3, 2.5), (7, 0.01), (29, 9.0)]);
+        let state = original.state(30);
+        let mut restored = PrioritizedSampler::new(40, &c, ChaCha8Rng::seed_from_u64(99));
+        restored.restore(&state).unwrap();
+        assert_eq!(restored.max_priority(), original.max_priority());
+        assert_eq!(restored.batches_sampled(), 1);
+        for _ in 0..5 {
+            let (mut a, mut wa, mut b, mut wb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            original.sample(30, 16, &mut a, &mut wa);
+            restored.sample(30, 16, &mut b, &mut wb);
+            assert_eq!((a, wa), (b, wb));
+        }
+        original.on_insert(30);
+        restored.on_insert(30);
+        assert_eq!(
+            restored.leaf(30),
+            original.leaf(30),
+            "new rows get the same maximum"
+        );
+
+        let mut uniform = UniformSampler::new(ChaCha8Rng::seed_from_u64(3));
+        uniform.sample(10, 4, &mut slots, &mut weights);
+        let mut copy = UniformSampler::new(ChaCha8Rng::seed_from_u64(4));
+        copy.restore(&uniform.state(10)).unwrap();
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        uniform.sample(10, 32, &mut a, &mut weights);
+        copy.sample(10, 32, &mut b, &mut weights);
+        assert_eq!(a, b);
+        let error = copy.restore(&state).unwrap_err().to_string();
+        assert!(error.contains("replay.sampler is \"uniform\""), "{error}");
     }
 }

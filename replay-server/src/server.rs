@@ -13,11 +13,13 @@ use crate::buffer::RingBuffer;
 use crate::ingest::Ingest;
 use crate::intake::{PriorityIntake, Store, TransitionIntake};
 use crate::priorities::{PriorityCounts, PriorityIngest};
+use crate::snapshot::{Snapshot, SNAPSHOT_PATH};
+use crate::snapshotter::Snapshotter;
 use anyhow::{anyhow, Result};
 use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
 use shmrl_proto::channels::{Ipc, RunNode};
-pub use shmrl_proto::reports::{ActorIngest, LifeIngest, ServerReport};
+pub use shmrl_proto::reports::{ActorIngest, LifeIngest, RestoredSnapshot, ServerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::{derive_seed, spec_text};
 use shmrl_proto::wire::{ReplayStats, MAX_ACTORS};
@@ -29,8 +31,10 @@ pub struct ServerArgs {
     pub run_id: String,
     pub topology: Topology,
     pub shape: RunShape,
-    /// Where `replay.json` goes at exit.
+    /// Where `replay.json` and the snapshots go.
     pub run_dir: Option<PathBuf>,
+    /// A snapshot to start from (a restarted server, a resumed run).
+    pub restore: Option<PathBuf>,
 }
 
 const STATS_PERIOD: Duration = Duration::from_millis(2);
@@ -93,11 +97,13 @@ impl StatsBoard {
 }
 
 struct Server {
+    spec_hash: u64,
     store: Store,
     transitions: TransitionIntake,
     priorities: PriorityIntake,
     batches: BatchService,
     board: StatsBoard,
+    restored: Option<RestoredSnapshot>,
 }
 
 impl Server {
@@ -130,13 +136,117 @@ impl Server {
         };
         let board = StatsBoard::connect(node, stats)?;
         tracing::info!("replay server ready: {}", spec.describe());
-        Ok(Server {
+        let mut server = Server {
+            spec_hash,
             store,
             transitions,
             priorities,
             batches,
             board,
-        })
+            restored: None,
+        };
+        if let Some(path) = &args.restore {
+            server.restore(path)?;
+        }
+        Ok(server)
+    }
+
+    /// Copies what it holds for a snapshot (the serving loop's only cost of one).
+    fn capture(&self) -> Snapshot {
+        let buffer = &self.store.buffer;
+        let (len, next, rows, generations) = buffer.copy_held();
+        let ingest = &self.transitions.ingest;
+        Snapshot {
+            spec_hash: self.spec_hash,
+            row_len: buffer.row_len() as u32,
+            capacity: buffer.capacity() as u64,
+            len: len as u64,
+            next: next as u64,
+            total_inserted: buffer.total_inserted(),
+            batches_served: self.batches.batches_served,
+            refused_wrong_spec: ingest.refused_wrong_spec,
+            rows,
+            generations,
+            sampler: self.store.sampler.state(len),
+            actors: ingest
+                .all_lives()
+                .into_iter()
+                .map(|lives| lives.into_iter().map(Into::into).collect())
+                .collect(),
+        }
+    }
+
+    /// Starts from the snapshot at `path`: its rows, sampler state and per-life counts. A
+    /// snapshot of another run spec or buffer shape is refused, naming the field.
+    fn restore(&mut self, path: &std::path::Path) -> Result<()> {
+        let started = Instant::now();
+        let snapshot = Snapshot::read(path)?;
+        let buffer = &mut self.store.buffer;
+        let expect = |field: &str, got: u64, want: u64, what: &str| -> Result<()> {
+            if got == want {
+                Ok(())
+            } else {
+                Err(anyhow!(
+                    "replay snapshot {}: {field} {got:#x}, this run's is {want:#x} ({what})",
+                    path.display()
+                ))
+            }
+        };
+        expect(
+            "spec_hash",
+            snapshot.spec_hash,
+            self.spec_hash,
+            "its rows belong to another run spec",
+        )?;
+        expect(
+            "row_len",
+            snapshot.row_len as u64,
+            buffer.row_len() as u64,
+            "another row layout",
+        )?;
+        expect(
+            "capacity",
+            snapshot.capacity,
+            buffer.capacity() as u64,
+            "replay.capacity changed since it was written",
+        )?;
+        self.store
+            .sampler
+            .restore(&snapshot.sampler)
+            .map_err(|e| anyhow!("replay snapshot {}: {e}", path.display()))?;
+        self.store.buffer.restore(
+            snapshot.len as usize,
+            snapshot.next as usize,
+            snapshot.total_inserted,
+            &snapshot.rows,
+            &snapshot.generations,
+        );
+        let lives: Vec<Vec<_>> = snapshot
+            .actors
+            .iter()
+            .map(|lives| lives.iter().map(|&c| c.into()).collect())
+            .collect();
+        self.transitions
+            .ingest
+            .restore(&lives, snapshot.refused_wrong_spec);
+        self.batches.batches_served = snapshot.batches_served;
+        let restored = RestoredSnapshot {
+            path: path.display().to_string(),
+            rows: snapshot.len,
+            total_inserted: snapshot.total_inserted,
+            batches_served: snapshot.batches_served,
+            file_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
+            read_seconds: started.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            "restored {} rows ({} inserted so far) from {} in {:.2} s",
+            restored.rows,
+            restored.total_inserted,
+            restored.path,
+            restored.read_seconds
+        );
+        self.restored = Some(restored);
+        Ok(())
     }
 
     /// Takes what arrived (at most `limit` chunks per actor); returns messages taken.
@@ -154,7 +264,7 @@ impl Server {
         );
     }
 
-    fn report(&self, topo: &Topology) -> ServerReport {
+    fn report(&self, topo: &Topology, snapshots: &Snapshotter) -> ServerReport {
         let ingest = &self.transitions.ingest;
         let buffer = &self.store.buffer;
         ServerReport {
@@ -185,6 +295,8 @@ impl Server {
                     ActorIngest::from_lives(i, lives.collect())
                 })
                 .collect(),
+            restored: self.restored.clone(),
+            snapshots: snapshots.counts.clone(),
         }
     }
 }
@@ -192,6 +304,15 @@ impl Server {
 pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let node = RunNode::create(&args.run_id, "replay-server")?;
     let mut server = Server::connect(&args, &node)?;
+    let replay = &args.topology.replay;
+    let mut snapshots = match &args.run_dir {
+        Some(dir) => Snapshotter::new(
+            dir.join(SNAPSHOT_PATH),
+            replay.snapshot_every_seconds,
+            replay.snapshot_at_exit,
+        ),
+        None => Snapshotter::new(PathBuf::new(), 0, false),
+    };
     server.publish_stats();
     let mut iteration = 0u64;
     loop {
@@ -204,6 +325,9 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         let served = server.batches.serve(&mut server.store)?;
         if server.board.due(received > 0) {
             server.publish_stats();
+        }
+        if iteration.is_multiple_of(64) && snapshots.due() {
+            snapshots.start(|| server.capture());
         }
         if received == 0 && served == 0 && !node.wait(IDLE_WAIT) {
             break;
@@ -220,7 +344,8 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         std::thread::sleep(Duration::from_millis(1));
     }
     server.publish_stats();
-    let report = server.report(&args.topology);
+    snapshots.finish(|| server.capture());
+    let report = server.report(&args.topology, &snapshots);
     if let Some(dir) = &args.run_dir {
         shmrl_proto::reports::write(&dir.join("replay.json"), &report)?;
     }

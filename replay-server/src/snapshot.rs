@@ -1,0 +1,363 @@
+//! Replay snapshots: everything the replay server holds, in one file a restarted or resumed
+//! server starts from — the stored rows slot for slot, each slot's generation, the sampler's
+//! state (priorities, running maximum, batches sampled, its RNG's position) and every actor's
+//! per-life counts, so that loss stays countable across the restart.
+//!
+//! File format (version 1), little-endian:
+//!
+//! | bytes | what |
+//! | --- | --- |
+//! | 0..8 | magic `SHMRLRPS` |
+//! | 8..12 | format version, u32 |
+//! | 12..20 | payload length in bytes, u64 |
+//! | 20..24 | CRC-32C of the payload, u32 |
+//! | 24.. | payload: [`Snapshot`] encoded by bincode 2 (`config::standard()`: varint integers, f32 as 4 bytes) |
+//!
+//! A snapshot is written to `<file>.tmp`, fsynced, renamed over `<file>` and the folder fsynced:
+//! a crash mid-write leaves the previous snapshot whole.
+
+use anyhow::{bail, Context, Result};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use shmrl_proto::crc32c::crc32c;
+use shmrl_proto::wire::ActorCounts;
+use std::io::Write;
+use std::path::Path;
+
+pub const MAGIC: &[u8; 8] = b"SHMRLRPS";
+pub const VERSION: u32 = 1;
+const HEADER_LEN: usize = 24;
+
+/// Where a run keeps its snapshot, relative to the run folder.
+pub const SNAPSHOT_PATH: &str = "replay/snapshot.bin";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    /// The run spec the rows were checked against; a server of another spec refuses the file.
+    pub spec_hash: u64,
+    pub row_len: u32,
+    pub capacity: u64,
+    /// Rows held (slots `0..len` are filled) and the slot the next row goes into.
+    pub len: u64,
+    pub next: u64,
+    pub total_inserted: u64,
+    pub batches_served: u64,
+    pub refused_wrong_spec: u64,
+    /// The rows of slots `0..len`, `row_len` floats each, in slot order.
+    pub rows: Vec<f32>,
+    /// Writes into each slot `0..len` so far (a priority update names its slot's generation).
+    pub generations: Vec<u32>,
+    pub sampler: SamplerState,
+    /// Per actor index, each life heard from, in life order (the newest last).
+    pub actors: Vec<Vec<LifeCounts>>,
+}
+
+/// The sampler's state beyond the rows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SamplerState {
+    Uniform {
+        rng: RngState,
+    },
+    Prioritized {
+        /// p^α of slots `0..len`.
+        leaves: Vec<f64>,
+        max_priority: f64,
+        max_leaf: f64,
+        batches_sampled: u64,
+        rng: RngState,
+    },
+}
+
+/// A ChaCha8 stream's position: restored, it draws exactly what it would have drawn next.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos: u128,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> RngState {
+        RngState {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos(),
+        }
+    }
+
+    pub fn rng(&self) -> ChaCha8Rng {
+        use rand::SeedableRng;
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
+}
+
+/// [`ActorCounts`] (a wire type) as the snapshot stores it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LifeCounts {
+    pub life: u64,
+    pub chunks: u64,
+    pub transitions: u64,
+    pub refused_chunks: u64,
+    pub refused_transitions: u64,
+    pub gap_chunks: u64,
+    pub next_sequence: u64,
+}
+
+impl From<ActorCounts> for LifeCounts {
+    fn from(c: ActorCounts) -> LifeCounts {
+        LifeCounts {
+            life: c.life,
+            chunks: c.chunks,
+            transitions: c.transitions,
+            refused_chunks: c.refused_chunks,
+            refused_transitions: c.refused_transitions,
+            gap_chunks: c.gap_chunks,
+            next_sequence: c.next_sequence,
+        }
+    }
+}
+
+impl From<LifeCounts> for ActorCounts {
+    fn from(c: LifeCounts) -> ActorCounts {
+        ActorCounts {
+            life: c.life,
+            chunks: c.chunks,
+            transitions: c.transitions,
+            refused_chunks: c.refused_chunks,
+            refused_transitions: c.refused_transitions,
+            gap_chunks: c.gap_chunks,
+            next_sequence: c.next_sequence,
+        }
+    }
+}
+
+/// What one write cost: the file's size and how long encoding and writing took.
+#[derive(Debug, Clone, Copy)]
+pub struct Written {
+    pub bytes: u64,
+    pub seconds: f64,
+}
+
+impl Snapshot {
+    /// Writes the snapshot atomically (see the module's doc).
+    pub fn write(&self, path: &Path) -> Result<Written> {
+        let started = std::time::Instant::now();
+        let payload = bincode::serde::encode_to_vec(self, bincode::config::standard())
+            .context("encoding the replay snapshot")?;
+        let mut header = Vec::with_capacity(HEADER_LEN);
+        header.extend_from_slice(MAGIC);
+        header.extend_from_slice(&VERSION.to_le_bytes());
+        header.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+        header.extend_from_slice(&crc32c(&payload).to_le_bytes());
+        let dir = path.parent().unwrap_or(Path::new("."));
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let tmp = path.with_extension("bin.tmp");
+        {
+            let mut file = std::fs::File::create(&tmp)
+                .with_context(|| format!("creating {}", tmp.display()))?;
+            file.write_all(&header)
+                .and_then(|()| file.write_all(&payload))
+                .and_then(|()| file.sync_all())
+                .with_context(|| format!("writing {}", tmp.display()))?;
+        }
+        std::fs::rename(&tmp, path)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+        if let Ok(folder) = std::fs::File::open(dir) {
+            let _ = folder.sync_all();
+        }
+        Ok(Written {
+            bytes: (HEADER_LEN + payload.len()) as u64,
+            seconds: started.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Reads and checks a snapshot: an error names the file and what is wrong with it.
+    pub fn read(path: &Path) -> Result<Snapshot> {
+        let bytes = std::fs::read(path)
+            .with_context(|| format!("reading replay snapshot {}", path.display()))?;
+        Snapshot::decode(&bytes).with_context(|| format!("replay snapshot {}", path.display()))
+    }
+
+    pub fn decode(bytes: &[u8]) -> Result<Snapshot> {
+        if bytes.len() < HEADER_LEN {
+            bail!(
+                "{} bytes, shorter than its {HEADER_LEN}-byte header (truncated?)",
+                bytes.len()
+            );
+        }
+        if &bytes[..8] != MAGIC {
+            bail!(
+                "starts with {:?}, expected the magic {:?}: not a replay snapshot",
+                String::from_utf8_lossy(&bytes[..8]),
+                std::str::from_utf8(MAGIC).unwrap()
+            );
+        }
+        let word = |range: std::ops::Range<usize>| -> u64 {
+            let mut b = [0u8; 8];
+            b[..range.len()].copy_from_slice(&bytes[range]);
+            u64::from_le_bytes(b)
+        };
+        let version = word(8..12) as u32;
+        if version != VERSION {
+            bail!("format version {version}, expected {VERSION}");
+        }
+        let length = word(12..20);
+        let payload = &bytes[HEADER_LEN..];
+        if payload.len() as u64 != length {
+            bail!(
+                "payload of {} bytes, the header says {length} (truncated or appended to)",
+                payload.len()
+            );
+        }
+        let expected = word(20..24) as u32;
+        let actual = crc32c(payload);
+        if actual != expected {
+            bail!("payload CRC-32C {actual:#010x}, the header says {expected:#010x} (corrupt)");
+        }
+        let (snapshot, used): (Snapshot, usize) =
+            bincode::serde::decode_from_slice(payload, bincode::config::standard())
+                .context("decoding the payload")?;
+        if used != payload.len() {
+            bail!(
+                "the payload decodes in {used} of its {} bytes",
+                payload.len()
+            );
+        }
+        snapshot.check_consistent()?;
+        Ok(snapshot)
+    }
+
+    /// The lengths inside agree with each other (a file whose CRC matches was written so).
+    fn check_consistent(&self) -> Result<()> {
+        let len = self.len as usize;
+        if self.len > self.capacity || (self.next >= self.capacity && self.capacity > 0) {
+            bail!(
+                "len {} and next {} do not fit capacity {}",
+                self.len,
+                self.next,
+                self.capacity
+            );
+        }
+        if self.rows.len() != len * self.row_len as usize {
+            bail!(
+                "{} row floats, expected len {len} × row_len {} = {}",
+                self.rows.len(),
+                self.row_len,
+                len * self.row_len as usize
+            );
+        }
+        if self.generations.len() != len {
+            bail!(
+                "{} generations, expected one per held row ({len})",
+                self.generations.len()
+            );
+        }
+        if let SamplerState::Prioritized { leaves, .. } = &self.sampler {
+            if leaves.len() != len {
+                bail!(
+                    "{} priorities, expected one per held row ({len})",
+                    leaves.len()
+                );
+            }
+            if let Some(bad) = leaves.iter().find(|p| !(p.is_finite() && **p >= 0.0)) {
+                bail!("priority {bad}, expected finite and ≥ 0");
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    pub(crate) fn sample_snapshot() -> Snapshot {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let _: u64 = rng.gen();
+        Snapshot {
+            spec_hash: 0xABCD,
+            row_len: 3,
+            capacity: 4,
+            len: 2,
+            next: 2,
+            total_inserted: 2,
+            batches_served: 7,
+            refused_wrong_spec: 1,
+            rows: vec![1.0, -2.5, f32::MIN_POSITIVE, 4.0, 5.0, 6.0],
+            generations: vec![1, 1],
+            sampler: SamplerState::Prioritized {
+                leaves: vec![0.5, 1.25],
+                max_priority: 2.0,
+                max_leaf: 1.5,
+                batches_sampled: 7,
+                rng: RngState::of(&rng),
+            },
+            actors: vec![vec![LifeCounts {
+                life: 0,
+                chunks: 1,
+                transitions: 2,
+                refused_chunks: 0,
+                refused_transitions: 0,
+                gap_chunks: 0,
+                next_sequence: 1,
+            }]],
+        }
+    }
+
+    fn temp(name: &str) -> std::path::PathBuf {
+        std::env::temp_dir()
+            .join(format!("shmrl-snapshot-{}-{name}", std::process::id()))
+            .join("snapshot.bin")
+    }
+
+    #[test]
+    fn a_snapshot_reads_back_equal_and_its_rng_continues_the_stream() {
+        let path = temp("roundtrip");
+        let snapshot = sample_snapshot();
+        let written = snapshot.write(&path).unwrap();
+        assert_eq!(written.bytes, std::fs::metadata(&path).unwrap().len());
+        assert!(!path.with_extension("bin.tmp").exists());
+        let back = Snapshot::read(&path).unwrap();
+        assert_eq!(back, snapshot);
+        let SamplerState::Prioritized { rng, .. } = back.sampler else {
+            panic!("prioritized")
+        };
+        let mut expected = ChaCha8Rng::seed_from_u64(5);
+        let _: u64 = expected.gen();
+        assert_eq!(rng.rng().gen::<u64>(), expected.gen::<u64>());
+        std::fs::remove_dir_all(path.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn damaged_files_are_refused_with_what_is_wrong() {
+        let path = temp("damaged");
+        sample_snapshot().write(&path).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        let error = |bytes: &[u8]| format!("{:#}", Snapshot::decode(bytes).unwrap_err());
+
+        assert!(error(&good[..10]).contains("shorter than its 24-byte header"));
+        assert!(error(&good[..good.len() - 3]).contains("truncated"));
+        let mut flipped = good.clone();
+        *flipped.last_mut().unwrap() ^= 0x40;
+        assert!(error(&flipped).contains("(corrupt)"), "{}", error(&flipped));
+        let mut version = good.clone();
+        version[8] = 9;
+        assert!(error(&version).contains("format version 9, expected 1"));
+        let mut magic = good.clone();
+        magic[0] = b'X';
+        assert!(error(&magic).contains("not a replay snapshot"));
+
+        // A consistent CRC over inconsistent contents (a bug, not a disk) is refused too.
+        let mut odd = sample_snapshot();
+        odd.generations.push(3);
+        odd.write(&path).unwrap();
+        let message = format!("{:#}", Snapshot::read(&path).unwrap_err());
+        assert!(message.contains(&path.display().to_string()), "{message}");
+        assert!(message.contains("3 generations, expected one per held row (2)"));
+        std::fs::remove_dir_all(path.parent().unwrap()).ok();
+    }
+}

@@ -1,0 +1,108 @@
+//! When the replay server snapshots itself, and keeping that off the serving loop: the loop
+//! only copies what it holds (the rows, generations, priorities and counts); a thread of its
+//! own encodes and writes the file. One write at a time: a periodic snapshot that falls due
+//! while the previous one is still being written is skipped and counted.
+
+use crate::snapshot::{Snapshot, Written};
+use anyhow::Result;
+use shmrl_proto::reports::SnapshotCounts;
+use std::path::PathBuf;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+pub struct Snapshotter {
+    path: PathBuf,
+    every: Option<Duration>,
+    at_exit: bool,
+    last: Instant,
+    writing: Option<(JoinHandle<Result<Written>>, u64)>,
+    pub counts: SnapshotCounts,
+}
+
+impl Snapshotter {
+    /// Snapshots into `path` every `every_seconds` (0 = never periodically) and, when
+    /// `at_exit`, once more after the last chunk was taken in.
+    pub fn new(path: PathBuf, every_seconds: u64, at_exit: bool) -> Snapshotter {
+        Snapshotter {
+            counts: SnapshotCounts {
+                path: path.display().to_string(),
+                ..SnapshotCounts::default()
+            },
+            path,
+            every: (every_seconds > 0).then(|| Duration::from_secs(every_seconds)),
+            at_exit,
+            last: Instant::now(),
+            writing: None,
+        }
+    }
+
+    /// Whether a periodic snapshot is due now (collects a finished write on the way).
+    pub fn due(&mut self) -> bool {
+        self.collect(false);
+        let Some(every) = self.every else {
+            return false;
+        };
+        if self.last.elapsed() < every {
+            return false;
+        }
+        self.last = Instant::now();
+        if self.writing.is_some() {
+            self.counts.skipped_busy += 1;
+            return false;
+        }
+        true
+    }
+
+    /// Takes a snapshot made by `capture` (timed: that is the loop's stall) and writes it on
+    /// the writer thread.
+    pub fn start(&mut self, capture: impl FnOnce() -> Snapshot) {
+        let copy_started = Instant::now();
+        let snapshot = capture();
+        let copy_ms = copy_started.elapsed().as_secs_f64() * 1e3;
+        self.counts.max_copy_ms = self.counts.max_copy_ms.max(copy_ms);
+        let rows = snapshot.len;
+        let path = self.path.clone();
+        let handle = std::thread::Builder::new()
+            .name("snapshot".into())
+            .spawn(move || snapshot.write(&path))
+            .expect("spawning the snapshot writer");
+        self.writing = Some((handle, rows));
+    }
+
+    /// At exit: waits for a write in progress, then writes the final snapshot (if asked).
+    pub fn finish(&mut self, capture: impl FnOnce() -> Snapshot) {
+        self.collect(true);
+        if self.at_exit {
+            self.start(capture);
+            self.collect(true);
+        }
+    }
+
+    fn collect(&mut self, wait: bool) {
+        let finished = matches!(&self.writing, Some((h, _)) if h.is_finished());
+        if !(wait || finished) {
+            return;
+        }
+        let Some((handle, rows)) = self.writing.take() else {
+            return;
+        };
+        match handle.join().expect("the snapshot writer panicked") {
+            Ok(written) => {
+                self.counts.written += 1;
+                self.counts.last_rows = rows;
+                self.counts.last_bytes = written.bytes;
+                self.counts.last_write_seconds = written.seconds;
+                tracing::info!(
+                    "replay snapshot: {rows} rows, {} bytes in {:.2} s -> {}",
+                    written.bytes,
+                    written.seconds,
+                    self.path.display()
+                );
+            }
+            Err(e) => {
+                self.counts.failed += 1;
+                tracing::warn!("replay snapshot failed (the previous one is kept): {e:#}");
+            }
+        }
+    }
+}

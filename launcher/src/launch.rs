@@ -6,6 +6,7 @@
 //! every chunk it sent), then the replay server.
 
 use crate::progress::Progress;
+use crate::resume::EarlierSessions;
 use crate::summary;
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::port::subscriber::Subscriber;
@@ -30,6 +31,9 @@ pub struct LaunchOptions {
     pub show_progress: bool,
     /// Make the plots through the project's Python (skipped when it is missing).
     pub plots: bool,
+    /// Continue this stopped or crashed run (its folder) instead of starting one; the topology
+    /// is the one it stored, with `overrides` on top.
+    pub resume: Option<PathBuf>,
 }
 
 pub struct RunOutcome {
@@ -44,9 +48,13 @@ struct Proc {
     cpu: Option<usize>,
     log: PathBuf,
     child: Child,
+    /// The life this session's first start has: 0, or the lives of earlier sessions of a
+    /// resumed run.
+    first_life: u32,
     restarts: u32,
     status: Option<ExitStatus>,
-    /// How each life ended, in life order (the running life is not in it yet).
+    /// How each life ended, in life order, earlier sessions' lives first (the running life is
+    /// not in it yet).
     ended: Vec<String>,
     /// When the exited process starts its next life.
     restart_due: Option<Instant>,
@@ -63,14 +71,17 @@ fn restart_backoff(restarts: u32) -> Duration {
 }
 
 impl Proc {
+    /// Starts life `earlier.len()`: `earlier` says how the lives of earlier sessions ended.
     fn spawn(
         role: &str,
         binary: &Path,
         args: Vec<String>,
         cpu: Option<usize>,
         log: PathBuf,
+        earlier: Vec<String>,
     ) -> Result<Proc> {
-        let child = spawn_child(binary, &args, cpu, &log)?;
+        let first_life = earlier.len() as u32;
+        let child = spawn_child(binary, &with_life(&args, first_life), cpu, &log)?;
         Ok(Proc {
             role: role.to_string(),
             args,
@@ -78,11 +89,16 @@ impl Proc {
             cpu,
             log,
             child,
+            first_life,
             restarts: 0,
             status: None,
-            ended: Vec::new(),
+            ended: earlier,
             restart_due: None,
         })
+    }
+
+    fn life(&self) -> u32 {
+        self.first_life + self.restarts
     }
 
     fn poll(&mut self) -> Option<ExitStatus> {
@@ -99,7 +115,7 @@ impl Proc {
 
     /// Records how the running life ended, once.
     fn note_end(&mut self, status: ExitStatus) {
-        if self.ended.len() == self.restarts as usize {
+        if self.ended.len() == self.life() as usize {
             self.ended.push(status.to_string());
         }
     }
@@ -137,19 +153,38 @@ impl Proc {
     /// Starts the next life, which knows its number (`--life`).
     fn restart(&mut self) -> Result<()> {
         self.restarts += 1;
-        let life = ["--life".to_string(), self.restarts.to_string()];
-        let args = [self.args.as_slice(), &life].concat();
+        let args = with_life(&self.args, self.life());
         self.child = spawn_child(&self.binary, &args, self.cpu, &self.log)?;
         self.status = None;
         self.restart_due = None;
         Ok(())
     }
 
+    /// The process's last error (`Error: …` up to its backtrace, which RUST_BACKTRACE adds),
+    /// or else the last 8 lines of its log.
     fn log_tail(&self) -> String {
         let text = std::fs::read_to_string(&self.log).unwrap_or_default();
         let lines: Vec<&str> = text.lines().collect();
+        if let Some(start) = lines.iter().rposition(|l| l.starts_with("Error: ")) {
+            let error: Vec<&str> = lines[start..]
+                .iter()
+                .take_while(|l| !l.starts_with("Stack backtrace:"))
+                .take(12)
+                .copied()
+                .collect();
+            return error.join("\n");
+        }
         lines[lines.len().saturating_sub(8)..].join("\n")
     }
+}
+
+/// `args`, plus `--life N` after the first life.
+fn with_life(args: &[String], life: u32) -> Vec<String> {
+    let mut args = args.to_vec();
+    if life > 0 {
+        args.extend(["--life".to_string(), life.to_string()]);
+    }
+    args
 }
 
 fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -> Result<Child> {
@@ -311,7 +346,20 @@ impl RunFolder {
                 timestamp()
             )
         });
-        let dir = opts.runs_dir.join(&run_id);
+        RunFolder::at(opts.runs_dir.join(&run_id), run_id, topology, shape)
+    }
+
+    /// The folder of a run to resume: its id is the folder's name; the topology (with this
+    /// session's overrides) and the shape are written again.
+    fn reopen(dir: &Path, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
+        let run_id = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .ok_or_else(|| anyhow!("--resume {}: not a run folder", dir.display()))?;
+        RunFolder::at(dir.to_path_buf(), run_id, topology, shape)
+    }
+
+    fn at(dir: PathBuf, run_id: String, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
         let logs = dir.join("logs");
         std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
         let resolved = dir.join("topology.toml");
@@ -344,10 +392,10 @@ impl RunFolder {
     fn spawn(
         &self,
         opts: &LaunchOptions,
-        role: &str,
-        binary: &str,
+        (role, binary): (&str, &str),
         extra: &[String],
         cpu: Option<usize>,
+        earlier_lives: Vec<String>,
     ) -> Result<Proc> {
         let args = [self.common_args.as_slice(), extra].concat();
         Proc::spawn(
@@ -356,6 +404,7 @@ impl RunFolder {
             args,
             cpu,
             self.logs.join(format!("{role}.log")),
+            earlier_lives,
         )
     }
 }
@@ -369,19 +418,25 @@ struct Fleet {
 
 impl Fleet {
     /// The replay server first (until it publishes its statistics, i.e. is subscribed and
-    /// ready), then the learner and the actors.
+    /// ready), then the learner and the actors; a resumed run's processes go on from the
+    /// `earlier` sessions' lives and the replay snapshot.
     fn start(
         opts: &LaunchOptions,
         folder: &RunFolder,
         topology: &Topology,
         watch: &Watch,
+        earlier: &EarlierSessions,
     ) -> Result<Fleet> {
+        let restore: Vec<String> = match &earlier.snapshot {
+            Some(path) => vec!["--restore".into(), path.display().to_string()],
+            None => Vec::new(),
+        };
         let mut replay = folder.spawn(
             opts,
-            "replay-server",
-            "replay-server",
-            &[],
+            ("replay-server", "replay-server"),
+            &restore,
             topology.replay.cpu,
+            Vec::new(),
         )?;
         let waited = Instant::now();
         while latest(&watch.replay_stats).is_none() {
@@ -401,7 +456,13 @@ impl Fleet {
                 );
             }
         }
-        let learner = folder.spawn(opts, "learner", "learner", &[], topology.learner.cpu)?;
+        let learner = folder.spawn(
+            opts,
+            ("learner", "learner"),
+            &[],
+            topology.learner.cpu,
+            earlier.learner_lives_ended.clone(),
+        )?;
         let mut actors = Vec::new();
         for i in 0..topology.actors.count {
             let mut extra = vec!["--index".to_string(), i.to_string()];
@@ -412,7 +473,8 @@ impl Fleet {
             }
             let cpus = &topology.actors.cpus;
             let cpu = (!cpus.is_empty()).then(|| cpus[i % cpus.len()]);
-            actors.push(folder.spawn(opts, &format!("actor-{i}"), "actor", &extra, cpu)?);
+            let role = format!("actor-{i}");
+            actors.push(folder.spawn(opts, (&role, "actor"), &extra, cpu, earlier.actor(i))?);
         }
         Ok(Fleet {
             replay,
@@ -512,12 +574,55 @@ impl Fleet {
 
 pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let started = Instant::now();
-    let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
-    let folder = RunFolder::create(&opts, &topology, &shape)?;
+    let (topology, shape, folder, earlier) = match &opts.resume {
+        Some(dir) => {
+            let stored = dir.join("topology.toml");
+            if !stored.exists() {
+                bail!(
+                    "--resume {}: no topology.toml there (not a run folder?)",
+                    dir.display()
+                );
+            }
+            let (before, _) = load_topology(&stored, &[])?;
+            let (topology, shape) = load_topology(&stored, &opts.overrides)?;
+            let (was, now) = (
+                before.run_spec(shape.obs_dim, shape.action_dim),
+                topology.run_spec(shape.obs_dim, shape.action_dim),
+            );
+            if was.hash() != now.hash() || before.actors.count != topology.actors.count {
+                bail!(
+                    "--resume {}: the overrides change the run ({} with {} actors, was {} with \
+                     {} actors); a resumed run keeps its spec and its actors (budgets, \
+                     evaluation and learner settings may change)",
+                    dir.display(),
+                    now.describe(),
+                    topology.actors.count,
+                    was.describe(),
+                    before.actors.count
+                );
+            }
+            let earlier = EarlierSessions::read(dir, topology.actors.count)?;
+            let folder = RunFolder::reopen(dir, &topology, &shape)?;
+            (topology, shape, folder, earlier)
+        }
+        None => {
+            let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
+            let folder = RunFolder::create(&opts, &topology, &shape)?;
+            (topology, shape, folder, EarlierSessions::default())
+        }
+    };
     let spec = topology.run_spec(shape.obs_dim, shape.action_dim);
     tracing::info!("run {}: {}", folder.run_id, spec.describe());
     let watch = Watch::connect(&folder.run_id)?;
-    let mut fleet = Fleet::start(&opts, &folder, &topology, &watch)?;
+    if opts.resume.is_some() {
+        tracing::info!(
+            "resuming run {} after {} earlier session(s); replay snapshot: {:?}",
+            folder.run_id,
+            earlier.sessions.len(),
+            earlier.snapshot
+        );
+    }
+    let mut fleet = Fleet::start(&opts, &folder, &topology, &watch, &earlier)?;
 
     let mut progress = Progress::new(&topology, opts.show_progress);
     let mut interrupted = false;
@@ -548,6 +653,7 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         train_seconds: train_end.duration_since(started).as_secs_f64(),
         started,
         plots: opts.plots,
+        earlier_sessions: opts.resume.as_ref().map(|_| earlier.sessions.as_slice()),
     })?;
     if let Some(f) = failure {
         bail!(

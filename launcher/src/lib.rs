@@ -7,6 +7,8 @@
 //!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
 //! - [`progress`]: the live progress line.
 //! - [`reconcile`]: each actor's lives, its ledgers against the replay server's counts.
+//! - [`resume`]: what `shmrl run --resume` continues from (earlier sessions' lives, the replay
+//!   snapshot).
 //! - [`status`]: `shmrl status`, a running topology's live counters from its channels.
 //! - [`summary`]: final evaluations, `summary.json`, plots.
 //! - [`metrics`]: reading a run's `metrics.csv`.
@@ -15,5 +17,6 @@ pub mod launch;
 pub mod metrics;
 pub mod progress;
 pub mod reconcile;
+pub mod resume;
 pub mod status;
 pub mod summary;

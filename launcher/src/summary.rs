@@ -27,6 +27,8 @@ pub struct SummaryInput<'a> {
     pub train_seconds: f64,
     pub started: Instant,
     pub plots: bool,
+    /// A resumed run's earlier sessions, one line each (None: a run started afresh).
+    pub earlier_sessions: Option<&'a [Value]>,
 }
 
 fn read_json(path: &Path) -> Option<Value> {
@@ -145,11 +147,29 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
             "refused_wrong_spec": r.refused_wrong_spec,
             "sampler": r.sampler,
             "priority_updates": r.priority_updates,
+            "restored": r.restored,
+            "snapshots": r.snapshots,
         })),
         "eval": eval,
         "eval_last": eval_last,
         "best_training_eval": learner.as_ref().and_then(|l| l.best.clone()),
     });
+    let mut summary = summary;
+    if let Some(earlier) = input.earlier_sessions {
+        // What this session went on from: the checkpoint's updates and the rows the replay
+        // server put back from its snapshot.
+        let restored = replay.as_ref().and_then(|r| r.restored.as_ref());
+        summary["resumed"] = json!({
+            "session": earlier.len() + 1,
+            "checkpoint_updates": learner.as_ref().and_then(|l| l.resumed_from_updates),
+            "transitions_restored": restored.map_or(0, |r| r.rows),
+            "inserted_before": restored.map_or(0, |r| r.total_inserted),
+            "snapshot": restored.map(|r| r.path.clone()),
+        });
+        let mut sessions = earlier.to_vec();
+        sessions.push(crate::resume::session_line(&summary));
+        summary["sessions"] = json!(sessions);
+    }
     let path = dir.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
         .with_context(|| format!("writing {}", path.display()))?;

@@ -103,6 +103,9 @@ pub struct ServerReport {
     pub snapshots: SnapshotCounts,
 }
 
+/// Where a run folder keeps the replay server's snapshot (see `shmrl_replay::snapshot`).
+pub const REPLAY_SNAPSHOT: &str = "replay/snapshot.bin";
+
 /// What a replay server took from the snapshot it started from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -28,8 +28,7 @@ pub const MAGIC: &[u8; 8] = b"SHMRLRPS";
 pub const VERSION: u32 = 1;
 const HEADER_LEN: usize = 24;
 
-/// Where a run keeps its snapshot, relative to the run folder.
-pub const SNAPSHOT_PATH: &str = "replay/snapshot.bin";
+pub use shmrl_proto::reports::REPLAY_SNAPSHOT as SNAPSHOT_PATH;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Snapshot {

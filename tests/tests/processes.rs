@@ -780,6 +780,111 @@ fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches
     assert_eq!(max_updates, 3000);
 }
 
+#[test]
+fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_its_budget() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("resume").join("runs");
+    let budget = ["run.learner_updates=0", "run.env_steps=8000"];
+    let mut launcher = spawn_quick_run("resume", &runs, &budget, Stdio::null());
+    let run_dir = runs.join("resume");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .unwrap_or_default()
+        .contains("losses/qf1_loss")
+    {
+        assert!(Instant::now() < deadline, "the learner never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc::kill(launcher.id() as i32, libc::SIGINT) };
+    assert!(launcher.wait().unwrap().success());
+    let first = read_json(&run_dir.join("summary.json"));
+    assert_eq!(first["stop_reason"], "interrupted (Ctrl-C)", "{first}");
+    assert_eq!(first["budget_reached"], false);
+    let held = u(&first["replay"], "buffer_len");
+    assert!(held > 0 && held < 8000, "{first}");
+    // The snapshot at exit holds every row the server held, and reads back as a snapshot.
+    let snapshots = &first["replay"]["snapshots"];
+    assert_eq!(u(snapshots, "written"), 1, "{snapshots}");
+    assert_eq!(u(snapshots, "last_rows"), held);
+    let snapshot = run_dir.join("replay").join("snapshot.bin");
+    let good = std::fs::read(&snapshot).unwrap();
+    assert_eq!(u(snapshots, "last_bytes"), good.len() as u64);
+
+    // A damaged snapshot stops the resume at the replay server's start, naming the file and
+    // what is wrong; the run folder keeps what it had.
+    std::fs::write(&snapshot, &good[..good.len() / 2]).unwrap();
+    let resume = |sets: &[&str]| {
+        let mut args = vec!["run", "--resume", run_dir.to_str().unwrap(), "--quiet"];
+        args.push("--no-plots");
+        for set in sets {
+            args.extend(["--set", set]);
+        }
+        shmrl(&args)
+    };
+    let out = resume(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("replay-server exited during start-up")
+            && stderr.contains(&snapshot.display().to_string())
+            && stderr.contains("truncated"),
+        "{stderr}"
+    );
+    assert_eq!(read_json(&run_dir.join("summary.json")), first);
+    std::fs::write(&snapshot, &good).unwrap();
+    // Overrides that would change what the stored rows and checkpoints mean are refused.
+    let out = resume(&["algorithm.actor_hidden=[32,32]"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("a resumed run keeps its spec"),
+        "{stderr}"
+    );
+
+    let out = resume(&[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(summary["stop_reason"], "env_steps 8000 reached", "{summary}");
+    assert_eq!(summary["budget_reached"], true);
+    assert_eq!(u(&summary, "env_steps"), 8000);
+    assert_eq!(u(&summary["replay"], "total_inserted"), 8000);
+    // It went on from the first session's rows and checkpoint, not from scratch.
+    let resumed = &summary["resumed"];
+    assert_eq!(u(resumed, "session"), 2, "{resumed}");
+    assert_eq!(u(resumed, "transitions_restored"), held);
+    assert_eq!(
+        u(resumed, "checkpoint_updates"),
+        u(&first, "learner_updates"),
+        "the learner saved its last checkpoint at the stop"
+    );
+    assert_eq!(summary["learner_life"], 1);
+    let sessions = summary["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), 2);
+    assert_eq!(sessions[0]["stop_reason"], "interrupted (Ctrl-C)");
+    // Every actor's lives span both sessions and reconcile across the restore.
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    assert_eq!(summary["lost"], 0);
+    for (actor, before) in summary["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(first["actors"].as_array().unwrap())
+    {
+        let lives = actor["lives"].as_array().unwrap();
+        assert_eq!(lives.len(), 2, "{actor}");
+        assert_eq!(u(&lives[0], "published"), u(before, "published"));
+        assert_eq!(u(&lives[0], "received"), u(before, "received"));
+        assert_eq!(lives[0]["ended"], "exit status: 0");
+        assert_eq!(u(actor, "env_steps"), 4000);
+    }
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    assert_eq!(csv.matches("wall_s,updates,env_steps").count(), 1);
+}
+
 fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
     let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
     args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);

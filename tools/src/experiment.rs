@@ -227,6 +227,7 @@ impl Plan<'_> {
             actor_extra_args: Vec::new(),
             show_progress: opts.show_progress,
             plots: false,
+            resume: None,
         })?;
         let summary = &outcome.summary;
         if let Some(reason) = summary["stop_reason"].as_str() {

@@ -38,6 +38,11 @@ enum Cmd {
         /// Extra arguments for one actor: INDEX:ARG,ARG… (fault injection).
         #[arg(long = "actor-args", hide = true)]
         actor_args: Vec<String>,
+        /// Continue a stopped or crashed run (runs/<run-id>) in its own folder: checkpoints,
+        /// counters, lives, the replay buffer from its snapshot; TOPOLOGY is ignored and
+        /// `--set` applies on top of the run's stored topology (e.g. a larger run.env_steps).
+        #[arg(long, value_name = "RUN_DIR")]
+        resume: Option<PathBuf>,
     },
     /// Live counters of a running topology from its statistics channels: buffer, rates,
     /// weights, evaluations, each actor's counts and weight staleness; refreshed until Ctrl-C.
@@ -215,6 +220,7 @@ fn main() -> Result<()> {
             quiet,
             no_plots,
             actor_args,
+            resume,
         } => {
             let bin_dir = match bin_dir {
                 Some(d) => d,
@@ -236,6 +242,7 @@ fn main() -> Result<()> {
                 actor_extra_args,
                 show_progress: !quiet,
                 plots: !no_plots,
+                resume,
             })?;
             println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
             eprintln!("run folder: {}", outcome.run_dir.display());

@@ -57,6 +57,7 @@ impl TransitionPublisher {
                 action_dim: rows.action_dim as u32,
                 life,
                 _pad: 0,
+                rows_before: 0,
             },
             row_len: rows.row_len(),
             actor,
@@ -116,6 +117,7 @@ impl TransitionPublisher {
         let header = TransitionHeader {
             count: count as u32,
             sequence: self.published_chunks,
+            rows_before: self.published,
             ..self.header
         };
         // Counted before it leaves: a process killed from here on leaves the chunk counted as
@@ -152,7 +154,8 @@ impl TransitionPublisher {
     }
 
     /// A publisher that goes away discards what its subscriber has not taken yet: waits until
-    /// the replay server has counted (received or refused) every chunk sent, up to `patience`.
+    /// the replay server has counted every chunk sent (received, refused, or known lost in a
+    /// sequence gap), up to `patience`.
     pub fn await_acknowledgement(
         &self,
         replay_stats: &Subscriber<Ipc, ReplayStats, ()>,
@@ -163,7 +166,7 @@ impl TransitionPublisher {
             if let Some(s) = latest(replay_stats) {
                 let c = &s.actors[self.actor];
                 if c.life == u64::from(self.life)
-                    && c.chunks + c.refused_chunks >= self.published_chunks
+                    && c.chunks + c.refused_chunks + c.gap_chunks >= self.published_chunks
                 {
                     return true;
                 }

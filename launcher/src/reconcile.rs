@@ -3,6 +3,9 @@
 //! The two are counted apart, so the check can fail: a life that exited cleanly must have lost
 //! nothing, and no life can have more rows received than published. A life that was killed may
 //! have lost what was still in flight; that is reported as lost, row by row and chunk by chunk.
+//! Rows that the server itself knows never arrived (a gap in the life's sequence numbers, as
+//! after a replay server restarted from an older snapshot) are lost too, and counted by the
+//! server apart (`gap_rows`): a life that exited cleanly must have lost exactly those.
 
 use serde::Serialize;
 use shmrl_proto::ledger::LifeLedger;
@@ -23,6 +26,8 @@ pub struct LifeLine {
     pub lost: i64,
     pub lost_chunks: i64,
     pub gap_chunks: u64,
+    /// Rows the server counted as never arrived (from the sequence gaps).
+    pub gap_rows: u64,
     pub env_steps: u64,
 }
 
@@ -37,6 +42,8 @@ pub struct ActorLine {
     /// Rows published and neither received nor refused; null where a side is missing.
     pub lost: Option<i64>,
     pub gap_chunks: Option<u64>,
+    /// Rows the replay server counted as never arrived; part of `lost`.
+    pub gap_rows: Option<u64>,
     pub restarts: u32,
     pub env_steps: u64,
     pub lives: Vec<LifeLine>,
@@ -76,6 +83,7 @@ pub fn reconcile_actor(
                 refused_chunks: 0,
                 refused: 0,
                 gap_chunks: 0,
+                gap_rows: 0,
             });
             let lost = ledger.rows as i64 - got.received as i64 - got.refused as i64;
             let lost_chunks =
@@ -90,11 +98,17 @@ pub fn reconcile_actor(
                     ledger.rows,
                     ledger.chunks
                 ));
-            } else if ledger.finished && lost != 0 {
+            } else if ledger.finished && lost != got.gap_rows as i64 {
                 miscounts.push(format!(
                     "life {life} exited cleanly, yet {lost} of its {} rows were neither \
-                     received nor refused",
-                    ledger.rows
+                     received nor refused, and the replay server counted {} missing",
+                    ledger.rows, got.gap_rows
+                ));
+            } else if lost < got.gap_rows as i64 {
+                miscounts.push(format!(
+                    "life {life}: the replay server counted {} rows missing, more than the \
+                     {lost} the ledger leaves unaccounted",
+                    got.gap_rows
                 ));
             }
             LifeLine {
@@ -108,6 +122,7 @@ pub fn reconcile_actor(
                 lost,
                 lost_chunks,
                 gap_chunks: got.gap_chunks,
+                gap_rows: got.gap_rows,
                 env_steps: ledger.env_steps,
             }
         })
@@ -151,6 +166,7 @@ pub fn reconcile_actor(
         refused: ingest.map(|g| g.refused),
         lost: both_sides.then(|| lives.iter().map(|l| l.lost).sum()),
         gap_chunks: ingest.map(|g| g.gap_chunks),
+        gap_rows: ingest.map(|g| g.gap_rows),
         restarts: ledgers.len().saturating_sub(1) as u32,
         env_steps: sum(|l| l.env_steps),
         reconciled: both_sides && miscounts.is_empty(),
@@ -189,6 +205,7 @@ mod tests {
             refused_chunks: 0,
             refused: 0,
             gap_chunks: 0,
+            gap_rows: 0,
         }
     }
 
@@ -242,7 +259,8 @@ mod tests {
         assert_eq!(
             line.miscounts,
             [
-                "life 0 exited cleanly, yet 16 of its 160 rows were neither received nor refused",
+                "life 0 exited cleanly, yet 16 of its 160 rows were neither received nor refused, \
+                 and the replay server counted 0 missing",
                 "the replay server counted 16 rows from life 1, which left no ledger",
                 "life 0: its report says 150 rows in 10 chunks, its ledger 160 in 10",
             ]
@@ -262,5 +280,28 @@ mod tests {
             ["actor ledger", "actor report", "replay server's count"]
         );
         assert!(!line.reconciled);
+    }
+
+    #[test]
+    fn rows_a_restarted_server_never_got_are_lost_and_must_match_its_own_count() {
+        // 3 chunks of 16 arrived after the snapshot the server was restored from: the next
+        // chunk's sequence number and rows_before let it count them.
+        let ledgers = [ledger(0, 10, 160, true)];
+        let mut life = got(0, 7, 112);
+        (life.gap_chunks, life.gap_rows) = (3, 48);
+        let ingest = ActorIngest::from_lives(0, vec![life]);
+        let line = reconcile_actor(0, &ledgers, &[], Some(&report(160, 10)), Some(&ingest));
+        assert!(line.reconciled, "{:?}", line.miscounts);
+        assert_eq!((line.lost, line.gap_rows), (Some(48), Some(48)));
+
+        life.gap_rows = 32;
+        let ingest = ActorIngest::from_lives(0, vec![life]);
+        let line = reconcile_actor(0, &ledgers, &[], Some(&report(160, 10)), Some(&ingest));
+        assert!(!line.reconciled);
+        assert_eq!(
+            line.miscounts,
+            ["life 0 exited cleanly, yet 48 of its 160 rows were neither received nor refused, \
+              and the replay server counted 32 missing"]
+        );
     }
 }

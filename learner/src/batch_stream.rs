@@ -1,5 +1,8 @@
 //! The learner's side of sampling: keeps sample requests in flight up to what the
-//! samples-per-insert limit allows, and turns each batch that arrives into tensors.
+//! samples-per-insert limit allows, and turns each batch that arrives into tensors. Requests a
+//! replay server took with it when it died are given up after [`REQUEST_PATIENCE`] and sent
+//! again, so the learner resumes sampling from the restarted server; an answer to a request
+//! given up that still arrives is dropped.
 
 use crate::batch::Batch;
 use anyhow::{anyhow, bail, Result};
@@ -12,12 +15,18 @@ use shmrl_proto::wire::{
 };
 use std::time::{Duration, Instant};
 
+/// How long requests may go unanswered before they count as lost with their server. A live
+/// server answers in milliseconds once it holds a batch's worth of rows.
+pub const REQUEST_PATIENCE: Duration = Duration::from_secs(2);
+
 /// One batch ready for an update.
 pub struct ReceivedBatch {
     pub batch: Batch,
     pub request_id: u64,
-    /// The replay server's insert count when it drew the batch.
+    /// The replay server's insert count when it drew the batch, and the rows it knows were
+    /// lost.
     pub total_inserted: u64,
+    pub rows_lost: u64,
     /// Where each row lives in the buffer (prioritized replay only: its priorities go back).
     pub sampled: Option<Vec<SampledSlot>>,
 }
@@ -33,8 +42,14 @@ pub struct BatchStream {
     keep_slots: bool,
     in_flight: usize,
     next_request: u64,
+    /// Answers to requests below this id were given up on.
+    given_up_below: u64,
+    last_answer: Instant,
     /// Batches whose header or length did not match this run.
     pub refused: u64,
+    /// Times the requests in flight were given up, and late answers to them dropped.
+    pub requests_given_up: u64,
+    pub late_answers: u64,
 }
 
 pub struct BatchStreamConfig {
@@ -85,13 +100,31 @@ impl BatchStream {
             keep_slots: config.keep_slots,
             in_flight: 0,
             next_request: 0,
+            given_up_below: 0,
+            last_answer: Instant::now(),
             refused: 0,
+            requests_given_up: 0,
+            late_answers: 0,
         })
     }
 
     /// Sends requests until `max_in_flight` are out or `updates` plus those in flight reach
     /// `allowed` (the updates the inserted rows have earned).
     pub fn request_up_to(&mut self, updates: u64, allowed: u64) -> Result<()> {
+        if self.in_flight > 0 && self.last_answer.elapsed() > REQUEST_PATIENCE {
+            tracing::warn!(
+                "{} sample requests unanswered for {REQUEST_PATIENCE:?}: giving them up and \
+                 asking again (a restarted replay server?)",
+                self.in_flight
+            );
+            self.given_up_below = self.next_request;
+            self.in_flight = 0;
+            self.requests_given_up += 1;
+        }
+        if self.in_flight == 0 {
+            // Nothing outstanding: the patience counts from the next request.
+            self.last_answer = Instant::now();
+        }
         while self.in_flight < self.max_in_flight && updates + (self.in_flight as u64) < allowed {
             self.requests
                 .send_copy(SampleRequest {
@@ -115,8 +148,13 @@ impl BatchStream {
             .receive()
             .map_err(|e| anyhow!("receiving a batch: {e:?}"))?
         {
-            self.in_flight = self.in_flight.saturating_sub(1);
             let header = *sample.user_header();
+            if header.request_id < self.given_up_below {
+                self.late_answers += 1;
+                continue;
+            }
+            self.in_flight = self.in_flight.saturating_sub(1);
+            self.last_answer = Instant::now();
             let count = header.count as usize;
             let row_len = self.layout.row_len();
             let expected_len = batch_payload_len(count, row_len);
@@ -149,6 +187,7 @@ impl BatchStream {
                 batch,
                 request_id: header.request_id,
                 total_inserted: header.total_inserted,
+                rows_lost: header.rows_lost,
                 sampled,
             }));
         }

@@ -283,7 +283,11 @@ impl Learner {
 
     /// One update on `received`, then whatever falls due at the new update count.
     pub fn step(&mut self, received: ReceivedBatch) -> Result<()> {
-        self.total_inserted = self.total_inserted.max(received.total_inserted);
+        // Rows lost in a replay server's restart were stepped all the same: the budget and the
+        // rate limit count env steps, not rows stored.
+        self.total_inserted = self
+            .total_inserted
+            .max(received.total_inserted + received.rows_lost);
         let schedule = self.topology.learner.lr_schedule;
         let lr_factor = schedule.factor(self.algorithm.updates(), self.planned_updates());
         if schedule != LrSchedule::Constant {
@@ -432,7 +436,7 @@ impl Learner {
     /// Replay counters and episodes that arrived; the status, when it is due.
     fn exchange_telemetry(&mut self, finished: bool) {
         if let Some(s) = self.telemetry.replay_stats() {
-            self.total_inserted = self.total_inserted.max(s.total_inserted);
+            self.total_inserted = self.total_inserted.max(s.total_inserted + s.rows_lost);
             self.replay_priorities_received = priorities_received(&s);
             self.buffer_fill = s.buffer_len as f64 / s.capacity.max(1) as f64;
         }

@@ -33,6 +33,7 @@ pub struct ActorIngest {
     pub refused_chunks: u64,
     pub refused: u64,
     pub gap_chunks: u64,
+    pub gap_rows: u64,
     pub lives: Vec<LifeIngest>,
 }
 
@@ -46,6 +47,8 @@ pub struct LifeIngest {
     pub refused_chunks: u64,
     pub refused: u64,
     pub gap_chunks: u64,
+    /// Rows of the chunks that never arrived, as the server counted them from sequence gaps.
+    pub gap_rows: u64,
 }
 
 impl ActorIngest {
@@ -59,6 +62,7 @@ impl ActorIngest {
             refused_chunks: sum(|l| l.refused_chunks),
             refused: sum(|l| l.refused),
             gap_chunks: sum(|l| l.gap_chunks),
+            gap_rows: sum(|l| l.gap_rows),
             lives,
         }
     }

@@ -23,6 +23,10 @@ pub struct TransitionHeader {
     /// life is counted apart, on both sides (see [`crate::ledger`]).
     pub life: u32,
     pub _pad: u32,
+    /// Rows this life sent before this chunk: after a gap in the sequence numbers (a replay
+    /// server restarted from an older snapshot, chunks sent while none was listening) the
+    /// server counts exactly how many rows never arrived.
+    pub rows_before: u64,
 }
 
 /// Where each field of one transition row sits: `[obs, action, reward, next_obs, terminated,
@@ -150,6 +154,9 @@ pub struct BatchHeader {
     /// Transitions stored when the batch was drawn, and inserted since the start.
     pub buffer_len: u64,
     pub total_inserted: u64,
+    /// Rows the actors sent that never arrived (sequence gaps): with `total_inserted`, the env
+    /// steps the run has taken when no row was refused.
+    pub rows_lost: u64,
 }
 
 /// Floats in the payload of a batch of `count` rows of `row_len` floats.
@@ -260,6 +267,8 @@ pub struct ActorCounts {
     pub refused_transitions: u64,
     /// Chunks whose sequence number skipped ahead: a gap means chunks never arrived.
     pub gap_chunks: u64,
+    /// The rows of those chunks (from the next chunk's `rows_before`).
+    pub gap_rows: u64,
     pub next_sequence: u64,
     /// The life these counts belong to: the newest the replay server has heard from.
     pub life: u64,
@@ -274,6 +283,8 @@ pub struct ReplayStats {
     pub buffer_len: u64,
     pub capacity: u64,
     pub total_inserted: u64,
+    /// Rows sent that never arrived (sequence gaps, every actor and life).
+    pub rows_lost: u64,
     pub batches_served: u64,
     pub refused_wrong_spec: u64,
     /// Priority updates (entries) received on the priorities channel: applied, ignored because
@@ -297,6 +308,7 @@ impl Default for ReplayStats {
             buffer_len: 0,
             capacity: 0,
             total_inserted: 0,
+            rows_lost: 0,
             batches_served: 0,
             refused_wrong_spec: 0,
             priority_updates_applied: 0,

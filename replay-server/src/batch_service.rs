@@ -80,7 +80,8 @@ impl BatchService {
     }
 
     /// Answers queued requests in order while the buffer holds enough rows; returns batches sent.
-    pub fn serve(&mut self, store: &mut Store) -> Result<usize> {
+    /// Answers the pending requests the buffer can fill; `rows_lost` goes into each header.
+    pub fn serve(&mut self, store: &mut Store, rows_lost: u64) -> Result<usize> {
         let row_len = self.rows.row_len();
         let mut served = 0;
         while let Some(req) = self.pending.front().copied() {
@@ -106,6 +107,7 @@ impl BatchService {
                 _pad: 0,
                 buffer_len: buffer.len() as u64,
                 total_inserted: buffer.total_inserted(),
+                rows_lost,
             };
             buffer.write_batch(&self.slots, &self.weights, sample.payload_mut());
             // SAFETY: write_batch writes every element of the slice (it checks the length).

@@ -80,6 +80,14 @@ impl Ingest {
         lives
     }
 
+    /// Rows that never arrived, over every actor and life.
+    pub fn rows_lost(&self) -> u64 {
+        (0..MAX_ACTORS)
+            .flat_map(|actor| self.lives(actor))
+            .map(|c| c.gap_rows)
+            .sum()
+    }
+
     /// Every actor's lives (see [`Self::lives`]) for a snapshot, by actor index.
     pub fn all_lives(&self) -> Vec<Vec<ActorCounts>> {
         (0..MAX_ACTORS).map(|actor| self.lives(actor)).collect()
@@ -158,6 +166,8 @@ impl Ingest {
         let counts = self.life_counts(actor as usize, u64::from(header.life));
         if header.sequence > counts.next_sequence {
             counts.gap_chunks += header.sequence - counts.next_sequence;
+            let heard = counts.transitions + counts.refused_transitions + counts.gap_rows;
+            counts.gap_rows += header.rows_before.saturating_sub(heard);
         }
         counts.next_sequence = counts.next_sequence.max(header.sequence + 1);
         if let Some(r) = refusal {
@@ -227,6 +237,7 @@ mod tests {
             action_dim: 1,
             life: 0,
             _pad: 0,
+            rows_before: 0,
         }
     }
 
@@ -305,6 +316,23 @@ mod tests {
         ing.check(&header(1, 3), &[0.; 7]).unwrap();
         assert_eq!(ing.counts[1].gap_chunks, 2);
         assert_eq!(ing.counts[1].next_sequence, 4);
+    }
+
+    #[test]
+    fn a_gap_counts_the_rows_that_never_arrived_from_rows_before() {
+        let mut ing = Ingest::new(7, 1, 1);
+        let chunk = |count: u32, sequence: u64, rows_before: u64| TransitionHeader {
+            rows_before,
+            ..header(count, sequence)
+        };
+        ing.check(&chunk(2, 0, 0), &[0.; 14]).unwrap();
+        // chunks 1 and 2 (3 + 4 rows) never arrive
+        ing.check(&chunk(1, 3, 9), &[0.; 7]).unwrap();
+        let c = ing.counts[1];
+        assert_eq!((c.gap_chunks, c.gap_rows, c.transitions), (2, 7, 3));
+        ing.check(&chunk(2, 5, 12), &[0.; 14]).unwrap();
+        assert_eq!((ing.counts[1].gap_chunks, ing.counts[1].gap_rows), (3, 9));
+        assert_eq!(ing.rows_lost(), 9);
     }
 
     #[test]
@@ -388,6 +416,7 @@ mod tests {
                     action_dim,
                     life,
                     _pad: 0,
+                    rows_before: 0,
                 };
                 match ing.check(&header, &payload) {
                     Ok(accepted) => {

@@ -75,6 +75,7 @@ impl StatsBoard {
         let s = &mut self.stats;
         s.buffer_len = store.buffer.len() as u64;
         s.total_inserted = store.buffer.total_inserted();
+        s.rows_lost = ingest.rows_lost();
         s.batches_served = batches_served;
         s.refused_wrong_spec = ingest.refused_wrong_spec;
         s.priority_updates_applied = priorities.applied;
@@ -291,6 +292,7 @@ impl Server {
                         refused_chunks: c.refused_chunks,
                         refused: c.refused_transitions,
                         gap_chunks: c.gap_chunks,
+                        gap_rows: c.gap_rows,
                     });
                     ActorIngest::from_lives(i, lives.collect())
                 })
@@ -322,7 +324,8 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         }
         let received = server.take_in(64)?;
         server.batches.take_requests()?;
-        let served = server.batches.serve(&mut server.store)?;
+        let rows_lost = server.transitions.ingest.rows_lost();
+        let served = server.batches.serve(&mut server.store, rows_lost)?;
         if server.board.due(received > 0) {
             server.publish_stats();
         }

@@ -102,6 +102,7 @@ pub struct LifeCounts {
     pub refused_chunks: u64,
     pub refused_transitions: u64,
     pub gap_chunks: u64,
+    pub gap_rows: u64,
     pub next_sequence: u64,
 }
 
@@ -114,6 +115,7 @@ impl From<ActorCounts> for LifeCounts {
             refused_chunks: c.refused_chunks,
             refused_transitions: c.refused_transitions,
             gap_chunks: c.gap_chunks,
+            gap_rows: c.gap_rows,
             next_sequence: c.next_sequence,
         }
     }
@@ -128,6 +130,7 @@ impl From<LifeCounts> for ActorCounts {
             refused_chunks: c.refused_chunks,
             refused_transitions: c.refused_transitions,
             gap_chunks: c.gap_chunks,
+            gap_rows: c.gap_rows,
             next_sequence: c.next_sequence,
         }
     }
@@ -302,6 +305,7 @@ mod tests {
                 refused_chunks: 0,
                 refused_transitions: 0,
                 gap_chunks: 0,
+                gap_rows: 0,
                 next_sequence: 1,
             }]],
         }

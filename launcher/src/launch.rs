@@ -63,6 +63,8 @@ struct Proc {
 const MAX_ACTOR_RESTARTS: u32 = 3;
 /// A learner killed by a signal is restarted from its last checkpoint at most this often.
 const MAX_LEARNER_RESTARTS: u32 = 3;
+/// A replay server killed by a signal is restarted from its latest snapshot at most this often.
+const MAX_REPLAY_RESTARTS: u32 = 3;
 
 /// The wait before an actor's next life: 0.25 s, then doubling (0.5 s, 1 s), so a crash loop
 /// does not spin while one crash is back within well under 2 s.
@@ -152,8 +154,13 @@ impl Proc {
 
     /// Starts the next life, which knows its number (`--life`).
     fn restart(&mut self) -> Result<()> {
+        self.restart_with(&[])
+    }
+
+    /// [`Self::restart`] with `extra` arguments for this life.
+    fn restart_with(&mut self, extra: &[String]) -> Result<()> {
         self.restarts += 1;
-        let args = with_life(&self.args, self.life());
+        let args = with_life(&[self.args.as_slice(), extra].concat(), self.life());
         self.child = spawn_child(&self.binary, &args, self.cpu, &self.log)?;
         self.status = None;
         self.restart_due = None;
@@ -359,7 +366,12 @@ impl RunFolder {
         RunFolder::at(dir.to_path_buf(), run_id, topology, shape)
     }
 
-    fn at(dir: PathBuf, run_id: String, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
+    fn at(
+        dir: PathBuf,
+        run_id: String,
+        topology: &Topology,
+        shape: &RunShape,
+    ) -> Result<RunFolder> {
         let logs = dir.join("logs");
         std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
         let resolved = dir.join("topology.toml");
@@ -483,9 +495,51 @@ impl Fleet {
         })
     }
 
+    /// A replay server killed by a signal starts again from the latest snapshot (`snapshot`,
+    /// when one was written; else empty), while the learner waits for batches and the actors
+    /// go on sending: rows that arrive at no server, or only at the dead one after its last
+    /// snapshot, are counted lost by the new one from the sequence gaps.
+    fn check_replay(&mut self, progress: &mut Progress, snapshot: &Path) -> Result<Option<String>> {
+        let replay = &mut self.replay;
+        if let Some(due) = replay.restart_due {
+            if Instant::now() >= due {
+                let restore = replay.args.iter().any(|a| a == "--restore");
+                let extra = match snapshot.exists() && !restore {
+                    true => vec!["--restore".to_string(), snapshot.display().to_string()],
+                    false => Vec::new(),
+                };
+                replay.restart_with(&extra)?;
+            }
+            return Ok(None);
+        }
+        let Some(status) = replay.poll() else {
+            return Ok(None);
+        };
+        use std::os::unix::process::ExitStatusExt;
+        if status.signal().is_none() || replay.restarts >= MAX_REPLAY_RESTARTS {
+            return Ok(Some(format!(
+                "replay-server failed ({status}):\n{}",
+                replay.log_tail()
+            )));
+        }
+        let wait = restart_backoff(replay.restarts);
+        progress.note(&format!(
+            "replay-server exited ({status}); restarting it from {} in {wait:?} ({} of {MAX_REPLAY_RESTARTS})",
+            if snapshot.exists() { "its latest snapshot" } else { "empty (no snapshot yet)" },
+            replay.restarts + 1
+        ));
+        replay.restart_due = Some(Instant::now() + wait);
+        Ok(None)
+    }
+
     /// One look at every process: None while the run goes on, Some(failure or None) once it
-    /// ends. An actor that exits is restarted up to MAX_ACTOR_RESTARTS times.
-    fn check(&mut self, progress: &mut Progress) -> Result<Option<Option<String>>> {
+    /// ends. An actor that exits is restarted up to MAX_ACTOR_RESTARTS times; a learner or a
+    /// replay server killed by a signal up to MAX_LEARNER_RESTARTS and MAX_REPLAY_RESTARTS.
+    fn check(
+        &mut self,
+        progress: &mut Progress,
+        snapshot: &Path,
+    ) -> Result<Option<Option<String>>> {
         if let Some(due) = self.learner.restart_due {
             if Instant::now() >= due {
                 self.learner.restart()?;
@@ -510,11 +564,8 @@ impl Fleet {
             ));
             self.learner.restart_due = Some(Instant::now() + wait);
         }
-        if let Some(status) = self.replay.poll() {
-            return Ok(Some(Some(format!(
-                "replay-server failed ({status}):\n{}",
-                self.replay.log_tail()
-            ))));
+        if let Some(failure) = self.check_replay(progress, snapshot)? {
+            return Ok(Some(Some(failure)));
         }
         for actor in self.actors.iter_mut() {
             if let Some(due) = actor.restart_due {
@@ -633,7 +684,8 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
             break None;
         }
         watch.report_to(&mut progress);
-        if let Some(failure) = fleet.check(&mut progress)? {
+        let snapshot = folder.dir.join(shmrl_proto::reports::REPLAY_SNAPSHOT);
+        if let Some(failure) = fleet.check(&mut progress, &snapshot)? {
             break failure;
         }
     };
@@ -648,6 +700,7 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         topology: &topology,
         lives_ended: &lives_ended,
         learner_lives_ended: &fleet.learner.ended,
+        replay_lives_ended: &fleet.replay.ended,
         interrupted,
         failure: failure.as_deref(),
         train_seconds: train_end.duration_since(started).as_secs_f64(),

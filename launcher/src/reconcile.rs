@@ -300,8 +300,10 @@ mod tests {
         assert!(!line.reconciled);
         assert_eq!(
             line.miscounts,
-            ["life 0 exited cleanly, yet 48 of its 160 rows were neither received nor refused, \
-              and the replay server counted 32 missing"]
+            [
+                "life 0 exited cleanly, yet 48 of its 160 rows were neither received nor refused, \
+              and the replay server counted 32 missing"
+            ]
         );
     }
 }

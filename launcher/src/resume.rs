@@ -33,7 +33,9 @@ impl EarlierSessions {
             .with_context(|| format!("{}", dir.join("summary.json").display()))?;
         let ended_in_summary = |actor: usize, life: usize| -> Option<String> {
             let lives = summary.as_ref()?["actors"].get(actor)?["lives"].as_array()?;
-            let line = lives.iter().find(|l| l["life"].as_u64() == Some(life as u64))?;
+            let line = lives
+                .iter()
+                .find(|l| l["life"].as_u64() == Some(life as u64))?;
             line["ended"].as_str().map(String::from)
         };
         let mut actor_lives_ended = Vec::new();

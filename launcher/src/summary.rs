@@ -22,6 +22,8 @@ pub struct SummaryInput<'a> {
     pub lives_ended: &'a [Vec<String>],
     /// How each life of the learner ended (the last one included once it has stopped).
     pub learner_lives_ended: &'a [String],
+    /// How each life of the replay server ended (restarted from its snapshot after a kill).
+    pub replay_lives_ended: &'a [String],
     pub interrupted: bool,
     pub failure: Option<&'a str>,
     pub train_seconds: f64,
@@ -124,6 +126,7 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         // A learner killed mid-run is restarted: each life's end, and where the last resumed.
         "learner_lives_ended": input.learner_lives_ended,
         "learner_life": learner.as_ref().map(|l| l.life),
+        "replay_lives_ended": input.replay_lives_ended,
         "learner_resumed_from_updates": learner.as_ref().and_then(|l| l.resumed_from_updates),
         "learner_updates_per_second": learner.as_ref().map(|l| l.updates_per_second),
         // Where the learner's loop spent its time, and the share outside the update's math.

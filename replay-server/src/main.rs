@@ -11,11 +11,17 @@ struct Cli {
     /// Start from this replay snapshot (`runs/<id>/replay/snapshot.bin`).
     #[arg(long)]
     restore: Option<std::path::PathBuf>,
+    /// 0 for the first start, k after the launcher's k-th restart (logged).
+    #[arg(long, default_value_t = 0)]
+    life: u32,
 }
 
 fn main() -> Result<()> {
     init_logging();
     let cli = Cli::parse();
+    if cli.life > 0 {
+        tracing::info!("replay server life {} (restarted)", cli.life);
+    }
     let topology = cli.process.load_topology()?;
     let shape = cli.process.load_shape(&topology, "replay server")?;
     let report = run(ServerArgs {

@@ -780,6 +780,78 @@ fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches
     assert_eq!(max_updates, 3000);
 }
 
+/// The pid of the launcher's child whose program is `name`.
+fn child_named(launcher: u32, name: &str) -> u32 {
+    children(launcher)
+        .into_iter()
+        .find(|pid| {
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            let argv0 = cmdline.split(|&b| b == 0).next().unwrap_or_default();
+            argv0.ends_with(format!("/{name}").as_bytes())
+        })
+        .unwrap_or_else(|| panic!("{name} is a child of the launcher"))
+}
+
+#[test]
+fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_or_counted_lost() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("kill-replay").join("runs");
+    let sets = [
+        "run.learner_updates=0",
+        "run.env_steps=8000",
+        "replay.snapshot_every_seconds=1",
+    ];
+    let launcher = spawn_quick_run("kill-replay", &runs, &sets, Stdio::piped());
+    let run_dir = runs.join("kill-replay");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !(run_dir.join("replay").join("snapshot.bin").exists()
+        && std::fs::read_to_string(run_dir.join("metrics.csv"))
+            .unwrap_or_default()
+            .contains("losses/qf1_loss"))
+    {
+        assert!(Instant::now() < deadline, "no snapshot and no training");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    let replay = child_named(launcher.id(), "replay-server");
+    unsafe { libc::kill(replay as i32, libc::SIGKILL) };
+    let out = launcher.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(
+        summary["stop_reason"], "env_steps 8000 reached",
+        "{summary}"
+    );
+    assert_eq!(
+        summary["replay_lives_ended"],
+        serde_json::json!(["signal: 9 (SIGKILL)", "exit status: 0"])
+    );
+    assert_eq!(u(&summary, "env_steps"), 8000);
+    // The learner went on sampling from the restarted server up to the budget's updates.
+    assert_eq!(u(&summary, "learner_updates"), 7000, "{summary}");
+    let restored = &summary["replay"]["restored"];
+    assert!(u(restored, "rows") > 0, "{restored}");
+    // What the dead server got after its last snapshot, and what was sent while none listened,
+    // is lost: counted by the new server from the sequence gaps, and equal to what each
+    // actor's ledger leaves unaccounted.
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    let mut lost = 0;
+    for actor in summary["actors"].as_array().unwrap() {
+        assert_eq!(u(actor, "lost"), u(actor, "gap_rows"), "{actor}");
+        assert_eq!(
+            u(actor, "published"),
+            u(actor, "received") + u(actor, "refused") + u(actor, "lost")
+        );
+        lost += u(actor, "lost");
+    }
+    assert_eq!(u(&summary, "lost"), lost);
+    assert_eq!(u(&summary["replay"], "total_inserted") + lost, 8000);
+}
+
 #[test]
 fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_its_budget() {
     let _shm = shared_memory_shared();
@@ -848,7 +920,10 @@ fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_i
         String::from_utf8_lossy(&out.stderr)
     );
     let summary = read_json(&run_dir.join("summary.json"));
-    assert_eq!(summary["stop_reason"], "env_steps 8000 reached", "{summary}");
+    assert_eq!(
+        summary["stop_reason"], "env_steps 8000 reached",
+        "{summary}"
+    );
     assert_eq!(summary["budget_reached"], true);
     assert_eq!(u(&summary, "env_steps"), 8000);
     assert_eq!(u(&summary["replay"], "total_inserted"), 8000);

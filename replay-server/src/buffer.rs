@@ -74,18 +74,22 @@ impl RingBuffer {
         }
     }
 
-    /// Slots held, the next slot written, and copies of the held rows and their generations
-    /// (slots `0..len`, in slot order) for a snapshot.
-    pub fn copy_held(&self) -> (usize, usize, Vec<f32>, Vec<u32>) {
-        (
-            self.len,
-            self.next,
-            self.data[..self.len * self.row_len].to_vec(),
-            self.generations[..self.len].to_vec(),
-        )
+    /// Copies the held rows and their generations (slots `0..len`, in slot order) into `rows`
+    /// and `generations`, reusing their memory; returns the slots held and the next slot
+    /// written.
+    pub fn copy_held_into(
+        &self,
+        rows: &mut Vec<f32>,
+        generations: &mut Vec<u32>,
+    ) -> (usize, usize) {
+        rows.clear();
+        rows.extend_from_slice(&self.data[..self.len * self.row_len]);
+        generations.clear();
+        generations.extend_from_slice(&self.generations[..self.len]);
+        (self.len, self.next)
     }
 
-    /// Puts back what [`Self::copy_held`] took (and the insert count); the caller checked the
+    /// Puts back what [`Self::copy_held_into`] took (and the insert count); the caller checked the
     /// lengths against this buffer's capacity and row length.
     pub fn restore(
         &mut self,
@@ -211,7 +215,8 @@ mod tests {
     fn restore_puts_back_rows_generations_and_the_write_position() {
         let mut b = RingBuffer::new(3, 2);
         b.insert_rows(&[1., 1., 2., 2., 3., 3., 4., 4.], |_| {});
-        let (len, next, rows, generations) = b.copy_held();
+        let (mut rows, mut generations) = (Vec::new(), Vec::new());
+        let (len, next) = b.copy_held_into(&mut rows, &mut generations);
         assert_eq!((len, next), (3, 1));
         assert_eq!(generations, vec![2, 1, 1]);
         let mut c = RingBuffer::new(3, 2);

@@ -28,8 +28,17 @@ pub trait Sampler: Send {
     fn beta(&self) -> Option<f64> {
         None
     }
-    /// What a snapshot keeps of this sampler, for slots `0..len`.
-    fn state(&self, len: usize) -> SamplerState;
+    /// What a snapshot keeps of this sampler, for slots `0..len`, written into `state` (whose
+    /// memory is reused when it holds this kind already).
+    fn state_into(&self, len: usize, state: &mut SamplerState);
+    /// [`Sampler::state_into`] a new state.
+    fn state(&self, len: usize) -> SamplerState {
+        let mut state = SamplerState::Uniform {
+            rng: RngState::default(),
+        };
+        self.state_into(len, &mut state);
+        state
+    }
     /// Continues from a snapshot's state; a state of the other kind is refused.
     fn restore(&mut self, state: &SamplerState) -> Result<()>;
 }
@@ -57,10 +66,10 @@ impl UniformSampler {
 impl Sampler for UniformSampler {
     fn on_insert(&mut self, _slot: usize) {}
 
-    fn state(&self, _len: usize) -> SamplerState {
-        SamplerState::Uniform {
+    fn state_into(&self, _len: usize, state: &mut SamplerState) {
+        *state = SamplerState::Uniform {
             rng: RngState::of(&self.rng),
-        }
+        };
     }
 
     fn restore(&mut self, state: &SamplerState) -> Result<()> {
@@ -211,14 +220,25 @@ impl Sampler for PrioritizedSampler {
         Some(self.current_beta())
     }
 
-    fn state(&self, len: usize) -> SamplerState {
-        SamplerState::Prioritized {
-            leaves: (0..len).map(|slot| self.tree.get(slot)).collect(),
+    fn state_into(&self, len: usize, state: &mut SamplerState) {
+        let mut leaves = match std::mem::replace(
+            state,
+            SamplerState::Uniform {
+                rng: RngState::default(),
+            },
+        ) {
+            SamplerState::Prioritized { leaves, .. } => leaves,
+            SamplerState::Uniform { .. } => Vec::new(),
+        };
+        leaves.clear();
+        leaves.extend((0..len).map(|slot| self.tree.get(slot)));
+        *state = SamplerState::Prioritized {
+            leaves,
             max_priority: self.max_priority,
             max_leaf: self.max_leaf,
             batches_sampled: self.batches_sampled,
             rng: RngState::of(&self.rng),
-        }
+        };
     }
 
     fn restore(&mut self, state: &SamplerState) -> Result<()> {

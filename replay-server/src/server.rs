@@ -152,29 +152,14 @@ impl Server {
         Ok(server)
     }
 
-    /// Copies what it holds for a snapshot (the serving loop's only cost of one).
-    fn capture(&self) -> Snapshot {
-        let buffer = &self.store.buffer;
-        let (len, next, rows, generations) = buffer.copy_held();
-        let ingest = &self.transitions.ingest;
-        Snapshot {
-            spec_hash: self.spec_hash,
-            row_len: buffer.row_len() as u32,
-            capacity: buffer.capacity() as u64,
-            len: len as u64,
-            next: next as u64,
-            total_inserted: buffer.total_inserted(),
-            batches_served: self.batches.batches_served,
-            refused_wrong_spec: ingest.refused_wrong_spec,
-            rows,
-            generations,
-            sampler: self.store.sampler.state(len),
-            actors: ingest
-                .all_lives()
-                .into_iter()
-                .map(|lives| lives.into_iter().map(Into::into).collect())
-                .collect(),
-        }
+    /// Copies what it holds into `snapshot` (the serving loop's only cost of one).
+    fn capture(&self, snapshot: &mut Snapshot) {
+        snapshot.capture_into(
+            &self.store,
+            &self.transitions.ingest,
+            self.spec_hash,
+            self.batches.batches_served,
+        );
     }
 
     /// Starts from the snapshot at `path`: its rows, sampler state and per-life counts. A
@@ -307,13 +292,18 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     let node = RunNode::create(&args.run_id, "replay-server")?;
     let mut server = Server::connect(&args, &node)?;
     let replay = &args.topology.replay;
+    let room = (
+        server.store.buffer.capacity(),
+        server.store.buffer.row_len(),
+    );
     let mut snapshots = match &args.run_dir {
         Some(dir) => Snapshotter::new(
             dir.join(SNAPSHOT_PATH),
             replay.snapshot_every_seconds,
             replay.snapshot_at_exit,
+            room,
         ),
-        None => Snapshotter::new(PathBuf::new(), 0, false),
+        None => Snapshotter::new(PathBuf::new(), 0, false, room),
     };
     server.publish_stats();
     let mut iteration = 0u64;
@@ -330,7 +320,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             server.publish_stats();
         }
         if iteration.is_multiple_of(64) && snapshots.due() {
-            snapshots.start(|| server.capture());
+            snapshots.start(|snapshot| server.capture(snapshot));
         }
         if received == 0 && served == 0 && !node.wait(IDLE_WAIT) {
             break;
@@ -347,7 +337,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         std::thread::sleep(Duration::from_millis(1));
     }
     server.publish_stats();
-    snapshots.finish(|| server.capture());
+    snapshots.finish(|snapshot| server.capture(snapshot));
     let report = server.report(&args.topology, &snapshots);
     if let Some(dir) = &args.run_dir {
         shmrl_proto::reports::write(&dir.join("replay.json"), &report)?;

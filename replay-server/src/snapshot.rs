@@ -16,6 +16,8 @@
 //! A snapshot is written to `<file>.tmp`, fsynced, renamed over `<file>` and the folder fsynced:
 //! a crash mid-write leaves the previous snapshot whole.
 
+use crate::ingest::Ingest;
+use crate::intake::Store;
 use anyhow::{bail, Context, Result};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -68,7 +70,7 @@ pub enum SamplerState {
 }
 
 /// A ChaCha8 stream's position: restored, it draws exactly what it would have drawn next.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RngState {
     pub seed: [u8; 32],
     pub stream: u64,
@@ -144,6 +146,62 @@ pub struct Written {
 }
 
 impl Snapshot {
+    /// A snapshot of nothing, whose vectors can already hold `rows` rows of `row_len` floats
+    /// with their pages touched: the first [`Snapshot::capture_into`] then copies at memory
+    /// speed instead of faulting in fresh pages (4× slower at 1 M HalfCheetah rows here).
+    pub fn with_room(rows: usize, row_len: usize) -> Snapshot {
+        let mut snapshot = Snapshot {
+            spec_hash: 0,
+            row_len: row_len as u32,
+            capacity: 0,
+            len: 0,
+            next: 0,
+            total_inserted: 0,
+            batches_served: 0,
+            refused_wrong_spec: 0,
+            rows: vec![1.0; rows * row_len],
+            generations: vec![1; rows],
+            sampler: SamplerState::Prioritized {
+                leaves: vec![1.0; rows],
+                max_priority: 1.0,
+                max_leaf: 1.0,
+                batches_sampled: 0,
+                rng: RngState::default(),
+            },
+            actors: Vec::new(),
+        };
+        snapshot.rows.clear();
+        snapshot.generations.clear();
+        snapshot
+    }
+
+    /// Copies what a replay server holds — `store`'s rows and sampler, `ingest`'s counts —
+    /// into this snapshot, reusing its memory.
+    pub fn capture_into(
+        &mut self,
+        store: &Store,
+        ingest: &Ingest,
+        spec_hash: u64,
+        batches_served: u64,
+    ) {
+        let buffer = &store.buffer;
+        let (len, next) = buffer.copy_held_into(&mut self.rows, &mut self.generations);
+        store.sampler.state_into(len, &mut self.sampler);
+        self.spec_hash = spec_hash;
+        self.row_len = buffer.row_len() as u32;
+        self.capacity = buffer.capacity() as u64;
+        self.len = len as u64;
+        self.next = next as u64;
+        self.total_inserted = buffer.total_inserted();
+        self.batches_served = batches_served;
+        self.refused_wrong_spec = ingest.refused_wrong_spec;
+        self.actors = ingest
+            .all_lives()
+            .into_iter()
+            .map(|lives| lives.into_iter().map(Into::into).collect())
+            .collect();
+    }
+
     /// Writes the snapshot atomically (see the module's doc).
     pub fn write(&self, path: &Path) -> Result<Written> {
         let started = std::time::Instant::now();

@@ -1,7 +1,9 @@
 //! When the replay server snapshots itself, and keeping that off the serving loop: the loop
-//! only copies what it holds (the rows, generations, priorities and counts); a thread of its
-//! own encodes and writes the file. One write at a time: a periodic snapshot that falls due
-//! while the previous one is still being written is skipped and counted.
+//! only copies what it holds (the rows, generations, priorities and counts) into a spare
+//! snapshot whose memory was allocated and touched in advance; a thread of its own encodes and
+//! writes the file and hands the spare back. One write at a time: a periodic snapshot that
+//! falls due while the previous one is still being written is skipped and counted. The spare
+//! costs a second copy of the buffer's memory.
 
 use crate::snapshot::{Snapshot, Written};
 use anyhow::Result;
@@ -10,28 +12,54 @@ use std::path::PathBuf;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+enum Spare {
+    /// Being allocated and touched on a thread.
+    Warming(JoinHandle<Snapshot>),
+    Ready(Snapshot),
+    /// With the writer thread.
+    Away,
+}
+
 pub struct Snapshotter {
     path: PathBuf,
     every: Option<Duration>,
     at_exit: bool,
     last: Instant,
-    writing: Option<(JoinHandle<Result<Written>>, u64)>,
+    spare: Spare,
+    writing: Option<(JoinHandle<(Result<Written>, Snapshot)>, u64)>,
     pub counts: SnapshotCounts,
 }
 
 impl Snapshotter {
     /// Snapshots into `path` every `every_seconds` (0 = never periodically) and, when
-    /// `at_exit`, once more after the last chunk was taken in.
-    pub fn new(path: PathBuf, every_seconds: u64, at_exit: bool) -> Snapshotter {
+    /// `at_exit`, once more after the last chunk was taken in; `room` is the buffer's
+    /// (capacity, row length), for the spare.
+    pub fn new(
+        path: PathBuf,
+        every_seconds: u64,
+        at_exit: bool,
+        room: (usize, usize),
+    ) -> Snapshotter {
+        let on = every_seconds > 0 || at_exit;
+        let (rows, row_len) = if on { room } else { (0, 0) };
+        let warming = std::thread::Builder::new()
+            .name("snapshot-spare".into())
+            .spawn(move || Snapshot::with_room(rows, row_len))
+            .expect("spawning the snapshot spare's thread");
         Snapshotter {
             counts: SnapshotCounts {
-                path: path.display().to_string(),
+                path: if on {
+                    path.display().to_string()
+                } else {
+                    String::new()
+                },
                 ..SnapshotCounts::default()
             },
             path,
             every: (every_seconds > 0).then(|| Duration::from_secs(every_seconds)),
             at_exit,
             last: Instant::now(),
+            spare: Spare::Warming(warming),
             writing: None,
         }
     }
@@ -53,24 +81,29 @@ impl Snapshotter {
         true
     }
 
-    /// Takes a snapshot made by `capture` (timed: that is the loop's stall) and writes it on
+    /// Fills the spare through `capture` (timed: that is the loop's stall) and writes it on
     /// the writer thread.
-    pub fn start(&mut self, capture: impl FnOnce() -> Snapshot) {
+    pub fn start(&mut self, capture: impl FnOnce(&mut Snapshot)) {
+        let mut snapshot = match std::mem::replace(&mut self.spare, Spare::Away) {
+            Spare::Ready(snapshot) => snapshot,
+            Spare::Warming(handle) => handle.join().expect("the snapshot spare's thread panicked"),
+            Spare::Away => unreachable!("one snapshot is written at a time"),
+        };
         let copy_started = Instant::now();
-        let snapshot = capture();
+        capture(&mut snapshot);
         let copy_ms = copy_started.elapsed().as_secs_f64() * 1e3;
         self.counts.max_copy_ms = self.counts.max_copy_ms.max(copy_ms);
         let rows = snapshot.len;
         let path = self.path.clone();
         let handle = std::thread::Builder::new()
             .name("snapshot".into())
-            .spawn(move || snapshot.write(&path))
+            .spawn(move || (snapshot.write(&path), snapshot))
             .expect("spawning the snapshot writer");
         self.writing = Some((handle, rows));
     }
 
     /// At exit: waits for a write in progress, then writes the final snapshot (if asked).
-    pub fn finish(&mut self, capture: impl FnOnce() -> Snapshot) {
+    pub fn finish(&mut self, capture: impl FnOnce(&mut Snapshot)) {
         self.collect(true);
         if self.at_exit {
             self.start(capture);
@@ -86,7 +119,9 @@ impl Snapshotter {
         let Some((handle, rows)) = self.writing.take() else {
             return;
         };
-        match handle.join().expect("the snapshot writer panicked") {
+        let (result, spare) = handle.join().expect("the snapshot writer panicked");
+        self.spare = Spare::Ready(spare);
+        match result {
             Ok(written) => {
                 self.counts.written += 1;
                 self.counts.last_rows = rows;

@@ -17,6 +17,11 @@
 //! - `replay_per_insert_<n>`: transitions/s written into a full ring with the prioritized
 //!   sampler's insert (one tree update per row), against the uniform ring insert.
 //!
+//! - `replay_snapshot_stall_1m_halfcheetah`: milliseconds the serving loop stops to copy a full
+//!   1 M-row HalfCheetah buffer (obs 17, action 6) with prioritized replay for a snapshot,
+//!   against the 50 ms the design allows (< 1× is within it); the note gives the background
+//!   write's time and size and the time to read it back.
+//!
 //! The details list how each cost per batch grows per 10× buffer size.
 
 use super::{fmt_num, thread_cpu_seconds, Report, Row};
@@ -179,6 +184,71 @@ pub(super) fn replay_stage(seconds: f64, report: &mut Report) -> Result<()> {
         }
     }
     note_growth(&costs, report);
+    snapshot_stall(report)
+}
+
+/// A full 1 M-row HalfCheetah buffer under prioritized replay, snapshotted as the server does:
+/// the copy on its loop, then the encoding and atomic write (on the writer thread there; timed
+/// here on this one), then the read back.
+fn snapshot_stall(report: &mut Report) -> Result<()> {
+    use shmrl_replay::ingest::Ingest;
+    use shmrl_replay::intake::Store;
+    use shmrl_replay::snapshot::Snapshot;
+    let (obs_dim, action_dim) = (17, 6);
+    let rows = RowLayout::new(obs_dim, action_dim);
+    let n = 1_000_000;
+    let config = ReplayConfig {
+        sampler: "prioritized".into(),
+        capacity: n,
+        ..ReplayConfig::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut store = Store {
+        buffer: RingBuffer::new(n, rows.row_len()),
+        sampler: shmrl_replay::sampler::build(&config, ChaCha8Rng::seed_from_u64(4)),
+    };
+    let chunk: Vec<f32> = (0..4096 * rows.row_len()).map(|_| rng.gen()).collect();
+    for _ in 0..n.div_ceil(4096) {
+        store.insert_rows(&chunk);
+    }
+    let updates: Vec<(usize, f32)> = (0..n).map(|slot| (slot, td_error(&mut rng))).collect();
+    store.sampler.update_priorities(&updates);
+    let ingest = Ingest::new(7, obs_dim, action_dim);
+    // The server's spare, allocated and touched beside the loop before the first snapshot;
+    // the copy into fresh pages is timed too, for the note.
+    let mut snapshot = Snapshot::with_room(n, rows.row_len());
+    let copy_started = std::time::Instant::now();
+    snapshot.capture_into(&store, &ingest, 7, 0);
+    let stall_ms = copy_started.elapsed().as_secs_f64() * 1e3;
+    let mut fresh = Snapshot::with_room(0, 0);
+    let fresh_started = std::time::Instant::now();
+    fresh.capture_into(&store, &ingest, 7, 0);
+    let fresh_ms = fresh_started.elapsed().as_secs_f64() * 1e3;
+    drop(fresh);
+    let dir = std::env::temp_dir().join(format!("shmrl-bench-snapshot-{}", std::process::id()));
+    let path = dir.join("snapshot.bin");
+    let written = snapshot.write(&path)?;
+    drop(snapshot);
+    let read_started = std::time::Instant::now();
+    let back = Snapshot::read(&path)?;
+    let read_seconds = read_started.elapsed().as_secs_f64();
+    assert_eq!(back.len as usize, n);
+    std::fs::remove_dir_all(&dir).ok();
+    report.push(Row::new(
+        "replay_snapshot_stall_1m_halfcheetah",
+        stall_ms,
+        "ms loop stall",
+        "the 50 ms allowed",
+        Some(50.0),
+    ));
+    report.note(format!(
+        "replay snapshot of 1 M HalfCheetah rows + priorities: the loop stalls {stall_ms:.1} ms \
+         (copy into the touched spare; {fresh_ms:.0} ms into fresh memory); encoding + fsynced \
+         write {:.2} s on the writer thread, {:.0} MB; read back and checked in \
+         {read_seconds:.2} s",
+        written.seconds,
+        written.bytes as f64 / 1e6
+    ));
     Ok(())
 }
 

@@ -12,10 +12,13 @@ use std::path::PathBuf;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+/// The writer thread: the write's outcome, and the spare back.
+type Writer = JoinHandle<(Result<Written>, Box<Snapshot>)>;
+
 enum Spare {
     /// Being allocated and touched on a thread.
     Warming(JoinHandle<Snapshot>),
-    Ready(Snapshot),
+    Ready(Box<Snapshot>),
     /// With the writer thread.
     Away,
 }
@@ -26,7 +29,8 @@ pub struct Snapshotter {
     at_exit: bool,
     last: Instant,
     spare: Spare,
-    writing: Option<(JoinHandle<(Result<Written>, Snapshot)>, u64)>,
+    /// The write in progress and the rows it holds.
+    writing: Option<(Writer, u64)>,
     pub counts: SnapshotCounts,
 }
 
@@ -86,7 +90,9 @@ impl Snapshotter {
     pub fn start(&mut self, capture: impl FnOnce(&mut Snapshot)) {
         let mut snapshot = match std::mem::replace(&mut self.spare, Spare::Away) {
             Spare::Ready(snapshot) => snapshot,
-            Spare::Warming(handle) => handle.join().expect("the snapshot spare's thread panicked"),
+            Spare::Warming(handle) => {
+                Box::new(handle.join().expect("the snapshot spare's thread panicked"))
+            }
             Spare::Away => unreachable!("one snapshot is written at a time"),
         };
         let copy_started = Instant::now();

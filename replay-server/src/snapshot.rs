@@ -202,16 +202,29 @@ impl Snapshot {
             .collect();
     }
 
+    /// The header for `payload` (see the module's doc).
+    fn header(payload: &[u8]) -> Vec<u8> {
+        let mut header = Vec::with_capacity(HEADER_LEN);
+        header.extend_from_slice(MAGIC);
+        header.extend_from_slice(&VERSION.to_le_bytes());
+        header.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+        header.extend_from_slice(&crc32c(payload).to_le_bytes());
+        header
+    }
+
+    /// The whole file's bytes, header and payload.
+    pub fn encode(&self) -> Result<Vec<u8>> {
+        let payload = bincode::serde::encode_to_vec(self, bincode::config::standard())
+            .context("encoding the replay snapshot")?;
+        Ok([Snapshot::header(&payload), payload].concat())
+    }
+
     /// Writes the snapshot atomically (see the module's doc).
     pub fn write(&self, path: &Path) -> Result<Written> {
         let started = std::time::Instant::now();
         let payload = bincode::serde::encode_to_vec(self, bincode::config::standard())
             .context("encoding the replay snapshot")?;
-        let mut header = Vec::with_capacity(HEADER_LEN);
-        header.extend_from_slice(MAGIC);
-        header.extend_from_slice(&VERSION.to_le_bytes());
-        header.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        header.extend_from_slice(&crc32c(&payload).to_le_bytes());
+        let header = Snapshot::header(&payload);
         let dir = path.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let tmp = path.with_extension("bin.tmp");
@@ -420,5 +433,37 @@ mod tests {
         assert!(message.contains(&path.display().to_string()), "{message}");
         assert!(message.contains("3 generations, expected one per held row (2)"));
         std::fs::remove_dir_all(path.parent().unwrap()).ok();
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 512,
+            failure_persistence: None,
+            ..proptest::prelude::ProptestConfig::default()
+        })]
+
+        #[test]
+        fn arbitrary_bytes_are_refused_without_a_panic(
+            bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
+            keep_header in proptest::prelude::any::<bool>(),
+        ) {
+            // Half the cases behind a valid magic and version, so the decoder goes deeper.
+            let mut input = bytes;
+            if keep_header && input.len() >= 12 {
+                input[..8].copy_from_slice(MAGIC);
+                input[8..12].copy_from_slice(&VERSION.to_le_bytes());
+            }
+            proptest::prop_assert!(Snapshot::decode(&input).is_err());
+        }
+
+        #[test]
+        fn any_flipped_bit_is_refused(bit in 0usize..1024) {
+            let good = sample_snapshot().encode().unwrap();
+            let bit = bit % (good.len() * 8);
+            let mut bad = good.clone();
+            bad[bit / 8] ^= 1 << (bit % 8);
+            proptest::prop_assert!(Snapshot::decode(&good).is_ok());
+            proptest::prop_assert!(Snapshot::decode(&bad).is_err(), "bit {} accepted", bit);
+        }
     }
 }

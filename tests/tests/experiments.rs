@@ -116,7 +116,40 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
         }
         assert!(folder.join("learning_curve.png").exists(), "{name}");
         assert!(folder.join("results.md").exists(), "{name}");
+        if name == "intersection-best" {
+            check_resume(&args, &folder, &results);
+        }
     }
+}
+
+/// `--resume` of a finished experiment keeps its run (no training) and tests it again on the
+/// same seeds; one asked to do something else is refused, naming what differs.
+fn check_resume(args: &[&str], folder: &std::path::Path, results: &serde_json::Value) {
+    let folder_arg = folder.display().to_string();
+    let mut again = args.to_vec();
+    again.extend(["--resume", &folder_arg]);
+    let out = shmrl(&again);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("reached its budget earlier; kept"),
+        "{stderr}"
+    );
+    let resumed = read_json(&folder.join("results.json"));
+    assert_eq!(resumed["per_run"][0]["test"], results["per_run"][0]["test"]);
+    assert_eq!(
+        resumed["per_run"][0]["run_dir"],
+        results["per_run"][0]["run_dir"]
+    );
+    let position = again.iter().position(|a| *a == "--runs").unwrap();
+    again[position + 1] = "2";
+    let out = shmrl(&again);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && stderr.contains("runs is 2 here, the experiment was started with 1"),
+        "{stderr}"
+    );
 }
 
 #[test]

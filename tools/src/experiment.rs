@@ -3,8 +3,11 @@
 //! then 100 deterministic test episodes of each run's final policy; a results table like the
 //! report's and a mean learning curve with a band over runs.
 //!
-//! Leaves `experiments/<name>-<time>/`: `results.json`, `results.md`, `curves.csv` (one row per
-//! run and training episode) and `learning_curve.png`, beside the run folders in `runs/`.
+//! Leaves `experiments/<name>-<time>/`: `plan.json` (what was asked), `results.json`,
+//! `results.md`, `curves.csv` (one row per run and training episode) and `learning_curve.png`,
+//! beside the run folders `runs/<name>-<time>-run<k>/`. `--resume` goes on with an interrupted
+//! experiment: a run that reached its budget is kept, a stopped one resumed (`shmrl run
+//! --resume`), the others started; one is never reported half-done.
 
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
@@ -32,6 +35,8 @@ pub struct ExperimentOptions {
     pub out_dir: PathBuf,
     pub bin_dir: PathBuf,
     pub show_progress: bool,
+    /// The folder of an interrupted experiment to go on with.
+    pub resume: Option<PathBuf>,
 }
 
 /// `deploy/experiments/NAME.toml`, or NAME itself when it is a file.
@@ -152,14 +157,23 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
         .to_string();
     let probe = shmrl_envs::make(&topology.env.id, &topology.env.params)?;
     let episode_steps = u64::from(probe.max_episode_steps());
-    let out = opts.out_dir.join(format!("{name}-{}", launch::timestamp()));
+    let out = match &opts.resume {
+        Some(dir) => dir.clone(),
+        None => opts.out_dir.join(format!("{name}-{}", launch::timestamp())),
+    };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    check_plan(&out, &opts, &topology_path)?;
     let plan = Plan {
         opts: &opts,
         topology_path: &topology_path,
         topology: &topology,
         name: &name,
         episode_steps,
+        run_prefix: out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| name.clone()),
+        out: &out,
     };
     let results = (0..opts.runs)
         .map(|i| plan.train_and_test(i))
@@ -196,6 +210,50 @@ struct Plan<'a> {
     topology: &'a Topology,
     name: &'a str,
     episode_steps: u64,
+    /// Run `k` (from 1) is `runs/<run_prefix>-run<k>`: the experiment folder's name.
+    run_prefix: String,
+    out: &'a Path,
+}
+
+/// What an experiment was asked to do, in its folder: a resumed experiment must ask the same.
+fn check_plan(out: &Path, opts: &ExperimentOptions, topology_path: &Path) -> Result<()> {
+    let plan = json!({
+        "experiment": topology_path.display().to_string(),
+        "runs": opts.runs,
+        "episodes": opts.episodes,
+        "test_episodes": opts.test_episodes,
+        "overrides": opts.overrides,
+    });
+    let path = out.join("plan.json");
+    if opts.resume.is_some() {
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "--resume {}: no plan.json (not an experiment folder?)",
+                out.display()
+            )
+        })?;
+        let stored: Value =
+            serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        for key in [
+            "experiment",
+            "runs",
+            "episodes",
+            "test_episodes",
+            "overrides",
+        ] {
+            if stored[key] != plan[key] {
+                bail!(
+                    "--resume {}: {key} is {} here, the experiment was started with {}",
+                    out.display(),
+                    plan[key],
+                    stored[key]
+                );
+            }
+        }
+        return Ok(());
+    }
+    std::fs::write(&path, serde_json::to_string_pretty(&plan)?)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 impl Plan<'_> {
@@ -218,17 +276,37 @@ impl Plan<'_> {
             opts.runs
         );
         let started = Instant::now();
-        let outcome = launch::launch(LaunchOptions {
-            topology_path: topology_path.clone(),
-            overrides,
-            runs_dir: opts.runs_dir.clone(),
-            run_id: None,
-            bin_dir: opts.bin_dir.clone(),
-            actor_extra_args: Vec::new(),
-            show_progress: opts.show_progress,
-            plots: false,
-            resume: None,
-        })?;
+        let run_id = format!("{}-run{}", self.run_prefix, i + 1);
+        let run_dir = opts.runs_dir.join(&run_id);
+        let earlier: Option<Value> = std::fs::read_to_string(run_dir.join("summary.json"))
+            .ok()
+            .and_then(|text| serde_json::from_str(&text).ok());
+        let outcome = match earlier {
+            // Done in an earlier session of this experiment: kept as it is.
+            Some(summary) if summary["budget_reached"] == true => {
+                eprintln!("[experiment] {run_id}: reached its budget earlier; kept");
+                launch::RunOutcome { run_dir, summary }
+            }
+            _ => launch::launch(LaunchOptions {
+                topology_path: topology_path.clone(),
+                // a resumed run keeps the overrides it stored
+                overrides: if run_dir.join("topology.toml").exists() {
+                    Vec::new()
+                } else {
+                    overrides
+                },
+                runs_dir: opts.runs_dir.clone(),
+                run_id: Some(run_id.clone()),
+                bin_dir: opts.bin_dir.clone(),
+                actor_extra_args: Vec::new(),
+                show_progress: opts.show_progress,
+                plots: false,
+                resume: run_dir
+                    .join("topology.toml")
+                    .exists()
+                    .then(|| run_dir.clone()),
+            })?,
+        };
         let summary = &outcome.summary;
         if let Some(reason) = summary["stop_reason"].as_str() {
             if reason.starts_with("failed") {
@@ -237,10 +315,12 @@ impl Plan<'_> {
             // Ctrl-C stops the whole experiment, not just the run in progress
             if reason.contains("interrupted") {
                 bail!(
-                    "interrupted during run {} of {} ({}); no table written",
+                    "interrupted during run {} of {} ({}); no table written — go on with \
+                     the same command and --resume {}",
                     i + 1,
                     opts.runs,
-                    outcome.run_dir.display()
+                    outcome.run_dir.display(),
+                    self.out.display()
                 );
             }
         }
@@ -255,7 +335,11 @@ impl Plan<'_> {
         Ok(RunResult {
             seed,
             run_dir: outcome.run_dir.clone(),
-            train_seconds: num(summary, "train_seconds"),
+            // every session's wall time, for a run resumed across sessions
+            train_seconds: summary["sessions"].as_array().map_or_else(
+                || num(summary, "train_seconds"),
+                |s| s.iter().map(|x| num(x, "wall_seconds")).sum(),
+            ),
             total_seconds: started.elapsed().as_secs_f64(),
             episodes: training_returns(&outcome.run_dir.join("metrics.csv"))?,
             test,

@@ -100,6 +100,10 @@ enum Cmd {
         /// No live progress line.
         #[arg(long)]
         quiet: bool,
+        /// Go on with an interrupted experiment (its folder, experiments/<name>-<time>): runs
+        /// that reached their budget are kept, a stopped one is resumed, the rest start.
+        #[arg(long, value_name = "EXPERIMENT_DIR")]
+        resume: Option<PathBuf>,
     },
     /// The run shape (dims and action kind) a topology's env gives, as the JSON the processes
     /// read with --shape.
@@ -289,6 +293,7 @@ fn main() -> Result<()> {
             runs_dir,
             out_dir,
             quiet,
+            resume,
         } => {
             shmrl_tools::experiment::run(shmrl_tools::experiment::ExperimentOptions {
                 experiment,
@@ -301,6 +306,7 @@ fn main() -> Result<()> {
                 out_dir,
                 bin_dir: default_bin_dir()?,
                 show_progress: !quiet,
+                resume,
             })?;
         }
         Cmd::Shape {

@@ -351,7 +351,7 @@ section! {
     /// The DQN family over discrete actions: `dqn` (Mnih et al. 2015), `double-dqn` (van Hasselt,
     /// Guez & Silver 2016: the online net picks the next action, the target net values it) and
     /// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
-    /// DQN target as in that paper). Defaults are the intersection tutorial's (DESIGN.md, third
+    /// DQN target as in that paper). Defaults are the intersection tutorial's (docs/design.md, third
     /// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]

@@ -258,4 +258,64 @@ mod tests {
         );
         assert_eq!(buffer.len(), 3, "nothing stored was lost");
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig {
+            cases: 256,
+            failure_persistence: None,
+            ..proptest::prelude::ProptestConfig::default()
+        })]
+
+        /// Arbitrary messages (any spec hash, count, slot, generation and priority bits) never
+        /// panic, every entry is counted once as applied, stale or refused, and the sampler only
+        /// ever holds finite priorities ≥ 0.
+        #[test]
+        fn arbitrary_priority_messages_are_counted_and_never_corrupt_the_tree(
+            messages in proptest::collection::vec(
+                (
+                    proptest::prelude::any::<bool>(),
+                    proptest::prelude::any::<bool>(),
+                    0u32..40,
+                    proptest::collection::vec(
+                        (0u32..40, 0u32..4, proptest::prelude::any::<u32>()),
+                        0..24,
+                    ),
+                ),
+                1..12,
+            ),
+        ) {
+            let config = ReplayConfig {
+                sampler: "prioritized".into(),
+                ..ReplayConfig::default()
+            };
+            let mut sampler = PrioritizedSampler::new(32, &config, ChaCha8Rng::seed_from_u64(1));
+            let mut buffer = RingBuffer::new(32, 2);
+            buffer.insert_rows(&[0.5; 2 * 40], |slot| sampler.on_insert(slot));
+            let mut ingest = PriorityIngest::new(7);
+            let mut offered = 0u64;
+            for (good_spec, exact_count, count, raw) in messages {
+                let entries: Vec<PriorityUpdate> = raw
+                    .iter()
+                    .map(|&(slot, generation, bits)| PriorityUpdate {
+                        slot,
+                        generation,
+                        td_abs: f32::from_bits(bits),
+                    })
+                    .collect();
+                let header = PrioritiesHeader {
+                    spec_hash: if good_spec { 7 } else { 8 },
+                    count: if exact_count { entries.len() as u32 } else { count },
+                    ..header(0)
+                };
+                offered += entries.len() as u64;
+                let _ = ingest.apply(&header, &entries, &buffer, &mut sampler);
+            }
+            proptest::prop_assert_eq!(ingest.counts.received(), offered);
+            for slot in 0..32 {
+                let leaf = sampler.leaf(slot);
+                proptest::prop_assert!(leaf.is_finite() && leaf >= 0.0, "slot {}: {}", slot, leaf);
+            }
+            proptest::prop_assert!(sampler.max_priority().is_finite());
+        }
+    }
 }

@@ -28,6 +28,7 @@
 mod half_cheetah;
 mod intersection;
 mod replay;
+mod soak;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -62,6 +63,8 @@ enum BenchCmd {
     EnvSteps(EnvStepsArgs),
     /// A synthetic transition publisher process (the actor's publishing path, pre-filled chunks).
     Publish(PublishArgs),
+    /// A long run of many actors: each process's memory growth, rows lost, learner stalls.
+    Soak(soak::SoakArgs),
 }
 
 #[derive(Args)]
@@ -180,6 +183,7 @@ pub fn main(args: Vec<String>) -> Result<()> {
             Ok(())
         }
         BenchCmd::Publish(a) => publish(a),
+        BenchCmd::Soak(a) => soak::soak(a, &std::env::current_exe()?),
     }
 }
 

@@ -1,4 +1,4 @@
-//! DDPG with a "clipped double Q" target — the HalfCheetah course report's variant (DESIGN.md,
+//! DDPG with a "clipped double Q" target — the HalfCheetah course report's variant (docs/design.md,
 //! second origin), in the CleanRL style: one file, read top to bottom.
 //!
 //! DDPG's actor μ and critic Q, plus a *separate* state–action Q network Q_dqn with its own

@@ -6,7 +6,8 @@
 //!   stood still once it had started (a stall);
 //!
 //! then reads the run's `summary.json`. It reports, per process, the RSS growth from the end of
-//! the warm-up (a fifth of the run, at least a minute) to the end against the 5 % allowed, the
+//! the warm-up (a fifth of the run, at least a minute; the replay buffer, 50 000 rows unless
+//! `--set` says otherwise, is full by then) to the end against the 5 % allowed, the
 //! rows lost (goal 0) and the longest stall (goal ≤ 1 s). A benchmark, not a test: it takes as
 //! long as asked.
 
@@ -110,7 +111,9 @@ pub(super) fn soak(a: SoakArgs, shmrl_exe: &Path) -> Result<()> {
             "--set",
             "run.learner_updates=1000000000000",
         ])
-        .args(["--set", &format!("run.max_train_seconds={seconds}")]);
+        .args(["--set", &format!("run.max_train_seconds={seconds}")])
+        // A buffer that fills during the warm-up: a filling ring is growth, but not a leak.
+        .args(["--set", "replay.capacity=50000"]);
     for set in &a.overrides {
         command.args(["--set", set]);
     }

@@ -257,6 +257,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         episodes: envs.episodes,
         weight_version: variables.version,
         weight_updates: variables.updates,
+        weights_refused_foreign: variables.refused_foreign,
+        weights_refused_malformed: variables.refused_malformed,
         acknowledged,
     };
     if let Some(dir) = &args.run_dir {

@@ -55,6 +55,8 @@ pub struct ActorLine {
     pub clipped_actions: Option<u64>,
     pub weight_version: Option<u64>,
     pub weight_updates: Option<u64>,
+    /// Weight broadcasts the last life refused: of another run or layout, and malformed.
+    pub weights_refused: Option<(u64, u64)>,
     pub acknowledged: bool,
     /// The reports that were never written.
     pub missing: Vec<&'static str>,
@@ -176,6 +178,7 @@ pub fn reconcile_actor(
         clipped_actions: report.map(|r| r.clipped_actions),
         weight_version: report.map(|r| r.weight_version),
         weight_updates: report.map(|r| r.weight_updates),
+        weights_refused: report.map(|r| (r.weights_refused_foreign, r.weights_refused_malformed)),
         acknowledged: report.is_some_and(|r| r.acknowledged),
         missing,
     }

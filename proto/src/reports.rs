@@ -19,6 +19,10 @@ pub struct ActorReport {
     pub episodes: u64,
     pub weight_version: u64,
     pub weight_updates: u64,
+    /// Weight broadcasts refused: of another run or layout, and malformed (a length, a
+    /// non-finite weight, or a payload that does not fit the layout).
+    pub weights_refused_foreign: u64,
+    pub weights_refused_malformed: u64,
     /// Whether the replay server confirmed every chunk before the actor exited.
     pub acknowledged: bool,
 }

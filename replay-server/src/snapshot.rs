@@ -21,7 +21,7 @@ use crate::intake::Store;
 use anyhow::{bail, Context, Result};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use shmrl_proto::crc32c::crc32c;
+use shmrl_proto::crc32c::{crc32c, Crc32c};
 use shmrl_proto::wire::ActorCounts;
 use std::io::Write;
 use std::path::Path;
@@ -138,6 +138,26 @@ impl From<LifeCounts> for ActorCounts {
     }
 }
 
+/// A writer that checksums and counts what passes through it.
+struct CrcWriter<W> {
+    inner: W,
+    crc: Crc32c,
+    bytes: u64,
+}
+
+impl<W: Write> Write for CrcWriter<W> {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(data)?;
+        self.crc.update(&data[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
 /// What one write cost: the file's size and how long encoding and writing took.
 #[derive(Debug, Clone, Copy)]
 pub struct Written {
@@ -202,14 +222,18 @@ impl Snapshot {
             .collect();
     }
 
-    /// The header for `payload` (see the module's doc).
-    fn header(payload: &[u8]) -> Vec<u8> {
+    /// The header of a payload of `length` bytes whose CRC-32C is `crc`.
+    fn header_for(length: u64, crc: u32) -> Vec<u8> {
         let mut header = Vec::with_capacity(HEADER_LEN);
         header.extend_from_slice(MAGIC);
         header.extend_from_slice(&VERSION.to_le_bytes());
-        header.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        header.extend_from_slice(&crc32c(payload).to_le_bytes());
+        header.extend_from_slice(&length.to_le_bytes());
+        header.extend_from_slice(&crc.to_le_bytes());
         header
+    }
+
+    fn header(payload: &[u8]) -> Vec<u8> {
+        Snapshot::header_for(payload.len() as u64, crc32c(payload))
     }
 
     /// The whole file's bytes, header and payload.
@@ -219,30 +243,41 @@ impl Snapshot {
         Ok([Snapshot::header(&payload), payload].concat())
     }
 
-    /// Writes the snapshot atomically (see the module's doc).
+    /// Writes the snapshot atomically (see the module's doc). The payload is encoded straight
+    /// into the file through a CRC-32C on the way, then the header is written over its
+    /// placeholder: no second copy of the buffer is ever allocated (one was retained by the
+    /// allocator after every write, +18 % of the server's memory in a 30-minute soak).
     pub fn write(&self, path: &Path) -> Result<Written> {
+        use std::io::{Seek, SeekFrom};
         let started = std::time::Instant::now();
-        let payload = bincode::serde::encode_to_vec(self, bincode::config::standard())
-            .context("encoding the replay snapshot")?;
-        let header = Snapshot::header(&payload);
         let dir = path.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let tmp = path.with_extension("bin.tmp");
-        {
-            let mut file = std::fs::File::create(&tmp)
-                .with_context(|| format!("creating {}", tmp.display()))?;
-            file.write_all(&header)
-                .and_then(|()| file.write_all(&payload))
-                .and_then(|()| file.sync_all())
-                .with_context(|| format!("writing {}", tmp.display()))?;
-        }
+        let write = || -> std::io::Result<u64> {
+            let file = std::fs::File::create(&tmp)?;
+            let mut out = CrcWriter {
+                inner: std::io::BufWriter::with_capacity(1 << 20, file),
+                crc: Crc32c::default(),
+                bytes: 0,
+            };
+            out.inner.write_all(&[0u8; HEADER_LEN])?;
+            bincode::serde::encode_into_std_write(self, &mut out, bincode::config::standard())
+                .map_err(std::io::Error::other)?;
+            let (length, crc) = (out.bytes, out.crc.finish());
+            let mut file = out.inner.into_inner().map_err(|e| e.into_error())?;
+            file.seek(SeekFrom::Start(0))?;
+            file.write_all(&Snapshot::header_for(length, crc))?;
+            file.sync_all()?;
+            Ok(HEADER_LEN as u64 + length)
+        };
+        let bytes = write().with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, path)
             .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
         if let Ok(folder) = std::fs::File::open(dir) {
             let _ = folder.sync_all();
         }
         Ok(Written {
-            bytes: (HEADER_LEN + payload.len()) as u64,
+            bytes,
             seconds: started.elapsed().as_secs_f64(),
         })
     }
@@ -397,6 +432,7 @@ mod tests {
         assert!(!path.with_extension("bin.tmp").exists());
         let back = Snapshot::read(&path).unwrap();
         assert_eq!(back, snapshot);
+        assert_eq!(std::fs::read(&path).unwrap(), snapshot.encode().unwrap());
         let SamplerState::Prioritized { rng, .. } = back.sampler else {
             panic!("prioritized")
         };

@@ -173,15 +173,9 @@ pub(crate) mod tests {
         ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8)
     }
 
+    /// The CRC itself is checked against its published vectors in `shmrl_proto::crc32c`.
     #[test]
-    fn tensorboard_crc32c_matches_the_castagnoli_check_value() {
-        assert_eq!(crc32c(b"123456789"), 0xE306_9283);
-        assert_eq!(crc32c(b""), 0);
-        // RFC 3720 (iSCSI) B.4: 32 bytes of zeros, of 0xFF, and an ascending sequence.
-        assert_eq!(crc32c(&[0u8; 32]), 0x8A91_36AA);
-        assert_eq!(crc32c(&[0xFFu8; 32]), 0x62A8_AB43);
-        let ascending: Vec<u8> = (0..32).collect();
-        assert_eq!(crc32c(&ascending), 0x46DD_794E);
+    fn tensorboard_masked_crc_is_the_rotated_crc_plus_the_constant() {
         let crc = crc32c(b"123456789");
         assert_eq!(masked_crc32c(b"123456789"), mask_as_specified(crc));
     }

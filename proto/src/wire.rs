@@ -258,7 +258,10 @@ pub struct EpisodeRecord {
     pub _pad: u32,
 }
 
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+/// The replay server's counts of one actor life (also what a replay snapshot keeps of it).
+#[derive(
+    Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 pub struct ActorCounts {
     pub chunks: u64,

@@ -2,11 +2,11 @@
 //! (proportional prioritized replay, Schaul et al. 2016, "Prioritized Experience Replay",
 //! arXiv:1511.05952).
 
-use crate::snapshot::{RngState, SamplerState};
 use crate::sum_tree::SumTree;
 use anyhow::{bail, Result};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use shmrl_proto::config::ReplayConfig;
 
 pub trait Sampler: Send {
@@ -41,6 +41,48 @@ pub trait Sampler: Send {
     }
     /// Continues from a snapshot's state; a state of the other kind is refused.
     fn restore(&mut self, state: &SamplerState) -> Result<()>;
+}
+
+/// A sampler's state beyond the rows, as a replay snapshot keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SamplerState {
+    Uniform {
+        rng: RngState,
+    },
+    Prioritized {
+        /// p^α of slots `0..len`.
+        leaves: Vec<f64>,
+        max_priority: f64,
+        max_leaf: f64,
+        batches_sampled: u64,
+        rng: RngState,
+    },
+}
+
+/// A ChaCha8 stream's position: restored, it draws exactly what it would have drawn next.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos: u128,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> RngState {
+        RngState {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos(),
+        }
+    }
+
+    pub fn rng(&self) -> ChaCha8Rng {
+        use rand::SeedableRng;
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
 }
 
 /// Builds the sampler `replay.sampler` names (the topology was validated: uniform or

@@ -207,14 +207,9 @@ impl Server {
             &snapshot.rows,
             &snapshot.generations,
         );
-        let lives: Vec<Vec<_>> = snapshot
-            .actors
-            .iter()
-            .map(|lives| lives.iter().map(|&c| c.into()).collect())
-            .collect();
         self.transitions
             .ingest
-            .restore(&lives, snapshot.refused_wrong_spec);
+            .restore(&snapshot.actors, snapshot.refused_wrong_spec);
         self.batches.batches_served = snapshot.batches_served;
         let restored = RestoredSnapshot {
             path: path.display().to_string(),

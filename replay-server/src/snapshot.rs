@@ -18,8 +18,8 @@
 
 use crate::ingest::Ingest;
 use crate::intake::Store;
+pub use crate::sampler::{RngState, SamplerState};
 use anyhow::{bail, Context, Result};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use shmrl_proto::crc32c::{crc32c, Crc32c};
 use shmrl_proto::wire::ActorCounts;
@@ -50,92 +50,7 @@ pub struct Snapshot {
     pub generations: Vec<u32>,
     pub sampler: SamplerState,
     /// Per actor index, each life heard from, in life order (the newest last).
-    pub actors: Vec<Vec<LifeCounts>>,
-}
-
-/// The sampler's state beyond the rows.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum SamplerState {
-    Uniform {
-        rng: RngState,
-    },
-    Prioritized {
-        /// p^α of slots `0..len`.
-        leaves: Vec<f64>,
-        max_priority: f64,
-        max_leaf: f64,
-        batches_sampled: u64,
-        rng: RngState,
-    },
-}
-
-/// A ChaCha8 stream's position: restored, it draws exactly what it would have drawn next.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RngState {
-    pub seed: [u8; 32],
-    pub stream: u64,
-    pub word_pos: u128,
-}
-
-impl RngState {
-    pub fn of(rng: &ChaCha8Rng) -> RngState {
-        RngState {
-            seed: rng.get_seed(),
-            stream: rng.get_stream(),
-            word_pos: rng.get_word_pos(),
-        }
-    }
-
-    pub fn rng(&self) -> ChaCha8Rng {
-        use rand::SeedableRng;
-        let mut rng = ChaCha8Rng::from_seed(self.seed);
-        rng.set_stream(self.stream);
-        rng.set_word_pos(self.word_pos);
-        rng
-    }
-}
-
-/// [`ActorCounts`] (a wire type) as the snapshot stores it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct LifeCounts {
-    pub life: u64,
-    pub chunks: u64,
-    pub transitions: u64,
-    pub refused_chunks: u64,
-    pub refused_transitions: u64,
-    pub gap_chunks: u64,
-    pub gap_rows: u64,
-    pub next_sequence: u64,
-}
-
-impl From<ActorCounts> for LifeCounts {
-    fn from(c: ActorCounts) -> LifeCounts {
-        LifeCounts {
-            life: c.life,
-            chunks: c.chunks,
-            transitions: c.transitions,
-            refused_chunks: c.refused_chunks,
-            refused_transitions: c.refused_transitions,
-            gap_chunks: c.gap_chunks,
-            gap_rows: c.gap_rows,
-            next_sequence: c.next_sequence,
-        }
-    }
-}
-
-impl From<LifeCounts> for ActorCounts {
-    fn from(c: LifeCounts) -> ActorCounts {
-        ActorCounts {
-            life: c.life,
-            chunks: c.chunks,
-            transitions: c.transitions,
-            refused_chunks: c.refused_chunks,
-            refused_transitions: c.refused_transitions,
-            gap_chunks: c.gap_chunks,
-            gap_rows: c.gap_rows,
-            next_sequence: c.next_sequence,
-        }
-    }
+    pub actors: Vec<Vec<ActorCounts>>,
 }
 
 /// A writer that checksums and counts what passes through it.
@@ -215,11 +130,7 @@ impl Snapshot {
         self.total_inserted = buffer.total_inserted();
         self.batches_served = batches_served;
         self.refused_wrong_spec = ingest.refused_wrong_spec;
-        self.actors = ingest
-            .all_lives()
-            .into_iter()
-            .map(|lives| lives.into_iter().map(Into::into).collect())
-            .collect();
+        self.actors = ingest.all_lives();
     }
 
     /// The header of a payload of `length` bytes whose CRC-32C is `crc`.
@@ -382,6 +293,7 @@ impl Snapshot {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     pub(crate) fn sample_snapshot() -> Snapshot {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -404,15 +316,11 @@ mod tests {
                 batches_sampled: 7,
                 rng: RngState::of(&rng),
             },
-            actors: vec![vec![LifeCounts {
-                life: 0,
+            actors: vec![vec![ActorCounts {
                 chunks: 1,
                 transitions: 2,
-                refused_chunks: 0,
-                refused_transitions: 0,
-                gap_chunks: 0,
-                gap_rows: 0,
                 next_sequence: 1,
+                ..ActorCounts::default()
             }]],
         }
     }

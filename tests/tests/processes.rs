@@ -729,14 +729,7 @@ fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches
     }
     std::thread::sleep(Duration::from_millis(300));
     let saved = u(&read_json(&checkpoints.join("last.json")), "updates");
-    let learner = children(launcher.id())
-        .into_iter()
-        .find(|pid| {
-            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-            let argv0 = cmdline.split(|&b| b == 0).next().unwrap_or_default();
-            argv0.ends_with(b"/learner")
-        })
-        .expect("the learner is the launcher's child");
+    let learner = child_named(launcher.id(), "learner");
     unsafe { libc::kill(learner as i32, libc::SIGKILL) };
     let out = launcher.wait_with_output().unwrap();
     assert!(

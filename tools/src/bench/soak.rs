@@ -170,9 +170,41 @@ pub(super) fn soak(a: SoakArgs, shmrl_exe: &Path) -> Result<()> {
         &std::fs::read_to_string(runs.join(&run_id).join("summary.json"))
             .context("the soak run left no summary.json")?,
     )?;
+    let watched = Watched {
+        wall,
+        rss,
+        longest_stall,
+        stall_at,
+    };
+    report(&a, &stamp, &run_id, &watched, &summary)
+}
+
+/// What the soak saw from outside the run.
+struct Watched {
+    wall: f64,
+    rss: BTreeMap<String, Vec<(f64, u64)>>,
+    longest_stall: f64,
+    stall_at: f64,
+}
+
+/// The growth per process after the warm-up, the goals, and the JSON and markdown reports.
+fn report(
+    a: &SoakArgs,
+    stamp: &str,
+    run_id: &str,
+    watched: &Watched,
+    summary: &Value,
+) -> Result<()> {
+    let Watched {
+        wall,
+        rss,
+        longest_stall,
+        stall_at,
+    } = watched;
+    let (wall, longest_stall, stall_at) = (*wall, *longest_stall, *stall_at);
     let warm_up = (wall / 5.0).max(60.0);
     let mut growth = BTreeMap::new();
-    for (role, samples) in &rss {
+    for (role, samples) in rss {
         let after: Vec<&(f64, u64)> = samples.iter().filter(|(t, _)| *t >= warm_up).collect();
         if let (Some(first), Some(last)) = (after.first(), after.last()) {
             let pct = 100.0 * (last.1 as f64 - first.1 as f64) / first.1 as f64;

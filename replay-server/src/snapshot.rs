@@ -143,11 +143,13 @@ impl Snapshot {
         header
     }
 
+    #[cfg(test)]
     fn header(payload: &[u8]) -> Vec<u8> {
         Snapshot::header_for(payload.len() as u64, crc32c(payload))
     }
 
-    /// The whole file's bytes, header and payload.
+    /// The whole file's bytes, header and payload, in memory (what `write` streams to disk).
+    #[cfg(test)]
     pub fn encode(&self) -> Result<Vec<u8>> {
         let payload = bincode::serde::encode_to_vec(self, bincode::config::standard())
             .context("encoding the replay snapshot")?;

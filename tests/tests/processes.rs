@@ -729,15 +729,7 @@ fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches
     }
     std::thread::sleep(Duration::from_millis(300));
     let saved = u(&read_json(&checkpoints.join("last.json")), "updates");
-    let learner = child_named(launcher.id(), "learner");
-    unsafe { libc::kill(learner as i32, libc::SIGKILL) };
-    let out = launcher.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary = read_json(&run_dir.join("summary.json"));
+    let summary = kill_and_finish(launcher, "learner", &run_dir);
     assert_eq!(
         summary["stop_reason"], "learner_updates 3000 reached",
         "{summary}"
@@ -785,6 +777,24 @@ fn child_named(launcher: u32, name: &str) -> u32 {
         .unwrap_or_else(|| panic!("{name} is a child of the launcher"))
 }
 
+/// Kills the launcher's child `name` with SIGKILL, waits for the run to end successfully, and
+/// returns its summary.
+fn kill_and_finish(
+    launcher: std::process::Child,
+    name: &str,
+    run_dir: &std::path::Path,
+) -> serde_json::Value {
+    let child = child_named(launcher.id(), name);
+    unsafe { libc::kill(child as i32, libc::SIGKILL) };
+    let out = launcher.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    read_json(&run_dir.join("summary.json"))
+}
+
 #[test]
 fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_or_counted_lost() {
     let _shm = shared_memory_shared();
@@ -806,15 +816,7 @@ fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_o
         std::thread::sleep(Duration::from_millis(50));
     }
     std::thread::sleep(Duration::from_millis(700));
-    let replay = child_named(launcher.id(), "replay-server");
-    unsafe { libc::kill(replay as i32, libc::SIGKILL) };
-    let out = launcher.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary = read_json(&run_dir.join("summary.json"));
+    let summary = kill_and_finish(launcher, "replay-server", &run_dir);
     assert_eq!(
         summary["stop_reason"], "env_steps 6000 reached",
         "{summary}"

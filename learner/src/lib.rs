@@ -2,6 +2,7 @@
 //! learner process.
 
 pub mod algorithms;
+pub mod allocator;
 pub mod batch;
 pub mod batch_stream;
 pub mod checkpoint;

@@ -1,5 +1,6 @@
 use anyhow::{Context, Result};
 use clap::Parser;
+use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::run::{run, LearnerArgs};
 use shmrl_proto::process::{init_logging, ProcessArgs};
 
@@ -15,6 +16,7 @@ struct Cli {
 }
 
 fn main() -> Result<()> {
+    allocator::apply(MallocPolicy::Keep);
     init_logging();
     let cli = Cli::parse();
     let topology = cli.process.load_topology()?;

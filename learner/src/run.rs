@@ -185,6 +185,12 @@ impl Learner {
         };
         let resumed_env_steps = resumed.as_ref().and_then(|m| m["env_steps"].as_u64());
         let resumed_updates = algorithm.updates();
+        if resumed.is_some() {
+            // The noise streams (TD3's target smoothing) go on from a seed of the checkpoint's
+            // update count: a life resumed from the same checkpoint draws the same noise, and
+            // none replays the first life's draws from the start.
+            tch::manual_seed(resumed_noise_seed(topo.run.seed, resumed_updates));
+        }
         let mut checkpointer = Checkpointer::create(&checkpoints, run_metadata)?;
         if args.life > 0 {
             checkpointer.resume()?;
@@ -486,6 +492,12 @@ impl Learner {
     }
 }
 
+/// The libtorch seed of a learner resumed at `updates`: its own stream per checkpoint, never
+/// the first life's (`derive_seed(seed, "learner", 0)`).
+fn resumed_noise_seed(run_seed: u64, updates: u64) -> i64 {
+    shmrl_proto::spec::derive_seed(run_seed, "learner-resumed", updates) as i64
+}
+
 /// A restarted learner's starting point: `checkpoints/last` with its optimiser state, when the
 /// life before saved one (None: it died before its first checkpoint, and training starts over
 /// on the data the replay server kept).
@@ -597,4 +609,20 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
     };
     shmrl_proto::reports::write(&args.run_dir.join("learner.json"), &report)?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_resumed_learner_draws_its_own_noise_per_checkpoint() {
+        let first_life = shmrl_proto::spec::derive_seed(1, "learner", 0) as i64;
+        let a = resumed_noise_seed(1, 10_000);
+        assert_eq!(a, resumed_noise_seed(1, 10_000));
+        assert_ne!(a, resumed_noise_seed(1, 20_000));
+        assert_ne!(a, resumed_noise_seed(2, 10_000));
+        assert_ne!(a, first_life);
+        assert_ne!(resumed_noise_seed(1, 0), first_life);
+    }
 }

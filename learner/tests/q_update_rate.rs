@@ -5,34 +5,42 @@
 //! thread got, which is what an idle core would give when the machine is shared.
 
 use shmrl_learner::algorithms::build;
+use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::batch::Batch;
 use shmrl_proto::config::AlgorithmConfig;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
 const OBS: i64 = 105;
-const BATCH: i64 = 64;
+/// The batch size: 64 (rl-agents' and the shipped experiments'), or `Q_UPDATE_BATCH`.
+fn batch_size() -> i64 {
+    std::env::var("Q_UPDATE_BATCH")
+        .ok()
+        .and_then(|b| b.parse().ok())
+        .unwrap_or(64)
+}
 
 /// A batch of intersection-like rows: features in [−1, 1], presence 0 or 1 per vehicle.
 fn batch() -> Batch {
+    let batch = batch_size();
     let opts = (Kind::Float, Device::Cpu);
     let obs = |_| {
-        let x = Tensor::rand([BATCH, 15, 7], opts) * 2.0 - 1.0;
-        let present = Tensor::rand([BATCH, 15], opts).lt(0.6).to_kind(Kind::Float);
+        let x = Tensor::rand([batch, 15, 7], opts) * 2.0 - 1.0;
+        let present = Tensor::rand([batch, 15], opts).lt(0.6).to_kind(Kind::Float);
         x.select(2, 0).copy_(&present);
-        x.view([BATCH, OBS])
+        x.view([batch, OBS])
     };
     let parts = [
         obs(0),
-        Tensor::randint(3, [BATCH, 1], opts),
-        Tensor::randn([BATCH, 1], opts),
+        Tensor::randint(3, [batch, 1], opts),
+        Tensor::randn([batch, 1], opts),
         obs(1),
-        Tensor::zeros([BATCH, 2], opts),
-        Tensor::full([BATCH, 1], 0.99, opts), // discount γ^1
+        Tensor::zeros([batch, 2], opts),
+        Tensor::full([batch, 1], 0.99, opts), // discount γ^1
     ];
     let mut flat: Vec<f32> = Vec::try_from(Tensor::cat(&parts, 1).flatten(0, -1)).unwrap();
-    flat.extend(std::iter::repeat_n(1.0, BATCH as usize));
-    Batch::from_flat(&flat, BATCH as usize, OBS as usize, 1, Device::Cpu)
+    flat.extend(std::iter::repeat_n(1.0, batch as usize));
+    Batch::from_flat(&flat, batch as usize, OBS as usize, 1, Device::Cpu)
 }
 
 /// Seconds this thread has run on a CPU (the first field of `/proc/thread-self/schedstat`, in
@@ -52,9 +60,17 @@ fn q_update_rate_at_batch_64() {
         .ok()
         .and_then(|t| t.parse().ok())
         .unwrap_or(1);
+    // The learner's malloc setting, or glibc's with `Q_UPDATE_MALLOC=default`.
+    let malloc: MallocPolicy = std::env::var("Q_UPDATE_MALLOC")
+        .unwrap_or_else(|_| "keep".into())
+        .parse()
+        .unwrap();
+    allocator::apply(malloc);
+    eprintln!("malloc: {malloc:?}");
     tch::set_num_threads(threads);
     eprintln!("libtorch intra-op threads: {threads}");
     let b = batch();
+    eprintln!("batch size: {}", batch_size());
     for (label, text) in [
         (
             "mlp 1024-512",
@@ -65,12 +81,21 @@ fn q_update_rate_at_batch_64() {
             "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]",
         ),
     ] {
+        // `Q_UPDATE_ONLY=ego` measures only the networks whose label contains it (for a profiler).
+        if let Ok(only) = std::env::var("Q_UPDATE_ONLY") {
+            if !label.contains(only.as_str()) {
+                continue;
+            }
+        }
         let config: AlgorithmConfig = toml::from_str(text).unwrap();
         let mut algorithm = build(&config, OBS as usize, 3, Device::Cpu, 1);
         for _ in 0..10 {
             algorithm.update(&b);
         }
-        let n = 200;
+        let n: usize = std::env::var("Q_UPDATE_COUNT")
+            .ok()
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(200);
         let (start, cpu_start) = (Instant::now(), cpu_seconds());
         for _ in 0..n {
             algorithm.update(&b);

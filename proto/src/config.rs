@@ -396,6 +396,10 @@ section! {
         pub max_grad_norm: f64 = 10.0,
         /// ε-greedy exploration on the actors (evaluation is greedy).
         pub epsilon: EpsilonConfig = EpsilonConfig::default(),
+        /// > 0: evaluation, checkpoints and the final policy judge a Polyak average of the
+        /// online Q-network, Q̄ ← (1 − τ̄)·Q̄ + τ̄·Q after every update (weight averaging,
+        /// Nikishin et al. 2018), while the actors explore with the online net. 0 = off.
+        pub q_average_tau: f64 = 0.0,
     }
 }
 
@@ -945,6 +949,13 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
     }
     check_learning_rate("algorithm.lr", c.lr)?;
     check_discount_and_tau(c.gamma, c.tau)?;
+    if !(0.0..=1.0).contains(&c.q_average_tau) {
+        return Err(invalid(
+            "algorithm.q_average_tau",
+            c.q_average_tau,
+            "a rate in [0, 1] (0 = no averaged Q-network)",
+        ));
+    }
     if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
         return Err(invalid(
             "algorithm.huber_delta",
@@ -1353,6 +1364,11 @@ mod tests {
             (
                 "algorithm.epsilon={ schedule = \"apex\", alpha = -7.0 }",
                 "field `algorithm.epsilon.alpha`: value -7, expected a finite α ≥ 0",
+            ),
+            (
+                "algorithm.q_average_tau=1.5",
+                "field `algorithm.q_average_tau`: value 1.5, expected a rate in [0, 1] (0 = no \
+                 averaged Q-network)",
             ),
             (
                 "algorithm.huber_delta=0.0",

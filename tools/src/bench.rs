@@ -1327,11 +1327,16 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         // run disturbed by a neighbour on the shared cores decides nothing.
         let mut rust_runs = Vec::new();
         let mut torch_runs = Vec::new();
+        let mut glibc_malloc_runs = Vec::new();
         let mut torch_error = None;
         for rep in 0..ctx.repeats {
             let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
             rust_cmd.args(&args);
             rust_runs.push(procs.run_json(&format!("tch-{stage}-{rep}"), rust_cmd, timeout)?);
+            let mut glibc_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
+            glibc_cmd.args(&args).args(["--malloc", "default"]);
+            let name = format!("tch-glibc-malloc-{stage}-{rep}");
+            glibc_malloc_runs.push(procs.run_json(&name, glibc_cmd, timeout)?);
             if torch_error.is_none() {
                 let mut torch_cmd = python_cmd(&ctx.torch_python, &script);
                 torch_cmd.args(&args);
@@ -1369,6 +1374,14 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             all(&torch_runs)?
         ));
         let figure = num(&rust, "updates_per_s")?;
+        if let Some(glibc) = median_run(&glibc_malloc_runs)? {
+            let glibc = num(&glibc, "updates_per_s")?;
+            report.note(format!(
+                "{stage}: tch with glibc's malloc defaults (`bench_updates --malloc default`) [{}], median {glibc:.1} updates/s: the learner's `keep` setting buys {}",
+                all(&glibc_malloc_runs)?,
+                fmt_ratio(figure / glibc)
+            ));
+        }
         let label = format!("PyTorch (torch_updates.py, same update, 1 thread), obs {obs}, act {act}, [{hidden}], batch 256");
         let (baseline_figure, baseline) = match &torch {
             Ok(v) => (

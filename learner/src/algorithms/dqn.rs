@@ -95,8 +95,10 @@ impl Algorithm for Dqn {
         let (loss, td) = self.nets.td_loss(&q, &y, &batch.weights);
         let grad_norm = self.nets.step(&loss);
 
-        // 3. Update the target net (hard sync every N updates, or Polyak).
+        // 3. Update the target net (hard sync every N updates, or Polyak), and the averaged
+        //    net evaluation judges when there is one.
         self.nets.update_target(self.updates);
+        self.nets.update_average();
 
         // 4. Metrics and |TD| per row for prioritized replay.
         self.nets.report(&loss, &q, &td, grad_norm)
@@ -114,6 +116,10 @@ impl Algorithm for Dqn {
         self.nets.policy_flat()
     }
 
+    fn evaluated_policy_flat(&self) -> Vec<f32> {
+        self.nets.evaluated_policy_flat()
+    }
+
     fn policy_layer_sizes(&self) -> Vec<usize> {
         self.nets.layer_sizes()
     }
@@ -123,7 +129,7 @@ impl Algorithm for Dqn {
     }
 
     fn policy_prefix(&self) -> &'static str {
-        "q"
+        self.nets.policy_prefix()
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
@@ -244,6 +250,49 @@ mod tests {
         assert_eq!(dqn.updates(), 1);
         assert_eq!(dqn.act(&b.obs).size(), [2, 1]);
         assert_eq!(dqn.policy_layer_sizes(), [3, 8, 4]);
+    }
+
+    #[test]
+    fn the_evaluated_net_is_the_polyak_average_of_the_online_net() {
+        let layout = QNetworkLayout {
+            hidden: vec![4],
+            ..linear(3, 2)
+        };
+        let b = batch(
+            &[
+                (&[0.1, 0.2, 0.3], &[1.0], 1.0, &[0.0, 0.1, 0.2], 0.0, 0.0),
+                (&[-0.1, 0.5, 0.0], &[0.0], -1.0, &[0.3, 0.1, 0.2], 1.0, 0.0),
+            ],
+            0.99,
+        );
+        let plain = Dqn::new(
+            &q_config("name = \"dqn\""),
+            &layout,
+            Target::Max,
+            Device::Cpu,
+        );
+        assert_eq!(plain.policy_prefix(), "q");
+        assert_eq!(plain.var_stores().len(), 2);
+
+        let c = q_config("name = \"dqn\"\nq_average_tau = 0.25");
+        let mut dqn = Dqn::new(&c, &layout, Target::Max, Device::Cpu);
+        assert_eq!(dqn.policy_prefix(), "q_average");
+        let names: Vec<&str> = dqn.var_stores().iter().map(|(n, _)| *n).collect();
+        assert_eq!(names, ["q", "q_target", "q_average"]);
+        let mut average = dqn.evaluated_policy_flat();
+        assert_eq!(average, dqn.policy_flat(), "Q̄ starts as a copy of Q");
+        for _ in 0..3 {
+            dqn.update(&b);
+            let online = dqn.policy_flat();
+            for (a, q) in average.iter_mut().zip(&online) {
+                *a = 0.75 * *a + 0.25 * q;
+            }
+            let got = dqn.evaluated_policy_flat();
+            assert_ne!(got, online, "Q̄ lags the online net");
+            for (g, want) in got.iter().zip(&average) {
+                assert!((g - want).abs() < 1e-6, "{g} vs {want}");
+            }
+        }
     }
 
     #[test]

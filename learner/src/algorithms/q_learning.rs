@@ -314,6 +314,16 @@ pub fn export_flat(vs: &nn::VarStore, layout: &QNetworkLayout) -> Vec<f32> {
     out
 }
 
+/// Name prefix of the averaged Q-network's tensors in a checkpoint.
+pub const Q_AVERAGE_PREFIX: &str = "q_average";
+
+/// Q̄, a Polyak average of the online net that evaluation judges (`q_average_tau` > 0).
+pub struct AveragedQ {
+    pub vs: nn::VarStore,
+    net: QNetwork,
+    tau: f64,
+}
+
 /// The online Q-network, its target copy, the Adam optimiser and the settings every DQN-family
 /// update uses.
 pub struct QNets {
@@ -321,6 +331,7 @@ pub struct QNets {
     pub online: QNetwork,
     pub target_vs: nn::VarStore,
     pub target: QNetwork,
+    pub average: Option<AveragedQ>,
     opt: Adam,
     loss: QLoss,
     huber_delta: f64,
@@ -346,12 +357,24 @@ impl QNets {
         assert_eq!(built, described, "Q-network variables vs its layout");
         hard_update(&mut target_vs, &online_vs);
         target_vs.freeze();
+        let average = (config.q_average_tau > 0.0).then(|| {
+            let mut vs = nn::VarStore::new(device);
+            let net = QNetwork::new(vs.root(), layout);
+            hard_update(&mut vs, &online_vs);
+            vs.freeze();
+            AveragedQ {
+                vs,
+                net,
+                tau: config.q_average_tau,
+            }
+        });
         let opt = Adam::new(&online_vs, config.lr, "Q-network");
         QNets {
             online_vs,
             online,
             target_vs,
             target,
+            average,
             opt,
             loss: config.loss,
             huber_delta: config.huber_delta,
@@ -405,6 +428,13 @@ impl QNets {
         }
     }
 
+    /// Q̄ ← (1 − τ̄)·Q̄ + τ̄·Q, after every update (nothing when averaging is off).
+    pub fn update_average(&mut self) {
+        if let Some(average) = &mut self.average {
+            polyak_update(&mut average.vs, &self.online_vs, average.tau);
+        }
+    }
+
     /// Q(s, ·) of the online net with running statistics, `[B, actions]`, without grad.
     pub fn q_values(&self, obs: &Tensor) -> Tensor {
         tch::no_grad(|| self.online.forward_t(&obs.to_device(self.device), false))
@@ -417,6 +447,22 @@ impl QNets {
 
     pub fn policy_flat(&self) -> Vec<f32> {
         export_flat(&self.online_vs, self.online.layout())
+    }
+
+    /// Q̄'s flat weights when averaging, else the online net's.
+    pub fn evaluated_policy_flat(&self) -> Vec<f32> {
+        match &self.average {
+            Some(average) => export_flat(&average.vs, average.net.layout()),
+            None => self.policy_flat(),
+        }
+    }
+
+    /// The checkpoint prefix of the evaluated net: "q_average" or "q".
+    pub fn policy_prefix(&self) -> &'static str {
+        match self.average {
+            Some(_) => Q_AVERAGE_PREFIX,
+            None => "q",
+        }
     }
 
     /// `[obs_dim, hidden..., actions]`: a summary; the layout is the full description.
@@ -453,14 +499,22 @@ impl QNets {
     }
 
     pub fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        vec![("q", &self.online_vs), ("q_target", &self.target_vs)]
+        let mut stores = vec![("q", &self.online_vs), ("q_target", &self.target_vs)];
+        if let Some(average) = &self.average {
+            stores.push((Q_AVERAGE_PREFIX, &average.vs));
+        }
+        stores
     }
 
     pub fn var_stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        vec![
+        let mut stores = vec![
             ("q", &mut self.online_vs),
             ("q_target", &mut self.target_vs),
-        ]
+        ];
+        if let Some(average) = &mut self.average {
+            stores.push((Q_AVERAGE_PREFIX, &mut average.vs));
+        }
+        stores
     }
 
     pub fn optimizers(&self) -> Vec<(&'static str, &Adam)> {

@@ -10,6 +10,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use rand::{Rng, SeedableRng};
 use shmrl_learner::algorithms;
+use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::batch::Batch;
 use shmrl_proto::config::AlgorithmConfig;
 use shmrl_proto::wire::{RowLayout, Transition};
@@ -45,30 +46,25 @@ struct Cli {
     threads: i32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// "keep" (the learner's setting: freed memory stays for reuse) or "default" (glibc's).
+    #[arg(long, default_value = "keep")]
+    malloc: MallocPolicy,
 }
 
 /// CPU time of this process, in seconds.
 fn process_cpu_seconds() -> f64 {
-    let mut ts = Timespec::default();
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes one timespec into the pointer it is given.
-    unsafe { clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
-
-// The learner crate does not depend on libc; the one call needed is declared here.
-#[repr(C)]
-#[derive(Default)]
-struct Timespec {
-    tv_sec: i64,
-    tv_nsec: i64,
-}
-const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
-extern "C" {
-    fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
+    allocator::apply(cli.malloc);
     if cli.batch == 0 || cli.batches == 0 || cli.obs == 0 || cli.act == 0 {
         bail!("--batch, --batches, --obs and --act must be ≥ 1");
     }
@@ -150,6 +146,7 @@ fn main() -> Result<()> {
         "hidden": hidden,
         "batch": cli.batch,
         "threads": tch::get_num_threads(),
+        "malloc": format!("{:?}", cli.malloc).to_lowercase(),
         "updates": updates,
         "seconds": wall,
         "cpu_seconds": cpu,

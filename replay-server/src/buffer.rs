@@ -3,6 +3,9 @@
 use shmrl_proto::wire::{write_sampled_slots, SampledSlot};
 use std::mem::MaybeUninit;
 
+/// How far a restored buffer's generations move on (see [`RingBuffer::move_generations_on`]).
+pub const RESTORED_GENERATION_STEP: u32 = 1 << 24;
+
 #[derive(Debug)]
 pub struct RingBuffer {
     row_len: usize,
@@ -109,6 +112,18 @@ impl RingBuffer {
         self.len = len;
         self.next = next;
         self.total_inserted = total_inserted;
+    }
+
+    /// Moves every slot's generation [`RESTORED_GENERATION_STEP`] on, after a restore.
+    ///
+    /// Batches the server drew after its snapshot and before it died named slots with
+    /// generations that the restored slots reach again as they are rewritten: a priority for
+    /// such a batch, still in flight when the new life starts, would land on another row.
+    /// Moved this far, those generations match nothing until a slot is rewritten 2^24 times.
+    pub fn move_generations_on(&mut self) {
+        for g in &mut self.generations {
+            *g = g.wrapping_add(RESTORED_GENERATION_STEP);
+        }
     }
 
     pub fn row(&self, slot: usize) -> &[f32] {
@@ -230,5 +245,33 @@ mod tests {
         }
         c.insert_rows(&[5., 5.], |slot| assert_eq!(slot, 1));
         assert_eq!((c.row(1), c.generation(1)), (&[5.0, 5.0][..], 2));
+    }
+
+    #[test]
+    fn a_batch_drawn_after_the_snapshot_names_no_row_of_the_restored_buffer() {
+        let mut b = RingBuffer::new(2, 1);
+        b.insert_rows(&[1., 2.], |_| {});
+        let (mut rows, mut generations) = (Vec::new(), Vec::new());
+        let (len, next) = b.copy_held_into(&mut rows, &mut generations);
+        // After the snapshot: slot 0 rewritten, drawn (slot 0, generation 2), then the crash.
+        b.insert_rows(&[3.], |_| {});
+        let drawn = (0, b.generation(0));
+        assert_eq!(drawn, (0, 2));
+        let mut restored = RingBuffer::new(2, 1);
+        restored.restore(len, next, 2, &rows, &generations);
+        restored.move_generations_on();
+        // The new life rewrites slot 0 with another row: the late priority must not match it.
+        restored.insert_rows(&[4.], |slot| assert_eq!(slot, 0));
+        assert_eq!(restored.row(0), &[4.0]);
+        assert_ne!(restored.generation(0), drawn.1);
+        assert_eq!(
+            restored.generation(0),
+            2u32.wrapping_add(RESTORED_GENERATION_STEP)
+        );
+        // Without the move the two would be equal: the case this guards against.
+        let mut unmoved = RingBuffer::new(2, 1);
+        unmoved.restore(len, next, 2, &rows, &generations);
+        unmoved.insert_rows(&[4.], |_| {});
+        assert_eq!(unmoved.generation(0), drawn.1);
     }
 }

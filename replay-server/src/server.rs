@@ -207,6 +207,7 @@ impl Server {
             &snapshot.rows,
             &snapshot.generations,
         );
+        self.store.buffer.move_generations_on();
         self.transitions
             .ingest
             .restore(&snapshot.actors, snapshot.refused_wrong_spec);

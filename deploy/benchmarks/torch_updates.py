@@ -169,12 +169,12 @@ def random_batches(n, batch, obs_dim, act_dim, gen):
     for _ in range(n):
         out.append(
             {
-                "obs": torch.randn(batch, obs_dim, generator=gen),
-                "actions": torch.rand(batch, act_dim, generator=gen) * 2 - 1,
-                "rewards": torch.randn(batch, generator=gen),
-                "next_obs": torch.randn(batch, obs_dim, generator=gen),
-                "terminated": (torch.rand(batch, generator=gen) < 0.02).float(),
-                "weights": torch.ones(batch),
+                "obs": torch.randn(batch, obs_dim, generator=gen, device="cpu"),
+                "actions": torch.rand(batch, act_dim, generator=gen, device="cpu") * 2 - 1,
+                "rewards": torch.randn(batch, generator=gen, device="cpu"),
+                "next_obs": torch.randn(batch, obs_dim, generator=gen, device="cpu"),
+                "terminated": (torch.rand(batch, generator=gen, device="cpu") < 0.02).float(),
+                "weights": torch.ones(batch, device="cpu"),
             }
         )
     return out
@@ -192,16 +192,24 @@ def main():
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (deploy/gpu-check)")
     args = p.parse_args()
+    device = torch.device(args.device)
 
     torch.set_num_threads(args.threads)
     torch.set_num_interop_threads(1)
     torch.manual_seed(args.seed)
     hidden = [int(h) for h in args.hidden.split(",")]
     cls = Ddpg if args.algo == "ddpg" else Td3
-    algo = cls(args.obs, args.act, hidden, hidden, lr=1e-3, gamma=0.99, tau=0.005)
+    # Built under the device's context only: a default device set for the whole run would
+    # route every later op through a dispatch mode and slow the timed loop.
+    with device:
+        algo = cls(args.obs, args.act, hidden, hidden, lr=1e-3, gamma=0.99, tau=0.005)
     gen = torch.Generator().manual_seed(args.seed + 1)
     batches = random_batches(args.batches, args.batch, args.obs, args.act, gen)
+    # Made on the CPU from the CPU generator, so both devices train on the same numbers; each
+    # update's .tolist() and .item() read-backs synchronise a CUDA device, as the tch side's do.
+    batches = [{k: v.to(device) for k, v in b.items()} for b in batches]
 
     for i in range(args.warmup):
         algo.update(batches[i % len(batches)])
@@ -223,6 +231,7 @@ def main():
                 "hidden": hidden,
                 "batch": args.batch,
                 "threads": torch.get_num_threads(),
+                "device": args.device,
                 "updates": updates,
                 "seconds": wall,
                 "cpu_seconds": cpu,

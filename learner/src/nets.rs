@@ -1,13 +1,46 @@
 //! Network pieces shared by every algorithm: the MLP, the critic Q(s, a), target-network
-//! updates (hard copy and Polyak averaging) and the flat parameter export the actors read.
+//! updates (hard copy and Polyak averaging), the flat parameter export the actors read and the
+//! precision every Linear layer computes in ([`set_precision`], [`linear_forward`]).
 //!
 //! Variable naming is part of the checkpoint format (see [`crate::checkpoint`]): an [`Mlp`]
 //! built under a path `p` names its layers `p.l0`, `p.l1`, ... in order, each with a
 //! `weight` `[out, in]` and a `bias` `[out]`, exactly torch's `nn.Linear` layout.
 
-use shmrl_proto::config::CriticShape;
+use shmrl_proto::config::{CriticShape, Precision};
+use std::cell::Cell;
 use tch::nn::{self, Init, LinearConfig, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
+
+thread_local! {
+    /// Per thread, as torch's autocast state is: the learner sets it once on the thread that
+    /// runs its updates, and a test that asks for bf16 changes no other test's arithmetic.
+    static LINEAR_PRECISION: Cell<Precision> = const { Cell::new(Precision::Fp32) };
+}
+
+/// The precision of every Linear forward (and so its backward) on this thread from now on.
+pub fn set_precision(precision: Precision) {
+    LINEAR_PRECISION.with(|p| p.set(precision));
+}
+
+pub fn precision() -> Precision {
+    LINEAR_PRECISION.with(Cell::get)
+}
+
+/// `layer(x)` in this thread's [`precision`]. Under bf16 the input, weight and bias are cast
+/// for the product and the result is cast back to fp32, so the layers around it, the losses
+/// and the optimiser see fp32 as before, and the gradient reaching the fp32 weight is the bf16
+/// product's, cast up (autograd passes it through both casts).
+pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
+    match precision() {
+        Precision::Fp32 => layer.forward(x),
+        Precision::Bf16 => {
+            let bias = layer.bs.as_ref().map(|b| b.to_kind(Kind::BFloat16));
+            x.to_kind(Kind::BFloat16)
+                .linear(&layer.ws.to_kind(Kind::BFloat16), bias.as_ref())
+                .to_kind(Kind::Float)
+        }
+    }
+}
 
 /// A stack of `Linear` layers with ReLU between hidden layers and a Tanh or identity output.
 ///
@@ -94,10 +127,10 @@ impl Mlp {
     /// The last layer's output before the output activation (the pre-tanh action).
     pub fn forward_pre_activation(&self, x: &Tensor) -> Tensor {
         let last = self.layers.len() - 1;
-        let mut h = self.layers[0].forward(x);
+        let mut h = linear_forward(&self.layers[0], x);
         for (i, layer) in self.layers.iter().enumerate() {
             if i > 0 {
-                h = layer.forward(&h);
+                h = linear_forward(layer, &h);
             }
             if i < last {
                 if let Some(norm) = self.norms.get(i) {
@@ -449,6 +482,48 @@ mod tests {
         let y = mlp.forward(&Tensor::from_slice(&[2.0f32]).view([1, 1]));
         // relu(2.5) = 2.5, relu(-1.75) = 0 → 2·2.5 − 1 = 4.
         assert!((y.double_value(&[0, 0]) - 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bf16_linears_round_their_products_and_keep_fp32_weights_and_gradients() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[17, 256, 256, 6], true, None);
+        let x = Tensor::randn([64, 17], (Kind::Float, Device::Cpu));
+        let fp32 = mlp.forward(&x);
+        set_precision(Precision::Bf16);
+        let bf16 = mlp.forward(&x);
+        let other_thread = std::thread::spawn(precision).join().unwrap();
+        set_precision(Precision::Fp32);
+        assert_eq!(other_thread, Precision::Fp32, "the precision is per thread");
+        assert_eq!(bf16.kind(), Kind::Float, "the result is cast back");
+        let diff = (&bf16 - &fp32).abs().max().double_value(&[]);
+        // bf16 keeps 8 significant bits: products of 17- and 256-term sums move by ~1e-2.
+        assert!(
+            diff > 1e-5,
+            "bf16 changed nothing ({diff}): the cast was not applied"
+        );
+        assert!(diff < 5e-2, "bf16 moved the output by {diff}");
+        assert_eq!(
+            mlp.forward(&x),
+            fp32,
+            "back to fp32, the same output bit for bit"
+        );
+
+        set_precision(Precision::Bf16);
+        let loss = mlp.forward(&x).square().mean(Kind::Float);
+        loss.backward();
+        set_precision(Precision::Fp32);
+        for (name, var) in vs.variables() {
+            assert_eq!(var.kind(), Kind::Float, "{name}");
+            let grad = var.grad();
+            assert!(grad.defined(), "{name} has no gradient under bf16");
+            assert_eq!(grad.kind(), Kind::Float, "{name}'s gradient");
+            assert!(
+                grad.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                "{name}"
+            );
+        }
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::metrics::Metrics;
 use crate::priority_sink::PrioritySink;
 use crate::telemetry::{priorities_received, EvalSummary, Telemetry};
 use crate::variable_source::VariableSource;
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use shmrl_policy::eval::eval_seeds;
 use shmrl_policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
@@ -40,27 +40,6 @@ pub struct LearnerArgs {
     pub run_dir: PathBuf,
     /// 0, or the life of a learner restarted after a crash (it resumes from `checkpoints/last`).
     pub life: u32,
-}
-
-fn device(name: &str) -> Result<tch::Device> {
-    let device = match name {
-        "cpu" => tch::Device::Cpu,
-        "cuda" => tch::Device::Cuda(0),
-        other => tch::Device::Cuda(
-            other
-                .strip_prefix("cuda:")
-                .and_then(|n| n.parse().ok())
-                .ok_or_else(|| {
-                    anyhow!("learner.device {other:?}: expected \"cpu\", \"cuda\" or \"cuda:N\"")
-                })?,
-        ),
-    };
-    if let tch::Device::Cuda(n) = device {
-        if !tch::Cuda::is_available() || n >= tch::Cuda::device_count() as usize {
-            bail!("learner.device {name:?}: no such CUDA device on this machine");
-        }
-    }
-    Ok(device)
 }
 
 /// Sizes of the run's data and networks.
@@ -136,7 +115,9 @@ impl Learner {
         let cfg = &topo.learner;
         tch::set_num_threads(cfg.threads as i32);
         tch::set_num_interop_threads(1);
-        let device = device(&cfg.device)?;
+        // The updates run on this thread (`step`), so this is where the precision is set.
+        crate::nets::set_precision(cfg.precision);
+        let device = crate::device::resolve(&cfg.device)?;
         let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();

@@ -582,7 +582,20 @@ section! {
         /// (`run.learner_updates`, or the updates `run.env_steps` earn), so the last policy is the
         /// settled end of training rather than a snapshot of a still-moving one.
         pub lr_schedule: LrSchedule = LrSchedule::default(),
+        /// The arithmetic of every Linear layer's forward and backward: `fp32` (default) or
+        /// `bf16` (inputs, weights and biases cast to bfloat16 for the product, the result cast
+        /// back; the weights, their gradients and Adam's moments stay fp32, as under torch's
+        /// CPU autocast). Convolutions, attention products and losses stay fp32.
+        pub precision: Precision = Precision::default(),
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    Fp32,
+    Bf16,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -1126,6 +1139,27 @@ mod tests {
         );
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(err.contains("cosine") && err.contains("linear"), "{err}");
+    }
+
+    #[test]
+    fn precision_is_fp32_unless_bf16_is_asked_for() {
+        let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!(topology.learner.precision, Precision::Fp32);
+        let text = MINIMAL.replace(
+            "[algorithm]",
+            "[learner]\nprecision = \"bf16\"\n[algorithm]",
+        );
+        let topology = Topology::parse(&text, "test", &[]).unwrap();
+        assert_eq!(topology.learner.precision, Precision::Bf16);
+        let text = MINIMAL.replace(
+            "[algorithm]",
+            "[learner]\nprecision = \"fp16\"\n[algorithm]",
+        );
+        let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("learner.precision") && err.contains("fp16") && err.contains("bf16"),
+            "{err}"
+        );
     }
 
     #[test]

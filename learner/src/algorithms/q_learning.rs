@@ -10,7 +10,7 @@
 
 use super::{scalar, TargetUpdate};
 use crate::batch::Batch;
-use crate::nets::{hard_update, polyak_update, Adam};
+use crate::nets::{hard_update, linear_forward, polyak_update, Adam};
 use shmrl_proto::config::{QLearningConfig, QLoss};
 use shmrl_proto::layout::{
     EgoAttentionTorso, QNetworkLayout, BATCH_NORM_EPS, CONV_KERNEL, POOL_KERNEL,
@@ -88,14 +88,14 @@ impl EgoAttention {
         // Linear acts on the last dimension: the same embedding for every row.
         let mut e = x.shallow_clone();
         for layer in &self.embedding {
-            e = layer.forward(&e).relu();
+            e = linear_forward(layer, &e).relu();
         }
         let ego = e.select(1, 0); // [B, F]
-        let query = self.query.forward(&ego).view([-1, heads, 1, d]);
+        let query = linear_forward(&self.query, &ego).view([-1, heads, 1, d]);
         // [B, R, F] → [B, H, R, d]: head h owns features h·d .. (h+1)·d.
         let split = |t: Tensor| t.view([-1, rows, heads, d]).permute([0, 2, 1, 3]);
-        let key = split(self.key.forward(&e));
-        let value = split(self.value.forward(&e));
+        let key = split(linear_forward(&self.key, &e));
+        let value = split(linear_forward(&self.value, &e));
         let scores = query.matmul(&key.transpose(-2, -1)) / (d as f64).sqrt(); // [B, H, 1, R]
         let absent = x.select(2, t.presence_column as i64).lt(0.5);
         // The ego is always attended, so every softmax has a finite entry.
@@ -105,7 +105,7 @@ impl EgoAttention {
             .softmax(-1, Kind::Float)
             .matmul(&value)
             .reshape([-1, heads * d]); // heads concatenated in order
-        (self.output.forward(&mixed) + ego) * 0.5
+        (linear_forward(&self.output, &mixed) + ego) * 0.5
     }
 }
 
@@ -207,12 +207,12 @@ impl QNetwork {
             }
         };
         for layer in &self.hidden {
-            h = layer.forward(&h).relu();
+            h = linear_forward(layer, &h).relu();
         }
         match &self.head {
-            Head::Plain(out) => out.forward(&h),
+            Head::Plain(out) => linear_forward(out, &h),
             Head::Dueling { value, advantage } => {
-                dueling_aggregate(&value.forward(&h), &advantage.forward(&h))
+                dueling_aggregate(&linear_forward(value, &h), &linear_forward(advantage, &h))
             }
         }
     }

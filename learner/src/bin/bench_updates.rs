@@ -6,16 +6,16 @@
 //! intra-op thread for at least `--seconds`. One JSON object goes to stdout; the PyTorch side is
 //! deploy/benchmarks/torch_updates.py with the same arguments.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use rand::{Rng, SeedableRng};
 use shmrl_learner::algorithms;
 use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::batch::Batch;
-use shmrl_proto::config::AlgorithmConfig;
+use shmrl_learner::nets;
+use shmrl_proto::config::{AlgorithmConfig, Precision};
 use shmrl_proto::wire::{RowLayout, Transition};
 use std::time::Instant;
-use tch::Device;
 
 #[derive(Parser)]
 #[command(about = "Times DDPG / TD3 updates of the shmrl learner on random batches")]
@@ -49,6 +49,12 @@ struct Cli {
     /// "keep" (the learner's setting: freed memory stays for reuse) or "default" (glibc's).
     #[arg(long, default_value = "keep")]
     malloc: MallocPolicy,
+    /// "fp32" or "bf16" (`learner.precision`).
+    #[arg(long, default_value = "fp32")]
+    precision: String,
+    /// "cpu", "cuda" or "cuda:N" (`learner.device`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 /// CPU time of this process, in seconds.
@@ -89,9 +95,19 @@ fn main() -> Result<()> {
     let config: AlgorithmConfig =
         serde_json::from_value(config_json).context("building the algorithm config")?;
 
+    let precision: Precision =
+        serde_json::from_value(serde_json::json!(cli.precision)).map_err(|_| {
+            anyhow!(
+                "--precision {:?}: expected \"fp32\" or \"bf16\"",
+                cli.precision
+            )
+        })?;
+    let device = shmrl_learner::device::resolve(&cli.device)?;
+
     tch::set_num_threads(cli.threads);
     tch::set_num_interop_threads(1);
-    let mut algo = algorithms::build(&config, cli.obs, cli.act, Device::Cpu, cli.seed);
+    nets::set_precision(precision);
+    let mut algo = algorithms::build(&config, cli.obs, cli.act, device, cli.seed);
 
     // Random batches: obs/next_obs ~ U(−2, 2), actions ~ U(−1, 1), rewards ~ U(−1, 1),
     // terminated with probability 0.02, discount 0.99, IS weights 1.
@@ -118,13 +134,14 @@ fn main() -> Result<()> {
                 layout.push(&t, &mut flat);
             }
             flat.extend(std::iter::repeat_n(1.0f32, cli.batch));
-            Batch::from_flat(&flat, cli.batch, cli.obs, cli.act, Device::Cpu)
+            Batch::from_flat(&flat, cli.batch, cli.obs, cli.act, device)
         })
         .collect();
 
     for i in 0..cli.warmup {
         algo.update(&batches[i % batches.len()]);
     }
+    // CUDA runs asynchronously; every timed update reads its |TD| back, which synchronises.
     let mut updates = 0usize;
     let cpu0 = process_cpu_seconds();
     let t0 = Instant::now();
@@ -147,6 +164,8 @@ fn main() -> Result<()> {
         "batch": cli.batch,
         "threads": tch::get_num_threads(),
         "malloc": format!("{:?}", cli.malloc).to_lowercase(),
+        "precision": cli.precision,
+        "device": cli.device,
         "updates": updates,
         "seconds": wall,
         "cpu_seconds": cpu,

@@ -8,6 +8,7 @@
 
 use crate::adder::Adder;
 use crate::env_loop::{EnvLoop, EpisodeEnd, StepSink};
+use crate::lock_step::LockStep;
 use crate::pacer::Pacer;
 use crate::transition_publisher::TransitionPublisher;
 use crate::variable_client::VariableClient;
@@ -131,18 +132,6 @@ impl StepSink for Outbox {
     }
 }
 
-/// This actor's share of the run's env-step budget: the fleet stops stepping at the budget
-/// (overshooting by less than envs_per_actor) while the learner finishes its updates.
-fn step_budget(topo: &Topology, index: usize) -> u64 {
-    match topo.run.env_steps {
-        0 => u64::MAX,
-        total => {
-            let count = topo.actors.count as u64;
-            total / count + u64::from((index as u64) < total % count)
-        }
-    }
-}
-
 pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let topo = &args.topology;
     let index = args.index;
@@ -209,7 +198,11 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         });
     };
     pacer.set_fleet_inserted(stats.total_inserted);
-    let budget = step_budget(topo, index);
+    let budget = topo.actor_step_budget(index);
+    let mut lock_step = topo
+        .run
+        .deterministic
+        .then(|| LockStep::new(RateLimit::of(topo), index, life));
     let mut iteration = 0u64;
     loop {
         iteration += 1;
@@ -233,7 +226,15 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             }
             continue;
         }
-        if pacer.must_wait(outbox.publisher.published) {
+        if let Some(lock_step) = &mut lock_step {
+            // In lock-step the learner can never run ahead, and a chunk sent early for the
+            // pacer would cut rounds at times of the machine's choosing.
+            let chunks = outbox.publisher.published_chunks;
+            if !lock_step.await_round(&node, chunks, pacer.replay_stats(), &mut variables) {
+                break;
+            }
+            outbox.weight_version = variables.version;
+        } else if pacer.must_wait(outbox.publisher.published) {
             outbox.send_chunk()?;
             if !node.wait(Duration::from_micros(500)) {
                 break;

@@ -62,8 +62,10 @@ pub struct VariableClient {
     layout_hash: u64,
     logged: std::collections::HashSet<&'static str>,
     policy: Option<Box<dyn Policy>>,
-    /// The version of `policy` (0: none yet) and how many versions were taken.
+    /// The version of `policy` (0: none yet), the learner's update count it was sent at,
+    /// and how many versions were taken.
     pub version: u64,
+    pub learner_step: u64,
     pub updates: u64,
     /// Broadcasts refused: of another run or layout, and malformed.
     pub refused_foreign: u64,
@@ -85,6 +87,7 @@ impl VariableClient {
             logged: std::collections::HashSet::new(),
             policy: None,
             version: 0,
+            learner_step: 0,
             updates: 0,
             refused_foreign: 0,
             refused_malformed: 0,
@@ -113,6 +116,7 @@ impl VariableClient {
             Ok(policy) => {
                 self.policy = Some(policy);
                 self.version = header.version;
+                self.learner_step = header.learner_step;
                 self.updates += 1;
             }
             Err(WeightsRefusal::Stale) => {}

@@ -308,7 +308,13 @@ impl Learner {
             }
             self.log_rates(updates);
         }
-        if updates.is_multiple_of(broadcast_every) {
+        let broadcast_due = match self.topology.run.deterministic {
+            // Lock-step: the actors wait for exactly the weights of every update the rows
+            // drawn from earn, and no others appear in between.
+            true => updates == self.updates_earned(received.total_inserted + received.rows_lost),
+            false => updates.is_multiple_of(broadcast_every),
+        };
+        if broadcast_due {
             self.variables.broadcast(self.algorithm.as_ref())?;
         }
         if updates.is_multiple_of(eval_every) {
@@ -529,8 +535,14 @@ pub fn run(args: LearnerArgs) -> Result<LearnerReport> {
         }
         learner.collect_evaluations(false)?;
         learner.clock.bookkeeping += lap(&mut mark);
-        if !worked && !node.wait(Duration::from_micros(100)) {
-            break "interrupted".to_string();
+        if !worked {
+            if learner.topology.run.deterministic {
+                // An actor that subscribed after the last broadcast waits for it.
+                learner.variables.update_connections();
+            }
+            if !node.wait(Duration::from_micros(100)) {
+                break "interrupted".to_string();
+            }
         }
         learner.clock.waiting += lap(&mut mark);
     };

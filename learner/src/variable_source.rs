@@ -55,4 +55,11 @@ impl VariableSource {
             .map_err(|e| anyhow!("sending weights: {e:?}"))?;
         Ok(())
     }
+
+    /// Hands the last broadcast to actors that subscribed after it (iceoryx2 delivers a
+    /// service's history when the publisher looks at its connections).
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
+    }
 }

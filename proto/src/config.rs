@@ -97,6 +97,13 @@ pub struct RunConfig {
     /// Episodes of the final evaluation of the best checkpoint (seeds disjoint from training).
     #[serde(default = "RunConfig::default_final_eval_episodes")]
     pub final_eval_episodes: u32,
+    /// Lock-step rounds, so that one seed gives byte-identical checkpoints on the CPU: the
+    /// replay server inserts the r-th chunk of every actor together, in actor order, and
+    /// serves no batch beyond the updates those rows earn; each actor steps its next chunk
+    /// only with the weights of every update its last one earned (`shmrl run --deterministic`;
+    /// docs/design.md, "Deterministic mode").
+    #[serde(default)]
+    pub deterministic: bool,
 }
 
 impl RunConfig {
@@ -714,7 +721,47 @@ impl Topology {
                  (run.max_train_seconds is only a safety cap)",
             ));
         }
+        if run.deterministic {
+            // Priorities come back on their own channel, in their own time, and change what
+            // the next batch draws; a GPU sums in an order of its own.
+            if self.replay.prioritized() {
+                return Err(invalid(
+                    "replay.sampler",
+                    "\"prioritized\"",
+                    "\"uniform\" with run.deterministic (prioritized replay is not deterministic)",
+                ));
+            }
+            if self.learner.device != "cpu" {
+                return Err(invalid(
+                    "learner.device",
+                    format!("{:?}", self.learner.device),
+                    "\"cpu\" with run.deterministic",
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// This actor's share of the run's env-step budget (`u64::MAX` without one): the fleet
+    /// splits `run.env_steps` as evenly as it divides.
+    pub fn actor_step_budget(&self, index: usize) -> u64 {
+        match self.run.env_steps {
+            0 => u64::MAX,
+            total => {
+                let count = self.actors.count as u64;
+                total / count + u64::from((index as u64) < total % count)
+            }
+        }
+    }
+
+    /// The env steps (= rows) actor `index` takes in all: it steps its envs together, so it
+    /// ends on the first multiple of `envs_per_actor` at or past its budget.
+    pub fn actor_steps_taken(&self, index: usize) -> u64 {
+        let envs = self.actors.envs_per_actor as u64;
+        match self.actor_step_budget(index) {
+            u64::MAX => u64::MAX,
+            budget => budget.div_ceil(envs) * envs,
+        }
     }
 
     /// `[actors]`: counts, chunk size and exploration.
@@ -1139,6 +1186,45 @@ mod tests {
         );
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(err.contains("cosine") && err.contains("linear"), "{err}");
+    }
+
+    #[test]
+    fn deterministic_mode_refuses_prioritized_replay_and_a_gpu() {
+        let parse = |extra: &[&str]| {
+            let overrides: Vec<String> = ["run.deterministic=true"]
+                .iter()
+                .chain(extra)
+                .map(|s| s.to_string())
+                .collect();
+            Topology::parse(MINIMAL, "test", &overrides)
+        };
+        assert!(parse(&[]).unwrap().run.deterministic);
+        let err = parse(&["replay.sampler=\"prioritized\""])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("replay.sampler") && err.contains("uniform"),
+            "{err}"
+        );
+        let err = parse(&["learner.device=\"cuda\""]).unwrap_err().to_string();
+        assert!(
+            err.contains("learner.device") && err.contains("cuda"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn actors_split_the_step_budget_and_end_on_a_whole_step_of_their_envs() {
+        let mut topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        topology.run.env_steps = 1003;
+        topology.actors.count = 2;
+        topology.actors.envs_per_actor = 4;
+        assert_eq!(topology.actor_step_budget(0), 502);
+        assert_eq!(topology.actor_step_budget(1), 501);
+        assert_eq!(topology.actor_steps_taken(0), 504);
+        assert_eq!(topology.actor_steps_taken(1), 504);
+        topology.run.env_steps = 0;
+        assert_eq!(topology.actor_steps_taken(0), u64::MAX);
     }
 
     #[test]

@@ -7,6 +7,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shmrl_proto::channels::{Ipc, RunNode};
+use shmrl_proto::rate::RateLimit;
 use shmrl_proto::wire::{batch_payload_len, BatchHeader, RowLayout, SampleRequest};
 use std::collections::VecDeque;
 
@@ -21,6 +22,9 @@ pub struct BatchService {
     weights: Vec<f32>,
     pub refused_requests: u64,
     pub batches_served: u64,
+    /// Deterministic mode: never more batches than the rows inserted so far earn, so that each
+    /// batch is drawn between the same two rounds in every run.
+    pub limit: Option<RateLimit>,
 }
 
 impl BatchService {
@@ -54,6 +58,7 @@ impl BatchService {
             weights: Vec::with_capacity(max_batch),
             refused_requests: 0,
             batches_served: 0,
+            limit: None,
         })
     }
 
@@ -89,6 +94,12 @@ impl BatchService {
             let buffer = &store.buffer;
             if buffer.len() < count {
                 break;
+            }
+            if let Some(limit) = &self.limit {
+                if self.batches_served >= limit.updates_earned(buffer.total_inserted() + rows_lost)
+                {
+                    break;
+                }
             }
             self.pending.pop_front();
             store

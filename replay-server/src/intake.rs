@@ -7,6 +7,7 @@ use crate::priorities::PriorityIngest;
 use crate::sampler::Sampler;
 use anyhow::{anyhow, Result};
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::sample::Sample;
 use shmrl_proto::channels::{Ipc, RunNode, PRIORITY_QUEUE, TRANSITION_QUEUE};
 use shmrl_proto::wire::{PrioritiesHeader, PriorityUpdate, TransitionHeader};
 
@@ -28,6 +29,37 @@ impl Store {
 pub struct TransitionIntake {
     subscribers: Vec<Subscriber<Ipc, [f32], TransitionHeader>>,
     pub ingest: Ingest,
+    /// Deterministic mode: chunks go in by rounds, not as they arrive.
+    pub rounds: Option<Rounds>,
+}
+
+type Chunk = Sample<Ipc, [f32], TransitionHeader>;
+
+/// Deterministic mode's order of insertion: round r is the r-th chunk of every actor still
+/// stepping, inserted together in actor order once all of them arrived, so the buffer's rows
+/// and the moments batches are drawn between (see `BatchService::limit`) do not depend on
+/// which process the machine ran first. An actor leaves the rounds once the rows it takes in
+/// all (`Topology::actor_steps_taken`) are in.
+pub struct Rounds {
+    held: Vec<Option<Chunk>>,
+    rows_taken: Vec<u64>,
+    rows_planned: Vec<u64>,
+    pub completed: u64,
+}
+
+impl Rounds {
+    pub fn new(rows_planned: Vec<u64>) -> Rounds {
+        Rounds {
+            held: rows_planned.iter().map(|_| None).collect(),
+            rows_taken: vec![0; rows_planned.len()],
+            rows_planned,
+            completed: 0,
+        }
+    }
+
+    fn stepping(&self, actor: usize) -> bool {
+        self.rows_taken[actor] < self.rows_planned[actor]
+    }
 }
 
 impl TransitionIntake {
@@ -45,12 +77,61 @@ impl TransitionIntake {
         Ok(TransitionIntake {
             subscribers,
             ingest,
+            rounds: None,
         })
     }
 
-    /// Round-robin over the actors, at most `limit` chunks from each; returns chunks taken.
-    pub fn drain(&mut self, store: &mut Store, limit: usize) -> Result<usize> {
+    /// Checks one chunk and stores the rows it passes.
+    fn take(ingest: &mut Ingest, store: &mut Store, chunk: &Chunk) {
         let row_len = store.buffer.row_len();
+        let payload = chunk.payload();
+        // A refusal is logged and counted inside; nothing stored changes.
+        if let Ok(accepted) = ingest.check(chunk.user_header(), payload) {
+            for &r in &accepted.rows {
+                store.insert_rows(&payload[r * row_len..(r + 1) * row_len]);
+            }
+        }
+    }
+
+    /// Whole rounds (deterministic mode); with `closing`, also what is held of an unfinished
+    /// one, in actor order, so that every chunk sent is counted before the server exits.
+    fn drain_rounds(&mut self, store: &mut Store, closing: bool) -> Result<usize> {
+        let Some(rounds) = &mut self.rounds else {
+            return Ok(0);
+        };
+        let mut n = 0;
+        loop {
+            for (actor, subscriber) in self.subscribers.iter().enumerate() {
+                if rounds.held[actor].is_none() && (rounds.stepping(actor) || closing) {
+                    rounds.held[actor] = subscriber
+                        .receive()
+                        .map_err(|e| anyhow!("receiving transitions of actor {actor}: {e:?}"))?;
+                }
+            }
+            let incomplete = (0..rounds.held.len())
+                .any(|actor| rounds.stepping(actor) && rounds.held[actor].is_none());
+            if rounds.held.iter().all(Option::is_none) || (incomplete && !closing) {
+                return Ok(n);
+            }
+            for actor in 0..rounds.held.len() {
+                if let Some(chunk) = rounds.held[actor].take() {
+                    rounds.rows_taken[actor] += u64::from(chunk.user_header().count);
+                    Self::take(&mut self.ingest, store, &chunk);
+                    n += 1;
+                }
+            }
+            if !incomplete {
+                rounds.completed += 1;
+            }
+        }
+    }
+
+    /// Round-robin over the actors, at most `limit` chunks from each (`usize::MAX`: the
+    /// server is closing); by whole rounds in deterministic mode. Returns chunks taken.
+    pub fn drain(&mut self, store: &mut Store, limit: usize) -> Result<usize> {
+        if self.rounds.is_some() {
+            return self.drain_rounds(store, limit == usize::MAX);
+        }
         let mut n = 0;
         for (actor, subscriber) in self.subscribers.iter().enumerate() {
             for _ in 0..limit {
@@ -61,13 +142,7 @@ impl TransitionIntake {
                     break;
                 };
                 n += 1;
-                let payload = sample.payload();
-                // A refusal is logged and counted inside; nothing stored changes.
-                if let Ok(accepted) = self.ingest.check(sample.user_header(), payload) {
-                    for &r in &accepted.rows {
-                        store.insert_rows(&payload[r * row_len..(r + 1) * row_len]);
-                    }
-                }
+                Self::take(&mut self.ingest, store, &sample);
             }
         }
         Ok(n)

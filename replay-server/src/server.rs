@@ -11,7 +11,7 @@
 use crate::batch_service::BatchService;
 use crate::buffer::RingBuffer;
 use crate::ingest::Ingest;
-use crate::intake::{PriorityIntake, Store, TransitionIntake};
+use crate::intake::{PriorityIntake, Rounds, Store, TransitionIntake};
 use crate::priorities::{PriorityCounts, PriorityIngest};
 use crate::snapshot::{Snapshot, SNAPSHOT_PATH};
 use crate::snapshotter::Snapshotter;
@@ -19,6 +19,7 @@ use anyhow::{anyhow, Result};
 use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
 use shmrl_proto::channels::{Ipc, RunNode};
+use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::{ActorIngest, LifeIngest, RestoredSnapshot, ServerReport};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::spec::{derive_seed, spec_text};
@@ -128,7 +129,15 @@ impl Server {
         // Subscribed before the request subscriber appears: the learner starts once that one
         // does, so its first priority update finds this one connected.
         let priorities = PriorityIntake::connect(node, PriorityIngest::new(spec_hash))?;
-        let batches = BatchService::connect(node, spec_hash, rows, topo.learner.batch_size)?;
+        let mut transitions = transitions;
+        let mut batches = BatchService::connect(node, spec_hash, rows, topo.learner.batch_size)?;
+        if topo.run.deterministic {
+            let planned = (0..topo.actors.count)
+                .map(|actor| topo.actor_steps_taken(actor))
+                .collect();
+            transitions.rounds = Some(Rounds::new(planned));
+            batches.limit = Some(RateLimit::of(topo));
+        }
         let stats = ReplayStats {
             spec_hash,
             capacity: store.buffer.capacity() as u64,

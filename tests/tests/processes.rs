@@ -499,6 +499,48 @@ fn start_long_run(run_id: &str) -> (std::process::Child, std::path::PathBuf) {
     (launcher, run_dir)
 }
 
+/// Deterministic mode: two runs with one seed, run at the same time (so the machine
+/// interleaves their processes differently), write byte-identical checkpoints and evaluations.
+#[test]
+fn two_deterministic_runs_with_one_seed_write_byte_identical_checkpoints() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("deterministic").join("runs");
+    let sets = [
+        "run.learner_updates=0",
+        "run.env_steps=4000",
+        "run.deterministic=true",
+    ];
+    let ids = ["deterministic-a", "deterministic-b"];
+    let launchers: Vec<_> = ids
+        .iter()
+        .map(|id| spawn_quick_run(id, &runs, &sets, Stdio::inherit()))
+        .collect();
+    for (mut launcher, id) in launchers.into_iter().zip(ids) {
+        assert!(launcher.wait().unwrap().success(), "{id} failed");
+    }
+    let summaries: Vec<_> = ids
+        .iter()
+        .map(|id| read_json(&runs.join(id).join("summary.json")))
+        .collect();
+    for (summary, id) in summaries.iter().zip(ids) {
+        assert_eq!(summary["reconciled"], true, "{id}");
+        assert_eq!(u(summary, "env_steps"), 4000, "{id}");
+        // learning_starts 1000, one update per row after it.
+        assert_eq!(u(summary, "learner_updates"), 3000, "{id}");
+    }
+    assert_eq!(summaries[0]["eval"], summaries[1]["eval"]);
+    assert_eq!(summaries[0]["eval_last"], summaries[1]["eval_last"]);
+    for file in [
+        "last.safetensors",
+        "best.safetensors",
+        "last.optimizer.safetensors",
+    ] {
+        let [a, b] =
+            ids.map(|id| std::fs::read(runs.join(id).join("checkpoints").join(file)).unwrap());
+        assert!(a == b, "{file} differs between the two runs");
+    }
+}
+
 #[test]
 fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
     let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());

@@ -43,6 +43,10 @@ enum Cmd {
         /// `--set` applies on top of the run's stored topology (e.g. a larger run.env_steps).
         #[arg(long, value_name = "RUN_DIR")]
         resume: Option<PathBuf>,
+        /// Lock-step rounds: one seed gives byte-identical checkpoints on the CPU
+        /// (`run.deterministic = true`; slower, uniform replay only).
+        #[arg(long)]
+        deterministic: bool,
     },
     /// Live counters of a running topology from its statistics channels: buffer, rates,
     /// weights, evaluations, each actor's counts and weight staleness; refreshed until Ctrl-C.
@@ -225,7 +229,12 @@ fn main() -> Result<()> {
             no_plots,
             actor_args,
             resume,
+            deterministic,
         } => {
+            let mut overrides = overrides;
+            if deterministic {
+                overrides.push("run.deterministic=true".to_string());
+            }
             let bin_dir = match bin_dir {
                 Some(d) => d,
                 None => default_bin_dir()?,

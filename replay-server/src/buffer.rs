@@ -66,7 +66,8 @@ impl RingBuffer {
             let start = self.next * self.row_len;
             self.data[start..start + run.len()].copy_from_slice(run);
             for slot in self.next..self.next + count {
-                // Wraps after 2^32 writes into one slot; equality is all a staleness check needs.
+                // Only grows (a restore moves it further on): a priority drawn for an older
+                // generation is stale. 2^32 writes into one slot are far beyond any run.
                 self.generations[slot] = self.generations[slot].wrapping_add(1);
                 on_slot(slot);
             }

@@ -81,14 +81,15 @@ impl TransitionIntake {
         })
     }
 
-    /// Checks one chunk and stores the rows it passes.
+    /// Checks one chunk and stores the rows it passes, each run of consecutive good rows in
+    /// one copy (a whole chunk, unless a row was refused).
     fn take(ingest: &mut Ingest, store: &mut Store, chunk: &Chunk) {
         let row_len = store.buffer.row_len();
         let payload = chunk.payload();
         // A refusal is logged and counted inside; nothing stored changes.
         if let Ok(accepted) = ingest.check(chunk.user_header(), payload) {
-            for &r in &accepted.rows {
-                store.insert_rows(&payload[r * row_len..(r + 1) * row_len]);
+            for (first, end) in consecutive_runs(&accepted.rows) {
+                store.insert_rows(&payload[first * row_len..end * row_len]);
             }
         }
     }
@@ -149,6 +150,18 @@ impl TransitionIntake {
     }
 }
 
+/// `[first, end)` for each run of consecutive indices in ascending `rows`.
+fn consecutive_runs(rows: &[usize]) -> Vec<(usize, usize)> {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &r in rows {
+        match runs.last_mut() {
+            Some((_, end)) if *end == r => *end += 1,
+            _ => runs.push((r, r + 1)),
+        }
+    }
+    runs
+}
+
 pub struct PriorityIntake {
     subscriber: Subscriber<Ipc, [PriorityUpdate], PrioritiesHeader>,
     pub ingest: PriorityIngest,
@@ -183,5 +196,18 @@ impl PriorityIntake {
             );
         }
         Ok(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::consecutive_runs;
+
+    #[test]
+    fn good_rows_are_copied_in_consecutive_runs() {
+        assert_eq!(consecutive_runs(&[0, 1, 2, 3]), [(0, 4)]);
+        assert_eq!(consecutive_runs(&[0, 1, 3, 4, 6]), [(0, 2), (3, 5), (6, 7)]);
+        assert_eq!(consecutive_runs(&[2]), [(2, 3)]);
+        assert!(consecutive_runs(&[]).is_empty());
     }
 }

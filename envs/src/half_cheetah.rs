@@ -308,13 +308,15 @@ impl HalfCheetah {
         self.steps += 1;
         let x_velocity = (x_after - x_before) / self.dt;
         let reward_forward = self.config.forward_reward_weight * x_velocity;
+        let truncated = self.steps >= self.config.max_episode_steps;
         Step {
             reward: reward_forward - ctrl_cost,
             terminated: false,
-            truncated: self.steps >= self.config.max_episode_steps,
+            truncated,
             info: Info {
                 success: false,
                 crashed: false,
+                time_limit: truncated,
                 values: vec![
                     ("x_position", x_after),
                     ("x_velocity", x_velocity),

@@ -35,6 +35,10 @@ pub struct Info {
     pub success: bool,
     /// A failure termination (quadrotor: any failure condition).
     pub crashed: bool,
+    /// The episode reached its time limit at this step, whether the env reports that as
+    /// truncated or, with a terminal time-out (intersection's `time_limit_terminal`), as
+    /// terminated: evaluation counts time-outs from it, not from the flags.
+    pub time_limit: bool,
     /// Env-specific named scalars, e.g. `("distance_m", ..)`.
     pub values: Vec<(&'static str, f64)>,
 }

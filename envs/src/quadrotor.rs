@@ -506,6 +506,7 @@ impl Core {
                 info: Info {
                     success,
                     crashed: failure,
+                    time_limit: truncated,
                     values: Vec::new(),
                 },
             },
@@ -518,6 +519,7 @@ impl Core {
         Info {
             success: false,
             crashed: false,
+            time_limit: false,
             values: vec![("distance_m", (y - y_t).hypot(z - z_t))],
         }
     }

@@ -41,11 +41,19 @@ pub struct RunOutcome {
     pub summary: serde_json::Value,
 }
 
+/// Where a process runs: the CPU it is pinned to, and its nice level (a process that should
+/// yield its core to the learner's second thread gets a positive one).
+#[derive(Debug, Clone, Copy, Default)]
+struct Placement {
+    cpu: Option<usize>,
+    nice: i32,
+}
+
 struct Proc {
     role: String,
     args: Vec<String>,
     binary: PathBuf,
-    cpu: Option<usize>,
+    placement: Placement,
     log: PathBuf,
     child: Child,
     /// The life this session's first start has: 0, or the lives of earlier sessions of a
@@ -78,17 +86,17 @@ impl Proc {
         role: &str,
         binary: &Path,
         args: Vec<String>,
-        cpu: Option<usize>,
+        placement: Placement,
         log: PathBuf,
         earlier: Vec<String>,
     ) -> Result<Proc> {
         let first_life = earlier.len() as u32;
-        let child = spawn_child(binary, &with_life(&args, first_life), cpu, &log)?;
+        let child = spawn_child(binary, &with_life(&args, first_life), placement, &log)?;
         Ok(Proc {
             role: role.to_string(),
             args,
             binary: binary.to_path_buf(),
-            cpu,
+            placement,
             log,
             child,
             first_life,
@@ -161,7 +169,7 @@ impl Proc {
     fn restart_with(&mut self, extra: &[String]) -> Result<()> {
         self.restarts += 1;
         let args = with_life(&[self.args.as_slice(), extra].concat(), self.life());
-        self.child = spawn_child(&self.binary, &args, self.cpu, &self.log)?;
+        self.child = spawn_child(&self.binary, &args, self.placement, &self.log)?;
         self.status = None;
         self.restart_due = None;
         Ok(())
@@ -194,7 +202,7 @@ fn with_life(args: &[String], life: u32) -> Vec<String> {
     args
 }
 
-fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -> Result<Child> {
+fn spawn_child(binary: &Path, args: &[String], placement: Placement, log: &Path) -> Result<Child> {
     if !binary.exists() {
         bail!(
             "{} not found: build it with `cargo build --release` (deploy/run does)",
@@ -224,7 +232,11 @@ fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -
             if libc::getppid() != launcher {
                 libc::raise(libc::SIGINT);
             }
-            if let Some(cpu) = cpu {
+            if placement.nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, placement.nice) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            if let Some(cpu) = placement.cpu {
                 let mut set: libc::cpu_set_t = std::mem::zeroed();
                 libc::CPU_SET(cpu, &mut set);
                 if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
@@ -235,7 +247,7 @@ fn spawn_child(binary: &Path, args: &[String], cpu: Option<usize>, log: &Path) -
         });
     }
     cmd.spawn()
-        .with_context(|| format!("starting {} (pinned to cpu {cpu:?})", binary.display()))
+        .with_context(|| format!("starting {} ({placement:?})", binary.display()))
 }
 
 /// Seconds since the epoch as `YYYYMMDD-HHMMSS` (UTC).
@@ -406,7 +418,7 @@ impl RunFolder {
         opts: &LaunchOptions,
         (role, binary): (&str, &str),
         extra: &[String],
-        cpu: Option<usize>,
+        placement: Placement,
         earlier_lives: Vec<String>,
     ) -> Result<Proc> {
         let args = [self.common_args.as_slice(), extra].concat();
@@ -414,7 +426,7 @@ impl RunFolder {
             role,
             &opts.bin_dir.join(binary),
             args,
-            cpu,
+            placement,
             self.logs.join(format!("{role}.log")),
             earlier_lives,
         )
@@ -447,7 +459,10 @@ impl Fleet {
             opts,
             ("replay-server", "replay-server"),
             &restore,
-            topology.replay.cpu,
+            Placement {
+                cpu: topology.replay.cpu,
+                nice: topology.replay.nice,
+            },
             Vec::new(),
         )?;
         let waited = Instant::now();
@@ -472,7 +487,10 @@ impl Fleet {
             opts,
             ("learner", "learner"),
             &[],
-            topology.learner.cpu,
+            Placement {
+                cpu: topology.learner.cpu,
+                nice: 0,
+            },
             earlier.learner_lives_ended.clone(),
         )?;
         let mut actors = Vec::new();
@@ -484,9 +502,18 @@ impl Fleet {
                 }
             }
             let cpus = &topology.actors.cpus;
-            let cpu = (!cpus.is_empty()).then(|| cpus[i % cpus.len()]);
+            let placement = Placement {
+                cpu: (!cpus.is_empty()).then(|| cpus[i % cpus.len()]),
+                nice: topology.actors.nice,
+            };
             let role = format!("actor-{i}");
-            actors.push(folder.spawn(opts, (&role, "actor"), &extra, cpu, earlier.actor(i))?);
+            actors.push(folder.spawn(
+                opts,
+                (&role, "actor"),
+                &extra,
+                placement,
+                earlier.actor(i),
+            )?);
         }
         Ok(Fleet {
             replay,
@@ -719,4 +746,42 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         run_dir: folder.dir,
         summary,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Field 19 of /proc/self/stat is the nice level; field 39 the CPU the process last ran on.
+    fn stat_fields_of_a_child(placement: Placement) -> (String, String) {
+        let log = std::env::temp_dir().join(format!("shmrl-placement-{}.log", std::process::id()));
+        let _ = std::fs::remove_file(&log);
+        let script = "read -r line < /proc/self/stat; set -- ${line##*) }; shift 16; \
+                      nice=$1; shift 20; echo \"$nice $1\"";
+        let mut child = spawn_child(
+            Path::new("/bin/sh"),
+            &["-c".into(), script.into()],
+            placement,
+            &log,
+        )
+        .unwrap();
+        assert!(child.wait().unwrap().success());
+        let text = std::fs::read_to_string(&log).unwrap();
+        std::fs::remove_file(&log).unwrap();
+        let mut fields = text.split_whitespace().map(str::to_string);
+        (fields.next().unwrap(), fields.next().unwrap())
+    }
+
+    #[test]
+    fn a_child_starts_with_its_nice_level_and_on_its_cpu() {
+        // SAFETY: getpriority only reads this process's nice level.
+        let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        let (nice, _) = stat_fields_of_a_child(Placement::default());
+        assert_eq!(nice, own.to_string(), "nice 0 leaves the launcher's level");
+        let (nice, cpu) = stat_fields_of_a_child(Placement {
+            cpu: Some(0),
+            nice: 7,
+        });
+        assert_eq!((nice.as_str(), cpu.as_str()), ("7", "0"));
+    }
 }

@@ -14,6 +14,8 @@ pub struct EvalStats {
     pub std_return: f64,
     pub success_rate: f64,
     pub crash_rate: f64,
+    /// Episodes that reached the time limit without an arrival or a crash (from
+    /// `Info::time_limit`, so a terminal time-out counts too).
     pub timeout_rate: f64,
     /// Episodes that succeeded without crashing (intersection: arrived on a step with no
     /// collision; an episode can count in both `success_rate` and `crash_rate`).
@@ -99,7 +101,9 @@ pub fn evaluate(
             if step.terminated || step.truncated {
                 successes += step.info.success as usize;
                 crashes += step.info.crashed as usize;
-                timeouts += (step.truncated && !step.terminated) as usize;
+                // The deadline reached without an arrival or a crash, however the env flags it.
+                timeouts +=
+                    (step.info.time_limit && !step.info.success && !step.info.crashed) as usize;
                 clean_successes += (step.info.success && !step.info.crashed) as usize;
             } else {
                 still.push(i);
@@ -193,6 +197,29 @@ mod tests {
         assert!((c.difference_se - 0.03f64.hypot(0.035)).abs() < 1e-15);
         assert!(c.beyond_2se);
         assert!(!compare(0.50, 0.035, 0.46, 0.035).beyond_2se);
+    }
+
+    #[test]
+    fn time_outs_are_counted_alike_whether_the_env_truncates_or_terminates_them() {
+        // Always SLOWER on the tutorial preset: the ego stops short of the junction, so the
+        // episodes it is not hit in wait out the deadline.
+        let seeds = eval_seeds(1, SeedUse::ExperimentTest, 40);
+        let stats_with = |terminal: bool| {
+            let mut params = toml::Table::new();
+            params.insert("preset".into(), "tutorial".into());
+            params.insert("time_limit_terminal".into(), terminal.into());
+            let make = move || shmrl_envs::make("intersection", &params);
+            evaluate(&make, &mut crate::ConstantPolicy(vec![0.0]), &seeds, 0).unwrap()
+        };
+        let (truncating, terminating) = (stats_with(false), stats_with(true));
+        assert!(truncating.timeout_rate > 0.1, "{}", truncating.timeout_rate);
+        assert_eq!(truncating.timeout_rate, terminating.timeout_rate);
+        assert_eq!(truncating.crash_rate, terminating.crash_rate);
+        // every episode ends in exactly one of: a crash, a clean arrival, the deadline
+        let ended = terminating.timeout_rate
+            + terminating.crash_rate
+            + terminating.success_without_crash_rate;
+        assert!((ended - 1.0).abs() < 1e-12, "{ended}");
     }
 
     #[test]

@@ -521,6 +521,9 @@ section! {
         pub max_steps_ahead: u64 = 5_000,
         /// CPU of actor i is `cpus[i % len]` (empty = no pinning).
         pub cpus: Vec<usize> = Vec::new(),
+        /// Nice level of the actor processes, 0..=19: above 0 they yield a shared core to the
+        /// learner's second intra-op thread (`learner.threads = 2`) rather than take half of it.
+        pub nice: i32 = 0,
     }
 }
 
@@ -551,6 +554,8 @@ section! {
         /// starts from.
         pub snapshot_at_exit: bool = true,
         pub cpu: Option<usize> = None,
+        /// Nice level of the replay server, 0..=19 (as `actors.nice`).
+        pub nice: i32 = 0,
     }
 }
 
@@ -657,6 +662,10 @@ fn algorithm_field_error(algorithm: &toml::Value) -> Option<String> {
         _ => None,
     }
 }
+
+/// What a nice level may be: 0 (the default) up to 19; below 0 needs privileges a run should
+/// not ask for.
+const NICE_RANGE: &str = "0..=19 (0: as the launcher; higher: yield the core sooner)";
 
 impl Topology {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Topology, ConfigError> {
@@ -784,6 +793,9 @@ impl Topology {
         if a.chunk_size == 0 || a.chunk_size > 65_536 {
             return Err(invalid("actors.chunk_size", a.chunk_size, "1..=65536"));
         }
+        if !(0..=19).contains(&a.nice) {
+            return Err(invalid("actors.nice", a.nice, NICE_RANGE));
+        }
         let e = &a.exploration;
         if !(e.sigma_start >= 0.0 && e.sigma_start.is_finite()) {
             return Err(invalid(
@@ -815,6 +827,9 @@ impl Topology {
             return Err(invalid("replay.capacity", self.replay.capacity, "≥ 1"));
         }
         let r = &self.replay;
+        if !(0..=19).contains(&r.nice) {
+            return Err(invalid("replay.nice", r.nice, NICE_RANGE));
+        }
         if r.capacity > u32::MAX as usize {
             // Batches name their slots with u32 (wire::SampledSlot).
             return Err(invalid("replay.capacity", r.capacity, "≤ 4294967295"));
@@ -1345,6 +1360,24 @@ mod tests {
             err.contains("algorithm.gamma") && err.contains("1.5"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn nice_levels_are_zero_unless_asked_for_and_never_negative() {
+        let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!((topology.actors.nice, topology.replay.nice), (0, 0));
+        let set = ["actors.nice=10".into(), "replay.nice=19".into()];
+        let topology = Topology::parse(MINIMAL, "test", &set).unwrap();
+        assert_eq!((topology.actors.nice, topology.replay.nice), (10, 19));
+        for (field, value) in [("actors.nice", -5), ("replay.nice", 20)] {
+            let err = Topology::parse(MINIMAL, "test", &[format!("{field}={value}")])
+                .unwrap_err()
+                .to_string();
+            assert_eq!(
+                err,
+                format!("field `{field}`: value {value}, expected {NICE_RANGE}")
+            );
+        }
     }
 
     const DQN: &str = r#"

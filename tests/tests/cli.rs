@@ -376,3 +376,27 @@ fn plot_draws_several_runs_in_one_png_and_names_a_folder_without_metrics() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not-a-run: no metrics.csv there"), "{err}");
 }
+
+#[test]
+fn env_rollout_into_a_closed_pipe_ends_like_a_unix_filter_not_with_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(shmrl_tests::binary("shmrl"))
+        .args(["env", "rollout", "--env", "quadrotor", "--episodes", "2"])
+        .current_dir(shmrl_tests::root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start shmrl");
+    // The reader goes away before a byte is read, as `| head -0` would.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(
+        out.status.signal(),
+        Some(libc::SIGPIPE),
+        "{:?}: {stderr}",
+        out.status
+    );
+}

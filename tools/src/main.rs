@@ -337,6 +337,11 @@ fn main() -> Result<()> {
 
 /// `shmrl env …`: the env tools.
 fn env_command(command: EnvCmd) -> Result<()> {
+    // They only print: a reader that closes the pipe early (`shmrl env rollout | head`) ends
+    // them as it ends any Unix filter, not with a panic in println!. The supervising
+    // commands keep Rust's default, so a closed pipe never skips their shutdown.
+    // SAFETY: set before any other thread exists; SIG_DFL is a valid disposition.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     match command {
         EnvCmd::Trace {
             env,

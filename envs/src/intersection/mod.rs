@@ -390,6 +390,7 @@ impl Intersection {
         Info {
             success: t.arrived > 0.0,
             crashed: self.ego().crashed,
+            time_limit: false,
             values: vec![
                 ("speed", self.ego().speed),
                 ("collision_reward", t.collision),
@@ -450,12 +451,16 @@ impl Intersection {
         let reward = self.reward(&terms);
         let offroad = self.config.offroad_terminal && terms.on_road == 0.0;
         let mut terminated = terms.collision > 0.0 || terms.arrived > 0.0 || offroad;
-        let mut truncated = self.time_s >= f64::from(self.config.duration);
+        let time_limit = self.time_s >= f64::from(self.config.duration);
+        let mut truncated = time_limit;
         if self.config.time_limit_terminal {
             terminated |= truncated;
             truncated = false;
         }
-        let info = self.info(&terms);
+        let info = Info {
+            time_limit,
+            ..self.info(&terms)
+        };
         self.clear_vehicles();
         self.spawn(0.0, 1.0, 1.0, self.config.spawn_probability, false);
         Ok(Step {

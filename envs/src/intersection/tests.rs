@@ -1077,9 +1077,12 @@ fn time_limit_terminal_reports_the_timeout_as_terminated() {
             .collect();
         for out in &outs[..2] {
             assert!(!out.terminated && !out.truncated, "flag {flag}");
+            assert!(!out.info.time_limit, "flag {flag}");
         }
         let last = &outs[2];
         assert!(!last.info.crashed && !last.info.success);
+        // the deadline is reported alike under both semantics
+        assert!(last.info.time_limit, "flag {flag}");
         // off: highway-env 1.12.1 (truncated); on: the pre-2022 semantics (terminated)
         assert_eq!(
             (last.terminated, last.truncated),

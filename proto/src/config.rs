@@ -1489,6 +1489,9 @@ mod tests {
         assert_eq!(q.hidden, vec![1024, 512]);
         assert_eq!((q.lr, q.gamma, q.target_update_every), (1e-3, 0.99, 10));
         assert_eq!(t.learner.batch_size, 64);
+        // the measured placement: two learner threads on both cores, the rest yielding
+        assert_eq!((t.learner.threads, t.learner.cpu), (2, None));
+        assert_eq!((t.actors.nice, t.replay.nice), (10, 10));
     }
 
     #[test]

@@ -250,6 +250,19 @@ fn spawn_child(binary: &Path, args: &[String], placement: Placement, log: &Path)
         .with_context(|| format!("starting {} ({placement:?})", binary.display()))
 }
 
+/// What the progress display says first when a run goes on from an earlier session (the
+/// counters it shows then start from the restored ones).
+fn resume_note(run_id: &str, earlier: &EarlierSessions) -> String {
+    let buffer = match &earlier.snapshot {
+        Some(path) => format!("the replay buffer from {}", path.display()),
+        None => "an empty replay buffer (no snapshot was written)".to_string(),
+    };
+    format!(
+        "resuming run {run_id} as its session {}: the learner from its last checkpoint, {buffer}",
+        earlier.sessions.len() + 1
+    )
+}
+
 /// Seconds since the epoch as `YYYYMMDD-HHMMSS` (UTC).
 pub fn timestamp() -> String {
     let secs = std::time::SystemTime::now()
@@ -703,6 +716,9 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let mut fleet = Fleet::start(&opts, &folder, &topology, &watch, &earlier)?;
 
     let mut progress = Progress::new(&topology, opts.show_progress);
+    if opts.resume.is_some() {
+        progress.note(&resume_note(&folder.run_id, &earlier));
+    }
     let mut interrupted = false;
     let failure = loop {
         if !watch.node.wait(Duration::from_millis(50)) {
@@ -770,6 +786,24 @@ mod tests {
         std::fs::remove_file(&log).unwrap();
         let mut fields = text.split_whitespace().map(str::to_string);
         (fields.next().unwrap(), fields.next().unwrap())
+    }
+
+    #[test]
+    fn a_resumed_run_says_which_session_it_is_and_where_its_buffer_comes_from() {
+        let mut earlier = EarlierSessions {
+            actor_lives_ended: vec![vec!["exited 0".into()]],
+            learner_lives_ended: vec!["exited 0".into()],
+            snapshot: Some(PathBuf::from("runs/r/replay/snapshot.bin")),
+            sessions: vec![serde_json::json!({"stop_reason": "interrupted"})],
+        };
+        assert_eq!(
+            resume_note("r", &earlier),
+            "resuming run r as its session 2: the learner from its last checkpoint, \
+             the replay buffer from runs/r/replay/snapshot.bin"
+        );
+        earlier.snapshot = None;
+        assert!(resume_note("r", &earlier)
+            .ends_with("an empty replay buffer (no snapshot was written)"));
     }
 
     #[test]

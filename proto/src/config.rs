@@ -667,6 +667,13 @@ fn algorithm_field_error(algorithm: &toml::Value) -> Option<String> {
 /// not ask for.
 const NICE_RANGE: &str = "0..=19 (0: as the launcher; higher: yield the core sooner)";
 
+fn validate_nice(field: &str, nice: i32) -> Result<(), ConfigError> {
+    match (0..=19).contains(&nice) {
+        true => Ok(()),
+        false => Err(invalid(field, nice, NICE_RANGE)),
+    }
+}
+
 impl Topology {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Topology, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -793,9 +800,7 @@ impl Topology {
         if a.chunk_size == 0 || a.chunk_size > 65_536 {
             return Err(invalid("actors.chunk_size", a.chunk_size, "1..=65536"));
         }
-        if !(0..=19).contains(&a.nice) {
-            return Err(invalid("actors.nice", a.nice, NICE_RANGE));
-        }
+        validate_nice("actors.nice", a.nice)?;
         let e = &a.exploration;
         if !(e.sigma_start >= 0.0 && e.sigma_start.is_finite()) {
             return Err(invalid(
@@ -827,9 +832,7 @@ impl Topology {
             return Err(invalid("replay.capacity", self.replay.capacity, "≥ 1"));
         }
         let r = &self.replay;
-        if !(0..=19).contains(&r.nice) {
-            return Err(invalid("replay.nice", r.nice, NICE_RANGE));
-        }
+        validate_nice("replay.nice", r.nice)?;
         if r.capacity > u32::MAX as usize {
             // Batches name their slots with u32 (wire::SampledSlot).
             return Err(invalid("replay.capacity", r.capacity, "≤ 4294967295"));
@@ -1181,6 +1184,11 @@ mod tests {
         name = "td3"
     "#;
 
+    /// [`MINIMAL`] with one `key = value` line in a `[learner]` section.
+    fn with_learner_line(line: &str) -> String {
+        MINIMAL.replace("[algorithm]", &format!("[learner]\n{line}\n[algorithm]"))
+    }
+
     #[test]
     fn a_linear_schedule_falls_from_one_to_zero_over_the_planned_updates() {
         let linear = LrSchedule::Linear;
@@ -1189,16 +1197,10 @@ mod tests {
         assert_eq!(linear.factor(1000, 1000), 0.0);
         assert_eq!(linear.factor(1200, 1000), 0.0, "never negative");
         assert_eq!(LrSchedule::Constant.factor(900, 1000), 1.0);
-        let text = MINIMAL.replace(
-            "[algorithm]",
-            "[learner]\nlr_schedule = \"linear\"\n[algorithm]",
-        );
+        let text = with_learner_line("lr_schedule = \"linear\"");
         let topology = Topology::parse(&text, "test", &[]).unwrap();
         assert_eq!(topology.learner.lr_schedule, LrSchedule::Linear);
-        let text = MINIMAL.replace(
-            "[algorithm]",
-            "[learner]\nlr_schedule = \"cosine\"\n[algorithm]",
-        );
+        let text = with_learner_line("lr_schedule = \"cosine\"");
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(err.contains("cosine") && err.contains("linear"), "{err}");
     }
@@ -1246,16 +1248,10 @@ mod tests {
     fn precision_is_fp32_unless_bf16_is_asked_for() {
         let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
         assert_eq!(topology.learner.precision, Precision::Fp32);
-        let text = MINIMAL.replace(
-            "[algorithm]",
-            "[learner]\nprecision = \"bf16\"\n[algorithm]",
-        );
+        let text = with_learner_line("precision = \"bf16\"");
         let topology = Topology::parse(&text, "test", &[]).unwrap();
         assert_eq!(topology.learner.precision, Precision::Bf16);
-        let text = MINIMAL.replace(
-            "[algorithm]",
-            "[learner]\nprecision = \"fp16\"\n[algorithm]",
-        );
+        let text = with_learner_line("precision = \"fp16\"");
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(
             err.contains("learner.precision") && err.contains("fp16") && err.contains("bf16"),

@@ -150,16 +150,11 @@ impl TransitionIntake {
     }
 }
 
-/// `[first, end)` for each run of consecutive indices in ascending `rows`.
-fn consecutive_runs(rows: &[usize]) -> Vec<(usize, usize)> {
-    let mut runs: Vec<(usize, usize)> = Vec::new();
-    for &r in rows {
-        match runs.last_mut() {
-            Some((_, end)) if *end == r => *end += 1,
-            _ => runs.push((r, r + 1)),
-        }
-    }
-    runs
+/// `[first, end)` for each run of consecutive indices in ascending `rows` (no allocation: it
+/// runs for every chunk).
+fn consecutive_runs(rows: &[usize]) -> impl Iterator<Item = (usize, usize)> + '_ {
+    rows.chunk_by(|a, b| *b == a + 1)
+        .map(|run| (run[0], run[run.len() - 1] + 1))
 }
 
 pub struct PriorityIntake {
@@ -205,9 +200,10 @@ mod tests {
 
     #[test]
     fn good_rows_are_copied_in_consecutive_runs() {
-        assert_eq!(consecutive_runs(&[0, 1, 2, 3]), [(0, 4)]);
-        assert_eq!(consecutive_runs(&[0, 1, 3, 4, 6]), [(0, 2), (3, 5), (6, 7)]);
-        assert_eq!(consecutive_runs(&[2]), [(2, 3)]);
-        assert!(consecutive_runs(&[]).is_empty());
+        let runs = |rows: &[usize]| consecutive_runs(rows).collect::<Vec<_>>();
+        assert_eq!(runs(&[0, 1, 2, 3]), [(0, 4)]);
+        assert_eq!(runs(&[0, 1, 3, 4, 6]), [(0, 2), (3, 5), (6, 7)]);
+        assert_eq!(runs(&[2]), [(2, 3)]);
+        assert!(runs(&[]).is_empty());
     }
 }

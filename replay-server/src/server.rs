@@ -121,7 +121,7 @@ impl Server {
                 rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(topo.run.seed, "replay", 0)),
             ),
         };
-        let transitions = TransitionIntake::connect(
+        let mut transitions = TransitionIntake::connect(
             node,
             topo.actors.count,
             Ingest::new(spec_hash, rows.obs_dim, rows.action_dim),
@@ -129,7 +129,6 @@ impl Server {
         // Subscribed before the request subscriber appears: the learner starts once that one
         // does, so its first priority update finds this one connected.
         let priorities = PriorityIntake::connect(node, PriorityIngest::new(spec_hash))?;
-        let mut transitions = transitions;
         let mut batches = BatchService::connect(node, spec_hash, rows, topo.learner.batch_size)?;
         if topo.run.deterministic {
             let planned = (0..topo.actors.count)

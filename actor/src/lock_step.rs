@@ -20,16 +20,21 @@ pub struct LockStep {
     synced_chunks: Option<u64>,
     /// Rows the replay server had inserted (and lost) once it took this actor's last chunk.
     inserted: Option<u64>,
+    /// What it held before this life's first chunk (0, or a resumed run's cut).
+    inserted_at_start: u64,
 }
 
 impl LockStep {
-    pub fn new(limit: RateLimit, actor: usize, life: u32) -> LockStep {
+    /// `inserted_at_start`: the rows the replay server held when this life connected (no round
+    /// goes in without this actor's chunk, so that is the last round's total).
+    pub fn new(limit: RateLimit, actor: usize, life: u32, inserted_at_start: u64) -> LockStep {
         LockStep {
             limit,
             actor,
             life: u64::from(life),
             synced_chunks: None,
             inserted: None,
+            inserted_at_start,
         }
     }
 
@@ -46,7 +51,7 @@ impl LockStep {
             return true;
         }
         if published_chunks == 0 {
-            self.inserted = Some(0);
+            self.inserted = Some(self.inserted_at_start);
         }
         loop {
             if self.inserted.is_none() {

@@ -6,6 +6,7 @@
 //! * [`VariableClient`]: the newest broadcast weights;
 //! * [`Pacer`]: the rate limit against the learner.
 
+use crate::action_log::{ActionLog, Recording, Replaying};
 use crate::adder::Adder;
 use crate::env_loop::{EnvLoop, EpisodeEnd, StepSink};
 use crate::lock_step::LockStep;
@@ -21,7 +22,7 @@ use shmrl_proto::ledger::{read_lives, LedgerWriter};
 use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::ActorReport;
 use shmrl_proto::shape::RunShape;
-use shmrl_proto::wire::{EpisodeRecord, RowLayout, MAX_ACTORS};
+use shmrl_proto::wire::{EpisodeRecord, ReplayStats, RowLayout, MAX_ACTORS};
 use shmrl_proto::Topology;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -59,12 +60,21 @@ pub struct Outbox {
     pub weight_version: u64,
     inject_nan_every: u64,
     pub nan_chunks_injected: u64,
+    /// Stepping back to a cut (deterministic resume): the replay server holds these rows
+    /// already, so full chunks are counted and dropped and no episode is reported again.
+    replaying: bool,
+    replayed_rows: u64,
 }
 
 impl Outbox {
     /// Sends the rows gathered so far as one chunk.
     fn send_chunk(&mut self) -> Result<()> {
         if self.chunk.is_empty() {
+            return Ok(());
+        }
+        if self.replaying {
+            self.replayed_rows += (self.chunk.len() / self.rows.row_len()) as u64;
+            self.chunk.clear();
             return Ok(());
         }
         let sequence = self.publisher.published_chunks;
@@ -113,6 +123,9 @@ impl StepSink for Outbox {
     }
 
     fn episode_end(&mut self, end: EpisodeEnd, env_steps: u64) -> Result<()> {
+        if self.replaying {
+            return Ok(());
+        }
         let _ = self.episodes.send_copy(EpisodeRecord {
             spec_hash: self.spec_hash,
             actor_id: self.actor as u32,
@@ -132,6 +145,67 @@ impl StepSink for Outbox {
     }
 }
 
+/// Deterministic mode's action log. A later life (a resumed run) first steps back to where the
+/// replay server's rounds stopped, then logs on from there.
+fn open_trajectory(
+    run_dir: &std::path::Path,
+    index: usize,
+    envs: &mut EnvLoop,
+    outbox: &mut Outbox,
+    stats: &ReplayStats,
+) -> Result<ActionLog> {
+    let width = envs.rows().action_dim;
+    let (mut log, records) = ActionLog::open(run_dir, index, envs.envs(), width)?;
+    let cut_rows = stats.round_rows[index];
+    let used = match cut_rows {
+        0 => 0,
+        _ => step_back_to_cut(envs, outbox, &records, cut_rows)?,
+    };
+    log.truncate_to(used)?;
+    if cut_rows > 0 {
+        tracing::info!(
+            "actor {index}: stepped back to the cut ({cut_rows} rows, {} env steps, {used} \
+             logged policy outputs)",
+            envs.env_steps
+        );
+    }
+    Ok(log)
+}
+
+/// Steps the envs again with the logged policy outputs until the rows they make reach
+/// `cut_rows` (what the replay server's rounds hold of this actor), dropping those rows; the
+/// rows of the step that crossed the cut stay in the outbox, as they did the first time.
+/// Returns the records used.
+fn step_back_to_cut(
+    envs: &mut EnvLoop,
+    outbox: &mut Outbox,
+    records: &[f32],
+    cut_rows: u64,
+) -> Result<u64> {
+    let mut replay = Replaying::new(records, envs.envs() * envs.rows().action_dim);
+    outbox.replaying = true;
+    while outbox.replayed_rows < cut_rows {
+        envs.step(Some(&mut replay), outbox)?;
+        if replay.exhausted {
+            bail!(
+                "the action log ends after {} policy outputs ({} env steps), before the {cut_rows} \
+                 rows the replay server holds of this actor",
+                replay.used,
+                envs.env_steps
+            );
+        }
+    }
+    outbox.replaying = false;
+    if outbox.replayed_rows != cut_rows {
+        bail!(
+            "stepping back through the action log made {} rows where the replay server holds \
+             {cut_rows} (the log and the snapshot are not of one trajectory)",
+            outbox.replayed_rows
+        );
+    }
+    Ok(replay.used)
+}
+
 pub fn run(args: ActorArgs) -> Result<ActorReport> {
     let topo = &args.topology;
     let index = args.index;
@@ -142,7 +216,10 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         );
     }
     let life = args.life;
-    let mut envs = EnvLoop::new(topo, index, life)?;
+    let deterministic = topo.run.deterministic;
+    // A deterministic actor is one trajectory over all its lives: a later life steps its
+    // action log back to where the replay server's rounds stopped, from the first life's seeds.
+    let mut envs = EnvLoop::new(topo, index, if deterministic { 0 } else { life })?;
     // A restarted actor goes on where its earlier lives stopped: the same step budget, random
     // phase and exploration schedules, counted from their ledgers.
     let (ledger, earlier_steps) = match &args.run_dir {
@@ -157,7 +234,9 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         }
         None => (None, 0),
     };
-    envs.env_steps = earlier_steps;
+    if !deterministic {
+        envs.env_steps = earlier_steps;
+    }
     let rows = envs.rows();
     if let Some(shape) = &args.shape {
         shape.check(rows)?;
@@ -185,6 +264,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         weight_version: 0,
         inject_nan_every: args.inject_nan_every,
         nan_chunks_injected: 0,
+        replaying: false,
+        replayed_rows: 0,
     };
     let mut variables = VariableClient::connect(&node, envs.policy_layout().clone(), spec.hash())?;
     let mut pacer = Pacer::connect(&node, RateLimit::of(topo), topo.actors.count)?;
@@ -199,10 +280,24 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     };
     pacer.set_fleet_inserted(stats.total_inserted);
     let budget = topo.actor_step_budget(index);
-    let mut lock_step = topo
-        .run
-        .deterministic
-        .then(|| LockStep::new(RateLimit::of(topo), index, life));
+    let mut action_log = match (&args.run_dir, deterministic) {
+        (Some(dir), true) => Some(open_trajectory(dir, index, &mut envs, &mut outbox, &stats)?),
+        _ => None,
+    };
+    // What this life steps itself (the budget counts from the cut or the earlier lives).
+    let earlier_steps = match action_log.is_some() {
+        true => envs.env_steps,
+        false => earlier_steps,
+    };
+    // The first round this life waits for is the one after what the server holds now.
+    let mut lock_step = deterministic.then(|| {
+        LockStep::new(
+            RateLimit::of(topo),
+            index,
+            life,
+            stats.total_inserted + stats.rows_lost,
+        )
+    });
     let mut iteration = 0u64;
     loop {
         iteration += 1;
@@ -241,7 +336,13 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             }
             continue;
         }
-        envs.step(variables.policy(), &mut outbox)?;
+        match (&mut action_log, variables.policy()) {
+            (Some(log), Some(policy)) => {
+                envs.step(Some(&mut Recording { policy, log }), &mut outbox)?;
+                log.check()?;
+            }
+            (_, policy) => envs.step(policy, &mut outbox)?,
+        }
     }
     let own_steps = envs.env_steps - earlier_steps;
     outbox.send_chunk()?;

@@ -257,8 +257,14 @@ fn resume_note(run_id: &str, earlier: &EarlierSessions) -> String {
         Some(path) => format!("the replay buffer from {}", path.display()),
         None => "an empty replay buffer (no snapshot was written)".to_string(),
     };
+    let learner = match earlier.cut {
+        Some(rows) => format!(
+            "the learner from the consistent cut at {rows} env steps (the actors step back to it)"
+        ),
+        None => "the learner from its last checkpoint".to_string(),
+    };
     format!(
-        "resuming run {run_id} as its session {}: the learner from its last checkpoint, {buffer}",
+        "resuming run {run_id} as its session {}: {learner}, {buffer}",
         earlier.sessions.len() + 1
     )
 }
@@ -496,10 +502,14 @@ impl Fleet {
                 );
             }
         }
+        let resume_cut: Vec<String> = match earlier.cut {
+            Some(rows) => vec!["--resume-cut".into(), rows.to_string()],
+            None => Vec::new(),
+        };
         let learner = folder.spawn(
             opts,
             ("learner", "learner"),
-            &[],
+            &resume_cut,
             Placement {
                 cpu: topology.learner.cpu,
                 nice: 0,
@@ -692,7 +702,10 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
                     before.actors.count
                 );
             }
-            let earlier = EarlierSessions::read(dir, topology.actors.count)?;
+            let mut earlier = EarlierSessions::read(dir, topology.actors.count)?;
+            if topology.run.deterministic {
+                earlier.from_cut(dir)?;
+            }
             let folder = RunFolder::reopen(dir, &topology, &shape)?;
             (topology, shape, folder, earlier)
         }
@@ -794,6 +807,7 @@ mod tests {
             actor_lives_ended: vec![vec!["exited 0".into()]],
             learner_lives_ended: vec!["exited 0".into()],
             snapshot: Some(PathBuf::from("runs/r/replay/snapshot.bin")),
+            cut: None,
             sessions: vec![serde_json::json!({"stop_reason": "interrupted"})],
         };
         assert_eq!(
@@ -804,6 +818,13 @@ mod tests {
         earlier.snapshot = None;
         assert!(resume_note("r", &earlier)
             .ends_with("an empty replay buffer (no snapshot was written)"));
+        earlier.snapshot = Some(PathBuf::from("runs/r/replay/cut-2048.bin"));
+        earlier.cut = Some(2048);
+        assert_eq!(
+            resume_note("r", &earlier),
+            "resuming run r as its session 2: the learner from the consistent cut at 2048 env \
+             steps (the actors step back to it), the replay buffer from runs/r/replay/cut-2048.bin"
+        );
     }
 
     #[test]

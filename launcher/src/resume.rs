@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
+use shmrl_proto::cuts;
 use shmrl_proto::ledger::read_lives;
 use shmrl_proto::reports::{self, LearnerReport, REPLAY_SNAPSHOT};
 use std::path::{Path, PathBuf};
@@ -19,6 +20,9 @@ pub struct EarlierSessions {
     pub learner_lives_ended: Vec<String>,
     /// The replay snapshot to start from, if one was written.
     pub snapshot: Option<PathBuf>,
+    /// A deterministic run's consistent cut (its inserted rows): the replay server starts from
+    /// its side of it, the learner from its own (`--resume-cut`), the actors step back to it.
+    pub cut: Option<u64>,
     /// One line per earlier session (its wall time, stop reason, steps and updates).
     pub sessions: Vec<Value>,
 }
@@ -38,7 +42,7 @@ impl EarlierSessions {
                 .find(|l| l["life"].as_u64() == Some(life as u64))?;
             line["ended"].as_str().map(String::from)
         };
-        let mut actor_lives_ended = Vec::new();
+        let mut actor_lives_ended: Vec<Vec<String>> = Vec::new();
         for actor in 0..actors {
             let lives = read_lives(dir, actor)?.len();
             actor_lives_ended.push(
@@ -48,6 +52,7 @@ impl EarlierSessions {
             );
         }
         let learner: Option<LearnerReport> = reports::read(&dir.join("learner.json"))?;
+        let learner_reported = learner.is_some();
         let mut learner_lives_ended: Vec<String> = summary
             .as_ref()
             .and_then(|s| s["learner_lives_ended"].as_array().cloned())
@@ -62,18 +67,33 @@ impl EarlierSessions {
             .as_ref()
             .and_then(|s| s["sessions"].as_array().cloned())
             .unwrap_or_default();
-        if let Some(s) = &summary {
+        match &summary {
             // The summary's own session is its last line already when it was resumed itself.
-            if sessions.is_empty() {
-                sessions.push(session_line(s));
+            Some(s) if sessions.is_empty() => sessions.push(session_line(s)),
+            Some(_) => {}
+            // A session whose launcher was killed writes no summary, but its processes left
+            // their ledgers (or a learner report): it still counts as a session.
+            None if actor_lives_ended.iter().any(|l| !l.is_empty()) || learner_reported => {
+                sessions.push(json!({ "stop_reason": "ended without a summary (killed)" }))
             }
+            None => {}
         }
         Ok(EarlierSessions {
             actor_lives_ended,
             learner_lives_ended,
             snapshot,
+            cut: None,
             sessions,
         })
+    }
+
+    /// A deterministic run goes on from the newest cut both the replay server and the learner
+    /// completed, not from the latest snapshot and checkpoint (which need not be of one moment).
+    pub fn from_cut(&mut self, dir: &Path) -> Result<()> {
+        let rows = cuts::latest_common(dir).map_err(anyhow::Error::msg)?;
+        self.snapshot = Some(cuts::replay_cut_path(dir, rows));
+        self.cut = Some(rows);
+        Ok(())
     }
 
     pub fn actor(&self, index: usize) -> Vec<String> {

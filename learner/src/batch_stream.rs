@@ -27,6 +27,8 @@ pub struct ReceivedBatch {
     /// lost.
     pub total_inserted: u64,
     pub rows_lost: u64,
+    /// Deterministic mode: the newest consistent cut the server took before drawing it.
+    pub cut_rows: u64,
     /// Where each row lives in the buffer (prioritized replay only: its priorities go back).
     pub sampled: Option<Vec<SampledSlot>>,
 }
@@ -188,6 +190,7 @@ impl BatchStream {
                 request_id: header.request_id,
                 total_inserted: header.total_inserted,
                 rows_lost: header.rows_lost,
+                cut_rows: header.cut_rows,
                 sampled,
             }));
         }

@@ -196,6 +196,40 @@ pub fn promote(from: &Path, to: &Path, key: &str, value: Value) -> Result<()> {
     remove(from)
 }
 
+/// Copies the checkpoint `<from>` to `<to>` (each file through a synced temporary one, the
+/// JSON last).
+pub fn copy(from: &Path, to: &Path) -> Result<()> {
+    for (src, dst) in [
+        (tensors_path(from), tensors_path(to)),
+        (optimizer_path(from), optimizer_path(to)),
+        (metadata_path(from), metadata_path(to)),
+    ] {
+        if !src.exists() {
+            continue;
+        }
+        let tmp = with_ext(&dst, "tmp");
+        std::fs::copy(&src, &tmp)
+            .with_context(|| format!("copying {} to {}", src.display(), tmp.display()))?;
+        sync_file(&tmp)?;
+        std::fs::rename(&tmp, &dst).with_context(|| format!("renaming to {}", dst.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes `json` to `path` through a synced temporary file.
+pub fn write_json(path: &Path, json: &Value) -> Result<()> {
+    let tmp = with_ext(&path.with_extension(""), "json.tmp");
+    {
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        serde_json::to_writer_pretty(&mut f, json)?;
+        f.write_all(b"\n")?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", tmp.display()))?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
 /// Deletes `<stem>.safetensors` and `<stem>.json` where they exist.
 pub fn remove(stem: &Path) -> Result<()> {
     for path in [

@@ -7,6 +7,7 @@ use crate::algorithms::Algorithm;
 use crate::checkpoint;
 use anyhow::{Context, Result};
 use serde_json::{Map, Value};
+use shmrl_proto::cuts;
 pub use shmrl_proto::reports::EvalPoint;
 use std::path::{Path, PathBuf};
 
@@ -43,6 +44,78 @@ impl Checkpointer {
             self.evals.push(point.clone());
             self.best = Some(point);
         }
+        self.remove_candidates()
+    }
+
+    /// Deterministic mode's side of a consistent cut at `rows` inserted rows: the training
+    /// state, a copy of `best` as it stands, and last the record that completes the cut (the
+    /// evaluations so far and `extra`). The oldest cuts beyond `cuts::KEEP` go first.
+    pub fn save_cut(
+        &self,
+        algorithm: &dyn Algorithm,
+        env_steps: u64,
+        run_dir: &Path,
+        rows: u64,
+        extra: Map<String, Value>,
+    ) -> Result<()> {
+        for old in cuts::to_prune(&cuts::learner_cuts(run_dir)) {
+            std::fs::remove_file(cuts::learner_cut_record(run_dir, *old))?;
+            checkpoint::remove(&cuts::learner_cut_stem(run_dir, *old))?;
+            checkpoint::remove(&cuts::learner_cut_best_stem(run_dir, *old))?;
+        }
+        let stem = cuts::learner_cut_stem(run_dir, rows);
+        let metadata = self.metadata(algorithm.updates(), env_steps, self.evals.last());
+        checkpoint::save(algorithm, &stem, &metadata)?;
+        let has_best = checkpoint::tensors_path(&self.dir.join("best")).exists();
+        if has_best {
+            checkpoint::copy(
+                &self.dir.join("best"),
+                &cuts::learner_cut_best_stem(run_dir, rows),
+            )?;
+        }
+        let mut record = extra;
+        record.insert("rows".into(), rows.into());
+        record.insert("updates".into(), algorithm.updates().into());
+        record.insert("env_steps".into(), env_steps.into());
+        record.insert("evals".into(), serde_json::to_value(&self.evals)?);
+        record.insert("best".into(), serde_json::to_value(&self.best)?);
+        record.insert("has_best".into(), has_best.into());
+        checkpoint::write_json(
+            &cuts::learner_cut_record(run_dir, rows),
+            &Value::Object(record),
+        )
+    }
+
+    /// A learner resumed from the cut at `rows`: `best` and the evaluations as they stood
+    /// there, no candidates; returns the cut's record.
+    pub fn resume_from_cut(&mut self, run_dir: &Path, rows: u64) -> Result<Map<String, Value>> {
+        let path = cuts::learner_cut_record(run_dir, rows);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let record: Map<String, Value> =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let field = |key: &str| {
+            record
+                .get(key)
+                .cloned()
+                .with_context(|| format!("{}: no {key:?}", path.display()))
+        };
+        self.evals = serde_json::from_value(field("evals")?)
+            .with_context(|| format!("{}: \"evals\"", path.display()))?;
+        self.best = serde_json::from_value(field("best")?)
+            .with_context(|| format!("{}: \"best\"", path.display()))?;
+        checkpoint::remove(&self.dir.join("best"))?;
+        if field("has_best")?.as_bool() == Some(true) {
+            checkpoint::copy(
+                &cuts::learner_cut_best_stem(run_dir, rows),
+                &self.dir.join("best"),
+            )?;
+        }
+        self.remove_candidates()?;
+        Ok(record)
+    }
+
+    fn remove_candidates(&self) -> Result<()> {
         for entry in std::fs::read_dir(&self.dir)? {
             let path = entry?.path();
             let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");

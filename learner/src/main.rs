@@ -13,6 +13,10 @@ struct Cli {
     /// learner killed mid-run with 1, 2, …, and a later life resumes from `checkpoints/last`.
     #[arg(long, default_value_t = 0)]
     life: u32,
+    /// A deterministic run resumed from its consistent cut at these inserted rows
+    /// (`checkpoints/cuts/<rows>.*`), which the launcher chose.
+    #[arg(long)]
+    resume_cut: Option<u64>,
 }
 
 fn main() -> Result<()> {
@@ -35,6 +39,7 @@ fn main() -> Result<()> {
         shape,
         run_dir,
         life: cli.life,
+        resume_cut: cli.resume_cut,
     })?;
     tracing::info!(
         "learner done: {} updates ({:.0}/s), stop: {}",

@@ -18,6 +18,7 @@ use crate::priority_sink::PrioritySink;
 use crate::telemetry::{priorities_received, EvalSummary, Telemetry};
 use crate::variable_source::VariableSource;
 use anyhow::{bail, Context, Result};
+use serde_json::Value;
 use shmrl_policy::eval::eval_seeds;
 use shmrl_policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
@@ -40,6 +41,9 @@ pub struct LearnerArgs {
     pub run_dir: PathBuf,
     /// 0, or the life of a learner restarted after a crash (it resumes from `checkpoints/last`).
     pub life: u32,
+    /// A deterministic run resumed from the consistent cut at these inserted rows (it starts
+    /// from the cut's training state instead of `checkpoints/last`).
+    pub resume_cut: Option<u64>,
 }
 
 /// Sizes of the run's data and networks.
@@ -103,6 +107,9 @@ pub struct Learner {
     resumed_from_updates: Option<u64>,
     replay_priorities_received: u64,
     last_submitted_eval: Option<u64>,
+    /// Deterministic mode: the newest consistent cut this learner holds its side of.
+    last_cut: u64,
+    run_dir: PathBuf,
     eval_summary: EvalSummary,
     rate_mark: (Instant, u64),
     /// Where the loop's time went (the report's `loop_seconds`).
@@ -160,20 +167,33 @@ impl Learner {
             false => None,
         };
         let checkpoints = args.run_dir.join("checkpoints");
-        let resumed = match args.life {
-            0 => None,
-            _ => resume(algorithm.as_mut(), &checkpoints)?,
+        let resumed = match (args.resume_cut, args.life) {
+            (Some(rows), _) => {
+                let stem = shmrl_proto::cuts::learner_cut_stem(&args.run_dir, rows);
+                let metadata = checkpoint::load_training_state(algorithm.as_mut(), &stem)
+                    .with_context(|| format!("resuming from the cut {}", stem.display()))?;
+                Some(metadata)
+            }
+            (None, 0) => None,
+            (None, _) => resume(algorithm.as_mut(), &checkpoints)?,
         };
         let resumed_env_steps = resumed.as_ref().and_then(|m| m["env_steps"].as_u64());
         let resumed_updates = algorithm.updates();
-        if resumed.is_some() {
+        if let Some(rows) = args.resume_cut {
+            // As the uninterrupted run reseeded when it took this cut.
+            tch::manual_seed(cut_noise_seed(topo.run.seed, rows));
+        } else if resumed.is_some() {
             // The noise streams (TD3's target smoothing) go on from a seed of the checkpoint's
             // update count: a life resumed from the same checkpoint draws the same noise, and
             // none replays the first life's draws from the start.
             tch::manual_seed(resumed_noise_seed(topo.run.seed, resumed_updates));
         }
         let mut checkpointer = Checkpointer::create(&checkpoints, run_metadata)?;
-        if args.life > 0 {
+        let mut last_submitted_eval = None;
+        if let Some(rows) = args.resume_cut {
+            let record = checkpointer.resume_from_cut(&args.run_dir, rows)?;
+            last_submitted_eval = record.get("last_submitted_eval").and_then(Value::as_u64);
+        } else if args.life > 0 {
             checkpointer.resume()?;
         }
         let mut variables = VariableSource::connect(
@@ -207,7 +227,9 @@ impl Learner {
             life: args.life,
             resumed_from_updates: resumed.map(|_| resumed_updates),
             replay_priorities_received: 0,
-            last_submitted_eval: None,
+            last_submitted_eval,
+            last_cut: args.resume_cut.unwrap_or(0),
+            run_dir: args.run_dir.clone(),
             eval_summary: EvalSummary::default(),
             rate_mark: (Instant::now(), 0),
             clock: LoopSeconds::default(),
@@ -268,8 +290,29 @@ impl Learner {
         self.stream.request_up_to(self.algorithm.updates(), allowed)
     }
 
+    /// Deterministic mode's side of the consistent cut at `rows`: taken before the first batch
+    /// drawn after the server's side, when this learner has trained on exactly the batches
+    /// drawn before it. Evaluations still running are awaited, so the cut holds their verdicts;
+    /// the noise stream starts again from a seed of the cut, as a run resumed from it does.
+    fn take_cut(&mut self, rows: u64) -> Result<()> {
+        self.collect_evaluations(true)?;
+        let mut extra = serde_json::Map::new();
+        extra.insert(
+            "last_submitted_eval".into(),
+            self.last_submitted_eval.into(),
+        );
+        self.checkpointer
+            .save_cut(self.algorithm.as_ref(), rows, &self.run_dir, rows, extra)?;
+        tch::manual_seed(cut_noise_seed(self.topology.run.seed, rows));
+        self.last_cut = rows;
+        Ok(())
+    }
+
     /// One update on `received`, then whatever falls due at the new update count.
     pub fn step(&mut self, received: ReceivedBatch) -> Result<()> {
+        if self.topology.run.deterministic && received.cut_rows > self.last_cut {
+            self.take_cut(received.cut_rows)?;
+        }
         // Rows lost in a replay server's restart were stepped all the same: the budget and the
         // rate limit count env steps, not rows stored.
         self.total_inserted = self
@@ -483,6 +526,11 @@ impl Learner {
 /// the first life's (`derive_seed(seed, "learner", 0)`).
 fn resumed_noise_seed(run_seed: u64, updates: u64) -> i64 {
     shmrl_proto::spec::derive_seed(run_seed, "learner-resumed", updates) as i64
+}
+
+/// The libtorch seed from the consistent cut at `rows` on (deterministic mode).
+fn cut_noise_seed(run_seed: u64, rows: u64) -> i64 {
+    shmrl_proto::spec::derive_seed(run_seed, "learner-cut", rows) as i64
 }
 
 /// A restarted learner's starting point: `checkpoints/last` with its optimiser state, when the

@@ -104,11 +104,19 @@ pub struct RunConfig {
     /// docs/design.md, "Deterministic mode").
     #[serde(default)]
     pub deterministic: bool,
+    /// Deterministic mode: env steps between the consistent cuts a killed run resumes from
+    /// (the replay server's buffer, the learner's training state and every actor's place in its
+    /// action log, all at one round's end; 0 = none, so such a run cannot be resumed).
+    #[serde(default = "RunConfig::default_deterministic_cut_every")]
+    pub deterministic_cut_every: u64,
 }
 
 impl RunConfig {
     fn default_seed() -> u64 {
         1
+    }
+    fn default_deterministic_cut_every() -> u64 {
+        20_000
     }
     fn default_final_eval_episodes() -> u32 {
         100

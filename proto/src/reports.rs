@@ -109,6 +109,9 @@ pub struct ServerReport {
     /// The snapshot this server started from (a restart or a resumed run), if any.
     pub restored: Option<RestoredSnapshot>,
     pub snapshots: SnapshotCounts,
+    /// Deterministic mode's consistent cuts (`replay/cut-<rows>.bin`).
+    #[serde(default)]
+    pub cuts: SnapshotCounts,
 }
 
 /// Where a run folder keeps the replay server's snapshot (see `shmrl_replay::snapshot`).

@@ -157,6 +157,10 @@ pub struct BatchHeader {
     /// Rows the actors sent that never arrived (sequence gaps): with `total_inserted`, the env
     /// steps the run has taken when no row was refused.
     pub rows_lost: u64,
+    /// Deterministic mode: the rows inserted at the newest consistent cut the server took (0:
+    /// none yet). The first batch that carries a new cut is drawn after it, so the learner
+    /// saves its side of the cut before training on that batch.
+    pub cut_rows: u64,
 }
 
 /// Floats in the payload of a batch of `count` rows of `row_len` floats.
@@ -300,6 +304,9 @@ pub struct ReplayStats {
     pub priority_messages: u64,
     pub priority_messages_refused: u64,
     pub actors: [ActorCounts; MAX_ACTORS],
+    /// Deterministic mode: each actor's rows the rounds have taken in, every life and session
+    /// counted (a resumed actor steps its action log again up to there before it sends).
+    pub round_rows: [u64; MAX_ACTORS],
     /// The replay server's run spec, so a mismatching process can name both specs.
     pub spec_text: [u8; crate::spec::SPEC_TEXT_LEN],
 }
@@ -320,6 +327,7 @@ impl Default for ReplayStats {
             priority_messages: 0,
             priority_messages_refused: 0,
             actors: [ActorCounts::default(); MAX_ACTORS],
+            round_rows: [0; MAX_ACTORS],
             spec_text: [0; crate::spec::SPEC_TEXT_LEN],
         }
     }

@@ -25,6 +25,8 @@ pub struct BatchService {
     /// Deterministic mode: never more batches than the rows inserted so far earn, so that each
     /// batch is drawn between the same two rounds in every run.
     pub limit: Option<RateLimit>,
+    /// Deterministic mode: the inserted rows of the newest consistent cut (in every header).
+    pub cut_rows: u64,
 }
 
 impl BatchService {
@@ -59,6 +61,7 @@ impl BatchService {
             refused_requests: 0,
             batches_served: 0,
             limit: None,
+            cut_rows: 0,
         })
     }
 
@@ -119,6 +122,7 @@ impl BatchService {
                 buffer_len: buffer.len() as u64,
                 total_inserted: buffer.total_inserted(),
                 rows_lost,
+                cut_rows: self.cut_rows,
             };
             buffer.write_batch(&self.slots, &self.weights, sample.payload_mut());
             // SAFETY: write_batch writes every element of the slice (it checks the length).

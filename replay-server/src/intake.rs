@@ -40,20 +40,47 @@ type Chunk = Sample<Ipc, [f32], TransitionHeader>;
 /// and the moments batches are drawn between (see `BatchService::limit`) do not depend on
 /// which process the machine ran first. An actor leaves the rounds once the rows it takes in
 /// all (`Topology::actor_steps_taken`) are in.
+///
+/// Every `cut_every` rows the rounds also stop at a **consistent cut**: once the round after the
+/// one that crossed the mark is complete — so every batch the rows before it earn has been
+/// served and trained on, and no actor has stepped past it — the server snapshots itself before
+/// inserting that round. A killed run resumes from such a cut byte for byte.
 pub struct Rounds {
     held: Vec<Option<Chunk>>,
-    rows_taken: Vec<u64>,
+    /// Each actor's rows taken in, every life and session counted.
+    pub rows_taken: Vec<u64>,
     rows_planned: Vec<u64>,
     pub completed: u64,
+    cut_every: u64,
+    next_cut: u64,
+    /// A complete round waits while the server takes the cut at these inserted rows.
+    pub cut_due: Option<u64>,
 }
 
 impl Rounds {
-    pub fn new(rows_planned: Vec<u64>) -> Rounds {
+    pub fn new(rows_planned: Vec<u64>, cut_every: u64) -> Rounds {
         Rounds {
             held: rows_planned.iter().map(|_| None).collect(),
             rows_taken: vec![0; rows_planned.len()],
             rows_planned,
             completed: 0,
+            cut_every,
+            next_cut: cut_every,
+            cut_due: None,
+        }
+    }
+
+    /// Goes on from a cut taken at `inserted` rows, each actor having sent `rows_taken`.
+    pub fn restore(&mut self, inserted: u64, rows_taken: Vec<u64>) {
+        self.rows_taken = rows_taken;
+        self.cut_taken(inserted);
+    }
+
+    /// The cut at `inserted` rows is captured: the held round may go in.
+    pub fn cut_taken(&mut self, inserted: u64) {
+        self.cut_due = None;
+        if self.cut_every > 0 {
+            self.next_cut = (inserted / self.cut_every + 1) * self.cut_every;
         }
     }
 
@@ -100,6 +127,9 @@ impl TransitionIntake {
         let Some(rounds) = &mut self.rounds else {
             return Ok(0);
         };
+        if rounds.cut_due.is_some() && !closing {
+            return Ok(0);
+        }
         let mut n = 0;
         loop {
             for (actor, subscriber) in self.subscribers.iter().enumerate() {
@@ -112,6 +142,11 @@ impl TransitionIntake {
             let incomplete = (0..rounds.held.len())
                 .any(|actor| rounds.stepping(actor) && rounds.held[actor].is_none());
             if rounds.held.iter().all(Option::is_none) || (incomplete && !closing) {
+                return Ok(n);
+            }
+            let inserted = store.buffer.total_inserted();
+            if !incomplete && !closing && rounds.cut_every > 0 && inserted >= rounds.next_cut {
+                rounds.cut_due = Some(inserted);
                 return Ok(n);
             }
             for actor in 0..rounds.held.len() {

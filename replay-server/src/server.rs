@@ -19,6 +19,7 @@ use anyhow::{anyhow, Result};
 use iceoryx2::port::publisher::Publisher;
 use rand::SeedableRng;
 use shmrl_proto::channels::{Ipc, RunNode};
+use shmrl_proto::cuts;
 use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::{ActorIngest, LifeIngest, RestoredSnapshot, ServerReport};
 use shmrl_proto::shape::RunShape;
@@ -134,7 +135,7 @@ impl Server {
             let planned = (0..topo.actors.count)
                 .map(|actor| topo.actor_steps_taken(actor))
                 .collect();
-            transitions.rounds = Some(Rounds::new(planned));
+            transitions.rounds = Some(Rounds::new(planned, topo.run.deterministic_cut_every));
             batches.limit = Some(RateLimit::of(topo));
         }
         let stats = ReplayStats {
@@ -220,6 +221,20 @@ impl Server {
             .ingest
             .restore(&snapshot.actors, snapshot.refused_wrong_spec);
         self.batches.batches_served = snapshot.batches_served;
+        if let Some(rounds) = &mut self.transitions.rounds {
+            // A deterministic run resumes from a cut: the rounds go on where it was taken.
+            let rows_taken = (0..rounds.rows_taken.len())
+                .map(|actor| {
+                    let lives = snapshot.actors.get(actor).map(Vec::as_slice).unwrap_or(&[]);
+                    lives
+                        .iter()
+                        .map(|c| c.transitions + c.refused_transitions)
+                        .sum()
+                })
+                .collect();
+            rounds.restore(snapshot.total_inserted, rows_taken);
+            self.batches.cut_rows = snapshot.total_inserted;
+        }
         let restored = RestoredSnapshot {
             path: path.display().to_string(),
             rows: snapshot.len,
@@ -246,6 +261,17 @@ impl Server {
     }
 
     fn publish_stats(&mut self) {
+        if let Some(rounds) = &self.transitions.rounds {
+            for (slot, rows) in self
+                .board
+                .stats
+                .round_rows
+                .iter_mut()
+                .zip(&rounds.rows_taken)
+            {
+                *slot = *rows;
+            }
+        }
         self.board.publish(
             &self.store,
             &self.transitions.ingest,
@@ -254,7 +280,28 @@ impl Server {
         );
     }
 
-    fn report(&self, topo: &Topology, snapshots: &Snapshotter) -> ServerReport {
+    /// Deterministic mode: a complete round waits while the cut before it is captured; the
+    /// batches drawn after it carry its rows, so the learner saves its side before training
+    /// on them. The older cuts beyond [`cuts::KEEP`] go first.
+    fn take_cut(&mut self, cuts: &mut Snapshotter, run_dir: Option<&std::path::Path>) {
+        let Some(rows) = self.transitions.rounds.as_ref().and_then(|r| r.cut_due) else {
+            return;
+        };
+        if let Some(dir) = run_dir {
+            for old in cuts::to_prune(&cuts::replay_cuts(dir)) {
+                let _ = std::fs::remove_file(cuts::replay_cut_path(dir, *old));
+            }
+            cuts.write_cut(cuts::replay_cut_path(dir, rows), |snapshot| {
+                self.capture(snapshot)
+            });
+        }
+        self.batches.cut_rows = rows;
+        if let Some(rounds) = &mut self.transitions.rounds {
+            rounds.cut_taken(rows);
+        }
+    }
+
+    fn report(&self, topo: &Topology, snapshots: &Snapshotter, cuts: &Snapshotter) -> ServerReport {
         let ingest = &self.transitions.ingest;
         let buffer = &self.store.buffer;
         ServerReport {
@@ -288,6 +335,7 @@ impl Server {
                 .collect(),
             restored: self.restored.clone(),
             snapshots: snapshots.counts.clone(),
+            cuts: cuts.counts.clone(),
         }
     }
 }
@@ -309,6 +357,16 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
         ),
         None => Snapshotter::new(PathBuf::new(), 0, false, room),
     };
+    let mut cuts = match (&args.run_dir, args.topology.run.deterministic) {
+        (Some(dir), true) => Snapshotter::for_cuts(
+            cuts::replay_cut_path(dir, 0)
+                .with_file_name("cut-<rows>.bin")
+                .display()
+                .to_string(),
+            room,
+        ),
+        _ => Snapshotter::new(PathBuf::new(), 0, false, room),
+    };
     server.publish_stats();
     let mut iteration = 0u64;
     loop {
@@ -317,6 +375,7 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
             break;
         }
         let received = server.take_in(64)?;
+        server.take_cut(&mut cuts, args.run_dir.as_deref());
         server.batches.take_requests()?;
         let rows_lost = server.transitions.ingest.rows_lost();
         let served = server.batches.serve(&mut server.store, rows_lost)?;
@@ -342,7 +401,8 @@ pub fn run(args: ServerArgs) -> Result<ServerReport> {
     }
     server.publish_stats();
     snapshots.finish(|snapshot| server.capture(snapshot));
-    let report = server.report(&args.topology, &snapshots);
+    cuts.finish(|_| {});
+    let report = server.report(&args.topology, &snapshots, &cuts);
     if let Some(dir) = &args.run_dir {
         shmrl_proto::reports::write(&dir.join("replay.json"), &report)?;
     }

@@ -68,6 +68,23 @@ impl Snapshotter {
         }
     }
 
+    /// The consistent cuts of a deterministic run (`Rounds`): no period, each written to its
+    /// own file by [`Self::write_cut`]; `pattern` is what the report names as their path.
+    pub fn for_cuts(pattern: String, room: (usize, usize)) -> Snapshotter {
+        let mut cuts = Snapshotter::new(PathBuf::new(), 0, true, room);
+        cuts.at_exit = false;
+        cuts.counts.path = pattern;
+        cuts
+    }
+
+    /// Writes a cut to `path`: after the previous write (a cut is never skipped, or the
+    /// learner's side of it would have no partner).
+    pub fn write_cut(&mut self, path: PathBuf, capture: impl FnOnce(&mut Snapshot)) {
+        self.collect(true);
+        self.path = path;
+        self.start(capture);
+    }
+
     /// Whether a periodic snapshot is due now (collects a finished write on the way).
     pub fn due(&mut self) -> bool {
         self.collect(false);

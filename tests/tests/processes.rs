@@ -541,6 +541,105 @@ fn two_deterministic_runs_with_one_seed_write_byte_identical_checkpoints() {
     }
 }
 
+/// Deterministic mode across a crash: a run whose every process is killed (`kill -9`, no
+/// shutdown path) after a consistent cut, then resumed with `shmrl run --resume`, writes the
+/// same checkpoints byte for byte as the same run left alone beside it.
+#[test]
+fn a_deterministic_run_killed_and_resumed_equals_the_uninterrupted_run_byte_for_byte() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("deterministic-resume").join("runs");
+    let sets = [
+        "run.learner_updates=0",
+        "run.env_steps=4000",
+        "run.deterministic=true",
+        "run.deterministic_cut_every=1000",
+    ];
+    let ids = ["det-whole", "det-killed"];
+    let whole = spawn_quick_run(ids[0], &runs, &sets, Stdio::inherit());
+    let mut killed = spawn_quick_run(ids[1], &runs, &sets, Stdio::null());
+    let dir = runs.join(ids[1]);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let cut = loop {
+        if let Ok(rows) = shmrl_proto::cuts::latest_common(&dir) {
+            if rows >= 2000 {
+                break rows;
+            }
+        }
+        assert!(
+            Instant::now() < deadline && killed.try_wait().unwrap().is_none(),
+            "no consistent cut at 2000 rows or more before the run ended"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let processes = children(killed.id());
+    assert_eq!(processes.len(), 4, "replay server, learner, 2 actors");
+    for pid in processes.into_iter().chain([killed.id()]) {
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    }
+    killed.wait().unwrap();
+    assert!(
+        !dir.join("summary.json").exists(),
+        "the run was killed before its end"
+    );
+    assert!(whole.wait_with_output().unwrap().status.success());
+
+    let out = shmrl(&[
+        "run",
+        "--resume",
+        dir.to_str().unwrap(),
+        "--quiet",
+        "--no-plots",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let [alone, resumed] = ids.map(|id| read_json(&runs.join(id).join("summary.json")));
+    assert_eq!(
+        resumed["stop_reason"], "env_steps 4000 reached",
+        "{resumed}"
+    );
+    assert_eq!(u(&resumed, "learner_updates"), 3000);
+    assert_eq!(u(&resumed["resumed"], "inserted_before"), cut, "{resumed}");
+    assert_eq!(
+        u(&resumed["resumed"], "session"),
+        2,
+        "the killed session counts"
+    );
+    assert_eq!(
+        u(&resumed["resumed"], "transitions_restored"),
+        cut,
+        "the cut's snapshot holds every row before it"
+    );
+    assert_eq!(resumed["reconciled"], true, "{resumed}");
+    for actor in resumed["actors"].as_array().unwrap() {
+        let lives = actor["lives"].as_array().unwrap();
+        assert_eq!(lives.len(), 2, "{actor}");
+        assert_eq!(lives[0]["finished"], false, "{actor}");
+        assert_eq!(lives[1]["finished"], true, "{actor}");
+        assert_eq!(
+            u(&lives[1], "received"),
+            u(&lives[1], "published"),
+            "{actor}"
+        );
+    }
+    assert_eq!(alone["eval"], resumed["eval"]);
+    assert_eq!(alone["eval_last"], resumed["eval_last"]);
+    for file in [
+        "last.safetensors",
+        "best.safetensors",
+        "last.optimizer.safetensors",
+    ] {
+        let [a, b] =
+            ids.map(|id| std::fs::read(runs.join(id).join("checkpoints").join(file)).unwrap());
+        assert!(
+            a == b,
+            "{file}: the resumed run differs from the run left alone"
+        );
+    }
+}
+
 #[test]
 fn shared_memory_of_a_crashed_run_is_cleaned_by_the_next_run() {
     let _shm = SHARED_MEMORY.write().unwrap_or_else(|e| e.into_inner());

@@ -79,8 +79,8 @@ impl Rounds {
     /// The cut at `inserted` rows is captured: the held round may go in.
     pub fn cut_taken(&mut self, inserted: u64) {
         self.cut_due = None;
-        if self.cut_every > 0 {
-            self.next_cut = (inserted / self.cut_every + 1) * self.cut_every;
+        if let Some(cuts_so_far) = inserted.checked_div(self.cut_every) {
+            self.next_cut = (cuts_so_far + 1) * self.cut_every;
         }
     }
 

@@ -1,0 +1,2 @@
+//! Across hosts: see `bridge.rs`.
+pub mod bridge;

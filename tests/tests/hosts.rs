@@ -122,6 +122,17 @@ fn finish(mut child: Child, what: &str, patience: Duration, log: &Path) {
     }
 }
 
+fn replay_json(learner_dir: &Path) -> serde_json::Value {
+    read_json(&learner_dir.join("replay.json"))
+}
+
+/// The rows an actor life has counted as published in its ledger (word 6 of the file, see
+/// `proto/src/ledger.rs`).
+fn ledger_rows(path: &Path) -> u64 {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    u64::from_ne_bytes(bytes[48..56].try_into().unwrap())
+}
+
 fn process_args(run_id: &str, run_dir: &Path, shape: &Path, sets: &[&str]) -> Vec<String> {
     let mut args: Vec<String> = [
         "--run-id",
@@ -156,7 +167,7 @@ fn actors_on_another_host_train_the_learner_over_zenoh_and_every_row_is_counted(
     )
     .unwrap();
     let run = format!("two-hosts-{}", std::process::id());
-    let sets = ["run.learner_updates=1500"];
+    let sets = ["run.learner_updates=4000"];
     let endpoint = format!("tcp/{}:7447", hosts.learner_addr);
     let lns = hosts.learner_ns.clone();
     let ans = hosts.actor_ns.clone();
@@ -210,6 +221,33 @@ fn actors_on_another_host_train_the_learner_over_zenoh_and_every_row_is_counted(
         })
         .collect();
 
+    // Once training runs, the link goes down for 5 s: the actors must pause (their ledgers stop
+    // counting chunks) and go on when it is back, losing nothing.
+    let metrics = learner_dir.join("metrics.csv");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !std::fs::read_to_string(&metrics)
+        .unwrap_or_default()
+        .contains("losses/qf1_loss")
+    {
+        assert!(Instant::now() < deadline, "the learner never trained");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let published = || -> u64 {
+        (0..2)
+            .map(|i| ledger_rows(&actor_dir.join(format!("ledger/actor-{i}-life-0.bin"))))
+            .sum()
+    };
+    ip(&["-n", &ans, "link", "set", &hosts.link_in_actor_ns, "down"]);
+    std::thread::sleep(Duration::from_millis(1500));
+    let cut_early = published();
+    std::thread::sleep(Duration::from_millis(3500));
+    let cut_late = published();
+    ip(&["-n", &ans, "link", "set", &hosts.link_in_actor_ns, "up"]);
+    assert_eq!(
+        cut_early, cut_late,
+        "the actors went on publishing while the link was down"
+    );
+
     finish(
         learner,
         "the learner",
@@ -236,9 +274,13 @@ fn actors_on_another_host_train_the_learner_over_zenoh_and_every_row_is_counted(
     }
 
     let learner = read_json(&learner_dir.join("learner.json"));
-    assert_eq!(u(&learner, "updates"), 1500, "{learner}");
-    assert_eq!(learner["stop_reason"], "learner_updates 1500 reached");
-    let replay = read_json(&learner_dir.join("replay.json"));
+    assert_eq!(u(&learner, "updates"), 4000, "{learner}");
+    assert_eq!(learner["stop_reason"], "learner_updates 4000 reached");
+    assert!(
+        u(&replay_json(&learner_dir), "total_inserted") > cut_late,
+        "the actors went on after the link came back"
+    );
+    let replay = replay_json(&learner_dir);
     let carried = read_json(&actor_dir.join("bridge-actors.json"));
     let delivered = read_json(&learner_dir.join("bridge-learner.json"));
     let mut rows = 0;
@@ -270,9 +312,18 @@ fn actors_on_another_host_train_the_learner_over_zenoh_and_every_row_is_counted(
     }
     assert_eq!(u(&replay, "total_inserted"), rows);
     assert!(u(&delivered, "episodes") > 0, "{delivered}");
+    // The remote actors' episodes reached the learner, with the weight version they acted on.
+    let csv = std::fs::read_to_string(&metrics).unwrap();
+    for i in 0..2 {
+        assert!(
+            csv.contains(&format!("charts/weight_staleness/actor-{i}")),
+            "no weight staleness of remote actor {i} in metrics.csv"
+        );
+    }
     eprintln!(
         "two hosts: {rows} rows over the veth link, {:.1} bytes a row on the wire (payload of \
-         the Zenoh values), {} weight broadcasts to the actor host",
+         the Zenoh values), {} weight broadcasts to the actor host; {cut_late} rows published \
+         when the link went down for 5 s, none lost",
         bytes as f64 / rows as f64,
         u(&carried, "weights")
     );

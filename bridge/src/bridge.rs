@@ -168,17 +168,22 @@ fn subscribe(session: &Session, key: &str) -> Result<ZSub> {
 
 /// Reliable (Zenoh's default) and blocking: a full link holds the sender back, drops nothing.
 fn reliable_publisher(session: &Session, key: &str) -> Result<zenoh::pubsub::Publisher<'static>> {
-    session
-        .declare_publisher(key.to_string())
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow!("zenoh publisher {key}: {e}"))
+    publisher(session, key, CongestionControl::Block)
 }
 
+/// Latest wins: what a full link cannot take is dropped, the next value replaces it.
 fn latest_publisher(session: &Session, key: &str) -> Result<zenoh::pubsub::Publisher<'static>> {
+    publisher(session, key, CongestionControl::Drop)
+}
+
+fn publisher(
+    session: &Session,
+    key: &str,
+    congestion: CongestionControl,
+) -> Result<zenoh::pubsub::Publisher<'static>> {
     session
         .declare_publisher(key.to_string())
-        .congestion_control(CongestionControl::Drop)
+        .congestion_control(congestion)
         .wait()
         .map_err(|e| anyhow!("zenoh publisher {key}: {e}"))
 }

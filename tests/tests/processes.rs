@@ -530,6 +530,11 @@ fn two_deterministic_runs_with_one_seed_write_byte_identical_checkpoints() {
     }
     assert_eq!(summaries[0]["eval"], summaries[1]["eval"]);
     assert_eq!(summaries[0]["eval_last"], summaries[1]["eval_last"]);
+    assert_same_checkpoints(&runs, ids);
+}
+
+/// `last`, `best` and the optimiser state of two runs, byte for byte.
+fn assert_same_checkpoints(runs: &std::path::Path, ids: [&str; 2]) {
     for file in [
         "last.safetensors",
         "best.safetensors",
@@ -537,7 +542,7 @@ fn two_deterministic_runs_with_one_seed_write_byte_identical_checkpoints() {
     ] {
         let [a, b] =
             ids.map(|id| std::fs::read(runs.join(id).join("checkpoints").join(file)).unwrap());
-        assert!(a == b, "{file} differs between the two runs");
+        assert!(a == b, "{file} differs between {} and {}", ids[0], ids[1]);
     }
 }
 
@@ -626,18 +631,7 @@ fn a_deterministic_run_killed_and_resumed_equals_the_uninterrupted_run_byte_for_
     }
     assert_eq!(alone["eval"], resumed["eval"]);
     assert_eq!(alone["eval_last"], resumed["eval_last"]);
-    for file in [
-        "last.safetensors",
-        "best.safetensors",
-        "last.optimizer.safetensors",
-    ] {
-        let [a, b] =
-            ids.map(|id| std::fs::read(runs.join(id).join("checkpoints").join(file)).unwrap());
-        assert!(
-            a == b,
-            "{file}: the resumed run differs from the run left alone"
-        );
-    }
+    assert_same_checkpoints(&runs, ids);
 }
 
 #[test]

@@ -220,20 +220,7 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
     // A deterministic actor is one trajectory over all its lives: a later life steps its
     // action log back to where the replay server's rounds stopped, from the first life's seeds.
     let mut envs = EnvLoop::new(topo, index, if deterministic { 0 } else { life })?;
-    // A restarted actor goes on where its earlier lives stopped: the same step budget, random
-    // phase and exploration schedules, counted from their ledgers.
-    let (ledger, earlier_steps) = match &args.run_dir {
-        Some(dir) => {
-            let earlier = read_lives(dir, index)?;
-            let steps: u64 = earlier
-                .iter()
-                .filter(|l| l.life < life)
-                .map(|l| l.env_steps)
-                .sum();
-            (Some(LedgerWriter::create(dir, index, life)?), steps)
-        }
-        None => (None, 0),
-    };
+    let (ledger, earlier_steps) = open_ledger(args.run_dir.as_deref(), index, life)?;
     if !deterministic {
         envs.env_steps = earlier_steps;
     }
@@ -344,13 +331,44 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
             (_, policy) => envs.step(policy, &mut outbox)?,
         }
     }
+    finish(&args, &envs, &mut outbox, &variables, &pacer, earlier_steps)
+}
+
+/// This life's ledger, and the env steps its earlier lives took: a restarted actor goes on
+/// where they stopped (the same step budget, random phase and exploration schedules).
+fn open_ledger(
+    run_dir: Option<&std::path::Path>,
+    index: usize,
+    life: u32,
+) -> Result<(Option<LedgerWriter>, u64)> {
+    let Some(dir) = run_dir else {
+        return Ok((None, 0));
+    };
+    let steps = read_lives(dir, index)?
+        .iter()
+        .filter(|l| l.life < life)
+        .map(|l| l.env_steps)
+        .sum();
+    Ok((Some(LedgerWriter::create(dir, index, life)?), steps))
+}
+
+/// The last chunk, the wait for the replay server's count of it, the report and the ledger's
+/// closing entry.
+fn finish(
+    args: &ActorArgs,
+    envs: &EnvLoop,
+    outbox: &mut Outbox,
+    variables: &VariableClient,
+    pacer: &Pacer,
+    earlier_steps: u64,
+) -> Result<ActorReport> {
     let own_steps = envs.env_steps - earlier_steps;
     outbox.send_chunk()?;
     let acknowledged = outbox
         .publisher
         .await_acknowledgement(pacer.replay_stats(), Duration::from_secs(10));
     let report = ActorReport {
-        id: index,
+        id: args.index,
         published_chunks: outbox.publisher.published_chunks,
         published: outbox.publisher.published,
         nan_chunks_injected: outbox.nan_chunks_injected,
@@ -364,7 +382,8 @@ pub fn run(args: ActorArgs) -> Result<ActorReport> {
         acknowledged,
     };
     if let Some(dir) = &args.run_dir {
-        shmrl_proto::reports::write(&dir.join(format!("actor-{index}.json")), &report)?;
+        let path = dir.join(format!("actor-{}.json", args.index));
+        shmrl_proto::reports::write(&path, &report)?;
     }
     if let Some(ledger) = outbox.publisher.ledger() {
         ledger.set_env_steps(own_steps);

@@ -11,7 +11,8 @@
 //!   to and from Zenoh.
 //!
 //! Key expressions are `shmrl/<run>/<channel>` (`transitions/<actor>`, `episodes`, `weights`,
-//! `replay_stats`, `learner_status`). A value is the channel's `#[repr(C)]` header, byte for
+//! `replay_stats`, `learner_status`; at the end `hosts/<host>`, an actor host's report of its
+//! actors' own counts, and `hosts/<host>/ack`). A value is the channel's `#[repr(C)]` header, byte for
 //! byte, then its payload (the rows' or weights' f32 values): the shared-memory format, not a
 //! second one, so both hosts must share their byte order (x86-64 and aarch64 do).
 //!
@@ -26,6 +27,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shmrl_proto::channels::{latest, Ipc, RunNode};
+use shmrl_proto::hosts::{received_host_report, HostReport, HOST_REPORT};
 use shmrl_proto::wire::{
     EpisodeRecord, LearnerStatus, ReplayStats, TransitionHeader, WeightsHeader,
 };
@@ -59,10 +61,7 @@ pub struct BridgeArgs {
     pub run_dir: Option<std::path::PathBuf>,
 }
 
-/// The channel namespace of `host`'s processes in run `run_id`.
-pub fn host_run_id(run_id: &str, host: &str) -> String {
-    format!("{run_id}.{host}")
-}
+pub use shmrl_proto::hosts::host_run_id;
 
 /// What went through the bridge, per direction (`bridge-<host>.json`).
 #[derive(Debug, Default, Clone, serde::Serialize)]
@@ -80,6 +79,10 @@ pub struct BridgeReport {
     pub refused: u64,
     /// Seconds the bridge held transitions back because nobody on the other side listened.
     pub held_seconds: f64,
+    /// The learner host: the actor hosts whose end-of-run report arrived.
+    pub host_reports: Vec<String>,
+    /// An actor host: whether the learner host acknowledged its report (None: none sent).
+    pub host_report_acknowledged: Option<bool>,
 }
 
 #[derive(Debug, Default, Clone, serde::Serialize)]
@@ -249,6 +252,122 @@ fn new_report(args: &BridgeArgs) -> BridgeReport {
     }
 }
 
+/// A latest-wins value: sent when a new one appears and again every second, so a host that
+/// connects (or reconnects) late, or missed the last one, still gets it (the current policy,
+/// the learner's final status).
+#[derive(Default)]
+struct Resent {
+    value: Option<Vec<u8>>,
+    fresh: bool,
+    sent: Option<Instant>,
+}
+
+impl Resent {
+    fn set(&mut self, value: Vec<u8>) {
+        self.value = Some(value);
+        self.fresh = true;
+    }
+
+    /// The value, when it is new or a second old on the wire.
+    fn due(&mut self) -> Option<Vec<u8>> {
+        let value = self.value.as_ref()?;
+        let stale = self
+            .sent
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
+        if !(self.fresh || stale) {
+            return None;
+        }
+        self.fresh = false;
+        self.sent = Some(Instant::now());
+        Some(value.clone())
+    }
+}
+
+/// How long an actor host's bridge offers its report before it gives up on the learner host.
+const HOST_REPORT_PATIENCE: Duration = Duration::from_secs(20);
+
+/// The learner host: each actor host's report, as it arrives, into `hosts/<host>.json` of the
+/// run folder (whole or not at all), and an acknowledgement back.
+fn receive_host_reports(
+    run_id: &str,
+    run_dir: Option<&std::path::Path>,
+    session: &Session,
+    reports_in: &ZSub,
+    report: &mut BridgeReport,
+) {
+    while let Ok(Some(sample)) = reports_in.try_recv() {
+        let bytes = sample.payload().to_bytes();
+        let parsed: Result<HostReport, _> = serde_json::from_slice(&bytes);
+        let host = sample.key_expr().as_str().rsplit('/').next().unwrap_or("");
+        let stored = match (parsed, run_dir) {
+            (Ok(parsed), Some(dir)) if parsed.host == host => {
+                store_host_report(&received_host_report(dir, host), &bytes)
+            }
+            (Ok(parsed), _) if parsed.host != host => {
+                Err(anyhow!("it names host {:?}, its key {host:?}", parsed.host))
+            }
+            (Ok(_), _) => Ok(()),
+            (Err(e), _) => Err(anyhow!("not a host report: {e}")),
+        };
+        match stored {
+            Ok(()) => {
+                if !report.host_reports.iter().any(|h| h == host) {
+                    report.host_reports.push(host.to_string());
+                }
+                let ack = key(run_id, &format!("hosts/{host}/ack"));
+                if let Err(e) = session.put(ack, Vec::<u8>::new()).wait() {
+                    tracing::warn!("acknowledging host {host}'s report: {e}");
+                }
+            }
+            Err(e) => {
+                report.refused += 1;
+                tracing::warn!("refused a host report on {}: {e}", sample.key_expr());
+            }
+        }
+    }
+}
+
+fn store_host_report(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().expect("a report path has a folder");
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let partial = path.with_extension("json.partial");
+    std::fs::write(&partial, bytes).with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// An actor host, at its end: its launcher's report (when it wrote one) to the learner host,
+/// offered every second until the learner host acknowledges it or patience runs out.
+fn send_host_report(args: &BridgeArgs, session: &Session, report: &mut BridgeReport) -> Result<()> {
+    let Some(path) = args.run_dir.as_ref().map(|d| d.join(HOST_REPORT)) else {
+        return Ok(());
+    };
+    let Ok(bytes) = std::fs::read(&path) else {
+        return Ok(());
+    };
+    let channel = format!("hosts/{}", args.host);
+    let acks = subscribe(session, &key(&args.run_id, &format!("{channel}/ack")))?;
+    let publisher = reliable_publisher(session, &key(&args.run_id, &channel))?;
+    let started = Instant::now();
+    let mut offered: Option<Instant> = None;
+    while started.elapsed() < HOST_REPORT_PATIENCE {
+        if acks.try_recv().ok().flatten().is_some() {
+            report.host_report_acknowledged = Some(true);
+            return Ok(());
+        }
+        if offered.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            put(&publisher, bytes.clone())?;
+            offered = Some(Instant::now());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    report.host_report_acknowledged = Some(false);
+    tracing::warn!(
+        "the learner host did not acknowledge {} within {HOST_REPORT_PATIENCE:?}",
+        path.display()
+    );
+    Ok(())
+}
+
 /// The learner host: remote chunks and episodes onto the run's services; weights, replay
 /// statistics and learner status out. Statistics go out only once the replay server takes
 /// from every remote actor's service, so no remote actor sends before anyone listens here.
@@ -292,10 +411,11 @@ fn run_learner_side(args: &BridgeArgs, session: &Session) -> Result<BridgeReport
     let weights_out = latest_publisher(session, &key(&args.run_id, "weights"))?;
     let stats_out = latest_publisher(session, &key(&args.run_id, "replay_stats"))?;
     let status_out = latest_publisher(session, &key(&args.run_id, "learner_status"))?;
+    let reports_in = subscribe(session, &key(&args.run_id, "hosts/*"))?;
     let mut payload = Vec::new();
     let mut server_listens = false;
-    let mut last_weights: Option<Vec<u8>> = None;
-    let mut resend = Instant::now();
+    let (mut weights_value, mut stats_value, mut status_value) =
+        (Resent::default(), Resent::default(), Resent::default());
     let mut iteration = 0u64;
     loop {
         iteration += 1;
@@ -340,29 +460,35 @@ fn run_learner_side(args: &BridgeArgs, session: &Session) -> Result<BridgeReport
         }
         if server_listens {
             if let Some(stats) = latest(&stats_local) {
-                put(&stats_out, header_bytes::<ReplayStats>(&stats).to_vec())?;
+                stats_value.set(header_bytes::<ReplayStats>(&stats).to_vec());
+            }
+            if let Some(value) = stats_value.due() {
+                put(&stats_out, value)?;
                 report.replay_stats += 1;
             }
         }
         if let Some(status) = latest(&status_local) {
-            put(&status_out, header_bytes::<LearnerStatus>(&status).to_vec())?;
+            status_value.set(header_bytes::<LearnerStatus>(&status).to_vec());
+        }
+        if let Some(value) = status_value.due() {
+            put(&status_out, value)?;
             report.learner_status += 1;
         }
-        let mut fresh = false;
         while let Ok(Some(sample)) = weights_local.receive() {
-            last_weights = Some(encode(sample.user_header(), sample.payload()));
-            fresh = true;
+            weights_value.set(encode(sample.user_header(), sample.payload()));
         }
-        // Weights are latest-wins: the newest is sent when it appears and again every second,
-        // so an actor host that connects (or reconnects) late still gets the current policy.
-        if let Some(value) = &last_weights {
-            if fresh || resend.elapsed() >= Duration::from_secs(1) {
-                put(&weights_out, value.clone())?;
-                report.weights += 1;
-                report.weight_bytes += value.len() as u64;
-                resend = Instant::now();
-            }
+        if let Some(value) = weights_value.due() {
+            report.weight_bytes += value.len() as u64;
+            put(&weights_out, value)?;
+            report.weights += 1;
         }
+        receive_host_reports(
+            &args.run_id,
+            args.run_dir.as_deref(),
+            session,
+            &reports_in,
+            &mut report,
+        );
         if moved == 0 && !node.wait(IDLE_WAIT) {
             break;
         }
@@ -504,6 +630,7 @@ fn run_actor_side(args: &BridgeArgs, session: &Session) -> Result<BridgeReport> 
     if let Some(since) = held_since {
         report.held_seconds += since.elapsed().as_secs_f64();
     }
+    send_host_report(args, session, &mut report)?;
     Ok(report)
 }
 

@@ -5,6 +5,7 @@
 //! saves its last checkpoint), then the actors (each waits until the replay server has counted
 //! every chunk it sent), then the replay server.
 
+use crate::hosts::Part;
 use crate::progress::Progress;
 use crate::resume::EarlierSessions;
 use crate::summary;
@@ -34,6 +35,9 @@ pub struct LaunchOptions {
     /// Continue this stopped or crashed run (its folder) instead of starting one; the topology
     /// is the one it stored, with `overrides` on top.
     pub resume: Option<PathBuf>,
+    /// The host of a topology with `[hosts]` this launcher runs (`shmrl host --name`); None:
+    /// every host, each in a network namespace of this machine (`shmrl run`).
+    pub host: Option<String>,
 }
 
 pub struct RunOutcome {
@@ -44,13 +48,13 @@ pub struct RunOutcome {
 /// Where a process runs: the CPU it is pinned to, and its nice level (a process that should
 /// yield its core to the learner's second thread gets a positive one).
 #[derive(Debug, Clone, Copy, Default)]
-struct Placement {
-    cpu: Option<usize>,
-    nice: i32,
+pub(crate) struct Placement {
+    pub(crate) cpu: Option<usize>,
+    pub(crate) nice: i32,
 }
 
-struct Proc {
-    role: String,
+pub(crate) struct Proc {
+    pub(crate) role: String,
     args: Vec<String>,
     binary: PathBuf,
     placement: Placement,
@@ -63,7 +67,7 @@ struct Proc {
     status: Option<ExitStatus>,
     /// How each life ended, in life order, earlier sessions' lives first (the running life is
     /// not in it yet).
-    ended: Vec<String>,
+    pub(crate) ended: Vec<String>,
     /// When the exited process starts its next life.
     restart_due: Option<Instant>,
 }
@@ -82,7 +86,7 @@ fn restart_backoff(restarts: u32) -> Duration {
 
 impl Proc {
     /// Starts life `earlier.len()`: `earlier` says how the lives of earlier sessions ended.
-    fn spawn(
+    pub(crate) fn spawn(
         role: &str,
         binary: &Path,
         args: Vec<String>,
@@ -111,7 +115,7 @@ impl Proc {
         self.first_life + self.restarts
     }
 
-    fn poll(&mut self) -> Option<ExitStatus> {
+    pub(crate) fn poll(&mut self) -> Option<ExitStatus> {
         if self.status.is_none() {
             if let Ok(Some(status)) = self.child.try_wait() {
                 self.status = Some(status);
@@ -130,7 +134,7 @@ impl Proc {
         }
     }
 
-    fn signal(&self, signal: i32) {
+    pub(crate) fn signal(&self, signal: i32) {
         if self.status.is_none() {
             // SAFETY: kill(2) on our own child's pid.
             unsafe {
@@ -140,7 +144,7 @@ impl Proc {
     }
 
     /// SIGINT, then wait; SIGKILL after `grace`.
-    fn stop(&mut self, grace: Duration) -> ExitStatus {
+    pub(crate) fn stop(&mut self, grace: Duration) -> ExitStatus {
         if let Some(s) = self.poll() {
             return s;
         }
@@ -177,7 +181,7 @@ impl Proc {
 
     /// The process's last error (`Error: …` up to its backtrace, which RUST_BACKTRACE adds),
     /// or else the last 8 lines of its log.
-    fn log_tail(&self) -> String {
+    pub(crate) fn log_tail(&self) -> String {
         let text = std::fs::read_to_string(&self.log).unwrap_or_default();
         let lines: Vec<&str> = text.lines().collect();
         if let Some(start) = lines.iter().rposition(|l| l.starts_with("Error: ")) {
@@ -248,6 +252,38 @@ fn spawn_child(binary: &Path, args: &[String], placement: Placement, log: &Path)
     }
     cmd.spawn()
         .with_context(|| format!("starting {} ({placement:?})", binary.display()))
+}
+
+/// One look at a host's actors: an actor that exits is restarted after a backoff, up to
+/// MAX_ACTOR_RESTARTS times; Some(failure) past that.
+pub(crate) fn check_actors(actors: &mut [Proc], progress: &mut Progress) -> Result<Option<String>> {
+    for actor in actors.iter_mut() {
+        if let Some(due) = actor.restart_due {
+            if Instant::now() >= due {
+                actor.restart()?;
+            }
+            continue;
+        }
+        let Some(status) = actor.poll() else {
+            continue;
+        };
+        if actor.restarts >= MAX_ACTOR_RESTARTS {
+            return Ok(Some(format!(
+                "{} failed {} times; last ({status}):\n{}",
+                actor.role,
+                actor.restarts + 1,
+                actor.log_tail()
+            )));
+        }
+        let wait = restart_backoff(actor.restarts);
+        progress.note(&format!(
+            "{} exited ({status}); restarting it in {wait:?} ({} of {MAX_ACTOR_RESTARTS})",
+            actor.role,
+            actor.restarts + 1
+        ));
+        actor.restart_due = Some(Instant::now() + wait);
+    }
+    Ok(None)
 }
 
 /// What the progress display says first when a run goes on from an earlier session (the
@@ -367,10 +403,10 @@ impl Watch {
 }
 
 /// The run's folder, its resolved topology and shape, and the arguments every process gets.
-struct RunFolder {
-    run_id: String,
-    dir: PathBuf,
-    logs: PathBuf,
+pub(crate) struct RunFolder {
+    pub(crate) run_id: String,
+    pub(crate) dir: PathBuf,
+    pub(crate) logs: PathBuf,
     common_args: Vec<String>,
 }
 
@@ -397,7 +433,7 @@ impl RunFolder {
         RunFolder::at(dir.to_path_buf(), run_id, topology, shape)
     }
 
-    fn at(
+    pub(crate) fn at(
         dir: PathBuf,
         run_id: String,
         topology: &Topology,
@@ -432,7 +468,7 @@ impl RunFolder {
         })
     }
 
-    fn spawn(
+    pub(crate) fn spawn(
         &self,
         opts: &LaunchOptions,
         (role, binary): (&str, &str),
@@ -452,11 +488,16 @@ impl RunFolder {
     }
 }
 
-/// The run's processes.
+/// The run's processes on this host.
 struct Fleet {
     replay: Proc,
     learner: Proc,
+    /// This host's actors, and their indices.
     actors: Vec<Proc>,
+    actor_ids: Vec<usize>,
+    /// A run across hosts: this host's bridge, and the actor hosts whose reports it awaits.
+    bridge: Option<Proc>,
+    remote_hosts: Vec<String>,
 }
 
 impl Fleet {
@@ -516,8 +557,23 @@ impl Fleet {
             },
             earlier.learner_lives_ended.clone(),
         )?;
+        let (bridge, remote_hosts) = match crate::hosts::learner_bridge_args(topology, folder) {
+            Some((args, remote_hosts)) => {
+                let bridge = Proc::spawn(
+                    "bridge",
+                    &opts.bin_dir.join("bridge"),
+                    args,
+                    Placement::default(),
+                    folder.logs.join("bridge.log"),
+                    Vec::new(),
+                )?;
+                (Some(bridge), remote_hosts)
+            }
+            None => (None, Vec::new()),
+        };
+        let actor_ids = crate::hosts::local_actors(topology);
         let mut actors = Vec::new();
-        for i in 0..topology.actors.count {
+        for &i in &actor_ids {
             let mut extra = vec!["--index".to_string(), i.to_string()];
             for (idx, args) in &opts.actor_extra_args {
                 if *idx == i {
@@ -542,6 +598,9 @@ impl Fleet {
             replay,
             learner,
             actors,
+            actor_ids,
+            bridge,
+            remote_hosts,
         })
     }
 
@@ -617,44 +676,36 @@ impl Fleet {
         if let Some(failure) = self.check_replay(progress, snapshot)? {
             return Ok(Some(Some(failure)));
         }
-        for actor in self.actors.iter_mut() {
-            if let Some(due) = actor.restart_due {
-                if Instant::now() >= due {
-                    actor.restart()?;
-                }
-                continue;
-            }
-            let Some(status) = actor.poll() else {
-                continue;
-            };
-            if actor.restarts >= MAX_ACTOR_RESTARTS {
+        if let Some(bridge) = &mut self.bridge {
+            if let Some(status) = bridge.poll() {
                 return Ok(Some(Some(format!(
-                    "{} failed {} times; last ({status}):\n{}",
-                    actor.role,
-                    actor.restarts + 1,
-                    actor.log_tail()
+                    "the bridge to the actor hosts failed ({status}):\n{}",
+                    bridge.log_tail()
                 ))));
             }
-            let wait = restart_backoff(actor.restarts);
-            progress.note(&format!(
-                "{} exited ({status}); restarting it in {wait:?} ({} of {MAX_ACTOR_RESTARTS})",
-                actor.role,
-                actor.restarts + 1
-            ));
-            actor.restart_due = Some(Instant::now() + wait);
         }
-        Ok(None)
+        Ok(check_actors(&mut self.actors, progress)?.map(Some))
     }
 
     /// Stops the learner first (it writes the last checkpoint), then the actors, then the
     /// replay server; returns the first failure among `failure` and their exits.
-    fn stop(&mut self, mut failure: Option<String>) -> Option<String> {
+    fn stop(&mut self, folder_dir: &Path, mut failure: Option<String>) -> Option<String> {
         let learner_status = self.learner.stop(Duration::from_secs(120));
         for actor in self.actors.iter_mut() {
             actor.signal(libc::SIGINT);
         }
         for actor in self.actors.iter_mut() {
             actor.stop(Duration::from_secs(20));
+        }
+        if let Some(bridge) = &mut self.bridge {
+            // The remote actors stop when the learner's final status reaches them, once the
+            // replay server has counted their last chunks; their hosts' reports come last.
+            let patience = match failure {
+                None => crate::hosts::HOST_REPORTS_PATIENCE,
+                Some(_) => Duration::from_secs(5),
+            };
+            crate::hosts::await_host_reports(folder_dir, &self.remote_hosts, patience);
+            bridge.stop(Duration::from_secs(10));
         }
         let replay_status = self.replay.stop(Duration::from_secs(20));
         if failure.is_none() && !learner_status.success() {
@@ -675,6 +726,18 @@ impl Fleet {
 
 pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     let started = Instant::now();
+    if opts.resume.is_none() {
+        let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
+        if !topology.hosts.is_empty() {
+            match crate::hosts::part(&opts, &topology)? {
+                Part::AllInNamespaces => return crate::hosts::run_in_namespaces(&opts, &topology),
+                Part::ActorHost(name) => {
+                    return crate::hosts::run_actor_host(&opts, &topology, &shape, &name)
+                }
+                Part::LearnerHost => {}
+            }
+        }
+    }
     let (topology, shape, folder, earlier) = match &opts.resume {
         Some(dir) => {
             let stored = dir.join("topology.toml");
@@ -685,6 +748,12 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
                 );
             }
             let (before, _) = load_topology(&stored, &[])?;
+            if !before.hosts.is_empty() {
+                bail!(
+                    "--resume {}: a run across hosts cannot be resumed yet (docs/hosts.md)",
+                    dir.display()
+                );
+            }
             let (topology, shape) = load_topology(&stored, &opts.overrides)?;
             let (was, now) = (
                 before.run_spec(shape.obs_dim, shape.action_dim),
@@ -746,10 +815,13 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         }
     };
     progress.finish();
-    let failure = fleet.stop(failure);
+    let failure = fleet.stop(&folder.dir, failure);
     let train_end = Instant::now();
 
-    let lives_ended: Vec<Vec<String>> = fleet.actors.iter().map(|a| a.ended.clone()).collect();
+    let mut lives_ended: Vec<Vec<String>> = vec![Vec::new(); topology.actors.count];
+    for (&id, actor) in fleet.actor_ids.iter().zip(&fleet.actors) {
+        lives_ended[id] = actor.ended.clone();
+    }
     let summary = summary::write(&summary::SummaryInput {
         run_id: &folder.run_id,
         run_dir: &folder.dir,

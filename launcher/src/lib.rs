@@ -5,6 +5,8 @@
 //!
 //! - [`launch`]: `RunFolder` (the run's folder, topology and shape), `Watch` (the statistics
 //!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
+//! - [`hosts`]: a run across hosts: an actor host's launcher (`shmrl host`), the learner
+//!   host's bridge and the actor hosts' reports, one machine's hosts in network namespaces.
 //! - [`progress`]: the live progress line.
 //! - [`reconcile`]: each actor's lives, its ledgers against the replay server's counts.
 //! - [`resume`]: what `shmrl run --resume` continues from (earlier sessions' lives, the replay
@@ -13,6 +15,7 @@
 //! - [`summary`]: final evaluations, `summary.json`, plots.
 //! - [`metrics`]: reading a run's `metrics.csv`.
 
+pub mod hosts;
 pub mod launch;
 pub mod metrics;
 pub mod progress;

@@ -35,6 +35,9 @@ pub struct LifeLine {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ActorLine {
     pub id: usize,
+    /// The host that runs it, in a run across hosts.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
     pub published: Option<u64>,
     pub published_chunks: Option<u64>,
     pub received: Option<u64>,
@@ -162,6 +165,7 @@ pub fn reconcile_actor(
     let sum = |f: fn(&LifeLine) -> u64| lives.iter().map(f).sum::<u64>();
     ActorLine {
         id,
+        host: None,
         published: (!ledgers.is_empty()).then(|| sum(|l| l.published)),
         published_chunks: (!ledgers.is_empty()).then(|| sum(|l| l.published_chunks)),
         received: ingest.map(|g| g.received),

@@ -49,14 +49,24 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
     let replay: Option<ServerReport> = reports::read(&dir.join("replay.json"))?;
     let mut actors = Vec::new();
     let mut env_steps = 0u64;
-    for i in 0..topo.actors.count {
-        let report: Option<ActorReport> = reports::read(&dir.join(format!("actor-{i}.json")))?;
+    let hosts = crate::hosts::host_names(topo);
+    for (i, host) in hosts.into_iter().enumerate() {
         let ingest = replay
             .as_ref()
             .and_then(|r| r.actors.iter().find(|a| a.id == i));
-        let ledgers = read_lives(dir, i)?;
-        let ended = input.lives_ended.get(i).map_or(&[][..], Vec::as_slice);
-        let line = reconcile_actor(i, &ledgers, ended, report.as_ref(), ingest);
+        // A remote actor's own counts come from its host's report, carried over the link.
+        let (report, ledgers, ended) = if crate::hosts::is_remote(topo, i) {
+            match crate::hosts::remote_actor(dir, topo, i)? {
+                Some(remote) => (remote.report, remote.ledgers, remote.ended),
+                None => (None, Vec::new(), Vec::new()),
+            }
+        } else {
+            let report: Option<ActorReport> = reports::read(&dir.join(format!("actor-{i}.json")))?;
+            let ended = input.lives_ended.get(i).cloned().unwrap_or_default();
+            (report, read_lives(dir, i)?, ended)
+        };
+        let mut line = reconcile_actor(i, &ledgers, &ended, report.as_ref(), ingest);
+        line.host = host;
         // The ledgers cover every life; a run without them has only the last life's report.
         env_steps += if ledgers.is_empty() {
             report.as_ref().map_or(0, |r| r.env_steps)
@@ -143,6 +153,7 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         "reconciled": reconciled,
         "lost": lost,
         "actors": actors,
+        "hosts": crate::hosts::hosts_summary(dir, topo)?,
         "replay": replay.as_ref().map(|r| json!({
             "total_inserted": r.total_inserted,
             "buffer_len": r.buffer_len,

@@ -74,6 +74,10 @@ pub struct Topology {
     pub replay: ReplayConfig,
     #[serde(default)]
     pub learner: LearnerConfig,
+    /// The hosts of a run that spans machines, by name (none: every process on this host;
+    /// docs/hosts.md).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub hosts: crate::hosts::Hosts,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -717,7 +721,8 @@ impl Topology {
         self.validate_actors()?;
         self.validate_replay()?;
         self.validate_learner()?;
-        self.validate_algorithm()
+        self.validate_algorithm()?;
+        crate::hosts::validate(&self.hosts, self.actors.count)
     }
 
     /// `[run]`: a name, and a budget in steps or updates.

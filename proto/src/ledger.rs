@@ -36,7 +36,7 @@ pub fn ledger_path(run_dir: &Path, actor: usize, life: u32) -> PathBuf {
 }
 
 /// One life's counts as read back.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct LifeLedger {
     pub actor: usize,
     pub life: u32,

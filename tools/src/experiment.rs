@@ -305,6 +305,7 @@ impl Plan<'_> {
                     .join("topology.toml")
                     .exists()
                     .then(|| run_dir.clone()),
+                host: None,
             })?,
         };
         let summary = &outcome.summary;

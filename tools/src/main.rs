@@ -48,6 +48,29 @@ enum Cmd {
         #[arg(long)]
         deterministic: bool,
     },
+    /// One host's part of a topology with [hosts]: the learner host (replay server, learner,
+    /// bridge, its own actors, the summary) or an actor host (bridge and actors, until the
+    /// learner finishes). Start every host with the same --run-id (docs/hosts.md).
+    Host {
+        /// Topology TOML with [hosts.<name>] sections.
+        topology: PathBuf,
+        /// The host to run: a name under [hosts].
+        #[arg(long)]
+        name: String,
+        /// The run's id, the same on every host.
+        #[arg(long)]
+        run_id: String,
+        #[arg(long = "set")]
+        overrides: Vec<String>,
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+        #[arg(long)]
+        no_plots: bool,
+    },
     /// Live counters of a running topology from its statistics channels: buffer, rates,
     /// weights, evaluations, each actor's counts and weight staleness; refreshed until Ctrl-C.
     Status {
@@ -256,9 +279,39 @@ fn main() -> Result<()> {
                 show_progress: !quiet,
                 plots: !no_plots,
                 resume,
+                host: None,
             })?;
             println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
             eprintln!("run folder: {}", outcome.run_dir.display());
+        }
+        Cmd::Host {
+            topology,
+            name,
+            run_id,
+            overrides,
+            runs_dir,
+            bin_dir,
+            quiet,
+            no_plots,
+        } => {
+            let bin_dir = match bin_dir {
+                Some(d) => d,
+                None => default_bin_dir()?,
+            };
+            let outcome = launch::launch(launch::LaunchOptions {
+                topology_path: topology,
+                overrides,
+                runs_dir,
+                run_id: Some(run_id),
+                bin_dir,
+                actor_extra_args: Vec::new(),
+                show_progress: !quiet,
+                plots: !no_plots,
+                resume: None,
+                host: Some(name),
+            })?;
+            println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
+            eprintln!("host folder: {}", outcome.run_dir.display());
         }
         Cmd::Status { run, json, every } => {
             // A folder names its run by its last component.

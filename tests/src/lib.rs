@@ -101,3 +101,40 @@ pub fn venv_python(imports: &str, installs: &str) -> PathBuf {
     );
     python
 }
+
+/// The success rate of a fixed policy (`random`, `zero`, …) on 200 quadrotor episodes.
+fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
+    let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
+    args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);
+    args.extend_from_slice(extra);
+    let out = shmrl(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["success_rate"].as_f64().unwrap()
+}
+
+/// The random and zero policies' success rates on the env of tests/topologies/learn.toml (and
+/// learn-two-hosts.toml), measured now; both must stay below 0.2 for the learning checks to
+/// mean anything.
+pub fn learn_baselines() -> (f64, f64) {
+    let env = [
+        "target_box_m=0.3",
+        "reward=arrival",
+        "observation=box-error",
+        "action_repeat=4",
+        "attitude_penalty=1.0",
+        "angular_rate_penalty=0.01",
+    ];
+    let env_args: Vec<&str> = env.iter().flat_map(|kv| ["--set", *kv]).collect();
+    let random = rollout_success("random", &env_args);
+    let zero = rollout_success("zero", &env_args);
+    assert!(
+        random < 0.2 && zero < 0.2,
+        "baselines moved: random {random}, zero {zero}"
+    );
+    (random, zero)
+}

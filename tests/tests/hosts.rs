@@ -4,7 +4,7 @@
 //! its bridge, under its own channel namespace, so every row crosses Zenoh over the veth link.
 //! Needs root (`ip netns`), as CI has.
 
-use shmrl_tests::{binary, read_json, root, scratch, u};
+use shmrl_tests::{binary, learn_baselines, read_json, root, run_topology, scratch, shmrl, u};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -326,5 +326,90 @@ fn actors_on_another_host_train_the_learner_over_zenoh_and_every_row_is_counted(
          when the link went down for 5 s, none lost",
         bytes as f64 / rows as f64,
         u(&carried, "weights")
+    );
+}
+
+/// `shmrl run` of a topology with `[hosts]`: the launcher makes one network namespace per host
+/// itself (a bridge in the learner host's, a veth link to the actor host's), runs each host's
+/// launcher in its own, and removes them at the end. The remote actors must train the learner
+/// as well as local ones do (tests/topologies/learn.toml, processes.rs), and the learner host's
+/// summary must reconcile them from their host's own counts, carried over the link.
+#[test]
+fn a_two_host_topology_learns_across_the_link_and_its_summary_reconciles_the_remote_actors() {
+    let (random, zero) = learn_baselines();
+    let (summary, run_dir) = run_topology(
+        "learn-two-hosts",
+        "tests/topologies/learn-two-hosts.toml",
+        &[],
+    );
+    assert_eq!(summary["reconciled"], true, "{summary}");
+    assert_eq!(summary["lost"], 0);
+    assert_eq!(
+        summary["budget_reached"], true,
+        "{}",
+        summary["stop_reason"]
+    );
+    assert_eq!(u(&summary, "env_steps"), 20_000);
+    let a1 = &summary["hosts"]["a1"];
+    assert_eq!(a1["report_received"], true, "{a1}");
+    assert_eq!(a1["learner_finished"], true, "{a1}");
+    let bridge = &summary["hosts"]["learner"]["bridge"];
+    let mut received = 0;
+    for (i, actor) in summary["actors"].as_array().unwrap().iter().enumerate() {
+        // Counted apart: the ledger on the actor host against the replay server's count.
+        assert_eq!(actor["host"], "a1", "{actor}");
+        assert_eq!(actor["reconciled"], true, "{actor}");
+        assert_eq!(u(actor, "published"), u(actor, "received"), "{actor}");
+        assert_eq!(u(actor, "published"), 10_000, "{actor}");
+        assert_eq!(actor["acknowledged"], true, "{actor}");
+        assert!(u(actor, "weight_updates") > 0, "{actor}");
+        assert_eq!(actor["lives"][0]["ended"], "exit status: 0");
+        assert_eq!(u(&bridge["transitions"][i], "rows"), u(actor, "received"));
+        received += u(actor, "received");
+    }
+    assert_eq!(u(&summary["replay"], "total_inserted"), received);
+    // The actor host's own folder, beside the learner host's.
+    let host_dir = run_dir.join("hosts").join("a1");
+    let host_bridge = read_json(&host_dir.join("bridge-a1.json"));
+    assert_eq!(
+        host_bridge["host_report_acknowledged"], true,
+        "{host_bridge}"
+    );
+    assert!(u(&host_bridge, "weights") > 0);
+    // The same learning check as the local run (processes.rs).
+    let learned = summary["eval"]["success_rate"].as_f64().unwrap();
+    assert!(
+        learned >= random.max(zero) + 0.15,
+        "learned {learned} across hosts vs random {random}, zero {zero}"
+    );
+    // The namespaces are gone.
+    let netns = Command::new("ip").args(["netns", "list"]).output().unwrap();
+    let left = String::from_utf8_lossy(&netns.stdout).to_string();
+    assert!(!left.contains("-a1"), "namespaces left behind: {left}");
+}
+
+#[test]
+fn a_host_part_without_a_run_id_or_of_an_unknown_host_is_refused_with_the_reason() {
+    let topology = "tests/topologies/learn-two-hosts.toml";
+    let out = shmrl(&["host", topology, "--name", "a2", "--run-id", "r"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(r#"--name "a2": the topology has no [hosts.a2] (it has ["a1", "learner"])"#),
+        "{err}"
+    );
+    let out = shmrl(&[
+        "run",
+        topology,
+        "--set",
+        "hosts.a1.actors=[0]",
+        "--runs-dir",
+        scratch("host-refused").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("field `hosts`: value no host runs actor 1, expected every actor index below actors.count = 2 on one host"),
+        "{err}"
     );
 }

@@ -1,6 +1,6 @@
 //! Real actor, replay-server and learner processes over real iceoryx2 shared memory.
 
-use shmrl_tests::{binary, read_json, run_topology, scratch, shmrl, u};
+use shmrl_tests::{binary, learn_baselines, read_json, run_topology, scratch, shmrl, u};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -1090,39 +1090,10 @@ fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_i
     assert_eq!(csv.matches("wall_s,updates,env_steps").count(), 1);
 }
 
-fn rollout_success(policy: &str, extra: &[&str]) -> f64 {
-    let mut args = vec!["env", "rollout", "--env", "quadrotor", "--policy", policy];
-    args.extend_from_slice(&["--episodes", "200", "--seed", "0"]);
-    args.extend_from_slice(extra);
-    let out = shmrl(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    v["success_rate"].as_f64().unwrap()
-}
-
 #[test]
 fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
     let _shm = shared_memory_shared();
-    // The same env config as tests/topologies/learn.toml, measured in this run.
-    let env = [
-        "target_box_m=0.3",
-        "reward=arrival",
-        "observation=box-error",
-        "action_repeat=4",
-        "attitude_penalty=1.0",
-        "angular_rate_penalty=0.01",
-    ];
-    let env_args: Vec<&str> = env.iter().flat_map(|kv| ["--set", *kv]).collect();
-    let random = rollout_success("random", &env_args);
-    let zero = rollout_success("zero", &env_args);
-    assert!(
-        random < 0.2 && zero < 0.2,
-        "baselines moved: random {random}, zero {zero}"
-    );
+    let (random, zero) = learn_baselines();
     let (summary, run_dir) = run_topology("learn", "tests/topologies/learn.toml", &[]);
     let eval = &summary["eval"];
     let learned = eval["success_rate"].as_f64().unwrap();

@@ -316,8 +316,10 @@ pub(crate) fn run_actor_host(
 }
 
 /// The network namespaces of one machine's hosts, removed (with their links) on drop.
-struct Namespaces {
+pub struct Namespaces {
+    /// (host, namespace), the learner host's first.
     names: Vec<(String, String)>,
+    endpoint: String,
 }
 
 fn ip(args: &[&str]) -> Result<()> {
@@ -352,8 +354,14 @@ fn endpoint_address(field: &str, endpoint: &str) -> Result<std::net::Ipv4Addr> {
 impl Namespaces {
     /// One namespace per host; the learner host's holds a Linux bridge with the endpoint's
     /// address on a /24, and each actor host a veth link into it with the next addresses.
-    fn create(topology: &Topology, tag: &str) -> Result<Namespaces> {
-        let (learner, host) = learner_host(&topology.hosts).expect("validated");
+    pub fn create(topology: &Topology, tag: &str) -> Result<Namespaces> {
+        // SAFETY: geteuid only reads this process's user id.
+        if unsafe { libc::geteuid() } != 0 {
+            bail!("network namespaces need root (ip netns add)");
+        }
+        let Some((learner, host)) = learner_host(&topology.hosts) else {
+            bail!("the topology has no [hosts] to put in namespaces");
+        };
         let field = format!("hosts.{learner}.endpoint");
         let address = endpoint_address(&field, host.endpoint.as_deref().expect("validated"))?;
         let mut names: Vec<(String, String)> =
@@ -365,7 +373,10 @@ impl Namespaces {
                 .filter(|n| n.as_str() != learner)
                 .map(|n| (n.clone(), format!("{tag}-{n}"))),
         );
-        let namespaces = Namespaces { names };
+        let namespaces = Namespaces {
+            names,
+            endpoint: host.endpoint.clone().expect("validated"),
+        };
         for (_, ns) in &namespaces.names {
             let _ = Command::new("ip").args(["netns", "del", ns]).output();
             ip(&["netns", "add", ns])?;
@@ -424,6 +435,22 @@ impl Namespaces {
     }
 }
 
+impl Namespaces {
+    /// The namespace of `host` (a name under `[hosts]`).
+    pub fn namespace(&self, host: &str) -> &str {
+        self.names
+            .iter()
+            .find(|(h, _)| h == host)
+            .map(|(_, ns)| ns.as_str())
+            .unwrap_or_else(|| panic!("no namespace for host {host:?}"))
+    }
+
+    /// The learner host's Zenoh endpoint.
+    pub fn endpoint(&self) -> &str {
+        &self.endpoint
+    }
+}
+
 impl Drop for Namespaces {
     fn drop(&mut self) {
         for (_, ns) in &self.names {
@@ -440,8 +467,8 @@ pub(crate) fn run_in_namespaces(opts: &LaunchOptions, topology: &Topology) -> Re
     if unsafe { libc::geteuid() } != 0 {
         bail!(
             "{}: a topology with [hosts] run on one machine puts each host in a network \
-             namespace, which needs root; on separate machines start each host with \
-             `shmrl host {} --name <host> --run-id <id>` (docs/hosts.md)",
+             namespace, which needs root (run it as root); on separate machines start each \
+             host with `shmrl host {} --name <host> --run-id <id>` (docs/hosts.md)",
             opts.topology_path.display(),
             opts.topology_path.display()
         );

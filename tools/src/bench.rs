@@ -26,6 +26,7 @@
 //! `<out>/<suite>-<timestamp>.md` with the table and the details.
 
 mod half_cheetah;
+mod hosts;
 mod intersection;
 mod replay;
 mod soak;
@@ -56,8 +57,8 @@ struct BenchCli {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Run a suite (all, env, transport, learner, replay, e2e): table on stdout, JSON + markdown
-    /// in --out.
+    /// Run a suite (all, env, transport, learner, replay, e2e; hosts, as root, apart): table on
+    /// stdout, JSON + markdown in --out.
     Suite(SuiteArgs),
     /// Time one env's step in this process (one thread); prints JSON.
     EnvSteps(EnvStepsArgs),
@@ -69,7 +70,7 @@ enum BenchCmd {
 
 #[derive(Args)]
 struct SuiteArgs {
-    /// all, env, transport, learner, replay or e2e.
+    /// all, env, transport, learner, replay, e2e or hosts (root; not in all).
     #[arg(default_value = "all")]
     suite: String,
     /// Results folder.
@@ -327,6 +328,13 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                 )
             }),
             s if s.starts_with("replay_") => replay::goal_line(r),
+            "hosts_halfcheetah_actor" => r.ratio.map(|x| {
+                format!(
+                    "a HalfCheetah actor on another host ≥ 0.8× its throughput on the learner's: \
+                     {x:.2}× ({})",
+                    verdict(x >= 0.8)
+                )
+            }),
             _ => None,
         };
         out.extend(line);
@@ -384,7 +392,10 @@ fn suite(a: SuiteArgs) -> Result<()> {
         "learner" => &["learner"],
         "replay" => &["replay"],
         "e2e" => &["e2e"],
-        other => bail!("suite {other:?}: expected all, env, transport, learner, replay or e2e"),
+        "hosts" => &["hosts"],
+        other => {
+            bail!("suite {other:?}: expected all, env, transport, learner, replay, e2e or hosts")
+        }
     };
     if !(a.seconds >= 0.5 && a.seconds.is_finite()) {
         bail!("--seconds {}: expected ≥ 0.5", a.seconds);
@@ -440,6 +451,7 @@ fn suite(a: SuiteArgs) -> Result<()> {
                 .and_then(|_| half_cheetah::env_stage(&ctx, &mut report)),
             "transport" => transport_stage(&ctx, &mut report),
             "e2e" => half_cheetah::end_to_end_stage(&ctx, &mut report),
+            "hosts" => hosts::hosts_stage(&ctx, &mut report),
             "replay" => replay::replay_stage(ctx.seconds, &mut report),
             _ => learner_stage(&ctx, &mut report),
         };
@@ -916,6 +928,7 @@ learning_starts = 5000
     )
 }
 
+#[derive(Clone, Copy)]
 enum FleetKind {
     /// `shmrl bench publish` processes.
     Synthetic,
@@ -937,6 +950,8 @@ struct FleetOutcome {
     failures: Vec<String>,
     /// Transitions the replay server took from each publisher during the window.
     window_counts: Vec<u64>,
+    /// Across hosts: the bytes a transition took on the wire (Zenoh values' payload).
+    wire_bytes: Option<f64>,
 }
 
 fn wait_stats(
@@ -989,6 +1004,20 @@ fn run_fleet(
     count: usize,
     topology_text: &str,
 ) -> Result<FleetOutcome> {
+    run_fleet_on(ctx, name, kind, count, topology_text, None)
+}
+
+/// [`run_fleet`]; with `link`, the replay server runs in the learner host's namespace and the
+/// publishers in the actor host `a1`'s (the topology's `[hosts]`), each host with its bridge,
+/// so every row crosses Zenoh over the veth link.
+fn run_fleet_on(
+    ctx: &Ctx,
+    name: &str,
+    kind: FleetKind,
+    count: usize,
+    topology_text: &str,
+    link: Option<&shmrl_launcher::hosts::Namespaces>,
+) -> Result<FleetOutcome> {
     let dir = ctx.scratch.join(name);
     std::fs::create_dir_all(&dir)?;
     let topo_path = dir.join("topology.toml");
@@ -1004,20 +1033,40 @@ fn run_fleet(
         .create()
         .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
     let mut procs = Procs::new(&dir);
-    let run_args = |cmd: &mut Command| {
+    let run_args = |cmd: &mut Command, run_id: &str, run_dir: &Path| {
         cmd.arg("--run-id")
-            .arg(&run_id)
+            .arg(run_id)
             .arg("--topology")
             .arg(&topo_path)
             .arg("--run-dir")
-            .arg(&dir)
+            .arg(run_dir)
             .arg("--shape")
             .arg(&shape_path)
             .env("RUST_LOG", "warn");
     };
+    // A program started in a host's namespace, or here.
+    let command = |host: &str, program: &Path| -> Command {
+        match link {
+            Some(n) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", n.namespace(host)]).arg(program);
+                c
+            }
+            None => Command::new(program),
+        }
+    };
+    let actor_dir = match link {
+        Some(_) => dir.join("a1"),
+        None => dir.clone(),
+    };
+    std::fs::create_dir_all(&actor_dir)?;
+    let actor_run = match link {
+        Some(_) => shmrl_proto::hosts::host_run_id(&run_id, "a1"),
+        None => run_id.clone(),
+    };
 
-    let mut replay = Command::new(ctx.bin_dir.join("replay-server"));
-    run_args(&mut replay);
+    let mut replay = command("learner", &ctx.bin_dir.join("replay-server"));
+    run_args(&mut replay, &run_id, &dir);
     procs.spawn("replay-server", replay)?;
     wait_stats(
         &stats,
@@ -1027,18 +1076,34 @@ fn run_fleet(
         "the replay server",
         |_| true,
     )?;
+    if let Some(n) = link {
+        let actors: Vec<String> = (0..count).map(|i| i.to_string()).collect();
+        for (host, side, flag, run_dir) in [
+            ("learner", "learner", "--listen", &dir),
+            ("a1", "actors", "--connect", &actor_dir),
+        ] {
+            let mut bridge = command(host, &ctx.bin_dir.join("bridge"));
+            bridge
+                .args(["--run-id", &run_id, "--host", host, "--side", side])
+                .args(["--actors", &actors.join(","), flag, n.endpoint()])
+                .arg("--run-dir")
+                .arg(run_dir)
+                .env("RUST_LOG", "warn");
+            procs.spawn(&format!("bridge-{host}"), bridge)?;
+        }
+    }
 
     let names: Vec<String> = (0..count).map(|i| format!("publisher-{i}")).collect();
     for (i, pname) in names.iter().enumerate() {
         let mut cmd = match kind {
             FleetKind::Synthetic => {
-                let mut c = Command::new(&ctx.shmrl_exe);
+                let mut c = command("a1", &ctx.shmrl_exe);
                 c.args(["bench", "publish"]);
                 c
             }
-            FleetKind::Actors => Command::new(ctx.bin_dir.join("actor")),
+            FleetKind::Actors => command("a1", &ctx.bin_dir.join("actor")),
         };
-        run_args(&mut cmd);
+        run_args(&mut cmd, &actor_run, &actor_dir);
         cmd.arg("--index").arg(i.to_string());
         procs.spawn(pname, cmd)?;
     }
@@ -1083,12 +1148,25 @@ fn run_fleet(
 
     // Stop the publishers first (they wait for the replay server to confirm every chunk), then
     // the replay server (which writes replay.json).
-    let publishers = stop_publishers(&mut procs, &names, &dir)?;
+    let publishers = stop_publishers(&mut procs, &names, &actor_dir)?;
     let (published, acknowledged, failures) = (
         publishers.published,
         publishers.acknowledged,
         publishers.failures,
     );
+    let mut wire_bytes = None;
+    if link.is_some() {
+        for host in ["a1", "learner"] {
+            procs.stop(&format!("bridge-{host}"), Duration::from_secs(30))?;
+        }
+        let carried = read_json_file(&actor_dir.join("bridge-a1.json"))?;
+        let (mut rows, mut bytes) = (0.0, 0.0);
+        for t in carried["transitions"].as_array().into_iter().flatten() {
+            rows += num(t, "rows")?;
+            bytes += num(t, "bytes")?;
+        }
+        wire_bytes = (rows > 0.0).then(|| bytes / rows);
+    }
     let status = procs.stop("replay-server", Duration::from_secs(20))?;
     if !status.success() {
         bail!(
@@ -1110,7 +1188,14 @@ fn run_fleet(
         acknowledged,
         failures,
         window_counts,
+        wire_bytes,
     })
+}
+
+fn read_json_file(path: &Path) -> Result<serde_json::Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
 /// What the publishers of a fleet reported once stopped.

@@ -9,7 +9,8 @@
 //! * `shmrl run` of such a topology on one machine ([`run_in_namespaces`]) puts every host in a
 //!   network namespace of its own, joined by veth links, and runs each host's launcher there.
 
-use crate::launch::{check_actors, LaunchOptions, Placement, Proc, RunFolder, RunOutcome};
+use crate::folder::{LaunchOptions, RunFolder, RunOutcome};
+use crate::procs::{check_actors, Placement, Proc};
 use crate::progress::Progress;
 use anyhow::{anyhow, bail, Context, Result};
 use shmrl_proto::channels::{latest, RunNode};
@@ -478,7 +479,7 @@ pub(crate) fn run_in_namespaces(opts: &LaunchOptions, topology: &Topology) -> Re
             "{}-s{}-{}",
             topology.run.name,
             topology.run.seed,
-            crate::launch::timestamp()
+            crate::folder::timestamp()
         )
     });
     let tag = format!("sh{}", std::process::id() % 100_000);

@@ -5,286 +5,26 @@
 //! saves its last checkpoint), then the actors (each waits until the replay server has counted
 //! every chunk it sent), then the replay server.
 
+use crate::folder::RunFolder;
+pub use crate::folder::{timestamp, LaunchOptions, RunOutcome};
 use crate::hosts::Part;
+use crate::procs::{check_actors, restart_backoff, Placement, Proc};
 use crate::progress::Progress;
 use crate::resume::EarlierSessions;
 use crate::summary;
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use iceoryx2::port::subscriber::Subscriber;
 use shmrl_proto::channels::{latest, Ipc, RunNode};
 use shmrl_proto::shape::RunShape;
 use shmrl_proto::wire::{EpisodeRecord, LearnerStatus, ReplayStats};
 use shmrl_proto::Topology;
-use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
-pub struct LaunchOptions {
-    pub topology_path: PathBuf,
-    pub overrides: Vec<String>,
-    pub runs_dir: PathBuf,
-    pub run_id: Option<String>,
-    /// Folder holding the `actor`, `replay-server` and `learner` binaries.
-    pub bin_dir: PathBuf,
-    /// Extra arguments per actor index (fault injection in tests).
-    pub actor_extra_args: Vec<(usize, Vec<String>)>,
-    pub show_progress: bool,
-    /// Make the plots through the project's Python (skipped when it is missing).
-    pub plots: bool,
-    /// Continue this stopped or crashed run (its folder) instead of starting one; the topology
-    /// is the one it stored, with `overrides` on top.
-    pub resume: Option<PathBuf>,
-    /// The host of a topology with `[hosts]` this launcher runs (`shmrl host --name`); None:
-    /// every host, each in a network namespace of this machine (`shmrl run`).
-    pub host: Option<String>,
-}
-
-pub struct RunOutcome {
-    pub run_dir: PathBuf,
-    pub summary: serde_json::Value,
-}
-
-/// Where a process runs: the CPU it is pinned to, and its nice level (a process that should
-/// yield its core to the learner's second thread gets a positive one).
-#[derive(Debug, Clone, Copy, Default)]
-pub(crate) struct Placement {
-    pub(crate) cpu: Option<usize>,
-    pub(crate) nice: i32,
-}
-
-pub(crate) struct Proc {
-    pub(crate) role: String,
-    args: Vec<String>,
-    binary: PathBuf,
-    placement: Placement,
-    log: PathBuf,
-    child: Child,
-    /// The life this session's first start has: 0, or the lives of earlier sessions of a
-    /// resumed run.
-    first_life: u32,
-    restarts: u32,
-    status: Option<ExitStatus>,
-    /// How each life ended, in life order, earlier sessions' lives first (the running life is
-    /// not in it yet).
-    pub(crate) ended: Vec<String>,
-    /// When the exited process starts its next life.
-    restart_due: Option<Instant>,
-}
-
-const MAX_ACTOR_RESTARTS: u32 = 3;
 /// A learner killed by a signal is restarted from its last checkpoint at most this often.
 const MAX_LEARNER_RESTARTS: u32 = 3;
 /// A replay server killed by a signal is restarted from its latest snapshot at most this often.
 const MAX_REPLAY_RESTARTS: u32 = 3;
-
-/// The wait before an actor's next life: 0.25 s, then doubling (0.5 s, 1 s), so a crash loop
-/// does not spin while one crash is back within well under 2 s.
-fn restart_backoff(restarts: u32) -> Duration {
-    Duration::from_millis(250 << restarts.min(3))
-}
-
-impl Proc {
-    /// Starts life `earlier.len()`: `earlier` says how the lives of earlier sessions ended.
-    pub(crate) fn spawn(
-        role: &str,
-        binary: &Path,
-        args: Vec<String>,
-        placement: Placement,
-        log: PathBuf,
-        earlier: Vec<String>,
-    ) -> Result<Proc> {
-        let first_life = earlier.len() as u32;
-        let child = spawn_child(binary, &with_life(&args, first_life), placement, &log)?;
-        Ok(Proc {
-            role: role.to_string(),
-            args,
-            binary: binary.to_path_buf(),
-            placement,
-            log,
-            child,
-            first_life,
-            restarts: 0,
-            status: None,
-            ended: earlier,
-            restart_due: None,
-        })
-    }
-
-    fn life(&self) -> u32 {
-        self.first_life + self.restarts
-    }
-
-    pub(crate) fn poll(&mut self) -> Option<ExitStatus> {
-        if self.status.is_none() {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                self.status = Some(status);
-            }
-        }
-        if let Some(status) = self.status {
-            self.note_end(status);
-        }
-        self.status
-    }
-
-    /// Records how the running life ended, once.
-    fn note_end(&mut self, status: ExitStatus) {
-        if self.ended.len() == self.life() as usize {
-            self.ended.push(status.to_string());
-        }
-    }
-
-    pub(crate) fn signal(&self, signal: i32) {
-        if self.status.is_none() {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe {
-                libc::kill(self.child.id() as i32, signal);
-            }
-        }
-    }
-
-    /// SIGINT, then wait; SIGKILL after `grace`.
-    pub(crate) fn stop(&mut self, grace: Duration) -> ExitStatus {
-        if let Some(s) = self.poll() {
-            return s;
-        }
-        self.signal(libc::SIGINT);
-        let deadline = Instant::now() + grace;
-        while Instant::now() < deadline {
-            if let Some(s) = self.poll() {
-                return s;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        tracing::warn!("{} did not stop within {:?}; killing it", self.role, grace);
-        let _ = self.child.kill();
-        let s = self.child.wait().expect("wait on killed child");
-        self.status = Some(s);
-        self.note_end(s);
-        s
-    }
-
-    /// Starts the next life, which knows its number (`--life`).
-    fn restart(&mut self) -> Result<()> {
-        self.restart_with(&[])
-    }
-
-    /// [`Self::restart`] with `extra` arguments for this life.
-    fn restart_with(&mut self, extra: &[String]) -> Result<()> {
-        self.restarts += 1;
-        let args = with_life(&[self.args.as_slice(), extra].concat(), self.life());
-        self.child = spawn_child(&self.binary, &args, self.placement, &self.log)?;
-        self.status = None;
-        self.restart_due = None;
-        Ok(())
-    }
-
-    /// The process's last error (`Error: …` up to its backtrace, which RUST_BACKTRACE adds),
-    /// or else the last 8 lines of its log.
-    pub(crate) fn log_tail(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        let lines: Vec<&str> = text.lines().collect();
-        if let Some(start) = lines.iter().rposition(|l| l.starts_with("Error: ")) {
-            let error: Vec<&str> = lines[start..]
-                .iter()
-                .take_while(|l| !l.starts_with("Stack backtrace:"))
-                .take(12)
-                .copied()
-                .collect();
-            return error.join("\n");
-        }
-        lines[lines.len().saturating_sub(8)..].join("\n")
-    }
-}
-
-/// `args`, plus `--life N` after the first life.
-fn with_life(args: &[String], life: u32) -> Vec<String> {
-    let mut args = args.to_vec();
-    if life > 0 {
-        args.extend(["--life".to_string(), life.to_string()]);
-    }
-    args
-}
-
-fn spawn_child(binary: &Path, args: &[String], placement: Placement, log: &Path) -> Result<Child> {
-    if !binary.exists() {
-        bail!(
-            "{} not found: build it with `cargo build --release` (deploy/run does)",
-            binary.display()
-        );
-    }
-    let out = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .with_context(|| format!("opening {}", log.display()))?;
-    let mut cmd = Command::new(binary);
-    cmd.args(args)
-        .stdin(Stdio::null())
-        .stdout(out.try_clone()?)
-        .stderr(out)
-        .process_group(0);
-    let launcher = std::process::id() as libc::pid_t;
-    // SAFETY: only async-signal-safe libc calls between fork and exec.
-    unsafe {
-        cmd.pre_exec(move || {
-            // A launcher that dies (kill -9 included) takes its run down cleanly: each process
-            // gets the SIGINT of Ctrl-C, so the learner still writes its last checkpoint.
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGINT) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            if libc::getppid() != launcher {
-                libc::raise(libc::SIGINT);
-            }
-            if placement.nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, placement.nice) != 0
-            {
-                return Err(std::io::Error::last_os_error());
-            }
-            if let Some(cpu) = placement.cpu {
-                let mut set: libc::cpu_set_t = std::mem::zeroed();
-                libc::CPU_SET(cpu, &mut set);
-                if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-            }
-            Ok(())
-        });
-    }
-    cmd.spawn()
-        .with_context(|| format!("starting {} ({placement:?})", binary.display()))
-}
-
-/// One look at a host's actors: an actor that exits is restarted after a backoff, up to
-/// MAX_ACTOR_RESTARTS times; Some(failure) past that.
-pub(crate) fn check_actors(actors: &mut [Proc], progress: &mut Progress) -> Result<Option<String>> {
-    for actor in actors.iter_mut() {
-        if let Some(due) = actor.restart_due {
-            if Instant::now() >= due {
-                actor.restart()?;
-            }
-            continue;
-        }
-        let Some(status) = actor.poll() else {
-            continue;
-        };
-        if actor.restarts >= MAX_ACTOR_RESTARTS {
-            return Ok(Some(format!(
-                "{} failed {} times; last ({status}):\n{}",
-                actor.role,
-                actor.restarts + 1,
-                actor.log_tail()
-            )));
-        }
-        let wait = restart_backoff(actor.restarts);
-        progress.note(&format!(
-            "{} exited ({status}); restarting it in {wait:?} ({} of {MAX_ACTOR_RESTARTS})",
-            actor.role,
-            actor.restarts + 1
-        ));
-        actor.restart_due = Some(Instant::now() + wait);
-    }
-    Ok(None)
-}
 
 /// What the progress display says first when a run goes on from an earlier session (the
 /// counters it shows then start from the restored ones).
@@ -302,31 +42,6 @@ fn resume_note(run_id: &str, earlier: &EarlierSessions) -> String {
     format!(
         "resuming run {run_id} as its session {}: {learner}, {buffer}",
         earlier.sessions.len() + 1
-    )
-}
-
-/// Seconds since the epoch as `YYYYMMDD-HHMMSS` (UTC).
-pub fn timestamp() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0) as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + (m <= 2) as i64;
-    format!(
-        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
-        rem / 3600,
-        (rem / 60) % 60,
-        rem % 60
     )
 }
 
@@ -399,92 +114,6 @@ impl Watch {
             progress.learner(&s);
         }
         progress.tick();
-    }
-}
-
-/// The run's folder, its resolved topology and shape, and the arguments every process gets.
-pub(crate) struct RunFolder {
-    pub(crate) run_id: String,
-    pub(crate) dir: PathBuf,
-    pub(crate) logs: PathBuf,
-    common_args: Vec<String>,
-}
-
-impl RunFolder {
-    fn create(opts: &LaunchOptions, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
-        let run_id = opts.run_id.clone().unwrap_or_else(|| {
-            format!(
-                "{}-s{}-{}",
-                topology.run.name,
-                topology.run.seed,
-                timestamp()
-            )
-        });
-        RunFolder::at(opts.runs_dir.join(&run_id), run_id, topology, shape)
-    }
-
-    /// The folder of a run to resume: its id is the folder's name; the topology (with this
-    /// session's overrides) and the shape are written again.
-    fn reopen(dir: &Path, topology: &Topology, shape: &RunShape) -> Result<RunFolder> {
-        let run_id = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .ok_or_else(|| anyhow!("--resume {}: not a run folder", dir.display()))?;
-        RunFolder::at(dir.to_path_buf(), run_id, topology, shape)
-    }
-
-    pub(crate) fn at(
-        dir: PathBuf,
-        run_id: String,
-        topology: &Topology,
-        shape: &RunShape,
-    ) -> Result<RunFolder> {
-        let logs = dir.join("logs");
-        std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-        let resolved = dir.join("topology.toml");
-        std::fs::write(&resolved, toml::to_string(topology)?)
-            .with_context(|| format!("writing {}", resolved.display()))?;
-        let shape_path = dir.join("shape.json");
-        shape
-            .save(&shape_path)
-            .with_context(|| format!("writing {}", shape_path.display()))?;
-        let common_args = [
-            "--run-id",
-            &run_id,
-            "--topology",
-            &resolved.display().to_string(),
-            "--run-dir",
-            &dir.display().to_string(),
-            "--shape",
-            &shape_path.display().to_string(),
-        ]
-        .map(String::from)
-        .to_vec();
-        Ok(RunFolder {
-            run_id,
-            dir,
-            logs,
-            common_args,
-        })
-    }
-
-    pub(crate) fn spawn(
-        &self,
-        opts: &LaunchOptions,
-        (role, binary): (&str, &str),
-        extra: &[String],
-        placement: Placement,
-        earlier_lives: Vec<String>,
-    ) -> Result<Proc> {
-        let args = [self.common_args.as_slice(), extra].concat();
-        Proc::spawn(
-            role,
-            &opts.bin_dir.join(binary),
-            args,
-            placement,
-            self.logs.join(format!("{role}.log")),
-            earlier_lives,
-        )
     }
 }
 
@@ -852,26 +481,7 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Field 19 of /proc/self/stat is the nice level; field 39 the CPU the process last ran on.
-    fn stat_fields_of_a_child(placement: Placement) -> (String, String) {
-        let log = std::env::temp_dir().join(format!("shmrl-placement-{}.log", std::process::id()));
-        let _ = std::fs::remove_file(&log);
-        let script = "read -r line < /proc/self/stat; set -- ${line##*) }; shift 16; \
-                      nice=$1; shift 20; echo \"$nice $1\"";
-        let mut child = spawn_child(
-            Path::new("/bin/sh"),
-            &["-c".into(), script.into()],
-            placement,
-            &log,
-        )
-        .unwrap();
-        assert!(child.wait().unwrap().success());
-        let text = std::fs::read_to_string(&log).unwrap();
-        std::fs::remove_file(&log).unwrap();
-        let mut fields = text.split_whitespace().map(str::to_string);
-        (fields.next().unwrap(), fields.next().unwrap())
-    }
+    use std::path::PathBuf;
 
     #[test]
     fn a_resumed_run_says_which_session_it_is_and_where_its_buffer_comes_from() {
@@ -897,18 +507,5 @@ mod tests {
             "resuming run r as its session 2: the learner from the consistent cut at 2048 env \
              steps (the actors step back to it), the replay buffer from runs/r/replay/cut-2048.bin"
         );
-    }
-
-    #[test]
-    fn a_child_starts_with_its_nice_level_and_on_its_cpu() {
-        // SAFETY: getpriority only reads this process's nice level.
-        let own = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
-        let (nice, _) = stat_fields_of_a_child(Placement::default());
-        assert_eq!(nice, own.to_string(), "nice 0 leaves the launcher's level");
-        let (nice, cpu) = stat_fields_of_a_child(Placement {
-            cpu: Some(0),
-            nice: 7,
-        });
-        assert_eq!((nice.as_str(), cpu.as_str()), ("7", "0"));
     }
 }

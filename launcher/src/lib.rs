@@ -3,8 +3,9 @@
 //! progress, evaluates the `best` and `last` checkpoints on unseen seeds and writes the run's
 //! reconciled `summary.json`.
 //!
-//! - [`launch`]: `RunFolder` (the run's folder, topology and shape), `Watch` (the statistics
-//!   channels the launcher reads), `Fleet` (start, check, stop; one `Proc` per process).
+//! - [`launch`]: `Watch` (the statistics channels the launcher reads), `Fleet` (start, check,
+//!   stop); `folder`: `RunFolder` (the run's folder, topology and shape) and the launch options;
+//!   `procs`: one `Proc` per supervised process and its lives.
 //! - [`hosts`]: a run across hosts: an actor host's launcher (`shmrl host`), the learner
 //!   host's bridge and the actor hosts' reports, one machine's hosts in network namespaces.
 //! - [`progress`]: the live progress line.
@@ -15,9 +16,11 @@
 //! - [`summary`]: final evaluations, `summary.json`, plots.
 //! - [`metrics`]: reading a run's `metrics.csv`.
 
+mod folder;
 pub mod hosts;
 pub mod launch;
 pub mod metrics;
+mod procs;
 pub mod progress;
 pub mod reconcile;
 pub mod resume;

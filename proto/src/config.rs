@@ -722,7 +722,11 @@ impl Topology {
         self.validate_replay()?;
         self.validate_learner()?;
         self.validate_algorithm()?;
-        crate::hosts::validate(&self.hosts, self.actors.count)
+        crate::hosts::validate(&self.hosts, self.actors.count).map_err(|e| ConfigError::Invalid {
+            field: e.field,
+            value: e.value,
+            expected: e.expected,
+        })
     }
 
     /// `[run]`: a name, and a budget in steps or updates.

@@ -2,7 +2,6 @@
 //! the report an actor host sends the learner host at its end, so the learner host reconciles
 //! remote actors from their own counts (docs/hosts.md).
 
-use crate::config::ConfigError;
 use crate::ledger::LifeLedger;
 use crate::reports::ActorReport;
 use serde::{Deserialize, Serialize};
@@ -46,8 +45,18 @@ impl HostConfig {
 /// The hosts of a topology, by name (empty: everything on this host).
 pub type Hosts = BTreeMap<String, HostConfig>;
 
-fn invalid(field: String, value: impl std::fmt::Display, expected: &str) -> ConfigError {
-    ConfigError::Invalid {
+/// A `[hosts]` section that cannot run: the field, its value and what was expected (the
+/// topology's `ConfigError::Invalid` carries the same three).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("field `{field}`: value {value}, expected {expected}")]
+pub struct InvalidHosts {
+    pub field: String,
+    pub value: String,
+    pub expected: String,
+}
+
+fn invalid(field: String, value: impl std::fmt::Display, expected: &str) -> InvalidHosts {
+    InvalidHosts {
         field,
         value: value.to_string(),
         expected: expected.to_string(),
@@ -73,7 +82,7 @@ fn valid_endpoint(endpoint: &str) -> bool {
 
 /// Exactly one host has the learner role and an endpoint; every actor index below `count`
 /// runs on exactly one host that has the actors role.
-pub fn validate(hosts: &Hosts, actor_count: usize) -> Result<(), ConfigError> {
+pub fn validate(hosts: &Hosts, actor_count: usize) -> Result<(), InvalidHosts> {
     if hosts.is_empty() {
         return Ok(());
     }

@@ -18,6 +18,13 @@ const SERVICE: &str = "probe/transitions";
 fn config(prefix: &str) -> Result<iceoryx2::config::Config> {
     let mut config = iceoryx2::config::Config::default();
     config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| anyhow!("prefix: {e:?}"))?;
+    // The tunnel mirrors a service with the system's defaults, so a lossless transition queue
+    // must be the default: shmrl's queue depth, no overwriting, the publisher waits.
+    let pubsub = &mut config.defaults.publish_subscribe;
+    pubsub.subscriber_max_buffer_size = 512;
+    pubsub.enable_safe_overflow = false;
+    pubsub.backpressure_strategy = BackpressureStrategy::RetryUntilDelivered;
+    pubsub.publisher_allocation_strategy = AllocationStrategy::PowerOfTwo;
     Ok(config)
 }
 
@@ -51,12 +58,19 @@ fn tunnel(prefix: &str, mode: &str, endpoint: &str) -> Result<()> {
     let mut link =
         Link::new(node, tunnel).with_filter(|name| name.as_str().starts_with("probe/"));
     let listener = link.listener().map_err(|e| anyhow!("listener: {e:?}"))?;
+    // Its best case: propagated every 20 µs (a local publication wakes nobody), discovery
+    // every 10 ms.
+    let mut last_discovery = Instant::now() - Duration::from_secs(1);
     loop {
         listener
-            .timed_wait(|_| {}, Duration::from_millis(10))
+            .try_wait(|_| {})
             .map_err(|e| anyhow!("wait: {e:?}"))?;
-        link.discover().map_err(|e| anyhow!("discover: {e:?}"))?;
+        if last_discovery.elapsed() >= Duration::from_millis(10) {
+            link.discover().map_err(|e| anyhow!("discover: {e:?}"))?;
+            last_discovery = Instant::now();
+        }
         link.propagate().map_err(|e| anyhow!("propagate: {e:?}"))?;
+        std::thread::sleep(Duration::from_micros(20));
     }
 }
 

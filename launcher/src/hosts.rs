@@ -12,8 +12,9 @@
 use crate::folder::{LaunchOptions, RunFolder, RunOutcome};
 use crate::procs::{check_actors, Placement, Proc};
 use crate::progress::Progress;
+use crate::watch::Watch;
 use anyhow::{anyhow, bail, Context, Result};
-use shmrl_proto::channels::{latest, RunNode};
+use shmrl_proto::channels::latest;
 use shmrl_proto::hosts::{
     host_of, learner_host, received_host_report, remote_actors, HostReport, RemoteActor, Role,
     HOST_REPORT,
@@ -185,17 +186,7 @@ pub(crate) fn run_actor_host(
     let local_run = shmrl_proto::hosts::host_run_id(&run_id, name);
     let dir = opts.runs_dir.join(&run_id).join("hosts").join(name);
     let folder = RunFolder::at(dir.clone(), local_run.clone(), topology, shape)?;
-    let node = RunNode::create(&local_run, "host-launcher")?;
-    let status = node
-        .learner_status()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("learner status subscriber: {e:?}"))?;
-    let stats = node
-        .replay_stats()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
+    let watch = Watch::connect(&local_run, "host-launcher")?;
     let mut args = bridge_args(
         &run_id,
         name,
@@ -237,18 +228,18 @@ pub(crate) fn run_actor_host(
     let mut heard: Option<Instant> = None;
     let mut learner_finished = false;
     let failure = loop {
-        if !node.wait(Duration::from_millis(50)) {
+        if !watch.node.wait(Duration::from_millis(50)) {
             progress.note("Ctrl-C: stopping this host's actors cleanly");
             break None;
         }
-        if let Some(s) = latest(&status) {
+        if let Some(s) = latest(&watch.learner_status) {
             heard = Some(Instant::now());
             if s.finished != 0 {
                 learner_finished = true;
                 break None;
             }
         }
-        if latest(&stats).is_some() {
+        if latest(&watch.replay_stats).is_some() {
             heard = Some(Instant::now());
         }
         if let Some(at) = heard {

@@ -12,11 +12,10 @@ use crate::procs::{check_actors, restart_backoff, Placement, Proc};
 use crate::progress::Progress;
 use crate::resume::EarlierSessions;
 use crate::summary;
+use crate::watch::Watch;
 use anyhow::{anyhow, bail, Result};
-use iceoryx2::port::subscriber::Subscriber;
-use shmrl_proto::channels::{latest, Ipc, RunNode};
+use shmrl_proto::channels::latest;
 use shmrl_proto::shape::RunShape;
-use shmrl_proto::wire::{EpisodeRecord, LearnerStatus, ReplayStats};
 use shmrl_proto::Topology;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -66,55 +65,6 @@ pub fn load_topology(path: &Path, overrides: &[String]) -> Result<(Topology, Run
     let shape =
         resolve_shape(&topology).map_err(|e| anyhow!("topology {}: [env] {e}", path.display()))?;
     Ok((topology, shape))
-}
-
-/// The channels the launcher watches: readiness, progress and the episode stream.
-struct Watch {
-    node: RunNode,
-    replay_stats: Subscriber<Ipc, ReplayStats, ()>,
-    learner_status: Subscriber<Ipc, LearnerStatus, ()>,
-    episodes: Subscriber<Ipc, EpisodeRecord, ()>,
-}
-
-impl Watch {
-    fn connect(run_id: &str) -> Result<Watch> {
-        let node = RunNode::create(run_id, "launcher")?;
-        let replay_stats = node
-            .replay_stats()?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow!("replay stats subscriber: {e:?}"))?;
-        let learner_status = node
-            .learner_status()?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow!("learner status subscriber: {e:?}"))?;
-        let episodes = node
-            .episodes()?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow!("episode subscriber: {e:?}"))?;
-        Ok(Watch {
-            node,
-            replay_stats,
-            learner_status,
-            episodes,
-        })
-    }
-
-    /// Hands what arrived to the progress line.
-    fn report_to(&self, progress: &mut Progress) {
-        while let Ok(Some(ep)) = self.episodes.receive() {
-            progress.episode(ep.payload());
-        }
-        if let Some(s) = latest(&self.replay_stats) {
-            progress.replay(&s);
-        }
-        if let Some(s) = latest(&self.learner_status) {
-            progress.learner(&s);
-        }
-        progress.tick();
-    }
 }
 
 /// The run's processes on this host.
@@ -415,7 +365,7 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
     };
     let spec = topology.run_spec(shape.obs_dim, shape.action_dim);
     tracing::info!("run {}: {}", folder.run_id, spec.describe());
-    let watch = Watch::connect(&folder.run_id)?;
+    let watch = Watch::connect(&folder.run_id, "launcher")?;
     if opts.resume.is_some() {
         tracing::info!(
             "resuming run {} after {} earlier session(s); replay snapshot: {:?}",

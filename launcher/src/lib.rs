@@ -26,3 +26,4 @@ pub mod reconcile;
 pub mod resume;
 pub mod status;
 pub mod summary;
+mod watch;

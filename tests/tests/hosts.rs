@@ -389,7 +389,7 @@ fn a_two_host_topology_learns_across_the_link_and_its_summary_reconciles_the_rem
 }
 
 #[test]
-fn a_host_part_without_a_run_id_or_of_an_unknown_host_is_refused_with_the_reason() {
+fn an_unknown_host_a_host_without_actors_and_a_run_without_root_are_refused_with_the_reason() {
     let topology = "tests/topologies/learn-two-hosts.toml";
     let out = shmrl(&["host", topology, "--name", "a2", "--run-id", "r"]);
     assert!(!out.status.success());
@@ -412,4 +412,22 @@ fn a_host_part_without_a_run_id_or_of_an_unknown_host_is_refused_with_the_reason
         err.contains("field `hosts`: value no host runs actor 1, expected every actor index below actors.count = 2 on one host"),
         "{err}"
     );
+    // As another user, `shmrl run` of hosts on one machine cannot make namespaces: it says so
+    // before it starts anything.
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+        .arg(binary("shmrl"))
+        .args(["run", topology, "--runs-dir", "/tmp/shmrl-not-root"])
+        .current_dir(root())
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("setpriv (util-linux)");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("puts each host in a network namespace, which needs root")
+            && err.contains("shmrl host tests/topologies/learn-two-hosts.toml --name <host>"),
+        "{err}"
+    );
+    assert!(!Path::new("/tmp/shmrl-not-root").exists());
 }

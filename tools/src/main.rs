@@ -19,22 +19,10 @@ enum Cmd {
         /// Topology TOML.
         #[arg(default_value = "deploy/topologies/local-2core.toml")]
         topology: PathBuf,
-        /// key=value overrides (dotted paths; `seed` is `run.seed`).
-        #[arg(long = "set")]
-        overrides: Vec<String>,
-        #[arg(long, default_value = "runs")]
-        runs_dir: PathBuf,
+        #[command(flatten)]
+        launch: LaunchArgs,
         #[arg(long)]
         run_id: Option<String>,
-        /// Folder of the process binaries (default: beside this one).
-        #[arg(long)]
-        bin_dir: Option<PathBuf>,
-        /// No live progress line.
-        #[arg(long)]
-        quiet: bool,
-        /// Skip learning_curve.png and trajectories.png.
-        #[arg(long)]
-        no_plots: bool,
         /// Extra arguments for one actor: INDEX:ARG,ARG… (fault injection).
         #[arg(long = "actor-args", hide = true)]
         actor_args: Vec<String>,
@@ -60,16 +48,8 @@ enum Cmd {
         /// The run's id, the same on every host.
         #[arg(long)]
         run_id: String,
-        #[arg(long = "set")]
-        overrides: Vec<String>,
-        #[arg(long, default_value = "runs")]
-        runs_dir: PathBuf,
-        #[arg(long)]
-        bin_dir: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
-        #[arg(long)]
-        no_plots: bool,
+        #[command(flatten)]
+        launch: LaunchArgs,
     },
     /// Live counters of a running topology from its statistics channels: buffer, rates,
     /// weights, evaluations, each actor's counts and weight staleness; refreshed until Ctrl-C.
@@ -153,6 +133,49 @@ enum Cmd {
         #[command(subcommand)]
         command: EnvCmd,
     },
+}
+
+/// What `shmrl run` and `shmrl host` take alike.
+#[derive(clap::Args)]
+struct LaunchArgs {
+    /// key=value overrides (dotted paths; `seed` is `run.seed`).
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Folder of the process binaries (default: beside this one).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// No live progress line.
+    #[arg(long)]
+    quiet: bool,
+    /// Skip learning_curve.png and trajectories.png.
+    #[arg(long)]
+    no_plots: bool,
+}
+
+impl LaunchArgs {
+    fn options(
+        self,
+        topology_path: PathBuf,
+        run_id: Option<String>,
+    ) -> Result<launch::LaunchOptions> {
+        Ok(launch::LaunchOptions {
+            topology_path,
+            overrides: self.overrides,
+            runs_dir: self.runs_dir,
+            run_id,
+            bin_dir: match self.bin_dir {
+                Some(d) => d,
+                None => default_bin_dir()?,
+            },
+            actor_extra_args: Vec::new(),
+            show_progress: !self.quiet,
+            plots: !self.no_plots,
+            resume: None,
+            host: None,
+        })
+    }
 }
 
 #[derive(Subcommand)]
@@ -244,43 +267,25 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Cmd::Run {
             topology,
-            overrides,
-            runs_dir,
+            launch,
             run_id,
-            bin_dir,
-            quiet,
-            no_plots,
             actor_args,
             resume,
             deterministic,
         } => {
-            let mut overrides = overrides;
+            let mut opts = launch.options(topology, run_id)?;
             if deterministic {
-                overrides.push("run.deterministic=true".to_string());
+                opts.overrides.push("run.deterministic=true".to_string());
             }
-            let bin_dir = match bin_dir {
-                Some(d) => d,
-                None => default_bin_dir()?,
-            };
-            let mut actor_extra_args = Vec::new();
             for a in actor_args {
                 let (idx, args) = a.split_once(':').ok_or_else(|| {
                     anyhow::anyhow!("--actor-args {a:?}: expected INDEX:ARG,ARG…")
                 })?;
-                actor_extra_args.push((idx.parse()?, args.split(',').map(String::from).collect()));
+                opts.actor_extra_args
+                    .push((idx.parse()?, args.split(',').map(String::from).collect()));
             }
-            let outcome = launch::launch(launch::LaunchOptions {
-                topology_path: topology,
-                overrides,
-                runs_dir,
-                run_id,
-                bin_dir,
-                actor_extra_args,
-                show_progress: !quiet,
-                plots: !no_plots,
-                resume,
-                host: None,
-            })?;
+            opts.resume = resume;
+            let outcome = launch::launch(opts)?;
             println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
             eprintln!("run folder: {}", outcome.run_dir.display());
         }
@@ -288,28 +293,11 @@ fn main() -> Result<()> {
             topology,
             name,
             run_id,
-            overrides,
-            runs_dir,
-            bin_dir,
-            quiet,
-            no_plots,
+            launch,
         } => {
-            let bin_dir = match bin_dir {
-                Some(d) => d,
-                None => default_bin_dir()?,
-            };
-            let outcome = launch::launch(launch::LaunchOptions {
-                topology_path: topology,
-                overrides,
-                runs_dir,
-                run_id: Some(run_id),
-                bin_dir,
-                actor_extra_args: Vec::new(),
-                show_progress: !quiet,
-                plots: !no_plots,
-                resume: None,
-                host: Some(name),
-            })?;
+            let mut opts = launch.options(topology, Some(run_id))?;
+            opts.host = Some(name);
+            let outcome = launch::launch(opts)?;
             println!("{}", serde_json::to_string_pretty(&outcome.summary)?);
             eprintln!("host folder: {}", outcome.run_dir.display());
         }

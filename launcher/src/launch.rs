@@ -309,7 +309,9 @@ pub fn launch(opts: LaunchOptions) -> Result<RunOutcome> {
         let (topology, shape) = load_topology(&opts.topology_path, &opts.overrides)?;
         if !topology.hosts.is_empty() {
             match crate::hosts::part(&opts, &topology)? {
-                Part::AllInNamespaces => return crate::hosts::run_in_namespaces(&opts, &topology),
+                Part::AllInNamespaces => {
+                    return crate::namespaces::run_in_namespaces(&opts, &topology)
+                }
                 Part::ActorHost(name) => {
                     return crate::hosts::run_actor_host(&opts, &topology, &shape, &name)
                 }

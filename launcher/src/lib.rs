@@ -7,7 +7,8 @@
 //!   stop); `folder`: `RunFolder` (the run's folder, topology and shape) and the launch options;
 //!   `procs`: one `Proc` per supervised process and its lives.
 //! - [`hosts`]: a run across hosts: an actor host's launcher (`shmrl host`), the learner
-//!   host's bridge and the actor hosts' reports, one machine's hosts in network namespaces.
+//!   host's bridge and the actor hosts' reports; [`namespaces`]: one machine's hosts, each in
+//!   a network namespace.
 //! - [`progress`]: the live progress line.
 //! - [`reconcile`]: each actor's lives, its ledgers against the replay server's counts.
 //! - [`resume`]: what `shmrl run --resume` continues from (earlier sessions' lives, the replay
@@ -20,6 +21,7 @@ mod folder;
 pub mod hosts;
 pub mod launch;
 pub mod metrics;
+pub mod namespaces;
 mod procs;
 pub mod progress;
 pub mod reconcile;

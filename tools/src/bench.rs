@@ -1016,7 +1016,7 @@ fn run_fleet_on(
     kind: FleetKind,
     count: usize,
     topology_text: &str,
-    link: Option<&shmrl_launcher::hosts::Namespaces>,
+    link: Option<&shmrl_launcher::namespaces::Namespaces>,
 ) -> Result<FleetOutcome> {
     let dir = ctx.scratch.join(name);
     std::fs::create_dir_all(&dir)?;

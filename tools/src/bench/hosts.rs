@@ -1,6 +1,6 @@
 //! The `hosts` stage: actors on another host against the same actors on the learner's host, in
 //! one run. The other host is a network namespace of this machine joined by a veth link
-//! (`shmrl_launcher::hosts::Namespaces`), so every row goes through both bridges and Zenoh
+//! (`shmrl_launcher::namespaces::Namespaces`), so every row goes through both bridges and Zenoh
 //! over TCP; both hosts share this machine's 2 cores, bridges included, which two real hosts
 //! would not. Needs root (as CI has); skipped with a note otherwise.
 //!
@@ -14,7 +14,7 @@
 
 use super::{fleet_note, fmt_num, run_fleet_on, Ctx, FleetKind, FleetOutcome, Report, Row};
 use anyhow::{anyhow, Result};
-use shmrl_launcher::hosts::Namespaces;
+use shmrl_launcher::namespaces::Namespaces;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::wire::WeightsHeader;
 use shmrl_proto::Topology;

@@ -391,13 +391,18 @@ fn a_two_host_topology_learns_across_the_link_and_its_summary_reconciles_the_rem
 #[test]
 fn an_unknown_host_a_host_without_actors_and_a_run_without_root_are_refused_with_the_reason() {
     let topology = "tests/topologies/learn-two-hosts.toml";
-    let out = shmrl(&["host", topology, "--name", "a2", "--run-id", "r"]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains(r#"--name "a2": the topology has no [hosts.a2] (it has ["a1", "learner"])"#),
-        "{err}"
-    );
+    for form in [&[topology][..], &["--topology", topology][..]] {
+        let args = [&["host"][..], form, &["--name", "a2", "--run-id", "r"][..]].concat();
+        let out = shmrl(&args);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(
+                r#"--name "a2": the topology has no [hosts.a2] (it has ["a1", "learner"])"#
+            ),
+            "{args:?}: {err}"
+        );
+    }
     let out = shmrl(&[
         "run",
         topology,

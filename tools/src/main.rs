@@ -40,8 +40,14 @@ enum Cmd {
     /// bridge, its own actors, the summary) or an actor host (bridge and actors, until the
     /// learner finishes). Start every host with the same --run-id (docs/hosts.md).
     Host {
-        /// Topology TOML with [hosts.<name>] sections.
-        topology: PathBuf,
+        /// Topology TOML with [hosts.<name>] sections (or --topology).
+        #[arg(
+            required_unless_present = "topology_flag",
+            conflicts_with = "topology_flag"
+        )]
+        topology: Option<PathBuf>,
+        #[arg(long = "topology", id = "topology_flag", value_name = "TOPOLOGY")]
+        topology_flag: Option<PathBuf>,
         /// The host to run: a name under [hosts].
         #[arg(long)]
         name: String,
@@ -291,10 +297,12 @@ fn main() -> Result<()> {
         }
         Cmd::Host {
             topology,
+            topology_flag,
             name,
             run_id,
             launch,
         } => {
+            let topology = topology.or(topology_flag).expect("clap requires one");
             let mut opts = launch.options(topology, Some(run_id))?;
             opts.host = Some(name);
             let outcome = launch::launch(opts)?;

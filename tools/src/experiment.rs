@@ -141,6 +141,29 @@ fn num(v: &Value, key: &str) -> f64 {
     v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
 }
 
+/// A run's training time (every session's wall time, for a run resumed across sessions) and
+/// its total time: the earlier sessions' wall time plus what this experiment session spent on
+/// it (`this_session`: its own session and the test episodes; only the test for a run kept
+/// from an earlier session, `ran_now` false).
+fn run_seconds(summary: &Value, ran_now: bool, this_session: f64) -> (f64, f64) {
+    let Some(sessions) = summary["sessions"].as_array() else {
+        let train = num(summary, "train_seconds");
+        return match ran_now {
+            true => (train, this_session),
+            false => (train, num(summary, "wall_seconds") + this_session),
+        };
+    };
+    let walls: Vec<f64> = sessions.iter().map(|x| num(x, "wall_seconds")).collect();
+    let earlier = match ran_now {
+        true => &walls[..walls.len().saturating_sub(1)],
+        false => &walls[..],
+    };
+    (
+        walls.iter().sum(),
+        earlier.iter().sum::<f64>() + this_session,
+    )
+}
+
 pub fn run(opts: ExperimentOptions) -> Result<Value> {
     if opts.runs == 0 {
         bail!("--runs 0: expected at least 1 run");
@@ -281,10 +304,12 @@ impl Plan<'_> {
         let earlier: Option<Value> = std::fs::read_to_string(run_dir.join("summary.json"))
             .ok()
             .and_then(|text| serde_json::from_str(&text).ok());
+        let mut ran_now = true;
         let outcome = match earlier {
             // Done in an earlier session of this experiment: kept as it is.
             Some(summary) if summary["budget_reached"] == true => {
                 eprintln!("[experiment] {run_id}: reached its budget earlier; kept");
+                ran_now = false;
                 launch::RunOutcome { run_dir, summary }
             }
             _ => launch::launch(LaunchOptions {
@@ -333,15 +358,13 @@ impl Plan<'_> {
         let make_env = || shmrl_envs::make(&topology.env.id, &topology.env.params);
         let stats = evaluate(&make_env, policy.as_mut(), &seeds, 0)?;
         let test = stats.to_json();
+        let (train_seconds, total_seconds) =
+            run_seconds(summary, ran_now, started.elapsed().as_secs_f64());
         Ok(RunResult {
             seed,
             run_dir: outcome.run_dir.clone(),
-            // every session's wall time, for a run resumed across sessions
-            train_seconds: summary["sessions"].as_array().map_or_else(
-                || num(summary, "train_seconds"),
-                |s| s.iter().map(|x| num(x, "wall_seconds")).sum(),
-            ),
-            total_seconds: started.elapsed().as_secs_f64(),
+            train_seconds,
+            total_seconds,
             episodes: training_returns(&outcome.run_dir.join("metrics.csv"))?,
             test,
             best_eval: summary["eval"].clone(),
@@ -512,5 +535,25 @@ impl Plan<'_> {
             }
         }
         md
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_resumed_run_counts_every_session_in_its_training_and_total_time() {
+        let resumed = serde_json::json!({
+            "train_seconds": 4895.0,
+            "wall_seconds": 4903.0,
+            "sessions": [{"wall_seconds": 7006.0}, {"wall_seconds": 4903.0}],
+        });
+        assert_eq!(run_seconds(&resumed, true, 4907.0), (11909.0, 11913.0));
+        // Kept from an earlier experiment session: only its test episodes are new.
+        assert_eq!(run_seconds(&resumed, false, 4.0), (11909.0, 11913.0));
+        let once = serde_json::json!({"train_seconds": 270.0, "wall_seconds": 276.0});
+        assert_eq!(run_seconds(&once, true, 280.0), (270.0, 280.0));
+        assert_eq!(run_seconds(&once, false, 4.0), (270.0, 280.0));
     }
 }

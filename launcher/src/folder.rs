@@ -127,6 +127,18 @@ impl RunFolder {
         })
     }
 
+    /// This host's bridge (`bridge.log`), with `args`.
+    pub(crate) fn spawn_bridge(&self, opts: &LaunchOptions, args: Vec<String>) -> Result<Proc> {
+        Proc::spawn(
+            "bridge",
+            &opts.bin_dir.join("bridge"),
+            args,
+            Placement::default(),
+            self.logs.join("bridge.log"),
+            Vec::new(),
+        )
+    }
+
     pub(crate) fn spawn(
         &self,
         opts: &LaunchOptions,

@@ -10,7 +10,7 @@
 //!   network namespace of its own, joined by veth links, and runs each host's launcher there.
 
 use crate::folder::{LaunchOptions, RunFolder, RunOutcome};
-use crate::procs::{check_actors, Placement, Proc};
+use crate::procs::{check_actors, Placement};
 use crate::progress::Progress;
 use crate::watch::Watch;
 use anyhow::{bail, Result};
@@ -194,21 +194,10 @@ pub(crate) fn run_actor_host(
         ("--connect", endpoint),
     );
     args.extend(["--run-dir".to_string(), dir.display().to_string()]);
-    let mut bridge = Proc::spawn(
-        "bridge",
-        &opts.bin_dir.join("bridge"),
-        args,
-        Placement::default(),
-        folder.logs.join("bridge.log"),
-        Vec::new(),
-    )?;
+    let mut bridge = folder.spawn_bridge(opts, args)?;
     let mut actors = Vec::new();
     for &i in &host.actors {
-        let cpus = &topology.actors.cpus;
-        let placement = Placement {
-            cpu: (!cpus.is_empty()).then(|| cpus[i % cpus.len()]),
-            nice: topology.actors.nice,
-        };
+        let placement = Placement::actor(topology, i);
         let extra = ["--index".to_string(), i.to_string()];
         actors.push(folder.spawn(
             opts,

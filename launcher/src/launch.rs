@@ -137,17 +137,7 @@ impl Fleet {
             earlier.learner_lives_ended.clone(),
         )?;
         let (bridge, remote_hosts) = match crate::hosts::learner_bridge_args(topology, folder) {
-            Some((args, remote_hosts)) => {
-                let bridge = Proc::spawn(
-                    "bridge",
-                    &opts.bin_dir.join("bridge"),
-                    args,
-                    Placement::default(),
-                    folder.logs.join("bridge.log"),
-                    Vec::new(),
-                )?;
-                (Some(bridge), remote_hosts)
-            }
+            Some((args, remote_hosts)) => (Some(folder.spawn_bridge(opts, args)?), remote_hosts),
             None => (None, Vec::new()),
         };
         let actor_ids = crate::hosts::local_actors(topology);
@@ -159,11 +149,7 @@ impl Fleet {
                     extra.extend(args.iter().cloned());
                 }
             }
-            let cpus = &topology.actors.cpus;
-            let placement = Placement {
-                cpu: (!cpus.is_empty()).then(|| cpus[i % cpus.len()]),
-                nice: topology.actors.nice,
-            };
+            let placement = Placement::actor(topology, i);
             let role = format!("actor-{i}");
             actors.push(folder.spawn(
                 opts,

@@ -16,6 +16,17 @@ pub(crate) struct Placement {
     pub(crate) nice: i32,
 }
 
+impl Placement {
+    /// Actor `index`'s: pinned to `actors.cpus[index % len]` (none when empty), at `actors.nice`.
+    pub(crate) fn actor(topology: &shmrl_proto::Topology, index: usize) -> Placement {
+        let cpus = &topology.actors.cpus;
+        Placement {
+            cpu: (!cpus.is_empty()).then(|| cpus[index % cpus.len()]),
+            nice: topology.actors.nice,
+        }
+    }
+}
+
 pub(crate) struct Proc {
     pub(crate) role: String,
     pub(crate) args: Vec<String>,

@@ -1078,18 +1078,10 @@ fn run_fleet_on(
     )?;
     if let Some(n) = link {
         let actors: Vec<String> = (0..count).map(|i| i.to_string()).collect();
-        for (host, side, flag, run_dir) in [
-            ("learner", "learner", "--listen", &dir),
-            ("a1", "actors", "--connect", &actor_dir),
-        ] {
-            let mut bridge = command(host, &ctx.bin_dir.join("bridge"));
-            bridge
-                .args(["--run-id", &run_id, "--host", host, "--side", side])
-                .args(["--actors", &actors.join(","), flag, n.endpoint()])
-                .arg("--run-dir")
-                .arg(run_dir)
-                .env("RUST_LOG", "warn");
-            procs.spawn(&format!("bridge-{host}"), bridge)?;
+        for (name, bridge) in
+            bridge_commands(ctx, n, &run_id, &actors.join(","), [&dir, &actor_dir])
+        {
+            procs.spawn(&name, bridge)?;
         }
     }
 
@@ -1107,44 +1099,7 @@ fn run_fleet_on(
         cmd.arg("--index").arg(i.to_string());
         procs.spawn(pname, cmd)?;
     }
-    wait_stats(
-        &stats,
-        &node,
-        &mut procs,
-        Duration::from_secs(30),
-        "the first chunk",
-        |s| s.total_inserted > 0,
-    )?;
-    // Not "every publisher's first chunk": iceoryx2 0.10's Subscriber::receive scans its
-    // publishers in connection order, so a saturated replay server may take nothing from a
-    // later publisher for as long as an earlier one keeps its queue non-empty. The per-publisher
-    // shares of the window are reported instead.
-    // warm-up: the replay ring's pages get mapped, the processes reach their steady state
-    watch(&node, &mut procs, Duration::from_secs_f64(1.0))?;
-    let _ = latest(&stats);
-    let (t0, s0) = wait_stats(
-        &stats,
-        &node,
-        &mut procs,
-        Duration::from_secs(10),
-        "fresh replay stats",
-        |_| true,
-    )?;
-    watch(&node, &mut procs, Duration::from_secs_f64(ctx.seconds))?;
-    let _ = latest(&stats);
-    let (t1, s1) = wait_stats(
-        &stats,
-        &node,
-        &mut procs,
-        Duration::from_secs(10),
-        "fresh replay stats",
-        |_| true,
-    )?;
-    let window_s = (t1 - t0).as_secs_f64();
-    let rate = (s1.total_inserted - s0.total_inserted) as f64 / window_s;
-    let window_counts: Vec<u64> = (0..count)
-        .map(|i| s1.actors[i].transitions - s0.actors[i].transitions)
-        .collect();
+    let (rate, window_s, window_counts) = measure_window(ctx, &node, &stats, &mut procs, count)?;
 
     // Stop the publishers first (they wait for the replay server to confirm every chunk), then
     // the replay server (which writes replay.json).
@@ -1154,19 +1109,10 @@ fn run_fleet_on(
         publishers.acknowledged,
         publishers.failures,
     );
-    let mut wire_bytes = None;
-    if link.is_some() {
-        for host in ["a1", "learner"] {
-            procs.stop(&format!("bridge-{host}"), Duration::from_secs(30))?;
-        }
-        let carried = read_json_file(&actor_dir.join("bridge-a1.json"))?;
-        let (mut rows, mut bytes) = (0.0, 0.0);
-        for t in carried["transitions"].as_array().into_iter().flatten() {
-            rows += num(t, "rows")?;
-            bytes += num(t, "bytes")?;
-        }
-        wire_bytes = (rows > 0.0).then(|| bytes / rows);
-    }
+    let wire_bytes = match link {
+        Some(_) => stop_bridges(&mut procs, &actor_dir)?,
+        None => None,
+    };
     let status = procs.stop("replay-server", Duration::from_secs(20))?;
     if !status.success() {
         bail!(
@@ -1192,10 +1138,105 @@ fn run_fleet_on(
     })
 }
 
+/// The bridges of run `run_id` across `link`, as (name, command): the learner host's, listening,
+/// and the actor host `a1`'s, connecting; each writes its report into its entry of `run_dirs`.
+fn bridge_commands(
+    ctx: &Ctx,
+    link: &shmrl_launcher::namespaces::Namespaces,
+    run_id: &str,
+    actors: &str,
+    run_dirs: [&Path; 2],
+) -> Vec<(String, Command)> {
+    [
+        ("learner", "learner", "--listen"),
+        ("a1", "actors", "--connect"),
+    ]
+    .into_iter()
+    .zip(run_dirs)
+    .map(|((host, side, flag), run_dir)| {
+        let mut bridge = Command::new("ip");
+        bridge
+            .args(["netns", "exec", link.namespace(host)])
+            .arg(ctx.bin_dir.join("bridge"))
+            .args(["--run-id", run_id, "--host", host, "--side", side])
+            .args(["--actors", actors, flag, link.endpoint()])
+            .arg("--run-dir")
+            .arg(run_dir)
+            .env("RUST_LOG", "warn");
+        (format!("bridge-{host}"), bridge)
+    })
+    .collect()
+}
+
+/// Stops both bridges (the actor host's first) and returns the bytes a transition took on the
+/// wire, from the actor host's bridge report in `actor_dir`.
+fn stop_bridges(procs: &mut Procs, actor_dir: &Path) -> Result<Option<f64>> {
+    for host in ["a1", "learner"] {
+        procs.stop(&format!("bridge-{host}"), Duration::from_secs(30))?;
+    }
+    let carried = read_json_file(&actor_dir.join("bridge-a1.json"))?;
+    let (mut rows, mut bytes) = (0.0, 0.0);
+    for t in carried["transitions"].as_array().into_iter().flatten() {
+        rows += num(t, "rows")?;
+        bytes += num(t, "bytes")?;
+    }
+    Ok((rows > 0.0).then(|| bytes / rows))
+}
+
 fn read_json_file(path: &Path) -> Result<serde_json::Value> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// Once the first chunk is in and after a second's warm-up: the replay server's insert rate over
+/// a window of `ctx.seconds`, the window's length, and each publisher's rows in it.
+fn measure_window(
+    ctx: &Ctx,
+    node: &RunNode,
+    stats: &iceoryx2::port::subscriber::Subscriber<Ipc, ReplayStats, ()>,
+    procs: &mut Procs,
+    count: usize,
+) -> Result<(f64, f64, Vec<u64>)> {
+    wait_stats(
+        stats,
+        node,
+        procs,
+        Duration::from_secs(30),
+        "the first chunk",
+        |s| s.total_inserted > 0,
+    )?;
+    // Not "every publisher's first chunk": iceoryx2 0.10's Subscriber::receive scans its
+    // publishers in connection order, so a saturated replay server may take nothing from a
+    // later publisher for as long as an earlier one keeps its queue non-empty. The per-publisher
+    // shares of the window are reported instead.
+    // warm-up: the replay ring's pages get mapped, the processes reach their steady state
+    watch(node, procs, Duration::from_secs_f64(1.0))?;
+    let _ = latest(stats);
+    let (t0, s0) = wait_stats(
+        stats,
+        node,
+        procs,
+        Duration::from_secs(10),
+        "fresh replay stats",
+        |_| true,
+    )?;
+    watch(node, procs, Duration::from_secs_f64(ctx.seconds))?;
+    let _ = latest(stats);
+    let (t1, s1) = wait_stats(
+        stats,
+        node,
+        procs,
+        Duration::from_secs(10),
+        "fresh replay stats",
+        |_| true,
+    )?;
+    let window_s = (t1 - t0).as_secs_f64();
+    let rate = (s1.total_inserted - s0.total_inserted) as f64 / window_s;
+    let window_counts: Vec<u64> = (0..count)
+        .map(|i| s1.actors[i].transitions - s0.actors[i].transitions)
+        .collect();
+    Ok((rate, window_s, window_counts))
 }
 
 /// What the publishers of a fleet reported once stopped.

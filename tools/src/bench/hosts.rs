@@ -12,13 +12,15 @@
 //!   learner host; the distinct versions that reach the actor host per second against those a
 //!   subscriber on the learner host sees.
 
-use super::{fleet_note, fmt_num, run_fleet_on, Ctx, FleetKind, FleetOutcome, Report, Row};
+use super::{
+    bridge_commands, fleet_note, fmt_num, run_fleet_on, Ctx, FleetKind, FleetOutcome, Procs,
+    Report, Row,
+};
 use anyhow::{anyhow, Result};
 use shmrl_launcher::namespaces::Namespaces;
 use shmrl_proto::channels::RunNode;
 use shmrl_proto::wire::WeightsHeader;
 use shmrl_proto::Topology;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 const ENDPOINT: &str = "tcp/169.254.79.1:7447";
@@ -164,23 +166,9 @@ fn weights_rate(ctx: &Ctx, report: &mut Report, link: &Namespaces) -> Result<()>
         .subscriber_builder()
         .create()
         .map_err(|e| anyhow!("weights subscriber on the actor host: {e:?}"))?;
-    let mut bridges = Vec::new();
-    for (host, side, flag) in [
-        ("learner", "learner", "--listen"),
-        ("a1", "actors", "--connect"),
-    ] {
-        let log = std::fs::File::create(dir.join(format!("bridge-{host}.log")))?;
-        bridges.push(
-            Command::new("ip")
-                .args(["netns", "exec", link.namespace(host)])
-                .arg(ctx.bin_dir.join("bridge"))
-                .args(["--run-id", &run_id, "--host", host, "--side", side])
-                .args(["--actors", "0", flag, link.endpoint()])
-                .env("RUST_LOG", "warn")
-                .stdout(log.try_clone()?)
-                .stderr(log)
-                .spawn()?,
-        );
+    let mut procs = Procs::new(&dir);
+    for (name, bridge) in bridge_commands(ctx, link, &run_id, "0", [&dir, &dir]) {
+        procs.spawn(&name, bridge)?;
     }
     let payload = vec![0.25f32; HALF_CHEETAH_ACTOR];
     let mut version = 0u64;
@@ -242,10 +230,8 @@ fn weights_rate(ctx: &Ctx, report: &mut Report, link: &Namespaces) -> Result<()>
         std::thread::sleep(Duration::from_millis(1));
     }
     let seconds = started.elapsed().as_secs_f64();
-    for mut bridge in bridges {
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(bridge.id() as i32, libc::SIGINT) };
-        let _ = bridge.wait();
+    for host in ["a1", "learner"] {
+        procs.stop(&format!("bridge-{host}"), Duration::from_secs(30))?;
     }
     let (rate_here, rate_there) = (seen_here as f64 / seconds, seen_there as f64 / seconds);
     report.note(format!(

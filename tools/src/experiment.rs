@@ -470,51 +470,76 @@ impl Plan<'_> {
                 .map_or_else(|| "(topology budget)".to_string(), |e| e.to_string()),
             opts.test_episodes
         );
-        let _ = writeln!(
-        md,
-        "| run | seed | average end performance (test return ± se) | test success | success without crash | crash | best-checkpoint return | training time (s) | total time (s) |"
-    );
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|");
+        // HalfCheetah has no goal: its rates are always 0, so its table shows returns only.
+        let rates = shmrl_envs::defines_success(&self.topology.env.id);
         let rate = |v: &Value, key: &str| {
             format!("{:.3} ± {:.3}", num(v, key), num(v, &format!("{key}_se")))
         };
+        let rate_cells = |v: &Value| -> String {
+            if rates {
+                let mut cells: Vec<String> = RATES.iter().map(|k| rate(v, k)).collect();
+                cells.push(format!("{:.3}", num(v, "timeout_rate")));
+                format!(" {} |", cells.join(" | "))
+            } else {
+                String::new()
+            }
+        };
+        let (rate_header, rate_rule) = if rates {
+            (
+                " test success | success without crash | crash | ended at the time limit |",
+                "---|---|---|---|",
+            )
+        } else {
+            ("", "")
+        };
+        let _ = writeln!(
+            md,
+            "| run | seed | average end performance (test return ± se) |{rate_header} best-checkpoint return | training time (s) | total time (s) |"
+        );
+        let _ = writeln!(md, "|---|---|---|{rate_rule}---|---|---|");
         for (i, r) in results.iter().enumerate() {
             let _ = writeln!(
                 md,
-                "| {} | {} | {:.2} ± {:.2} | {} | {} | {} | {:.2} | {:.0} | {:.0} |",
+                "| {} | {} | {:.2} ± {:.2} |{} {:.2} | {:.0} | {:.0} |",
                 i + 1,
                 r.seed,
                 num(&r.test, "mean_return"),
                 num(&r.test, "mean_return_se"),
-                rate(&r.test, "success_rate"),
-                rate(&r.test, "success_without_crash_rate"),
-                rate(&r.test, "crash_rate"),
+                rate_cells(&r.test),
                 num(&r.best_eval, "mean_return"),
                 r.train_seconds,
                 r.total_seconds
             );
         }
-        let mean_rate = |key: &str| {
-            let (m, se) = mean_with_se(results, key);
-            format!("{m:.3} ± {se:.3}")
+        let mean_rates = if rates {
+            let mut cells: Vec<String> = RATES
+                .iter()
+                .map(|k| {
+                    let (m, se) = mean_with_se(results, k);
+                    format!("{m:.3} ± {se:.3}")
+                })
+                .collect();
+            let timeouts: Vec<f64> = results
+                .iter()
+                .map(|r| num(&r.test, "timeout_rate"))
+                .collect();
+            cells.push(format!("{:.3}", mean_std(&timeouts).0));
+            format!(" {} |", cells.join(" | "))
+        } else {
+            String::new()
         };
         let _ = writeln!(
-        md,
-        "| **mean** | | **{end_mean:.2}** (± {end_std:.2} std over runs) | {} | {} | {} | {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
-        mean_rate("success_rate"),
-        mean_rate("success_without_crash_rate"),
-        mean_rate("crash_rate"),
-    );
+            md,
+            "| **mean** | | **{end_mean:.2}** (± {end_std:.2} std over runs) |{mean_rates} {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
+        );
         if !baseline.is_null() {
             let _ = writeln!(
                 md,
-                "| baseline `{}` | same test seeds | {:.2} ± {:.2} | {} | {} | {} | | | |",
+                "| baseline `{}` | same test seeds | {:.2} ± {:.2} |{} | | |",
                 baseline["policy"].as_str().unwrap_or("?"),
                 num(baseline, "mean_return"),
                 num(baseline, "mean_return_se"),
-                rate(baseline, "success_rate"),
-                rate(baseline, "success_without_crash_rate"),
-                rate(baseline, "crash_rate"),
+                rate_cells(baseline),
             );
             let _ = writeln!(
                 md,
@@ -541,6 +566,76 @@ impl Plan<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn table_of(experiment: &str) -> String {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/experiments")
+            .join(format!("{experiment}.toml"));
+        let topology = Topology::load(&path, &[]).unwrap();
+        let opts = ExperimentOptions {
+            experiment: experiment.into(),
+            runs: 1,
+            episodes: Some(500),
+            test_episodes: 100,
+            baseline: None,
+            overrides: vec![],
+            runs_dir: "runs".into(),
+            out_dir: "experiments".into(),
+            bin_dir: "target/release".into(),
+            show_progress: false,
+            resume: None,
+        };
+        let plan = Plan {
+            opts: &opts,
+            topology_path: &path,
+            topology: &topology,
+            name: experiment,
+            episode_steps: 1000,
+            run_prefix: "x".into(),
+            out: Path::new("experiments/x"),
+        };
+        let test = serde_json::json!({
+            "mean_return": 8032.07, "mean_return_se": 13.82,
+            "success_rate": 0.8, "success_rate_se": 0.03,
+            "success_without_crash_rate": 0.77, "success_without_crash_rate_se": 0.03,
+            "crash_rate": 0.085, "crash_rate_se": 0.02, "timeout_rate": 0.145,
+        });
+        let results = [RunResult {
+            seed: 1,
+            run_dir: "runs/x-run1".into(),
+            train_seconds: 5000.0,
+            total_seconds: 5010.0,
+            episodes: vec![],
+            test: test.clone(),
+            best_eval: test,
+        }];
+        let report = plan.report(&results, &Value::Null);
+        plan.markdown(&results, &Value::Null, &report)
+    }
+
+    #[test]
+    fn the_table_shows_rates_only_for_envs_with_a_goal() {
+        let cheetah = table_of("halfcheetah-ddpg-sigma0.1");
+        assert!(!cheetah.contains("success"), "{cheetah}");
+        assert!(
+            cheetah.contains("| 1 | 1 | 8032.07 ± 13.82 | 8032.07 | 5000 | 5010 |"),
+            "{cheetah}"
+        );
+        let crossing = table_of("intersection-best");
+        assert!(
+            crossing.contains("| 1 | 1 | 8032.07 ± 13.82 | 0.800 ± 0.030 | 0.770 ± 0.030 | 0.085 ± 0.020 | 0.145 | 8032.07 | 5000 | 5010 |"),
+            "{crossing}"
+        );
+        // every row has as many cells as the header
+        for table in [cheetah, crossing] {
+            let cells: Vec<usize> = table
+                .lines()
+                .filter(|l| l.starts_with('|'))
+                .map(|l| l.matches('|').count())
+                .collect();
+            assert!(cells.windows(2).all(|w| w[0] == w[1]), "{table}");
+        }
+    }
 
     #[test]
     fn a_resumed_run_counts_every_session_in_its_training_and_total_time() {

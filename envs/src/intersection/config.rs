@@ -38,10 +38,14 @@ pub enum Feature {
     LongOff,
     LatOff,
     AngOff,
+    /// Not in highway-env: the vehicle's acceleration along its heading (m/s²) in the last
+    /// simulation step — whether a driver is braking to yield, which one frame's speeds do
+    /// not show.
+    Acceleration,
 }
 
 impl Feature {
-    pub const ALL: [(Feature, &'static str); 13] = [
+    pub const ALL: [(Feature, &'static str); 14] = [
         (Feature::Presence, "presence"),
         (Feature::X, "x"),
         (Feature::Y, "y"),
@@ -55,6 +59,7 @@ impl Feature {
         (Feature::LongOff, "long_off"),
         (Feature::LatOff, "lat_off"),
         (Feature::AngOff, "ang_off"),
+        (Feature::Acceleration, "acceleration"),
     ];
 
     pub fn from_name(name: &str) -> Option<Feature> {
@@ -80,10 +85,12 @@ pub struct ObservationConfig {
     /// Rows: the ego, then the closest others (sorted by |lane distance|); unused rows are 0.
     pub vehicles_count: usize,
     /// Columns, from presence, x, y, vx, vy, heading, cos_h, sin_h, cos_d, sin_d, long_off,
-    /// lat_off, ang_off.
+    /// lat_off, ang_off, and (not in highway-env) acceleration.
     pub features: Vec<String>,
     /// Per feature `[lo, hi]` mapped onto [−1, 1] (then clipped when `clip`); features not listed
-    /// stay raw. Empty: highway-env's fallback (x ±200, y ±4, vx and vy ±80).
+    /// stay raw. Empty: highway-env's fallback (x ±200, y ±4, vx and vy ±80). `acceleration`
+    /// (not in highway-env) is always normalised: by its entry here, else by ±6 m/s² (the IDM's
+    /// bound).
     pub features_range: BTreeMap<String, [f64; 2]>,
     /// World coordinates for every row; false: x, y, vx, vy of the others relative to the ego.
     pub absolute: bool,

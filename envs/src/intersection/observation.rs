@@ -14,9 +14,10 @@ use rand::Rng;
 
 use super::config::{Feature, IntersectionConfig};
 use super::road::{wrap_to_pi, Network, LANE_WIDTH_M};
-use super::vehicle::{Vehicle, LENGTH_M, MAX_SPEED_M_S};
+use super::vehicle::{Vehicle, IDM_ACC_MAX, LENGTH_M, MAX_SPEED_M_S};
 
 const PERCEPTION_DISTANCE_M: f64 = 5.0 * MAX_SPEED_M_S;
+const FEATURES: usize = Feature::ALL.len();
 
 /// What the observation needs from the config, resolved once.
 #[derive(Debug, Clone)]
@@ -51,7 +52,15 @@ impl Observer {
             .iter()
             .zip(&o.features)
             .map(|(&f, name)| {
-                if o.features_range.is_empty() {
+                if f == Feature::Acceleration {
+                    // not in highway-env, so no fallback of its to keep: always normalised
+                    Some(
+                        o.features_range
+                            .get(name)
+                            .copied()
+                            .unwrap_or([-IDM_ACC_MAX, IDM_ACC_MAX]),
+                    )
+                } else if o.features_range.is_empty() {
                     fallback(f)
                 } else {
                     o.features_range.get(name).copied()
@@ -151,7 +160,7 @@ impl Observer {
         }
     }
 
-    fn write_row(&self, out: &mut [f32], values: &[f64; 13], time_left: f64) {
+    fn write_row(&self, out: &mut [f32], values: &[f64; FEATURES], time_left: f64) {
         let (features, time) = out.split_at_mut(self.features.len());
         if let Some(t) = time.first_mut() {
             *t = time_left as f32;
@@ -171,8 +180,8 @@ impl Observer {
     }
 
     /// The row's features in column order (`Vehicle.to_dict`), relative to `origin` if given.
-    fn row_values(&self, net: &Network, v: &Vehicle, origin: Option<&Vehicle>) -> [f64; 13] {
-        let mut out = [0.0; 13];
+    fn row_values(&self, net: &Network, v: &Vehicle, origin: Option<&Vehicle>) -> [f64; FEATURES] {
+        let mut out = [0.0; FEATURES];
         let direction = v.direction();
         let velocity = [v.speed * direction[0], v.speed * direction[1]];
         let origin_kinematics = origin.map(|o| (o.position, o.velocity()));
@@ -207,6 +216,7 @@ impl Observer {
                         _ => wrap_to_pi(v.heading() - lane.heading_at(s)),
                     }
                 }
+                Feature::Acceleration => v.acceleration,
             };
         }
         out

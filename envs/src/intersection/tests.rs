@@ -1134,3 +1134,50 @@ fn crashes_and_arrivals_keep_their_flags_under_time_limit_terminal() {
         }
     }
 }
+
+#[test]
+fn acceleration_feature_reads_each_vehicles_last_acceleration_normalised_by_its_range() {
+    let base = "spawn_probability = 0\ninitial_vehicle_count = 0\n\
+                observation.features = [\"presence\", \"vx\", \"acceleration\"]";
+    let mut env = env_with(base);
+    assert_eq!(env.observation_shape(), [15, 3]);
+    let mut obs = obs_for(&env);
+    env.set_state(&[20.0, 10.0, 9.0], &mut obs).unwrap();
+    let state = with_car_ahead(&env, 50.0, 4.0, 9.0);
+    env.set_state(&state, &mut obs).unwrap();
+    // SLOWER brakes the ego hard while the car ahead speeds up towards its target
+    let mut seen = [false; 2];
+    for step in 0..3 {
+        env.step(&[0.0], &mut obs).unwrap();
+        let ego = env.ego().acceleration;
+        let car = other_car(&env).acceleration;
+        let expect = |a: f64| (a / 6.0).clamp(-1.0, 1.0) as f32;
+        assert_eq!(obs[2], expect(ego), "step {step}: the ego's row");
+        assert_eq!(obs[5], expect(car), "step {step}: the car's row");
+        seen[0] |= ego < -0.5;
+        seen[1] |= car > 0.5;
+    }
+    assert_eq!(seen, [true, true], "the ego braked and the car accelerated");
+    // its own range, when given, replaces ±6 m/s²; the other features keep highway-env's
+    let mut wide = env_with(&format!(
+        "{base}\nobservation.features_range = {{ acceleration = [-12.0, 12.0] }}"
+    ));
+    let mut wide_obs = obs_for(&wide);
+    wide.set_state(&state, &mut wide_obs).unwrap();
+    wide.step(&[0.0], &mut wide_obs).unwrap();
+    let car = other_car(&wide);
+    assert_eq!(
+        wide_obs[5],
+        (car.acceleration / 12.0).clamp(-1.0, 1.0) as f32
+    );
+    let vx = car.speed * car.direction()[0];
+    assert_eq!(wide_obs[4], vx as f32, "vx raw without its range");
+}
+
+fn other_car(env: &Intersection) -> &Vehicle {
+    let ego = env.ego() as *const Vehicle;
+    env.vehicles
+        .iter()
+        .find(|v| !std::ptr::eq(*v, ego))
+        .unwrap()
+}

@@ -34,7 +34,7 @@ const IDM_COMFORT_ACC_MAX: f64 = 6.0;
 const IDM_COMFORT_ACC_MIN: f64 = -3.0;
 const IDM_DISTANCE_WANTED_M: f64 = 7.0;
 const IDM_TIME_WANTED_S: f64 = 1.5;
-const IDM_ACC_MAX: f64 = 6.0;
+pub(super) const IDM_ACC_MAX: f64 = 6.0;
 /// IDMVehicle.DELTA_RANGE: `randomize_behavior` draws the exponent uniformly from it.
 pub const IDM_DELTA_RANGE: (f64, f64) = (3.5, 4.5);
 /// Margin of the front-vehicle search around the lane (`on_lane(margin=1)`).

@@ -511,23 +511,19 @@ impl Plan<'_> {
                 r.total_seconds
             );
         }
-        let mean_rates = if rates {
-            let mut cells: Vec<String> = RATES
-                .iter()
-                .map(|k| {
-                    let (m, se) = mean_with_se(results, k);
-                    format!("{m:.3} ± {se:.3}")
-                })
-                .collect();
-            let timeouts: Vec<f64> = results
-                .iter()
-                .map(|r| num(&r.test, "timeout_rate"))
-                .collect();
-            cells.push(format!("{:.3}", mean_std(&timeouts).0));
-            format!(" {} |", cells.join(" | "))
-        } else {
-            String::new()
-        };
+        // the runs' mean in the shape of one test, so the same cells format it
+        let mut mean_test = serde_json::Map::new();
+        for k in RATES {
+            let (m, se) = mean_with_se(results, k);
+            mean_test.insert(k.into(), json!(m));
+            mean_test.insert(format!("{k}_se"), json!(se));
+        }
+        let timeouts: Vec<f64> = results
+            .iter()
+            .map(|r| num(&r.test, "timeout_rate"))
+            .collect();
+        mean_test.insert("timeout_rate".into(), json!(mean_std(&timeouts).0));
+        let mean_rates = rate_cells(&Value::Object(mean_test));
         let _ = writeln!(
             md,
             "| **mean** | | **{end_mean:.2}** (± {end_std:.2} std over runs) |{mean_rates} {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",

@@ -253,9 +253,20 @@ pub fn hard_update(target: &mut nn::VarStore, online: &nn::VarStore) {
     for_each_pair(target, online, |t, o| t.copy_(o));
 }
 
-/// target ← τ·online + (1 − τ)·target (under `no_grad`; one `lerp_` per tensor, no temporaries).
+/// target ← τ·online + (1 − τ)·target (under `no_grad`): one pass of f32 arithmetic over each
+/// CPU tensor, libtorch's `lerp_` (the same formula for τ < ½) elsewhere.
 pub fn polyak_update(target: &mut nn::VarStore, online: &nn::VarStore, tau: f64) {
     for_each_pair(target, online, |t, o| {
+        let mut online = o.shallow_clone();
+        if let (Some(t), Some(o)) = (cpu_f32_mut(t), cpu_f32_mut(&mut online)) {
+            if t.len() == o.len() {
+                let tau = tau as f32;
+                for (t, &o) in t.iter_mut().zip(o.iter()) {
+                    *t += tau * (o - *t);
+                }
+                return;
+            }
+        }
         let _ = t.lerp_(o, tau);
     });
 }
@@ -331,33 +342,47 @@ impl Adam {
 
     pub fn zero_grad(&mut self) {
         for (_, p) in &mut self.params {
-            p.zero_grad();
+            let mut g = p.grad();
+            match cpu_f32_mut(&mut g) {
+                Some(g) => g.fill(0.0),
+                None => p.zero_grad(),
+            }
         }
     }
 
     /// One Adam step from the gradients now in the variables (a variable without one is
     /// skipped, as torch does).
     pub fn step(&mut self) {
+        self.step_with(Arithmetic::Fused);
+    }
+
+    fn step_with(&mut self, arithmetic: Arithmetic) {
         self.steps += 1;
         let t = self.steps as i32;
         let bias1 = 1.0 - ADAM_BETA1.powi(t);
         let bias2_sqrt = (1.0 - ADAM_BETA2.powi(t)).sqrt();
-        // p −= lr/b1 · m / (√v/√b2 + ε), with √b2 moved out of the denominator: one pass over
-        // each tensor fewer (7 in all), the same value up to rounding
+        // p −= lr/b1 · m / (√v/√b2 + ε), with √b2 moved out of the denominator: the same value
+        // up to rounding, and one pass over each tensor fewer in the tensor-op version (7)
         let step_size = self.lr * bias2_sqrt / bias1;
         let eps = ADAM_EPS * bias2_sqrt;
         tch::no_grad(|| {
             let moments = self.exp_avg.iter_mut().zip(self.exp_avg_sq.iter_mut());
             for ((_, p), (m, v)) in self.params.iter_mut().zip(moments) {
-                let g = p.grad();
+                let mut g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.lerp_(&g, 1.0 - ADAM_BETA1);
-                let _ = v.lerp_(&g.square(), 1.0 - ADAM_BETA2);
-                let mut denom = v.sqrt();
-                let _ = denom.g_add_scalar_(eps);
-                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                let fused = match arithmetic {
+                    Arithmetic::Fused => fused_adam_step(p, &mut g, m, v, step_size, eps),
+                    Arithmetic::TensorOps => false,
+                };
+                if !fused {
+                    let _ = m.lerp_(&g, 1.0 - ADAM_BETA1);
+                    let _ = v.lerp_(&g.square(), 1.0 - ADAM_BETA2);
+                    let mut denom = v.sqrt();
+                    let _ = denom.g_add_scalar_(eps);
+                    let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                }
             }
         });
     }
@@ -431,6 +456,80 @@ impl Adam {
         self.steps = steps;
         Ok(())
     }
+}
+
+/// How [`Adam::step`] computes: one pass of plain f32 arithmetic over each variable's memory
+/// (CPU tensors), or libtorch's tensor operations (any device; also the reference the fused
+/// pass is tested against).
+#[derive(Clone, Copy)]
+enum Arithmetic {
+    Fused,
+    // the reference of the fused pass's test; outside tests only reached as the fallback
+    #[cfg_attr(not(test), allow(dead_code))]
+    TensorOps,
+}
+
+/// The elements of `t` as a mutable f32 slice, when `t` is a contiguous fp32 tensor in CPU
+/// memory; `None` otherwise (a CUDA tensor, another dtype, a strided view).
+///
+/// The slice aliases the tensor's storage without libtorch knowing, so callers write through it
+/// only under `no_grad`, on tensors no pending autograd graph has saved.
+fn cpu_f32_mut(t: &mut Tensor) -> Option<&mut [f32]> {
+    if !t.defined()
+        || t.device() != tch::Device::Cpu
+        || t.kind() != Kind::Float
+        || !t.is_contiguous()
+    {
+        return None;
+    }
+    let n = t.numel();
+    if n == 0 {
+        return Some(&mut []);
+    }
+    // SAFETY: a defined, contiguous CPU fp32 tensor of n elements holds n f32s at data_ptr,
+    // alive as long as `t`; the slice borrows `t` mutably for its whole life.
+    Some(unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) })
+}
+
+/// One Adam step of one variable as a single pass over its elements, when the parameter, its
+/// gradient and both moments are CPU fp32 and contiguous (returns false, touching nothing,
+/// otherwise). The same arithmetic as the tensor-op version, element by element, in f32:
+/// m += (1 − β1)(g − m); v += (1 − β2)(g² − v); p += (−step_size·m) / (√v + ε). libtorch's
+/// version makes 7 passes and 3 temporaries per variable, each a dispatched operator whose
+/// fixed cost outweighs the arithmetic on the learner's small tensors.
+fn fused_adam_step(
+    p: &mut Tensor,
+    g: &mut Tensor,
+    m: &mut Tensor,
+    v: &mut Tensor,
+    step_size: f64,
+    eps: f64,
+) -> bool {
+    let (Some(p), Some(g), Some(m), Some(v)) = (
+        cpu_f32_mut(p),
+        cpu_f32_mut(g),
+        cpu_f32_mut(m),
+        cpu_f32_mut(v),
+    ) else {
+        return false;
+    };
+    let n = p.len();
+    if g.len() != n || m.len() != n || v.len() != n {
+        return false;
+    }
+    let (w1, w2) = ((1.0 - ADAM_BETA1) as f32, (1.0 - ADAM_BETA2) as f32);
+    let (neg_step, eps) = (-step_size as f32, eps as f32);
+    for (((p, &g), m), v) in p
+        .iter_mut()
+        .zip(g.iter())
+        .zip(m.iter_mut())
+        .zip(v.iter_mut())
+    {
+        *m += w1 * (g - *m);
+        *v += w2 * (g * g - *v);
+        *p += (neg_step * *m) / (v.sqrt() + eps);
+    }
+    true
 }
 
 #[cfg(test)]
@@ -654,41 +753,118 @@ mod tests {
         }
     }
 
+    #[test]
+    fn fused_adam_pass_equals_the_tensor_op_version() {
+        tch::manual_seed(5);
+        let fused_vs = nn::VarStore::new(Device::Cpu);
+        let fused_net = Mlp::new(fused_vs.root(), &[5, 16, 3], false, None);
+        let mut ops_vs = nn::VarStore::new(Device::Cpu);
+        let ops_net = Mlp::new(ops_vs.root(), &[5, 16, 3], false, None);
+        hard_update(&mut ops_vs, &fused_vs);
+        let mut fused = Adam::new(&fused_vs, 3e-3, "fused");
+        let mut ops = Adam::new(&ops_vs, 3e-3, "ops");
+        for _ in 0..300 {
+            let x = Tensor::randn([32, 5], (Kind::Float, Device::Cpu));
+            let y = Tensor::randn([32, 3], (Kind::Float, Device::Cpu));
+            fused.zero_grad();
+            (fused_net.forward(&x) - &y)
+                .square()
+                .mean(Kind::Float)
+                .backward();
+            fused.step_with(Arithmetic::Fused);
+            ops.zero_grad();
+            (ops_net.forward(&x) - &y)
+                .square()
+                .mean(Kind::Float)
+                .backward();
+            ops.step_with(Arithmetic::TensorOps);
+        }
+        let ops_vars = ops_vs.variables();
+        let mut moved = 0.0f64;
+        for (name, t) in fused_vs.variables() {
+            let diff = (&t - &ops_vars[&name]).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "{name}: the two versions differ by {diff}");
+            moved += t.abs().sum(Kind::Float).double_value(&[]);
+        }
+        assert!(moved > 0.0);
+        for ((name, m_fused), (_, m_ops)) in fused.state().into_iter().zip(ops.state()) {
+            let diff = (&m_fused - &m_ops).abs().max().double_value(&[]);
+            assert!(
+                diff < 1e-7,
+                "{name}: the two versions' moments differ by {diff}"
+            );
+        }
+    }
+
+    #[test]
+    fn zero_grad_clears_every_gradient_in_place() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Mlp::new(vs.root(), &[3, 4, 2], false, None);
+        let mut adam = Adam::new(&vs, 1e-3, "test");
+        net.forward(&Tensor::ones([2, 3], (Kind::Float, Device::Cpu)))
+            .sum(Kind::Float)
+            .backward();
+        let grads_before: Vec<Tensor> = vs.trainable_variables().iter().map(|p| p.grad()).collect();
+        assert!(grads_before
+            .iter()
+            .any(|g| g.abs().sum(Kind::Float).double_value(&[]) > 0.0));
+        adam.zero_grad();
+        for (p, before) in vs.trainable_variables().iter().zip(&grads_before) {
+            let g = p.grad();
+            assert_eq!(g.abs().sum(Kind::Float).double_value(&[]), 0.0);
+            // the same storage, cleared, not a new tensor: backward keeps accumulating into it
+            assert_eq!(g.data_ptr(), before.data_ptr());
+        }
+    }
+
     /// `cargo test --release -p shmrl-learner --lib adam_step_time -- --ignored --nocapture`:
-    /// this Adam's step against libtorch's on a HalfCheetah-sized critic (23 → 256 → 256 → 1),
-    /// interleaved so that a busy machine slows both alike. Prints the ratio; asserts nothing.
+    /// this Adam's step, fused and as tensor ops, against libtorch's, on a HalfCheetah-sized
+    /// critic (23 → 256 → 256 → 1) and a quadrotor-sized one (11 → 128 → 128 → 1), interleaved
+    /// so that a busy machine slows all alike. Prints the times; asserts nothing.
     #[test]
     #[ignore]
     fn adam_step_time() {
         use nn::OptimizerConfig;
         tch::set_num_threads(1);
-        let ours_vs = nn::VarStore::new(Device::Cpu);
-        let ours_net = Mlp::new(ours_vs.root(), &[23, 256, 256, 1], false, None);
-        let theirs_vs = nn::VarStore::new(Device::Cpu);
-        let theirs_net = Mlp::new(theirs_vs.root(), &[23, 256, 256, 1], false, None);
-        let mut ours = Adam::new(&ours_vs, 1e-3, "test");
-        let mut theirs = nn::Adam::default().build(&theirs_vs, 1e-3).unwrap();
-        let x = Tensor::randn([256, 23], (Kind::Float, Device::Cpu));
-        ours_net.forward(&x).mean(Kind::Float).backward();
-        theirs_net.forward(&x).mean(Kind::Float).backward();
-        let (mut t_ours, mut t_theirs) = (0.0, 0.0);
-        for _ in 0..20 {
-            let t = std::time::Instant::now();
-            for _ in 0..200 {
-                ours.step();
+        for sizes in [[23, 256, 256, 1], [11, 128, 128, 1]] {
+            let build = || {
+                let vs = nn::VarStore::new(Device::Cpu);
+                let net = Mlp::new(vs.root(), &sizes, false, None);
+                let x = Tensor::randn([256, sizes[0] as i64], (Kind::Float, Device::Cpu));
+                net.forward(&x).mean(Kind::Float).backward();
+                vs
+            };
+            let (fused_vs, ops_vs, theirs_vs) = (build(), build(), build());
+            let mut fused = Adam::new(&fused_vs, 1e-3, "fused");
+            let mut ops = Adam::new(&ops_vs, 1e-3, "ops");
+            let mut theirs = nn::Adam::default().build(&theirs_vs, 1e-3).unwrap();
+            let mut seconds = [0.0f64; 3];
+            for _ in 0..20 {
+                let t = std::time::Instant::now();
+                for _ in 0..200 {
+                    fused.step_with(Arithmetic::Fused);
+                }
+                seconds[0] += t.elapsed().as_secs_f64();
+                let t = std::time::Instant::now();
+                for _ in 0..200 {
+                    ops.step_with(Arithmetic::TensorOps);
+                }
+                seconds[1] += t.elapsed().as_secs_f64();
+                let t = std::time::Instant::now();
+                for _ in 0..200 {
+                    theirs.step();
+                }
+                seconds[2] += t.elapsed().as_secs_f64();
             }
-            t_ours += t.elapsed().as_secs_f64();
-            let t = std::time::Instant::now();
-            for _ in 0..200 {
-                theirs.step();
-            }
-            t_theirs += t.elapsed().as_secs_f64();
+            let us = seconds.map(|s| s / 4000.0 * 1e6);
+            println!(
+                "Adam step {sizes:?}: fused {:.1} µs, tensor ops {:.1} µs, libtorch {:.1} µs \
+                 (fused / libtorch {:.2})",
+                us[0],
+                us[1],
+                us[2],
+                us[0] / us[2]
+            );
         }
-        println!(
-            "Adam step: this {:.1} µs, libtorch {:.1} µs, ratio {:.2}",
-            t_ours / 4000.0 * 1e6,
-            t_theirs / 4000.0 * 1e6,
-            t_ours / t_theirs
-        );
     }
 }

@@ -238,7 +238,9 @@ struct Plan<'a> {
     out: &'a Path,
 }
 
-/// What an experiment was asked to do, in its folder: a resumed experiment must ask the same.
+/// What an experiment was asked to do, in its folder: a resumed experiment must ask the same,
+/// except that it may ask for more runs (more seeds for an experiment already done; the plan
+/// then records the new count). Fewer runs would drop runs from its table, so they are refused.
 fn check_plan(out: &Path, opts: &ExperimentOptions, topology_path: &Path) -> Result<()> {
     let plan = json!({
         "experiment": topology_path.display().to_string(),
@@ -257,13 +259,7 @@ fn check_plan(out: &Path, opts: &ExperimentOptions, topology_path: &Path) -> Res
         })?;
         let stored: Value =
             serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-        for key in [
-            "experiment",
-            "runs",
-            "episodes",
-            "test_episodes",
-            "overrides",
-        ] {
+        for key in ["experiment", "episodes", "test_episodes", "overrides"] {
             if stored[key] != plan[key] {
                 bail!(
                     "--resume {}: {key} is {} here, the experiment was started with {}",
@@ -273,7 +269,19 @@ fn check_plan(out: &Path, opts: &ExperimentOptions, topology_path: &Path) -> Res
                 );
             }
         }
-        return Ok(());
+        let planned = stored["runs"].as_u64().unwrap_or(0);
+        let asked = u64::from(opts.runs);
+        if asked < planned {
+            bail!(
+                "--resume {}: --runs {asked}, the experiment was started with {planned}: a \
+                 resumed experiment may add runs, not drop them (expected --runs {planned} or more)",
+                out.display()
+            );
+        }
+        if asked == planned {
+            return Ok(());
+        }
+        eprintln!("[experiment] {}: runs {planned} → {asked}", out.display());
     }
     std::fs::write(&path, serde_json::to_string_pretty(&plan)?)
         .with_context(|| format!("writing {}", path.display()))
@@ -631,6 +639,50 @@ mod tests {
                 .collect();
             assert!(cells.windows(2).all(|w| w[0] == w[1]), "{table}");
         }
+    }
+
+    #[test]
+    fn a_resumed_experiment_may_add_runs_but_not_drop_them_or_change_its_spec() {
+        let dir = std::env::temp_dir().join(format!("shmrl-plan-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let topology = Path::new("deploy/experiments/halfcheetah-ddpg-sigma0.1.toml");
+        let mut opts = ExperimentOptions {
+            experiment: "halfcheetah-ddpg-sigma0.1".into(),
+            runs: 1,
+            episodes: Some(500),
+            test_episodes: 100,
+            baseline: None,
+            overrides: vec![],
+            runs_dir: "runs".into(),
+            out_dir: "experiments".into(),
+            bin_dir: "target/release".into(),
+            show_progress: false,
+            resume: None,
+        };
+        check_plan(&dir, &opts, topology).unwrap();
+        opts.resume = Some(dir.clone());
+        check_plan(&dir, &opts, topology).unwrap();
+        opts.runs = 3;
+        check_plan(&dir, &opts, topology).unwrap();
+        let plan: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("plan.json")).unwrap()).unwrap();
+        assert_eq!(plan["runs"], 3);
+        assert_eq!(plan["episodes"], 500);
+        opts.runs = 2;
+        let err = check_plan(&dir, &opts, topology).unwrap_err().to_string();
+        assert!(
+            err.contains("--runs 2, the experiment was started with 3")
+                && err.contains("expected --runs 3 or more"),
+            "{err}"
+        );
+        opts.runs = 3;
+        opts.episodes = Some(20);
+        let err = check_plan(&dir, &opts, topology).unwrap_err().to_string();
+        assert!(
+            err.contains("episodes is 20 here, the experiment was started with 500"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

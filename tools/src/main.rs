@@ -114,7 +114,8 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
         /// Go on with an interrupted experiment (its folder, experiments/<name>-<time>): runs
-        /// that reached their budget are kept, a stopped one is resumed, the rest start.
+        /// that reached their budget are kept, a stopped one is resumed, the rest start. A
+        /// larger --runs than the experiment was started with adds runs (the next seeds).
         #[arg(long, value_name = "EXPERIMENT_DIR")]
         resume: Option<PathBuf>,
     },

@@ -7,6 +7,7 @@ pub mod batch;
 pub mod batch_stream;
 pub mod checkpoint;
 pub mod checkpointer;
+pub mod denormals;
 pub mod device;
 pub mod evaluator;
 pub mod metrics;

@@ -1,6 +1,7 @@
 use anyhow::{Context, Result};
 use clap::Parser;
 use shmrl_learner::allocator::{self, MallocPolicy};
+use shmrl_learner::denormals::{self, DenormalMode};
 use shmrl_learner::run::{run, LearnerArgs};
 use shmrl_proto::process::{init_logging, ProcessArgs};
 
@@ -21,6 +22,8 @@ struct Cli {
 
 fn main() -> Result<()> {
     allocator::apply(MallocPolicy::Keep);
+    // before any thread starts, so that every thread of the process inherits it
+    denormals::apply(DenormalMode::Flush);
     init_logging();
     let cli = Cli::parse();
     let topology = cli.process.load_topology()?;

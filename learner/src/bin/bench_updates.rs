@@ -12,6 +12,8 @@ use rand::{Rng, SeedableRng};
 use shmrl_learner::algorithms;
 use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::batch::Batch;
+use shmrl_learner::checkpoint;
+use shmrl_learner::denormals::{self, DenormalMode};
 use shmrl_learner::nets;
 use shmrl_proto::config::{AlgorithmConfig, Precision};
 use shmrl_proto::wire::{RowLayout, Transition};
@@ -49,9 +51,17 @@ struct Cli {
     /// "keep" (the learner's setting: freed memory stays for reuse) or "default" (glibc's).
     #[arg(long, default_value = "keep")]
     malloc: MallocPolicy,
+    /// "flush" (the learner's setting: denormal floats are zero) or "keep" (IEEE's).
+    #[arg(long, default_value = "flush")]
+    denormals: DenormalMode,
     /// "fp32" or "bf16" (`learner.precision`).
     #[arg(long, default_value = "fp32")]
     precision: String,
+    /// A run's checkpoint stem (`runs/<id>/checkpoints/last`): start from its weights and
+    /// optimiser state — the nets and Adam moments of a long run — instead of fresh nets.
+    /// Its shapes must be those of --algo, --obs, --act and --hidden.
+    #[arg(long)]
+    checkpoint: Option<std::path::PathBuf>,
     /// "cpu", "cuda" or "cuda:N" (`learner.device`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -68,9 +78,35 @@ fn process_cpu_seconds() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
+/// The share of all Adam moment elements that are denormal (nonzero, below f32's smallest
+/// normal): what flushing saves grows with it.
+fn denormal_moment_share(algo: &dyn algorithms::Algorithm) -> f64 {
+    let (mut denormal, mut total) = (0.0, 0.0);
+    for (_, adam) in algo.optimizers() {
+        for (_, t) in adam.state() {
+            // by the bits: with denormals flushed, float compares would read them as zero
+            let values = Vec::<f32>::try_from(&t.flatten(0, -1)).expect("f32 moments");
+            denormal += values
+                .iter()
+                .filter(|v| {
+                    let magnitude = v.to_bits() & 0x7fff_ffff;
+                    magnitude != 0 && magnitude < 0x0080_0000
+                })
+                .count() as f64;
+            total += values.len() as f64;
+        }
+    }
+    if total > 0.0 {
+        denormal / total
+    } else {
+        0.0
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     allocator::apply(cli.malloc);
+    denormals::apply(cli.denormals);
     if cli.batch == 0 || cli.batches == 0 || cli.obs == 0 || cli.act == 0 {
         bail!("--batch, --batches, --obs and --act must be ≥ 1");
     }
@@ -108,6 +144,9 @@ fn main() -> Result<()> {
     tch::set_num_interop_threads(1);
     nets::set_precision(precision);
     let mut algo = algorithms::build(&config, cli.obs, cli.act, device, cli.seed);
+    if let Some(stem) = &cli.checkpoint {
+        checkpoint::load_training_state(algo.as_mut(), stem)?;
+    }
 
     // Random batches: obs/next_obs ~ U(−2, 2), actions ~ U(−1, 1), rewards ~ U(−1, 1),
     // terminated with probability 0.02, discount 0.99, IS weights 1.
@@ -138,6 +177,7 @@ fn main() -> Result<()> {
         })
         .collect();
 
+    let before = denormal_moment_share(algo.as_ref());
     for i in 0..cli.warmup {
         algo.update(&batches[i % batches.len()]);
     }
@@ -155,6 +195,7 @@ fn main() -> Result<()> {
     }
     let wall = t0.elapsed().as_secs_f64();
     let cpu = process_cpu_seconds() - cpu0;
+    let denormal_share = (before, denormal_moment_share(algo.as_ref()));
     let report = serde_json::json!({
         "impl": "tch 0.24 (libtorch 2.11.0)",
         "algo": cli.algo,
@@ -164,6 +205,10 @@ fn main() -> Result<()> {
         "batch": cli.batch,
         "threads": tch::get_num_threads(),
         "malloc": format!("{:?}", cli.malloc).to_lowercase(),
+        "denormals": format!("{:?}", cli.denormals).to_lowercase(),
+        "checkpoint": cli.checkpoint.as_ref().map(|p| p.display().to_string()),
+        "denormal_moments_before": denormal_share.0,
+        "denormal_moments_after": denormal_share.1,
         "precision": cli.precision,
         "device": cli.device,
         "updates": updates,

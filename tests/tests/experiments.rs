@@ -141,14 +141,44 @@ fn check_resume(args: &[&str], folder: &std::path::Path, results: &serde_json::V
         resumed["per_run"][0]["run_dir"],
         results["per_run"][0]["run_dir"]
     );
-    let position = again.iter().position(|a| *a == "--runs").unwrap();
-    again[position + 1] = "2";
-    let out = shmrl(&again);
+    let mut other = again.clone();
+    let position = other.iter().position(|a| *a == "--test-episodes").unwrap();
+    other[position + 1] = "3";
+    let out = shmrl(&other);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success()
-            && stderr.contains("runs is 2 here, the experiment was started with 1"),
+            && stderr.contains("test_episodes is 3 here, the experiment was started with 2"),
         "{stderr}"
+    );
+
+    // More runs than planned add the next seed; two workers, each run's processes on its CPU.
+    let position = again.iter().position(|a| *a == "--runs").unwrap();
+    again[position + 1] = "2";
+    again.extend(["--parallel", "2"]);
+    let out = shmrl(&again);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("runs 1 → 2"), "{stderr}");
+    let grown = read_json(&folder.join("results.json"));
+    assert_eq!(grown["runs"], 2, "{grown}");
+    assert_eq!(grown["per_run"][0]["test"], results["per_run"][0]["test"]);
+    assert_eq!(grown["per_run"][1]["seed"], 2);
+    assert_eq!(grown["per_run"][1]["test"]["episodes"], 2);
+    let plan = read_json(&folder.join("plan.json"));
+    assert_eq!(plan["runs"], 2);
+    let run2 = root().join(grown["per_run"][1]["run_dir"].as_str().unwrap());
+    let stored: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run2.join("topology.toml")).unwrap()).unwrap();
+    let cpu = stored["learner"]["cpu"].as_integer().unwrap();
+    assert!(
+        stderr.contains(&format!("run 2/2 (seed 2) on CPU {cpu}")),
+        "{stderr}"
+    );
+    assert_eq!(stored["replay"]["cpu"].as_integer(), Some(cpu));
+    assert_eq!(
+        stored["actors"]["cpus"].as_array().unwrap(),
+        &vec![toml::Value::Integer(cpu)]
     );
 }
 

@@ -7,7 +7,8 @@
 //! `results.md`, `curves.csv` (one row per run and training episode) and `learning_curve.png`,
 //! beside the run folders `runs/<name>-<time>-run<k>/`. `--resume` goes on with an interrupted
 //! experiment: a run that reached its budget is kept, a stopped one resumed (`shmrl run
-//! --resume`), the others started; one is never reported half-done.
+//! --resume`), the others started; one is never reported half-done. `--parallel P` trains P
+//! runs at once, each with all of its processes on a CPU of its own.
 
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
@@ -37,6 +38,8 @@ pub struct ExperimentOptions {
     pub show_progress: bool,
     /// The folder of an interrupted experiment to go on with.
     pub resume: Option<PathBuf>,
+    /// Runs trained at once (1: one after the other, each placed as its topology says).
+    pub parallel: usize,
 }
 
 /// `deploy/experiments/NAME.toml`, or NAME itself when it is a file.
@@ -171,6 +174,7 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
     if opts.episodes == Some(0) {
         bail!("--episodes 0: expected at least 1 training episode");
     }
+    check_parallel(opts.parallel, available_cpus())?;
     let topology_path = resolve(&opts.experiment)?;
     let (topology, _) = launch::load_topology(&topology_path, &opts.overrides)?;
     let name = topology_path
@@ -198,9 +202,13 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
             .unwrap_or_else(|| name.clone()),
         out: &out,
     };
-    let results = (0..opts.runs)
-        .map(|i| plan.train_and_test(i))
-        .collect::<Result<Vec<_>>>()?;
+    let results = if opts.parallel == 1 {
+        (0..opts.runs)
+            .map(|i| plan.train_and_test(i, None))
+            .collect::<Result<Vec<_>>>()?
+    } else {
+        plan.train_and_test_in_parallel()?
+    };
     let baseline = plan.baseline()?;
     let report = plan.report(&results, &baseline);
     std::fs::write(
@@ -224,6 +232,35 @@ pub fn run(opts: ExperimentOptions) -> Result<Value> {
     print!("{md}");
     eprintln!("experiment folder: {}", out.display());
     Ok(report)
+}
+
+fn available_cpus() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// `--parallel P` places each of P concurrent runs on a CPU of its own, so P may not exceed them.
+fn check_parallel(parallel: usize, cpus: usize) -> Result<()> {
+    if parallel == 0 {
+        bail!("--parallel 0: expected at least 1 (runs trained at once)");
+    }
+    if parallel > cpus {
+        bail!(
+            "--parallel {parallel}: this machine has {cpus} CPU(s); expected at most {cpus} \
+             (each run's processes share one CPU of their own)"
+        );
+    }
+    Ok(())
+}
+
+/// The overrides that put every process of a run on `cpu`: its actors, its replay server, its
+/// learner (one intra-op thread) and so its evaluator, which follows the actors.
+fn placement_on(cpu: usize) -> Vec<String> {
+    vec![
+        format!("actors.cpus=[{cpu}]"),
+        format!("replay.cpu={cpu}"),
+        format!("learner.cpu={cpu}"),
+        "learner.threads=1".into(),
+    ]
 }
 
 /// One experiment's fixed inputs.
@@ -288,8 +325,38 @@ fn check_plan(out: &Path, opts: &ExperimentOptions, topology_path: &Path) -> Res
 }
 
 impl Plan<'_> {
-    /// Run `i`: trained with the shipped launcher, its last policy tested.
-    fn train_and_test(&self, i: u32) -> Result<RunResult> {
+    /// Every run, `--parallel` at a time: worker `w` trains the next run not yet taken with all
+    /// of its processes on CPU `w`, until none is left. Results come back in run order; the
+    /// first failure is returned once the runs in flight have ended.
+    fn train_and_test_in_parallel(&self) -> Result<Vec<RunResult>> {
+        let next = std::sync::atomic::AtomicU32::new(0);
+        let done: std::sync::Mutex<Vec<(u32, Result<RunResult>)>> = Default::default();
+        std::thread::scope(|scope| {
+            for cpu in 0..self.opts.parallel {
+                let (next, done) = (&next, &done);
+                scope.spawn(move || loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    if i >= self.opts.runs {
+                        break;
+                    }
+                    let result = self.train_and_test(i, Some(cpu));
+                    let failed = result.is_err();
+                    done.lock().expect("results lock").push((i, result));
+                    if failed {
+                        // no new run after a failure; the others in flight finish
+                        next.store(self.opts.runs, std::sync::atomic::Ordering::SeqCst);
+                    }
+                });
+            }
+        });
+        let mut done = done.into_inner().expect("results lock");
+        done.sort_by_key(|(i, _)| *i);
+        done.into_iter().map(|(_, r)| r).collect()
+    }
+
+    /// Run `i`: trained with the shipped launcher (on `cpu` when given, else placed as its
+    /// topology says), its last policy tested.
+    fn train_and_test(&self, i: u32, cpu: Option<usize>) -> Result<RunResult> {
         let (opts, topology, name) = (self.opts, self.topology, self.name);
         let topology_path = self.topology_path.to_path_buf();
         let episode_steps = self.episode_steps;
@@ -301,10 +368,13 @@ impl Plan<'_> {
             overrides.push(format!("run.env_steps={}", e * episode_steps));
             overrides.push("run.max_train_seconds=0".into());
         }
+        let placement = cpu.map(placement_on).unwrap_or_default();
+        overrides.extend(placement.iter().cloned());
         eprintln!(
-            "[experiment] {name}: run {}/{} (seed {seed})",
+            "[experiment] {name}: run {}/{} (seed {seed}){}",
             i + 1,
-            opts.runs
+            opts.runs,
+            cpu.map_or_else(String::new, |c| format!(" on CPU {c}"))
         );
         let started = Instant::now();
         let run_id = format!("{}-run{}", self.run_prefix, i + 1);
@@ -322,9 +392,9 @@ impl Plan<'_> {
             }
             _ => launch::launch(LaunchOptions {
                 topology_path: topology_path.clone(),
-                // a resumed run keeps the overrides it stored
+                // a resumed run keeps the overrides it stored, placed anew when in parallel
                 overrides: if run_dir.join("topology.toml").exists() {
-                    Vec::new()
+                    placement
                 } else {
                     overrides
                 },
@@ -332,7 +402,8 @@ impl Plan<'_> {
                 run_id: Some(run_id.clone()),
                 bin_dir: opts.bin_dir.clone(),
                 actor_extra_args: Vec::new(),
-                show_progress: opts.show_progress,
+                // one live line per terminal: runs side by side print only their start and end
+                show_progress: opts.show_progress && cpu.is_none(),
                 plots: false,
                 resume: run_dir
                     .join("topology.toml")
@@ -368,6 +439,14 @@ impl Plan<'_> {
         let test = stats.to_json();
         let (train_seconds, total_seconds) =
             run_seconds(summary, ran_now, started.elapsed().as_secs_f64());
+        eprintln!(
+            "[experiment] {name}: run {}/{} done: {train_seconds:.0} s of training, test mean \
+             return {:.2} over {} episodes",
+            i + 1,
+            opts.runs,
+            num(&test, "mean_return"),
+            seeds.len()
+        );
         Ok(RunResult {
             seed,
             run_dir: outcome.run_dir.clone(),
@@ -588,6 +667,7 @@ mod tests {
             bin_dir: "target/release".into(),
             show_progress: false,
             resume: None,
+            parallel: 1,
         };
         let plan = Plan {
             opts: &opts,
@@ -658,6 +738,7 @@ mod tests {
             bin_dir: "target/release".into(),
             show_progress: false,
             resume: None,
+            parallel: 1,
         };
         check_plan(&dir, &opts, topology).unwrap();
         opts.resume = Some(dir.clone());
@@ -683,6 +764,31 @@ mod tests {
             "{err}"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn parallel_runs_need_a_cpu_each_and_are_placed_on_it_whole() {
+        check_parallel(1, 1).unwrap();
+        check_parallel(2, 2).unwrap();
+        assert_eq!(
+            check_parallel(0, 2).unwrap_err().to_string(),
+            "--parallel 0: expected at least 1 (runs trained at once)"
+        );
+        assert_eq!(
+            check_parallel(3, 2).unwrap_err().to_string(),
+            "--parallel 3: this machine has 2 CPU(s); expected at most 2 (each run's \
+             processes share one CPU of their own)"
+        );
+        let (topology, _) = launch::load_topology(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../deploy/experiments/intersection-best.toml"),
+            &placement_on(1),
+        )
+        .unwrap();
+        assert_eq!(topology.actors.cpus, vec![1]);
+        assert_eq!(topology.replay.cpu, Some(1));
+        assert_eq!(topology.learner.cpu, Some(1));
+        assert_eq!(topology.learner.threads, 1);
     }
 
     #[test]

@@ -118,6 +118,11 @@ enum Cmd {
         /// larger --runs than the experiment was started with adds runs (the next seeds).
         #[arg(long, value_name = "EXPERIMENT_DIR")]
         resume: Option<PathBuf>,
+        /// Runs trained at once, run-parallel rather than one after the other: each gets a CPU
+        /// of its own (0, 1, …) for all of its processes, with one learner thread. Worth it
+        /// where the learner bounds a run and its actors are cheap (HalfCheetah).
+        #[arg(long, default_value_t = 1)]
+        parallel: usize,
     },
     /// The run shape (dims and action kind) a topology's env gives, as the JSON the processes
     /// read with --shape.
@@ -353,6 +358,7 @@ fn main() -> Result<()> {
             out_dir,
             quiet,
             resume,
+            parallel,
         } => {
             shmrl_tools::experiment::run(shmrl_tools::experiment::ExperimentOptions {
                 experiment,
@@ -366,6 +372,7 @@ fn main() -> Result<()> {
                 bin_dir: default_bin_dir()?,
                 show_progress: !quiet,
                 resume,
+                parallel,
             })?;
         }
         Cmd::Shape {

@@ -135,6 +135,7 @@ impl Learner {
             device,
             shmrl_proto::spec::derive_seed(topo.run.seed, "learner", 0),
         );
+        algorithm.set_parallel_critics(cfg.parallel_critics);
         if algorithm.policy_layout() != shape.layout {
             bail!(
                 "{} exports policy layout {}, but the actors expect {}",

@@ -83,6 +83,10 @@ pub trait Algorithm: Send {
     /// Restores the update counter (after loading a checkpoint); it drives the delayed and
     /// periodic schedules.
     fn set_updates(&mut self, n: u64);
+    /// Lets an algorithm whose update holds independent steps (TD3's two critics) run them on
+    /// two threads at once (`learner.parallel_critics`); the arithmetic stays the same, so the
+    /// results do too. Algorithms without such steps ignore it.
+    fn set_parallel_critics(&mut self, _on: bool) {}
 }
 
 /// Builds the configured algorithm. Seeds libtorch's global RNG with `seed` first, so the

@@ -45,6 +45,40 @@ pub struct Td3 {
     // both critics' parameters.
     critic1_opt: Adam,
     critic2_opt: Adam,
+    /// Step critic 2 on a second thread while critic 1 steps on this one.
+    parallel_critics: bool,
+}
+
+/// One critic's regression step towards `y`: its Q values, its IS-weighted MSE (both
+/// returned for the metrics) and one Adam step.
+fn critic_step(
+    critic: &Critic,
+    opt: &mut Adam,
+    batch: &CriticInputs,
+    y: &Tensor,
+) -> (Tensor, Tensor) {
+    let q = critic.forward(&batch.obs, &batch.actions);
+    let loss = ((&q - y).square() * &batch.weights).mean(None);
+    opt.backward_step(&loss);
+    (q, loss)
+}
+
+/// The batch columns a critic step reads, as handles of their own (`shallow_clone`: the same
+/// memory), so that another thread can hold them: a libtorch tensor handle is not `Sync`.
+struct CriticInputs {
+    obs: Tensor,
+    actions: Tensor,
+    weights: Tensor,
+}
+
+impl CriticInputs {
+    fn of(batch: &Batch) -> CriticInputs {
+        CriticInputs {
+            obs: batch.obs.shallow_clone(),
+            actions: batch.actions.shallow_clone(),
+            weights: batch.weights.shallow_clone(),
+        }
+    }
 }
 
 impl Td3 {
@@ -78,6 +112,7 @@ impl Td3 {
             critic2_target,
             critic1_opt,
             critic2_opt,
+            parallel_critics: false,
         }
     }
 
@@ -142,18 +177,36 @@ impl Algorithm for Td3 {
         // 1. Compute targets: smoothed target action, clipped double-Q (no grad).
         let y = self.td_target(batch);
 
-        // 2. Update both critics towards the same y (weighted MSE each, summed).
-        let q1 = self.critic1.forward(&batch.obs, &batch.actions);
-        let q2 = self.critic2.forward(&batch.obs, &batch.actions);
+        // 2. Update both critics towards the same y (weighted MSE each). Their graphs share
+        //    nothing, so one step each equals one backward of the losses' sum — and the two
+        //    steps can run at once.
+        let ((q1, qf1_loss), (q2, qf2_loss)) = if self.parallel_critics {
+            let precision = crate::nets::precision();
+            let (inputs2, y2) = (CriticInputs::of(batch), y.shallow_clone());
+            // `&mut`, not `&`: a handle to the critic may move to another thread (`Send`),
+            // while sharing it would need `Sync`, which a libtorch tensor is not
+            let (critic2, opt2) = (&mut self.critic2, &mut self.critic2_opt);
+            std::thread::scope(|scope| {
+                let second = scope.spawn(move || {
+                    crate::nets::set_precision(precision);
+                    critic_step(critic2, opt2, &inputs2, &y2)
+                });
+                let first = critic_step(
+                    &self.critic1,
+                    &mut self.critic1_opt,
+                    &CriticInputs::of(batch),
+                    &y,
+                );
+                (first, second.join().expect("critic 2's thread"))
+            })
+        } else {
+            let inputs = CriticInputs::of(batch);
+            (
+                critic_step(&self.critic1, &mut self.critic1_opt, &inputs, &y),
+                critic_step(&self.critic2, &mut self.critic2_opt, &inputs, &y),
+            )
+        };
         let td1 = &q1 - &y;
-        let td2 = &q2 - &y;
-        let qf1_loss = (td1.square() * &batch.weights).mean(None);
-        let qf2_loss = (td2.square() * &batch.weights).mean(None);
-        self.critic1_opt.zero_grad();
-        self.critic2_opt.zero_grad();
-        (&qf1_loss + &qf2_loss).backward();
-        self.critic1_opt.step();
-        self.critic2_opt.step();
 
         // 3. Delayed actor update: maximise Q1(s, μ(s)) every `policy_delay` updates, with Q1
         //    frozen so that no (unused) critic gradients are computed.
@@ -193,6 +246,10 @@ impl Algorithm for Td3 {
     }
 
     actor_policy_methods!();
+
+    fn set_parallel_critics(&mut self, on: bool) {
+        self.parallel_critics = on;
+    }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         let mut stores = self.policy.var_stores();
@@ -483,6 +540,39 @@ mod tests {
         td3.update(&random_batch(16, 3, 2));
         assert_ne!(td3.policy_flat(), actor0);
         assert_ne!(critic(&td3), critic0);
+    }
+
+    #[test]
+    fn critics_stepped_on_two_threads_give_the_same_nets_bit_for_bit() {
+        let c = Config {
+            policy_delay: 2,
+            target_noise: 0.0, // no draws from libtorch's global generator, shared by tests
+            ..config(vec![16, 16], vec![16, 16])
+        };
+        let mut parallel = Td3::new(&c, 5, 2, Device::Cpu);
+        let mut sequential = Td3::new(&c, 5, 2, Device::Cpu);
+        let same_weights: Vec<_> = sequential.var_stores_mut().into_iter().collect();
+        for ((_, from), (_, to)) in parallel.var_stores().into_iter().zip(same_weights) {
+            hard_update(to, from);
+        }
+        parallel.set_parallel_critics(true);
+        let batches: Vec<Batch> = (0..4).map(|_| random_batch(32, 5, 2)).collect();
+        for i in 0..12 {
+            let a = parallel.update(&batches[i % 4]);
+            let b = sequential.update(&batches[i % 4]);
+            assert_eq!(a.metrics, b.metrics, "update {i}");
+            assert_eq!(a.td_errors, b.td_errors, "update {i}");
+        }
+        for ((name, a), (_, b)) in parallel
+            .var_stores()
+            .into_iter()
+            .zip(sequential.var_stores())
+        {
+            for (var, t) in a.variables() {
+                let other = &b.variables()[&var];
+                assert!(t.equal(other), "{name}.{var} differs");
+            }
+        }
     }
 
     #[test]

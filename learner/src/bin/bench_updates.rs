@@ -54,6 +54,9 @@ struct Cli {
     /// "flush" (the learner's setting: denormal floats are zero) or "keep" (IEEE's).
     #[arg(long, default_value = "flush")]
     denormals: DenormalMode,
+    /// TD3: step the two critics at once on two threads (`learner.parallel_critics`).
+    #[arg(long)]
+    parallel_critics: bool,
     /// "fp32" or "bf16" (`learner.precision`).
     #[arg(long, default_value = "fp32")]
     precision: String,
@@ -144,6 +147,7 @@ fn main() -> Result<()> {
     tch::set_num_interop_threads(1);
     nets::set_precision(precision);
     let mut algo = algorithms::build(&config, cli.obs, cli.act, device, cli.seed);
+    algo.set_parallel_critics(cli.parallel_critics);
     if let Some(stem) = &cli.checkpoint {
         checkpoint::load_training_state(algo.as_mut(), stem)?;
     }
@@ -206,6 +210,7 @@ fn main() -> Result<()> {
         "threads": tch::get_num_threads(),
         "malloc": format!("{:?}", cli.malloc).to_lowercase(),
         "denormals": format!("{:?}", cli.denormals).to_lowercase(),
+        "parallel_critics": cli.parallel_critics,
         "checkpoint": cli.checkpoint.as_ref().map(|p| p.display().to_string()),
         "denormal_moments_before": denormal_share.0,
         "denormal_moments_after": denormal_share.1,

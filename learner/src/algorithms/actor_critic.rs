@@ -1,8 +1,9 @@
 //! What the actor–critics here (DDPG, TD3, the clipped DDPG variant) share, written once: the
 //! deterministic tanh actor μ with its target μ' and optimiser, the actor's step that maximises
-//! a critic, the optional averaged actor μ̄ that evaluation judges, and the online/target
-//! critic pair.
+//! a critic, the optional averaged actor μ̄ that evaluation judges, the online/target
+//! critic pair, a critic's regression step, and the running of two independent steps at once.
 
+use crate::batch::Batch;
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
 use shmrl_proto::config::{ActorCriticShared, CriticShape};
 use shmrl_proto::layout::{ACTOR_AVERAGE_PREFIX, ACTOR_PREFIX};
@@ -214,4 +215,61 @@ pub fn critic_pair(
     hard_update(&mut target_vs, &online_vs);
     target_vs.freeze();
     (online_vs, online, target_vs, target)
+}
+
+/// The batch columns a critic's regression reads, as handles of their own (`shallow_clone`:
+/// the same memory), so that another thread can hold them: a libtorch tensor handle is `Send`
+/// but not `Sync`.
+pub(crate) struct CriticInputs {
+    obs: Tensor,
+    actions: Tensor,
+    weights: Tensor,
+}
+
+impl CriticInputs {
+    pub(crate) fn of(batch: &Batch) -> CriticInputs {
+        CriticInputs {
+            obs: batch.obs.shallow_clone(),
+            actions: batch.actions.shallow_clone(),
+            weights: batch.weights.shallow_clone(),
+        }
+    }
+}
+
+/// One critic's regression step towards `y`: its Q values and its IS-weighted MSE (returned
+/// for the metrics and priorities), then one Adam step.
+pub(crate) fn regress(
+    critic: &Critic,
+    opt: &mut Adam,
+    inputs: &CriticInputs,
+    y: &Tensor,
+) -> (Tensor, Tensor) {
+    let q = critic.forward(&inputs.obs, &inputs.actions);
+    let loss = ((&q - y).square() * &inputs.weights).mean(None);
+    opt.backward_step(&loss);
+    (q, loss)
+}
+
+/// Runs two steps that share no tensor they write: `second` on a scoped thread while `first`
+/// runs here when `parallel` (`learner.parallel_critics`), else `first` then `second`. Each
+/// does the same arithmetic either way, so the results are the same bit for bit. The thread
+/// takes this thread's Linear precision; the denormal mode it inherits.
+pub(crate) fn side_by_side<A, B: Send>(
+    parallel: bool,
+    first: impl FnOnce() -> A,
+    second: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if !parallel {
+        let a = first();
+        return (a, second());
+    }
+    let precision = crate::nets::precision();
+    std::thread::scope(|scope| {
+        let other = scope.spawn(move || {
+            crate::nets::set_precision(precision);
+            second()
+        });
+        let a = first();
+        (a, other.join().expect("the second step's thread"))
+    })
 }

@@ -17,7 +17,9 @@
 
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
-use super::actor_critic::{actor_policy_methods, critic_pair, ActorPolicy};
+use super::actor_critic::{
+    actor_policy_methods, critic_pair, regress, side_by_side, ActorPolicy, CriticInputs,
+};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -42,6 +44,8 @@ pub struct DdpgDqnClipped {
 
     critic_opt: Adam,
     q_opt: Adam,
+    /// Step the Q network on a second thread beside the critic's and the actor's steps.
+    parallel_critics: bool,
 }
 
 impl DdpgDqnClipped {
@@ -74,6 +78,7 @@ impl DdpgDqnClipped {
             q_target,
             critic_opt,
             q_opt,
+            parallel_critics: false,
         }
     }
 
@@ -133,20 +138,29 @@ impl Algorithm for DdpgDqnClipped {
         // 1–2. The shared clipped target (no grad).
         let y = self.td_target(batch);
 
-        // 3. Both critics regress to it, each with its own optimiser.
-        let q_ddpg = self.critic.forward(&batch.obs, &batch.actions);
+        // 3. Both critics regress to it, each with its own optimiser;
+        // 4. the actor follows the DDPG critic (frozen meanwhile: no unused critic gradients).
+        //    The Q network's step shares nothing with those two, so with
+        //    `learner.parallel_critics` it runs on a second thread beside them.
+        let (inputs, q_inputs, q_y) = (
+            CriticInputs::of(batch),
+            CriticInputs::of(batch),
+            y.shallow_clone(),
+        );
+        // `&mut`: what moves to the other thread must be `Send` (a tensor is not `Sync`)
+        let (q_net, q_opt) = (&mut self.q, &mut self.q_opt);
+        let ((q_ddpg, critic_loss, actor_loss), (q_dqn, q_loss)) = side_by_side(
+            self.parallel_critics,
+            || {
+                let (q, loss) = regress(&self.critic, &mut self.critic_opt, &inputs, &y);
+                let actor_loss = self
+                    .policy
+                    .improve(&batch.obs, &self.critic, &mut self.critic_vs);
+                (q, loss, actor_loss)
+            },
+            move || regress(q_net, q_opt, &q_inputs, &q_y),
+        );
         let td_ddpg = &q_ddpg - &y;
-        let critic_loss = (td_ddpg.square() * &batch.weights).mean(None);
-        self.critic_opt.backward_step(&critic_loss);
-        let q_dqn = self.q.forward(&batch.obs, &batch.actions);
-        let td_dqn = &q_dqn - &y;
-        let q_loss = (td_dqn.square() * &batch.weights).mean(None);
-        self.q_opt.backward_step(&q_loss);
-
-        // 4. The actor follows the DDPG critic (frozen meanwhile: no unused critic gradients).
-        let actor_loss = self
-            .policy
-            .improve(&batch.obs, &self.critic, &mut self.critic_vs);
 
         // 5. Targets.
         self.update_targets(n);
@@ -172,6 +186,10 @@ impl Algorithm for DdpgDqnClipped {
     }
 
     actor_policy_methods!();
+
+    fn set_parallel_critics(&mut self, on: bool) {
+        self.parallel_critics = on;
+    }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         let mut stores = self.policy.var_stores();
@@ -221,7 +239,9 @@ impl Algorithm for DdpgDqnClipped {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::algorithms::test_util::{
+        assert_parallel_critics_change_nothing, batch, random_batch, set_layer, tiny_net,
+    };
     use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
 
@@ -394,6 +414,17 @@ mod tests {
         assert_ne!(flat(&a.q_vs), flat(&b.q_vs));
         assert_eq!(flat(&a.critic_vs), flat(&b.critic_vs));
         assert_eq!(a.policy_flat(), b.policy_flat());
+    }
+
+    #[test]
+    fn the_q_network_stepped_on_a_second_thread_gives_the_same_nets_bit_for_bit() {
+        let c = config(vec![16, 16], vec![16, 16]); // target_noise 0: no generator draws
+        assert_parallel_critics_change_nothing(
+            DdpgDqnClipped::new(&c, 5, 2, Device::Cpu),
+            DdpgDqnClipped::new(&c, 5, 2, Device::Cpu),
+            5,
+            2,
+        );
     }
 
     #[test]

@@ -178,6 +178,41 @@ pub(crate) mod test_util {
     use shmrl_proto::config::{AlgorithmConfig, QLearningConfig};
     use tch::{nn, Device, Tensor};
 
+    /// Two copies of one algorithm (same weights; build them without target noise, so no
+    /// draws from libtorch's generator, which tests share), one stepping its critics on two
+    /// threads, updated on the same batches: their metrics, |TD| and every net must agree bit
+    /// for bit.
+    pub fn assert_parallel_critics_change_nothing(
+        mut parallel: impl super::Algorithm,
+        mut sequential: impl super::Algorithm,
+        obs_dim: usize,
+        action_dim: usize,
+    ) {
+        let stores: Vec<_> = sequential.var_stores_mut().into_iter().collect();
+        for ((_, from), (_, to)) in parallel.var_stores().into_iter().zip(stores) {
+            crate::nets::hard_update(to, from);
+        }
+        parallel.set_parallel_critics(true);
+        let batches: Vec<Batch> = (0..4)
+            .map(|_| random_batch(32, obs_dim, action_dim))
+            .collect();
+        for i in 0..12 {
+            let a = parallel.update(&batches[i % 4]);
+            let b = sequential.update(&batches[i % 4]);
+            assert_eq!(a.metrics, b.metrics, "update {i}");
+            assert_eq!(a.td_errors, b.td_errors, "update {i}");
+        }
+        for ((name, a), (_, b)) in parallel
+            .var_stores()
+            .into_iter()
+            .zip(sequential.var_stores())
+        {
+            for (var, t) in a.variables() {
+                assert!(t.equal(&b.variables()[&var]), "{name}.{var} differs");
+            }
+        }
+    }
+
     /// The Q-learning settings of an `[algorithm]` TOML text (a DQN-family name).
     pub fn q_config(text: &str) -> QLearningConfig {
         let config: AlgorithmConfig = toml::from_str(text).expect("algorithm TOML");

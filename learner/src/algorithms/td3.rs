@@ -17,7 +17,9 @@
 
 pub use shmrl_proto::config::Td3Config as Config;
 
-use super::actor_critic::{actor_policy_methods, critic_pair, ActorPolicy};
+use super::actor_critic::{
+    actor_policy_methods, critic_pair, regress, side_by_side, ActorPolicy, CriticInputs,
+};
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -47,38 +49,6 @@ pub struct Td3 {
     critic2_opt: Adam,
     /// Step critic 2 on a second thread while critic 1 steps on this one.
     parallel_critics: bool,
-}
-
-/// One critic's regression step towards `y`: its Q values, its IS-weighted MSE (both
-/// returned for the metrics) and one Adam step.
-fn critic_step(
-    critic: &Critic,
-    opt: &mut Adam,
-    batch: &CriticInputs,
-    y: &Tensor,
-) -> (Tensor, Tensor) {
-    let q = critic.forward(&batch.obs, &batch.actions);
-    let loss = ((&q - y).square() * &batch.weights).mean(None);
-    opt.backward_step(&loss);
-    (q, loss)
-}
-
-/// The batch columns a critic step reads, as handles of their own (`shallow_clone`: the same
-/// memory), so that another thread can hold them: a libtorch tensor handle is not `Sync`.
-struct CriticInputs {
-    obs: Tensor,
-    actions: Tensor,
-    weights: Tensor,
-}
-
-impl CriticInputs {
-    fn of(batch: &Batch) -> CriticInputs {
-        CriticInputs {
-            obs: batch.obs.shallow_clone(),
-            actions: batch.actions.shallow_clone(),
-            weights: batch.weights.shallow_clone(),
-        }
-    }
 }
 
 impl Td3 {
@@ -178,43 +148,33 @@ impl Algorithm for Td3 {
         let y = self.td_target(batch);
 
         // 2. Update both critics towards the same y (weighted MSE each). Their graphs share
-        //    nothing, so one step each equals one backward of the losses' sum — and the two
-        //    steps can run at once.
-        let ((q1, qf1_loss), (q2, qf2_loss)) = if self.parallel_critics {
-            let precision = crate::nets::precision();
-            let (inputs2, y2) = (CriticInputs::of(batch), y.shallow_clone());
-            // `&mut`, not `&`: a handle to the critic may move to another thread (`Send`),
-            // while sharing it would need `Sync`, which a libtorch tensor is not
-            let (critic2, opt2) = (&mut self.critic2, &mut self.critic2_opt);
-            std::thread::scope(|scope| {
-                let second = scope.spawn(move || {
-                    crate::nets::set_precision(precision);
-                    critic_step(critic2, opt2, &inputs2, &y2)
-                });
-                let first = critic_step(
-                    &self.critic1,
-                    &mut self.critic1_opt,
-                    &CriticInputs::of(batch),
-                    &y,
-                );
-                (first, second.join().expect("critic 2's thread"))
-            })
-        } else {
-            let inputs = CriticInputs::of(batch);
-            (
-                critic_step(&self.critic1, &mut self.critic1_opt, &inputs, &y),
-                critic_step(&self.critic2, &mut self.critic2_opt, &inputs, &y),
-            )
-        };
-        let td1 = &q1 - &y;
-
+        //    nothing, so one step each equals one backward of the losses' sum.
         // 3. Delayed actor update: maximise Q1(s, μ(s)) every `policy_delay` updates, with Q1
-        //    frozen so that no (unused) critic gradients are computed.
+        //    frozen so that no (unused) critic gradients are computed. It reads critic 1 only,
+        //    so it follows critic 1's step while critic 2 steps — at once with
+        //    `learner.parallel_critics`.
         let delayed_step = n.is_multiple_of(self.policy_delay);
-        let actor_loss = delayed_step.then(|| {
-            self.policy
-                .improve(&batch.obs, &self.critic1, &mut self.critic1_vs)
-        });
+        let (inputs1, inputs2, y2) = (
+            CriticInputs::of(batch),
+            CriticInputs::of(batch),
+            y.shallow_clone(),
+        );
+        // `&mut`: a handle that moves to another thread must be `Send`; sharing one would need
+        // `Sync`, which a libtorch tensor is not
+        let (critic2, opt2) = (&mut self.critic2, &mut self.critic2_opt);
+        let ((q1, qf1_loss, actor_loss), (q2, qf2_loss)) = side_by_side(
+            self.parallel_critics,
+            || {
+                let (q1, loss) = regress(&self.critic1, &mut self.critic1_opt, &inputs1, &y);
+                let actor_loss = delayed_step.then(|| {
+                    self.policy
+                        .improve(&batch.obs, &self.critic1, &mut self.critic1_vs)
+                });
+                (q1, loss, actor_loss)
+            },
+            move || regress(critic2, opt2, &inputs2, &y2),
+        );
+        let td1 = &q1 - &y;
 
         // 4. Update the targets (Polyak on delayed steps, or hard copies every N updates).
         self.update_targets(n, delayed_step);
@@ -299,7 +259,9 @@ impl Algorithm for Td3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::algorithms::test_util::{
+        assert_parallel_critics_change_nothing, batch, random_batch, set_layer, tiny_net,
+    };
     use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
 
@@ -546,33 +508,15 @@ mod tests {
     fn critics_stepped_on_two_threads_give_the_same_nets_bit_for_bit() {
         let c = Config {
             policy_delay: 2,
-            target_noise: 0.0, // no draws from libtorch's global generator, shared by tests
+            target_noise: 0.0,
             ..config(vec![16, 16], vec![16, 16])
         };
-        let mut parallel = Td3::new(&c, 5, 2, Device::Cpu);
-        let mut sequential = Td3::new(&c, 5, 2, Device::Cpu);
-        let same_weights: Vec<_> = sequential.var_stores_mut().into_iter().collect();
-        for ((_, from), (_, to)) in parallel.var_stores().into_iter().zip(same_weights) {
-            hard_update(to, from);
-        }
-        parallel.set_parallel_critics(true);
-        let batches: Vec<Batch> = (0..4).map(|_| random_batch(32, 5, 2)).collect();
-        for i in 0..12 {
-            let a = parallel.update(&batches[i % 4]);
-            let b = sequential.update(&batches[i % 4]);
-            assert_eq!(a.metrics, b.metrics, "update {i}");
-            assert_eq!(a.td_errors, b.td_errors, "update {i}");
-        }
-        for ((name, a), (_, b)) in parallel
-            .var_stores()
-            .into_iter()
-            .zip(sequential.var_stores())
-        {
-            for (var, t) in a.variables() {
-                let other = &b.variables()[&var];
-                assert!(t.equal(other), "{name}.{var} differs");
-            }
-        }
+        assert_parallel_critics_change_nothing(
+            Td3::new(&c, 5, 2, Device::Cpu),
+            Td3::new(&c, 5, 2, Device::Cpu),
+            5,
+            2,
+        );
     }
 
     #[test]

@@ -650,12 +650,9 @@ impl Plan<'_> {
 mod tests {
     use super::*;
 
-    fn table_of(experiment: &str) -> String {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../deploy/experiments")
-            .join(format!("{experiment}.toml"));
-        let topology = Topology::load(&path, &[]).unwrap();
-        let opts = ExperimentOptions {
+    /// One run of 500 episodes and 100 test episodes, one after another: the report's run.
+    fn one_run_of(experiment: &str) -> ExperimentOptions {
+        ExperimentOptions {
             experiment: experiment.into(),
             runs: 1,
             episodes: Some(500),
@@ -668,7 +665,15 @@ mod tests {
             show_progress: false,
             resume: None,
             parallel: 1,
-        };
+        }
+    }
+
+    fn table_of(experiment: &str) -> String {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/experiments")
+            .join(format!("{experiment}.toml"));
+        let topology = Topology::load(&path, &[]).unwrap();
+        let opts = one_run_of(experiment);
         let plan = Plan {
             opts: &opts,
             topology_path: &path,
@@ -726,20 +731,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("shmrl-plan-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let topology = Path::new("deploy/experiments/halfcheetah-ddpg-sigma0.1.toml");
-        let mut opts = ExperimentOptions {
-            experiment: "halfcheetah-ddpg-sigma0.1".into(),
-            runs: 1,
-            episodes: Some(500),
-            test_episodes: 100,
-            baseline: None,
-            overrides: vec![],
-            runs_dir: "runs".into(),
-            out_dir: "experiments".into(),
-            bin_dir: "target/release".into(),
-            show_progress: false,
-            resume: None,
-            parallel: 1,
-        };
+        let mut opts = one_run_of("halfcheetah-ddpg-sigma0.1");
         check_plan(&dir, &opts, topology).unwrap();
         opts.resume = Some(dir.clone());
         check_plan(&dir, &opts, topology).unwrap();

@@ -217,35 +217,32 @@ pub fn critic_pair(
     (online_vs, online, target_vs, target)
 }
 
-/// The batch columns a critic's regression reads, as handles of their own (`shallow_clone`:
-/// the same memory), so that another thread can hold them: a libtorch tensor handle is `Send`
-/// but not `Sync`.
+/// What a critic's regression reads — the batch's columns and its target y — as handles of
+/// their own (`shallow_clone`: the same memory), so that another thread can hold them: a
+/// libtorch tensor handle is `Send` but not `Sync`.
 pub(crate) struct CriticInputs {
     obs: Tensor,
     actions: Tensor,
     weights: Tensor,
+    y: Tensor,
 }
 
 impl CriticInputs {
-    pub(crate) fn of(batch: &Batch) -> CriticInputs {
+    pub(crate) fn of(batch: &Batch, y: &Tensor) -> CriticInputs {
         CriticInputs {
             obs: batch.obs.shallow_clone(),
             actions: batch.actions.shallow_clone(),
             weights: batch.weights.shallow_clone(),
+            y: y.shallow_clone(),
         }
     }
 }
 
-/// One critic's regression step towards `y`: its Q values and its IS-weighted MSE (returned
-/// for the metrics and priorities), then one Adam step.
-pub(crate) fn regress(
-    critic: &Critic,
-    opt: &mut Adam,
-    inputs: &CriticInputs,
-    y: &Tensor,
-) -> (Tensor, Tensor) {
+/// One critic's regression step towards y: its Q values and its IS-weighted MSE (returned for
+/// the metrics and priorities), then one Adam step.
+pub(crate) fn regress(critic: &Critic, opt: &mut Adam, inputs: &CriticInputs) -> (Tensor, Tensor) {
     let q = critic.forward(&inputs.obs, &inputs.actions);
-    let loss = ((&q - y).square() * &inputs.weights).mean(None);
+    let loss = ((&q - &inputs.y).square() * &inputs.weights).mean(None);
     opt.backward_step(&loss);
     (q, loss)
 }

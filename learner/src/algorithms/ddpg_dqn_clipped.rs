@@ -142,23 +142,19 @@ impl Algorithm for DdpgDqnClipped {
         // 4. the actor follows the DDPG critic (frozen meanwhile: no unused critic gradients).
         //    The Q network's step shares nothing with those two, so with
         //    `learner.parallel_critics` it runs on a second thread beside them.
-        let (inputs, q_inputs, q_y) = (
-            CriticInputs::of(batch),
-            CriticInputs::of(batch),
-            y.shallow_clone(),
-        );
+        let (inputs, q_inputs) = (CriticInputs::of(batch, &y), CriticInputs::of(batch, &y));
         // `&mut`: what moves to the other thread must be `Send` (a tensor is not `Sync`)
         let (q_net, q_opt) = (&mut self.q, &mut self.q_opt);
         let ((q_ddpg, critic_loss, actor_loss), (q_dqn, q_loss)) = side_by_side(
             self.parallel_critics,
             || {
-                let (q, loss) = regress(&self.critic, &mut self.critic_opt, &inputs, &y);
+                let (q, loss) = regress(&self.critic, &mut self.critic_opt, &inputs);
                 let actor_loss = self
                     .policy
                     .improve(&batch.obs, &self.critic, &mut self.critic_vs);
                 (q, loss, actor_loss)
             },
-            move || regress(q_net, q_opt, &q_inputs, &q_y),
+            move || regress(q_net, q_opt, &q_inputs),
         );
         let td_ddpg = &q_ddpg - &y;
 

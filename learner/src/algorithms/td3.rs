@@ -154,25 +154,21 @@ impl Algorithm for Td3 {
         //    so it follows critic 1's step while critic 2 steps — at once with
         //    `learner.parallel_critics`.
         let delayed_step = n.is_multiple_of(self.policy_delay);
-        let (inputs1, inputs2, y2) = (
-            CriticInputs::of(batch),
-            CriticInputs::of(batch),
-            y.shallow_clone(),
-        );
+        let (inputs1, inputs2) = (CriticInputs::of(batch, &y), CriticInputs::of(batch, &y));
         // `&mut`: a handle that moves to another thread must be `Send`; sharing one would need
         // `Sync`, which a libtorch tensor is not
         let (critic2, opt2) = (&mut self.critic2, &mut self.critic2_opt);
         let ((q1, qf1_loss, actor_loss), (q2, qf2_loss)) = side_by_side(
             self.parallel_critics,
             || {
-                let (q1, loss) = regress(&self.critic1, &mut self.critic1_opt, &inputs1, &y);
+                let (q1, loss) = regress(&self.critic1, &mut self.critic1_opt, &inputs1);
                 let actor_loss = delayed_step.then(|| {
                     self.policy
                         .improve(&batch.obs, &self.critic1, &mut self.critic1_vs)
                 });
                 (q1, loss, actor_loss)
             },
-            move || regress(critic2, opt2, &inputs2, &y2),
+            move || regress(critic2, opt2, &inputs2),
         );
         let td1 = &q1 - &y;
 

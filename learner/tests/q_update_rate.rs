@@ -80,6 +80,11 @@ fn q_update_rate_at_batch_64() {
             "ego-attention 64-64 / 2 heads / 64-64",
             "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]",
         ),
+        (
+            "ego-attention 128-128 / 4 heads / 128-128",
+            "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [128, 128]\n\
+             attention_embedding = [128, 128]\nattention_heads = 4",
+        ),
     ] {
         // `Q_UPDATE_ONLY=ego` measures only the networks whose label contains it (for a profiler).
         if let Ok(only) = std::env::var("Q_UPDATE_ONLY") {

@@ -1,7 +1,8 @@
 """A single-process TD3 loop on HalfCheetah-v5 with CleanRL's structure and hyperparameters
 (td3_continuous_action.py): the baseline of the end-to-end stage of `deploy/bench`.
 
-One process, one thread: act (actor forward + N(0, 0.1) noise), env.step, store, then one TD3
+One process (one PyTorch thread with --threads 1, PyTorch's default count with --threads 0, as
+CleanRL runs): act (actor forward + N(0, 0.1) noise), env.step, store, then one TD3
 update per env step once learning has started (batch 256, lr 3e-4, gamma 0.99, tau 0.005, policy
 delay 2, target smoothing 0.2 clipped at 0.5, [256, 256] networks). Random actions fill the
 buffer for --learning-starts steps; env steps per second are timed over the --learn-steps steps
@@ -34,10 +35,13 @@ def main():
     p.add_argument("--learning-starts", type=int, default=5_000)
     p.add_argument("--learn-steps", type=int, default=5_000)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1,
+                   help="PyTorch intra-op threads; 0 leaves PyTorch's default")
     args = p.parse_args()
 
-    torch.set_num_threads(1)
-    torch.set_num_interop_threads(1)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+        torch.set_num_interop_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     env = gym.make("HalfCheetah-v5")
@@ -109,6 +113,7 @@ def main():
         "impl": f"pytorch {torch.__version__} + gymnasium {gym.__version__}, one process",
         "learning_starts": args.learning_starts,
         "learn_steps": args.learn_steps,
+        "threads": torch.get_num_threads(),
         "seconds": wall,
         "cpu_seconds": cpu,
         "steps_per_s": args.learn_steps / wall,

@@ -6,6 +6,7 @@ use crate::wire::{
     BatchHeader, EpisodeRecord, LearnerStatus, PrioritiesHeader, PriorityUpdate, ReplayStats,
     SampleRequest, TransitionHeader, WeightsHeader, MAX_ACTORS,
 };
+use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use std::time::Duration;
@@ -95,12 +96,20 @@ impl RunNode {
 
     /// False once SIGINT or SIGTERM arrived; the loop condition of every process.
     pub fn keep_running(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_ok()
+        self.wait(Duration::ZERO)
     }
 
     /// Sleeps up to `cycle`; false once a termination signal arrived.
     pub fn wait(&self, cycle: Duration) -> bool {
-        self.node.wait(cycle).is_ok()
+        match self.node.wait(cycle) {
+            Ok(()) => true,
+            // iceoryx2 reports any signal that cuts the sleep short as an interrupt — also a
+            // process stopped and continued (Ctrl-Z and `fg`, SIGSTOP/SIGCONT), which asked for
+            // nothing. Its handler has recorded a SIGINT or SIGTERM if one came, and a wait of
+            // zero reports that as a termination request.
+            Err(NodeWaitFailure::Interrupt) => self.node.wait(Duration::ZERO).is_ok(),
+            Err(_) => false,
+        }
     }
 
     /// One service per actor: a subscriber's `receive` serves its publishers in connection

@@ -408,6 +408,53 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
+/// Ctrl-Z and `fg` (SIGSTOP, SIGCONT) ask for nothing: every process of a run stopped and
+/// continued in turn, the run goes on to its budget, and its rows reconcile.
+#[test]
+fn a_run_stopped_and_continued_goes_on_to_its_budget() {
+    let _shm = shared_memory_shared();
+    let runs = scratch("stop-cont").join("runs");
+    let launcher = spawn_quick_run(
+        "stop-cont",
+        &runs,
+        &["run.learner_updates=6000"],
+        Stdio::piped(),
+    );
+    let run_dir = runs.join("stop-cont");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .unwrap_or_default()
+        .contains("losses/qf1_loss")
+    {
+        assert!(Instant::now() < deadline, "the learner never started");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut pids = vec![launcher.id()];
+    pids.extend(children(launcher.id()));
+    for pid in pids {
+        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(300));
+        unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = launcher.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = read_json(&run_dir.join("summary.json"));
+    assert_eq!(
+        summary["stop_reason"], "learner_updates 6000 reached",
+        "{summary}"
+    );
+    assert_eq!(u(&summary, "learner_updates"), 6000);
+    for a in summary["actors"].as_array().unwrap() {
+        assert_eq!(u(a, "published"), u(a, "received") + u(a, "refused"), "{a}");
+        assert_eq!(u(a, "restarts"), 0, "{a}");
+    }
+}
+
 /// The children of `pid` (every thread's), from /proc.
 fn children(pid: u32) -> Vec<u32> {
     let mut out = Vec::new();

@@ -321,9 +321,17 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
             )),
             s if s.starts_with("learner_") => r.ratio.map(|x| {
                 format!(
-                    "{}: ≥ 1.3× PyTorch — {} ({})",
+                    "{}: ≥ 1.5× PyTorch — {} ({})",
                     r.stage,
-                    verdict(x >= 1.3),
+                    verdict(x >= 1.5),
+                    fmt_ratio(x)
+                )
+            }),
+            "e2e_half_cheetah_td3" | "e2e_half_cheetah_td3_parallel_critics" => r.ratio.map(|x| {
+                format!(
+                    "{}: ≥ 2.0× the CleanRL-structured loop at PyTorch's default threads — {} ({})",
+                    r.stage,
+                    verdict(x >= 2.0),
                     fmt_ratio(x)
                 )
             }),

@@ -143,90 +143,200 @@ fn learning_phase_rate(metrics_csv: &Path) -> Result<(f64, u64, f64)> {
     }
 }
 
-/// `e2e_half_cheetah_td3`: env steps/s while learning at one update per env step — shmrl's
-/// 2-core topology (deploy/experiments/halfcheetah-td3-cleanrl.toml) against one process
-/// running CleanRL's TD3 loop in PyTorch + Gymnasium on this machine.
+/// The TD3 topology the end-to-end stage trains, as shipped.
+const E2E_TOPOLOGY: &str = "deploy/experiments/halfcheetah-td3-cleanrl.toml";
+
+/// `e2e_half_cheetah_td3*`: env steps/s while learning at one update per env step — shmrl's
+/// 2-core topology (as shipped, and with the critics side by side) against one process running
+/// CleanRL's TD3 loop in PyTorch + Gymnasium on this machine, with PyTorch's default thread
+/// count (as CleanRL runs) and with one thread.
 pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     let dir = ctx.scratch.join("e2e");
     std::fs::create_dir_all(&dir)?;
     let mut procs = Procs::new(&dir);
-    let learning_starts = 5_000u64;
-    let learn_steps = (3_000.0 * ctx.seconds).round() as u64;
+    let phases = LearningPhases {
+        learning_starts: 5_000,
+        learn_steps: (3_000.0 * ctx.seconds).round() as u64,
+    };
+    let shipped = shmrl_learning_rate(
+        ctx,
+        &mut procs,
+        &dir,
+        "e2e",
+        Path::new(E2E_TOPOLOGY),
+        phases,
+        report,
+    )?;
+    let side_by_side = critics_side_by_side_topology(&dir)?;
+    let parallel = shmrl_learning_rate(
+        ctx,
+        &mut procs,
+        &dir,
+        "e2e-parallel-critics",
+        &side_by_side,
+        phases,
+        report,
+    )?;
+    let default_threads = cleanrl_loop_rate(ctx, &mut procs, &dir, None, phases, report);
+    let one_thread = cleanrl_loop_rate(ctx, &mut procs, &dir, Some(1), phases, report);
+    for (stage, shmrl_rate, (label, figure)) in [
+        ("e2e_half_cheetah_td3", shipped, &default_threads),
+        ("e2e_half_cheetah_td3_vs_1_thread", shipped, &one_thread),
+        (
+            "e2e_half_cheetah_td3_parallel_critics",
+            parallel,
+            &default_threads,
+        ),
+    ] {
+        report.push(Row::new(stage, shmrl_rate, "env steps/s", label, *figure));
+    }
+    Ok(())
+}
+
+/// Random steps before learning, then the timed learning steps: the same on both sides.
+#[derive(Debug, Clone, Copy)]
+struct LearningPhases {
+    learning_starts: u64,
+    learn_steps: u64,
+}
+
+/// One `shmrl run` of `topology` over `phases` (no periodic evaluation); its learning-phase
+/// env steps/s.
+fn shmrl_learning_rate(
+    ctx: &Ctx,
+    procs: &mut Procs,
+    dir: &Path,
+    run_id: &str,
+    topology: &Path,
+    phases: LearningPhases,
+    report: &mut Report,
+) -> Result<f64> {
     let runs_dir = dir.join("runs");
+    let sets = [
+        format!("learner.learning_starts={}", phases.learning_starts),
+        format!("actors.random_steps={}", phases.learning_starts),
+        format!(
+            "run.env_steps={}",
+            phases.learning_starts + phases.learn_steps
+        ),
+        "learner.eval_every=100000000".into(),
+        "learner.eval_episodes=1".into(),
+        "run.final_eval_episodes=1".into(),
+    ];
     let mut cmd = Command::new(&ctx.shmrl_exe);
-    cmd.args(["run", "deploy/experiments/halfcheetah-td3-cleanrl.toml"])
+    cmd.arg("run")
+        .arg(topology)
         .arg("--runs-dir")
         .arg(&runs_dir)
-        .args(["--run-id", "e2e", "--quiet", "--no-plots", "--bin-dir"])
-        .arg(&ctx.bin_dir)
-        .args([
-            "--set".to_string(),
-            format!("learner.learning_starts={learning_starts}"),
-            "--set".into(),
-            format!("actors.random_steps={learning_starts}"),
-            "--set".into(),
-            format!("run.env_steps={}", learning_starts + learn_steps),
-            "--set".into(),
-            "learner.eval_every=100000000".into(),
-            "--set".into(),
-            "learner.eval_episodes=1".into(),
-            "--set".into(),
-            "run.final_eval_episodes=1".into(),
-        ]);
-    procs.spawn("shmrl-e2e", cmd)?;
-    let status = procs.wait("shmrl-e2e", Duration::from_secs(900))?;
+        .args(["--run-id", run_id, "--quiet", "--no-plots", "--bin-dir"])
+        .arg(&ctx.bin_dir);
+    for set in &sets {
+        cmd.args(["--set", set]);
+    }
+    procs.spawn(run_id, cmd)?;
+    let status = procs.wait(run_id, Duration::from_secs(900))?;
     if !status.success() {
         bail!(
-            "shmrl run failed ({status}); its log:\n{}",
-            procs.tail("shmrl-e2e")
+            "shmrl run {run_id} failed ({status}); its log:\n{}",
+            procs.tail(run_id)
         );
     }
-    let (shmrl_rate, steps, seconds) = learning_phase_rate(&runs_dir.join("e2e/metrics.csv"))?;
-    report.note(format!(
-        "e2e_half_cheetah_td3: shmrl (1 actor + replay on core 0, learner on core 1) {steps} env steps in {seconds:.1} s of learning phase"
-    ));
-
-    let mut py = python_cmd(
-        &std::path::absolute(&ctx.torch_python)?,
-        &std::path::absolute(ctx.scripts.join("cleanrl_td3_loop.py"))?,
-    );
-    py.current_dir(&dir).args([
-        "--learning-starts",
-        &learning_starts.to_string(),
-        "--learn-steps",
-        &learn_steps.to_string(),
-    ]);
-    let torch = procs.run_json("cleanrl-td3", py, Duration::from_secs(1200));
-    let (figure, label) = match &torch {
-        Ok(v) => {
-            report.note(format!(
-                "e2e_half_cheetah_td3: single-process loop {} env steps in {:.1} s ({:.1} s CPU)",
-                num(v, "learn_steps")?,
-                num(v, "seconds")?,
-                num(v, "cpu_seconds")?
-            ));
-            (
-                Some(num(v, "steps_per_s")?),
-                format!(
-                    "CleanRL-structured TD3 loop, {}",
-                    v["impl"].as_str().unwrap_or("pytorch")
-                ),
-            )
-        }
-        Err(e) => {
-            report.note(format!("e2e_half_cheetah_td3: baseline failed: {e:#}"));
-            (None, "CleanRL-structured TD3 loop (failed)".into())
-        }
-    };
-    if shmrl_rate <= 0.0 {
-        return Err(anyhow!("shmrl learning-phase rate {shmrl_rate}"));
+    let (rate, steps, seconds) = learning_phase_rate(&runs_dir.join(run_id).join("metrics.csv"))?;
+    if rate <= 0.0 {
+        return Err(anyhow!("{run_id}: shmrl learning-phase rate {rate}"));
     }
-    report.push(Row::new(
-        "e2e_half_cheetah_td3",
-        shmrl_rate,
-        "env steps/s",
-        &label,
-        figure,
+    report.note(format!(
+        "{run_id} ({}): {steps} env steps in {seconds:.1} s of learning phase",
+        topology.display()
     ));
-    Ok(())
+    Ok(rate)
+}
+
+/// The shipped TD3 topology with the learner's critics side by side
+/// (`learner.parallel_critics`), the learner unpinned so that the second thread can use the
+/// actor's core, and the actor and the replay server at nice 10 so that they yield it: the
+/// placement of `deploy/topologies/local-2core.toml`. Written into `dir`.
+fn critics_side_by_side_topology(dir: &Path) -> Result<std::path::PathBuf> {
+    let text = std::fs::read_to_string(E2E_TOPOLOGY)?;
+    let mut table: toml::Table = toml::from_str(&text)?;
+    fn section<'t>(table: &'t mut toml::Table, name: &str) -> Result<&'t mut toml::Table> {
+        table
+            .get_mut(name)
+            .and_then(toml::Value::as_table_mut)
+            .ok_or_else(|| anyhow!("{E2E_TOPOLOGY}: no [{name}] table"))
+    }
+    let learner = section(&mut table, "learner")?;
+    learner.remove("cpu");
+    learner.insert("parallel_critics".into(), toml::Value::Boolean(true));
+    section(&mut table, "actors")?.insert("nice".into(), toml::Value::Integer(10));
+    section(&mut table, "replay")?.insert("nice".into(), toml::Value::Integer(10));
+    let path = dir.join("halfcheetah-td3-cleanrl-parallel-critics.toml");
+    std::fs::write(&path, toml::to_string(&table)?)?;
+    Ok(path)
+}
+
+/// The CleanRL-structured loop's learning-phase env steps/s with `threads` PyTorch threads
+/// (`None`: PyTorch's default, as CleanRL runs), labelled for the table; `None` as the figure
+/// (and a note) when it failed.
+fn cleanrl_loop_rate(
+    ctx: &Ctx,
+    procs: &mut Procs,
+    dir: &Path,
+    threads: Option<u32>,
+    phases: LearningPhases,
+    report: &mut Report,
+) -> (String, Option<f64>) {
+    let mut run = || -> Result<(String, f64)> {
+        let mut py = python_cmd(
+            &std::path::absolute(&ctx.torch_python)?,
+            &std::path::absolute(ctx.scripts.join("cleanrl_td3_loop.py"))?,
+        );
+        if threads.is_none() {
+            // python_cmd pins BLAS and OpenMP pools to one thread; the default-count baseline
+            // must not inherit that
+            for var in ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"] {
+                py.env_remove(var);
+            }
+        }
+        py.current_dir(dir).args([
+            "--learning-starts".to_string(),
+            phases.learning_starts.to_string(),
+            "--learn-steps".into(),
+            phases.learn_steps.to_string(),
+            "--threads".into(),
+            threads.unwrap_or(0).to_string(),
+        ]);
+        let name = format!(
+            "cleanrl-td3-threads-{}",
+            threads.map_or("default".into(), |t| t.to_string())
+        );
+        let v = procs.run_json(&name, py, Duration::from_secs(1200))?;
+        report.note(format!(
+            "{name}: {} env steps in {:.1} s ({:.1} s CPU), {} PyTorch thread(s)",
+            num(&v, "learn_steps")?,
+            num(&v, "seconds")?,
+            num(&v, "cpu_seconds")?,
+            num(&v, "threads")?
+        ));
+        let label = format!(
+            "CleanRL-structured TD3 loop, {}, {} thread(s){}",
+            v["impl"].as_str().unwrap_or("pytorch"),
+            num(&v, "threads")?,
+            if threads.is_none() {
+                " (PyTorch's default)"
+            } else {
+                ""
+            }
+        );
+        Ok((label, num(&v, "steps_per_s")?))
+    };
+    match run() {
+        Ok((label, figure)) => (label, Some(figure)),
+        Err(e) => {
+            report.note(format!(
+                "e2e baseline with threads {threads:?} failed: {e:#}"
+            ));
+            ("CleanRL-structured TD3 loop (failed)".into(), None)
+        }
+    }
 }

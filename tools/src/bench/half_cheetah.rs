@@ -156,7 +156,9 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     let mut procs = Procs::new(&dir);
     let phases = LearningPhases {
         learning_starts: 5_000,
-        learn_steps: (3_000.0 * ctx.seconds).round() as u64,
+        // four learning runs now (two per side): 2 000 steps a second of --seconds keeps the
+        // stage near its earlier length and `all` under ten minutes
+        learn_steps: (2_000.0 * ctx.seconds).round() as u64,
     };
     let shipped = shmrl_learning_rate(
         ctx,

@@ -379,24 +379,41 @@ fn plot_draws_several_runs_in_one_png_and_names_a_folder_without_metrics() {
 
 #[test]
 fn env_rollout_into_a_closed_pipe_ends_like_a_unix_filter_not_with_a_panic() {
+    assert_ends_like_a_filter_on_a_closed_pipe(&[
+        "env",
+        "rollout",
+        "--env",
+        "quadrotor",
+        "--episodes",
+        "2",
+    ]);
+}
+
+#[test]
+fn shape_into_a_closed_pipe_ends_like_a_unix_filter_not_with_a_panic() {
+    assert_ends_like_a_filter_on_a_closed_pipe(&["shape", "tests/topologies/quick.toml"]);
+}
+
+/// `shmrl ARGS` whose reader goes away before a byte is read, as `| head -0` would: it ends by
+/// SIGPIPE, without a panic.
+fn assert_ends_like_a_filter_on_a_closed_pipe(args: &[&str]) {
     use std::os::unix::process::ExitStatusExt;
     use std::process::{Command, Stdio};
-    let mut child = Command::new(shmrl_tests::binary("shmrl"))
-        .args(["env", "rollout", "--env", "quadrotor", "--episodes", "2"])
+    let (reader, writer) = std::io::pipe().expect("a pipe");
+    drop(reader);
+    let out = Command::new(shmrl_tests::binary("shmrl"))
+        .args(args)
         .current_dir(shmrl_tests::root())
-        .stdout(Stdio::piped())
+        .stdout(writer)
         .stderr(Stdio::piped())
-        .spawn()
-        .expect("start shmrl");
-    // The reader goes away before a byte is read, as `| head -0` would.
-    drop(child.stdout.take());
-    let out = child.wait_with_output().unwrap();
+        .output()
+        .expect("run shmrl");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
     assert_eq!(
         out.status.signal(),
         Some(libc::SIGPIPE),
-        "{:?}: {stderr}",
+        "{args:?}: {:?}: {stderr}",
         out.status
     );
 }

@@ -336,6 +336,7 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Plot { runs, out, title } => {
+            end_like_a_filter_on_a_closed_pipe();
             shmrl_tools::plot::plot(&runs, &out, title.as_deref())?;
             println!("{}", out.display());
         }
@@ -343,10 +344,13 @@ fn main() -> Result<()> {
             target,
             episodes,
             seed,
-        } => println!(
-            "{}",
-            serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?
-        ),
+        } => {
+            end_like_a_filter_on_a_closed_pipe();
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&envtools::eval(&target, episodes, seed)?)?
+            );
+        }
         Cmd::Experiment {
             experiment,
             runs,
@@ -380,6 +384,7 @@ fn main() -> Result<()> {
             overrides,
             out,
         } => {
+            end_like_a_filter_on_a_closed_pipe();
             let (_, shape) = launch::load_topology(&topology, &overrides)?;
             match out {
                 Some(path) => shape.save(&path)?,
@@ -392,13 +397,18 @@ fn main() -> Result<()> {
     Ok(())
 }
 
+/// For the commands that only print (`env …`, `shape`, `eval`, `plot`): a reader that closes
+/// the pipe early (`shmrl env rollout | head`) ends them as it ends any Unix filter, not with a
+/// panic in println!. The supervising commands keep Rust's default, so a closed pipe never skips
+/// their shutdown.
+fn end_like_a_filter_on_a_closed_pipe() {
+    // SAFETY: called before any other thread exists; SIG_DFL is a valid disposition.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+}
+
 /// `shmrl env …`: the env tools.
 fn env_command(command: EnvCmd) -> Result<()> {
-    // They only print: a reader that closes the pipe early (`shmrl env rollout | head`) ends
-    // them as it ends any Unix filter, not with a panic in println!. The supervising
-    // commands keep Rust's default, so a closed pipe never skips their shutdown.
-    // SAFETY: set before any other thread exists; SIG_DFL is a valid disposition.
-    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    end_like_a_filter_on_a_closed_pipe();
     match command {
         EnvCmd::Trace {
             env,

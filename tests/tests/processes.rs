@@ -413,22 +413,7 @@ fn ctrl_c_stops_cleanly_with_checkpoint_summary_and_no_shared_memory_left() {
 #[test]
 fn a_run_stopped_and_continued_goes_on_to_its_budget() {
     let _shm = shared_memory_shared();
-    let runs = scratch("stop-cont").join("runs");
-    let launcher = spawn_quick_run(
-        "stop-cont",
-        &runs,
-        &["run.learner_updates=6000"],
-        Stdio::piped(),
-    );
-    let run_dir = runs.join("stop-cont");
-    let deadline = Instant::now() + Duration::from_secs(90);
-    while !std::fs::read_to_string(run_dir.join("metrics.csv"))
-        .unwrap_or_default()
-        .contains("losses/qf1_loss")
-    {
-        assert!(Instant::now() < deadline, "the learner never started");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (launcher, run_dir) = start_training_run("stop-cont", &["run.learner_updates=6000"]);
     let mut pids = vec![launcher.id()];
     pids.extend(children(launcher.id()));
     for pid in pids {
@@ -437,13 +422,7 @@ fn a_run_stopped_and_continued_goes_on_to_its_budget() {
         unsafe { libc::kill(pid as i32, libc::SIGCONT) };
         std::thread::sleep(Duration::from_millis(100));
     }
-    let out = launcher.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary = read_json(&run_dir.join("summary.json"));
+    let summary = finish(launcher, &run_dir);
     assert_eq!(
         summary["stop_reason"], "learner_updates 6000 reached",
         "{summary}"
@@ -524,13 +503,14 @@ fn spawn_quick_run(
 /// Starts `shmrl run` of the quick topology as `run_id` with a budget it will not reach, and
 /// waits until its learner trains; returns the launcher and the run folder.
 fn start_long_run(run_id: &str) -> (std::process::Child, std::path::PathBuf) {
+    start_training_run(run_id, &["run.learner_updates=1000000"])
+}
+
+/// Starts `shmrl run` of the quick topology as `run_id` with `sets`, and waits until its
+/// learner trains; returns the launcher and the run folder.
+fn start_training_run(run_id: &str, sets: &[&str]) -> (std::process::Child, std::path::PathBuf) {
     let runs = scratch(run_id).join("runs");
-    let launcher = spawn_quick_run(
-        run_id,
-        &runs,
-        &["run.learner_updates=1000000"],
-        Stdio::null(),
-    );
+    let launcher = spawn_quick_run(run_id, &runs, sets, Stdio::null());
     let run_dir = runs.join(run_id);
     let deadline = Instant::now() + Duration::from_secs(90);
     while !std::fs::read_to_string(run_dir.join("metrics.csv"))
@@ -968,6 +948,11 @@ fn kill_and_finish(
 ) -> serde_json::Value {
     let child = child_named(launcher.id(), name);
     unsafe { libc::kill(child as i32, libc::SIGKILL) };
+    finish(launcher, run_dir)
+}
+
+/// Waits for the run to end successfully and returns its summary.
+fn finish(launcher: std::process::Child, run_dir: &std::path::Path) -> serde_json::Value {
     let out = launcher.wait_with_output().unwrap();
     assert!(
         out.status.success(),

@@ -670,13 +670,19 @@ fn num(v: &serde_json::Value, key: &str) -> Result<f64> {
         .ok_or_else(|| anyhow!("field {key:?} missing or not a number in {v}"))
 }
 
+/// `python script` with one BLAS / OpenMP thread (no pools): every baseline but one.
 fn python_cmd(python: &Path, script: &Path) -> Command {
-    let mut cmd = Command::new(python);
-    cmd.arg(script);
-    // one thread: no BLAS / OpenMP pools
+    let mut cmd = python_cmd_with_its_own_threads(python, script);
     for var in ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"] {
         cmd.env(var, "1");
     }
+    cmd
+}
+
+/// `python script` with the thread pools its libraries choose (CleanRL's loop as users run it).
+fn python_cmd_with_its_own_threads(python: &Path, script: &Path) -> Command {
+    let mut cmd = Command::new(python);
+    cmd.arg(script);
     cmd
 }
 

@@ -1,7 +1,10 @@
 //! HalfCheetah stages of the suite: env steps against Gymnasium and against the raw MuJoCo bound
 //! (the `env` suite), and the end-to-end comparison of a learning TD3 run (the `e2e` suite).
 
-use super::{fmt_num, num, python_cmd, thread_cpu_seconds, time_env, Ctx, Procs, Report, Row};
+use super::{
+    fmt_num, num, python_cmd, python_cmd_with_its_own_threads, thread_cpu_seconds, time_env, Ctx,
+    Procs, Report, Row,
+};
 use anyhow::{anyhow, bail, Result};
 use mujoco_rs::prelude::MjData;
 use rand::{Rng, SeedableRng};
@@ -289,17 +292,14 @@ fn cleanrl_loop_rate(
     report: &mut Report,
 ) -> (String, Option<f64>) {
     let mut run = || -> Result<(String, f64)> {
-        let mut py = python_cmd(
-            &std::path::absolute(&ctx.torch_python)?,
-            &std::path::absolute(ctx.scripts.join("cleanrl_td3_loop.py"))?,
+        let (python, script) = (
+            std::path::absolute(&ctx.torch_python)?,
+            std::path::absolute(ctx.scripts.join("cleanrl_td3_loop.py"))?,
         );
-        if threads.is_none() {
-            // python_cmd pins BLAS and OpenMP pools to one thread; the default-count baseline
-            // must not inherit that
-            for var in ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"] {
-                py.env_remove(var);
-            }
-        }
+        let mut py = match threads {
+            Some(_) => python_cmd(&python, &script),
+            None => python_cmd_with_its_own_threads(&python, &script),
+        };
         py.current_dir(dir).args([
             "--learning-starts".to_string(),
             phases.learning_starts.to_string(),

@@ -3,6 +3,7 @@
 
 pub mod algorithms;
 pub mod allocator;
+pub mod backprop;
 pub mod batch;
 pub mod batch_stream;
 pub mod checkpoint;

@@ -153,6 +153,11 @@ impl Mlp {
     pub fn layers(&self) -> &[nn::Linear] {
         &self.layers
     }
+
+    /// Whether a LayerNorm follows each hidden layer.
+    pub fn has_layer_norm(&self) -> bool {
+        !self.norms.is_empty()
+    }
 }
 
 /// Q(s, a) → `[B]`.
@@ -299,6 +304,9 @@ pub struct Adam {
     params: Vec<(String, Tensor)>,
     exp_avg: Vec<Tensor>,
     exp_avg_sq: Vec<Tensor>,
+    /// Gradients a hand-written backward writes ([`crate::backprop`]), one per variable, made
+    /// on first use; autograd's steps read each variable's own `.grad()` instead.
+    grad_buffers: Vec<Tensor>,
     steps: u64,
     configured_lr: f64,
     lr: f64,
@@ -328,6 +336,7 @@ impl Adam {
         Adam {
             exp_avg: zeros(),
             exp_avg_sq: zeros(),
+            grad_buffers: Vec::new(),
             params,
             steps: 0,
             configured_lr: lr,
@@ -357,6 +366,45 @@ impl Adam {
     }
 
     fn step_with(&mut self, arithmetic: Arithmetic) {
+        self.step_from(arithmetic, Gradients::Autograd);
+    }
+
+    /// The buffers for `layer`'s weight and bias gradients (handles to the buffers
+    /// [`Adam::step_from_buffers`] reads), found by the variables' memory. Panics if `layer`
+    /// is not trained by this optimiser (a programming error).
+    pub fn layer_grad_buffers(&mut self, layer: &nn::Linear) -> (Tensor, Tensor) {
+        if self.grad_buffers.is_empty() {
+            self.grad_buffers = tch::no_grad(|| {
+                self.params
+                    .iter()
+                    .map(|(_, p)| p.zeros_like().contiguous())
+                    .collect()
+            });
+        }
+        let bias = layer.bs.as_ref().expect("Mlp layers have a bias");
+        let slot = |var: &Tensor| {
+            let at = self
+                .params
+                .iter()
+                .position(|(_, p)| p.data_ptr() == var.data_ptr())
+                .expect("a layer this optimiser trains");
+            self.grad_buffers[at].shallow_clone()
+        };
+        (slot(&layer.ws), slot(bias))
+    }
+
+    /// One Adam step from the gradients a hand-written backward left in the buffers of
+    /// [`Adam::layer_grad_buffers`] (every variable's, written in full by that backward).
+    pub fn step_from_buffers(&mut self) {
+        assert_eq!(
+            self.grad_buffers.len(),
+            self.params.len(),
+            "step_from_buffers before any gradient buffer was filled"
+        );
+        self.step_from(Arithmetic::Fused, Gradients::Buffers);
+    }
+
+    fn step_from(&mut self, arithmetic: Arithmetic, gradients: Gradients) {
         self.steps += 1;
         let t = self.steps as i32;
         let bias1 = 1.0 - ADAM_BETA1.powi(t);
@@ -367,8 +415,11 @@ impl Adam {
         let eps = ADAM_EPS * bias2_sqrt;
         tch::no_grad(|| {
             let moments = self.exp_avg.iter_mut().zip(self.exp_avg_sq.iter_mut());
-            for ((_, p), (m, v)) in self.params.iter_mut().zip(moments) {
-                let mut g = p.grad();
+            for (i, ((_, p), (m, v))) in self.params.iter_mut().zip(moments).enumerate() {
+                let mut g = match gradients {
+                    Gradients::Autograd => p.grad(),
+                    Gradients::Buffers => self.grad_buffers[i].shallow_clone(),
+                };
                 if !g.defined() {
                     continue;
                 }
@@ -461,6 +512,14 @@ impl Adam {
 /// How [`Adam::step`] computes: one pass of plain f32 arithmetic over each variable's memory
 /// (CPU tensors), or libtorch's tensor operations (any device; also the reference the fused
 /// pass is tested against).
+/// Where a step reads its gradients: each variable's `.grad()` (autograd's backward), or the
+/// optimiser's own buffers (a hand-written backward's).
+#[derive(Clone, Copy)]
+enum Gradients {
+    Autograd,
+    Buffers,
+}
+
 #[derive(Clone, Copy)]
 enum Arithmetic {
     Fused,

@@ -122,8 +122,10 @@ impl Learner {
         let cfg = &topo.learner;
         tch::set_num_threads(cfg.threads as i32);
         tch::set_num_interop_threads(1);
-        // The updates run on this thread (`step`), so this is where the precision is set.
+        // The updates run on this thread (`step`), so this is where the precision and the
+        // backward are set.
         crate::nets::set_precision(cfg.precision);
+        crate::backprop::set_backward(cfg.backward);
         let device = crate::device::resolve(&cfg.device)?;
         let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);

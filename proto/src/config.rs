@@ -616,7 +616,23 @@ section! {
         /// back; the weights, their gradients and Adam's moments stay fp32, as under torch's
         /// CPU autocast). Convolutions, attention products and losses stay fp32.
         pub precision: Precision = Precision::default(),
+        /// How the actor–critics' steps get their gradients: `hand` (default: the MLPs'
+        /// backward written out, where it applies — fp32, MLPs without LayerNorm, the
+        /// concatenating critic) or `autograd` (libtorch's autograd everywhere; the same
+        /// gradients up to rounding, slower on small nets).
+        pub backward: Backward = Backward::default(),
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Backward {
+    /// The written-out backward where it applies, autograd elsewhere.
+    #[default]
+    #[serde(rename = "hand")]
+    HandWritten,
+    /// libtorch's autograd everywhere.
+    #[serde(rename = "autograd")]
+    Autograd,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -1277,6 +1293,21 @@ mod tests {
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(
             err.contains("learner.precision") && err.contains("fp16") && err.contains("bf16"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn the_backward_is_hand_written_unless_autograd_is_asked_for() {
+        let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!(topology.learner.backward, Backward::HandWritten);
+        let text = with_learner_line("backward = \"autograd\"");
+        let topology = Topology::parse(&text, "test", &[]).unwrap();
+        assert_eq!(topology.learner.backward, Backward::Autograd);
+        let text = with_learner_line("backward = \"manual\"");
+        let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("learner.backward") && err.contains("manual") && err.contains("hand"),
             "{err}"
         );
     }

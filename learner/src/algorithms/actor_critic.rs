@@ -3,6 +3,7 @@
 //! a critic, the optional averaged actor μ̄ that evaluation judges, the online/target
 //! critic pair, a critic's regression step, and the running of two independent steps at once.
 
+use crate::backprop;
 use crate::batch::Batch;
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
 use shmrl_proto::config::{ActorCriticShared, CriticShape};
@@ -119,20 +120,67 @@ impl ActorPolicy {
         critic: &Critic,
         critic_vs: &mut nn::VarStore,
     ) -> Tensor {
-        critic_vs.freeze();
-        let pre_tanh = self.net.forward_pre_activation(obs);
-        let follow = -critic.forward(obs, &pre_tanh.tanh()).mean(None);
-        let loss = if self.preactivation_l2 > 0.0 {
-            follow + pre_tanh.square().mean(None) * self.preactivation_l2
-        } else {
-            follow
+        let by_hand = backprop::hand_differentiable(&self.net)
+            .and(backprop::hand_differentiable_critic(critic));
+        let loss = match by_hand {
+            Some(critic_mlp) => self.improve_by_hand(obs, critic_mlp),
+            None => {
+                critic_vs.freeze();
+                let pre_tanh = self.net.forward_pre_activation(obs);
+                let loss = self.actor_loss(&pre_tanh, critic.forward(obs, &pre_tanh.tanh()));
+                self.opt.backward_step(&loss);
+                critic_vs.unfreeze();
+                loss
+            }
         };
-        self.opt.backward_step(&loss);
-        critic_vs.unfreeze();
         if let Some(average) = &mut self.average {
             polyak_update(&mut average.vs, &self.vs, average.tau);
         }
         loss
+    }
+
+    /// −mean Q + the pre-tanh penalty.
+    fn actor_loss(&self, pre_tanh: &Tensor, q: Tensor) -> Tensor {
+        let follow = -q.mean(None);
+        if self.preactivation_l2 > 0.0 {
+            follow + pre_tanh.square().mean(None) * self.preactivation_l2
+        } else {
+            follow
+        }
+    }
+
+    /// [`ActorPolicy::improve`]'s step with the backward written out.
+    fn improve_by_hand(&mut self, obs: &Tensor, critic: &Mlp) -> Tensor {
+        let loss = self.actor_gradients_by_hand(obs, critic);
+        self.opt.step_from_buffers();
+        loss
+    }
+
+    /// The actor's loss, its gradients left in the optimiser's buffers: backpropagated
+    /// through the concat critic's MLP to its action columns only (the critic's weights get
+    /// none), then through tanh and μ.
+    fn actor_gradients_by_hand(&mut self, obs: &Tensor, critic: &Mlp) -> Tensor {
+        let actor = backprop::forward(&self.net, obs);
+        let pre_tanh = &actor.output;
+        let (rows, obs_dim, action_dim) = (obs.size()[0], obs.size()[1], pre_tanh.size()[1]);
+        tch::no_grad(|| {
+            let action = pre_tanh.tanh();
+            let q = backprop::forward(critic, &Tensor::cat(&[obs, &action], 1));
+            let loss = self.actor_loss(pre_tanh, q.output.shallow_clone());
+            // ∂(−mean Q)/∂Q = −1/B on every row
+            let d_q = q.output.full_like(-1.0 / rows as f64);
+            let columns = obs_dim as usize..(obs_dim + action_dim) as usize;
+            let d_action = backprop::backward(critic, &q, d_q, None, Some(columns))
+                .expect("the critic's action-column gradient");
+            let mut d_pre_tanh = Tensor::tanh_backward(&d_action, &action);
+            if self.preactivation_l2 > 0.0 {
+                // ∂(l2·mean(pre²))/∂pre = 2·l2·pre / (B·act)
+                let per_element = (rows * action_dim) as f64;
+                d_pre_tanh += pre_tanh * (2.0 * self.preactivation_l2 / per_element);
+            }
+            backprop::backward(&self.net, &actor, d_pre_tanh, Some(&mut self.opt), None);
+            loss
+        })
     }
 
     /// The actor's learning rate at `factor` × its configured value.
@@ -241,16 +289,47 @@ impl CriticInputs {
 /// One critic's regression step towards y: its Q values and its IS-weighted MSE (returned for
 /// the metrics and priorities), then one Adam step.
 pub(crate) fn regress(critic: &Critic, opt: &mut Adam, inputs: &CriticInputs) -> (Tensor, Tensor) {
+    if let Some(mlp) = backprop::hand_differentiable_critic(critic) {
+        return regress_by_hand(mlp, opt, inputs);
+    }
     let q = critic.forward(&inputs.obs, &inputs.actions);
     let loss = ((&q - &inputs.y).square() * &inputs.weights).mean(None);
     opt.backward_step(&loss);
     (q, loss)
 }
 
+/// [`regress`] with the backward written out.
+fn regress_by_hand(critic: &Mlp, opt: &mut Adam, inputs: &CriticInputs) -> (Tensor, Tensor) {
+    let (q, loss) = critic_gradients_by_hand(critic, opt, inputs);
+    opt.step_from_buffers();
+    (q, loss)
+}
+
+/// The critic's Q values and loss, its gradients left in `opt`'s buffers: ∂/∂Q of
+/// mean(w·(Q − y)²) is 2·w·(Q − y)/B.
+fn critic_gradients_by_hand(
+    critic: &Mlp,
+    opt: &mut Adam,
+    inputs: &CriticInputs,
+) -> (Tensor, Tensor) {
+    let x = Tensor::cat(&[&inputs.obs, &inputs.actions], 1);
+    let taped = backprop::forward(critic, &x);
+    tch::no_grad(|| {
+        let q = taped.output.squeeze_dim(-1);
+        let td = &q - &inputs.y;
+        let weighted_td = &td * &inputs.weights;
+        let rows = td.size()[0] as f64;
+        let loss = weighted_td.dot(&td) / rows;
+        let d_q = (weighted_td * (2.0 / rows)).unsqueeze(-1);
+        backprop::backward(critic, &taped, d_q, Some(opt), None);
+        (q, loss)
+    })
+}
+
 /// Runs two steps that share no tensor they write: `second` on a scoped thread while `first`
 /// runs here when `parallel` (`learner.parallel_critics`), else `first` then `second`. Each
 /// does the same arithmetic either way, so the results are the same bit for bit. The thread
-/// takes this thread's Linear precision; the denormal mode it inherits.
+/// takes this thread's Linear precision and backward; the denormal mode it inherits.
 pub(crate) fn side_by_side<A, B: Send>(
     parallel: bool,
     first: impl FnOnce() -> A,
@@ -260,13 +339,87 @@ pub(crate) fn side_by_side<A, B: Send>(
         let a = first();
         return (a, second());
     }
-    let precision = crate::nets::precision();
+    let (precision, backward) = (crate::nets::precision(), backprop::backward_in_use());
     std::thread::scope(|scope| {
         let other = scope.spawn(move || {
             crate::nets::set_precision(precision);
+            backprop::set_backward(backward);
             second()
         });
         let a = first();
         (a, other.join().expect("the second step's thread"))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algorithms::test_util::random_batch;
+    use tch::Kind;
+
+    fn assert_buffers_hold_autograds_gradients(mlp: &Mlp, opt: &mut Adam) {
+        for (i, layer) in mlp.layers().iter().enumerate() {
+            let (w, b) = opt.layer_grad_buffers(layer);
+            let bias = layer.bs.as_ref().unwrap();
+            for (what, ours, theirs) in [("weight", w, layer.ws.grad()), ("bias", b, bias.grad())] {
+                let worst = (&ours - &theirs).abs().max().double_value(&[]);
+                let scale = theirs.abs().max().double_value(&[]);
+                assert!(
+                    worst <= 1e-5 * scale,
+                    "layer {i} {what}: {worst:e} of {scale:e}"
+                );
+            }
+        }
+    }
+
+    /// Both steps' gradients — their scale included, which Adam's steps would not show — are
+    /// autograd's: the critic's weighted MSE with unequal IS weights, and the actor's −mean Q
+    /// with the pre-tanh penalty.
+    #[test]
+    fn hand_written_gradients_of_both_steps_equal_autograds() {
+        tch::manual_seed(21);
+        let shape = CriticShape::Concat {
+            hidden: vec![16, 16],
+            layer_norm: false,
+        };
+        let (critic_vs, critic, _, _) = critic_pair(5, 2, &shape, Device::Cpu);
+        let Critic::Concat(critic_mlp) = &critic else {
+            unreachable!("a concat critic")
+        };
+        let mut batch = random_batch(32, 5, 2);
+        batch.weights = Tensor::rand([32], (Kind::Float, Device::Cpu)) + 0.5;
+        let y = Tensor::randn([32], (Kind::Float, Device::Cpu));
+
+        let q = critic.forward(&batch.obs, &batch.actions);
+        let loss = ((&q - &y).square() * &batch.weights).mean(None);
+        loss.backward();
+        let mut critic_opt = Adam::new(&critic_vs, 1e-3, "critic");
+        let (q_hand, loss_hand) =
+            critic_gradients_by_hand(critic_mlp, &mut critic_opt, &CriticInputs::of(&batch, &y));
+        assert!(q_hand.allclose(&q.detach(), 0.0, 0.0, false));
+        assert!(loss_hand.allclose(&loss.detach(), 1e-6, 0.0, false));
+        assert_buffers_hold_autograds_gradients(critic_mlp, &mut critic_opt);
+
+        let settings = ActorCriticShared {
+            actor_hidden: &[16, 16],
+            critic: &shape,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            gamma: 0.99,
+            n_step: 1,
+            tau: 0.005,
+            hard_update_every: 0,
+            // a head large enough that tanh's slope is far from 1 and the penalty matters
+            actor_output_init: 3.0,
+            actor_preactivation_l2: 0.05,
+            actor_average_tau: 0.0,
+        };
+        let mut policy = ActorPolicy::new(5, 2, &settings, Device::Cpu);
+        let pre_tanh = policy.net.forward_pre_activation(&batch.obs);
+        let loss = policy.actor_loss(&pre_tanh, critic.forward(&batch.obs, &pre_tanh.tanh()));
+        loss.backward();
+        let loss_hand = policy.actor_gradients_by_hand(&batch.obs, critic_mlp);
+        assert!(loss_hand.allclose(&loss.detach(), 1e-6, 0.0, false));
+        assert_buffers_hold_autograds_gradients(&policy.net, &mut policy.opt);
+    }
 }

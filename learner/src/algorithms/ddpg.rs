@@ -14,7 +14,7 @@
 
 pub use shmrl_proto::config::DdpgConfig as Config;
 
-use super::actor_critic::{actor_policy_methods, critic_pair, ActorPolicy};
+use super::actor_critic::{actor_policy_methods, critic_pair, regress, ActorPolicy, CriticInputs};
 use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -83,10 +83,12 @@ impl Algorithm for Ddpg {
         let y = self.td_target(batch);
 
         // 2. Update the critic: weighted MSE towards y.
-        let q = self.critic.forward(&batch.obs, &batch.actions);
+        let (q, critic_loss) = regress(
+            &self.critic,
+            &mut self.critic_opt,
+            &CriticInputs::of(batch, &y),
+        );
         let td = &q - &y;
-        let critic_loss = (td.square() * &batch.weights).mean(None);
-        self.critic_opt.backward_step(&critic_loss);
 
         // 3. Update the actor: maximise Q(s, μ(s)) (critic frozen meanwhile).
         let actor_loss = self
@@ -165,7 +167,9 @@ impl Algorithm for Ddpg {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::algorithms::test_util::{batch, random_batch, set_layer, tiny_net};
+    use crate::algorithms::test_util::{
+        assert_hand_written_backward_matches_autograd, batch, random_batch, set_layer, tiny_net,
+    };
     use crate::nets::export_flat;
     use shmrl_proto::config::CriticShape;
 
@@ -186,6 +190,17 @@ mod tests {
             actor_preactivation_l2: 0.0,
             actor_average_tau: 0.0,
         }
+    }
+
+    #[test]
+    fn the_hand_written_backward_steps_as_autograd_does() {
+        let c = config(vec![16, 16], vec![16, 16]);
+        assert_hand_written_backward_matches_autograd(
+            Ddpg::new(&c, 5, 2, Device::Cpu),
+            Ddpg::new(&c, 5, 2, Device::Cpu),
+            5,
+            2,
+        );
     }
 
     #[test]

@@ -236,7 +236,8 @@ impl Algorithm for DdpgDqnClipped {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{
-        assert_parallel_critics_change_nothing, batch, random_batch, set_layer, tiny_net,
+        assert_hand_written_backward_matches_autograd, assert_parallel_critics_change_nothing,
+        batch, random_batch, set_layer, tiny_net,
     };
     use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
@@ -410,6 +411,17 @@ mod tests {
         assert_ne!(flat(&a.q_vs), flat(&b.q_vs));
         assert_eq!(flat(&a.critic_vs), flat(&b.critic_vs));
         assert_eq!(a.policy_flat(), b.policy_flat());
+    }
+
+    #[test]
+    fn the_hand_written_backward_steps_as_autograd_does() {
+        let c = config(vec![16, 16], vec![16, 16]);
+        assert_hand_written_backward_matches_autograd(
+            DdpgDqnClipped::new(&c, 5, 2, Device::Cpu),
+            DdpgDqnClipped::new(&c, 5, 2, Device::Cpu),
+            5,
+            2,
+        );
     }
 
     #[test]

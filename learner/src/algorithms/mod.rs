@@ -213,6 +213,61 @@ pub(crate) mod test_util {
         }
     }
 
+    /// Two copies of one algorithm (same weights; no target noise, as above), one updated with
+    /// the hand-written backward, the other with autograd, on the same batches with unequal IS
+    /// weights: their metrics and |TD| must agree to 1e-4 of their size, and so must every net
+    /// after 12 updates (Adam's steps amplify the last bits of a gradient, not more).
+    pub fn assert_hand_written_backward_matches_autograd(
+        mut hand: impl super::Algorithm,
+        mut autograd: impl super::Algorithm,
+        obs_dim: usize,
+        action_dim: usize,
+    ) {
+        use crate::backprop::{set_backward, Backward};
+        let stores: Vec<_> = autograd.var_stores_mut().into_iter().collect();
+        for ((_, from), (_, to)) in hand.var_stores().into_iter().zip(stores) {
+            crate::nets::hard_update(to, from);
+        }
+        let batches: Vec<Batch> = (0..4)
+            .map(|_| {
+                let mut b = random_batch(32, obs_dim, action_dim);
+                b.weights = Tensor::rand([32], (tch::Kind::Float, Device::Cpu)) + 0.5;
+                b
+            })
+            .collect();
+        let near = |a: f64, b: f64, what: &str| {
+            assert!(
+                (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+                "{what}: hand-written {a}, autograd {b}"
+            );
+        };
+        for i in 0..12 {
+            set_backward(Backward::HandWritten);
+            let a = hand.update(&batches[i % 4]);
+            set_backward(Backward::Autograd);
+            let b = autograd.update(&batches[i % 4]);
+            set_backward(Backward::HandWritten);
+            assert_eq!(a.metrics.len(), b.metrics.len(), "update {i}");
+            for ((name, x), (_, y)) in a.metrics.iter().zip(&b.metrics) {
+                near(*x, *y, &format!("update {i} {name}"));
+            }
+            let (ta, tb) = (a.td_errors.unwrap(), b.td_errors.unwrap());
+            for (x, y) in ta.iter().zip(&tb) {
+                near(*x as f64, *y as f64, &format!("update {i} |TD|"));
+            }
+        }
+        for ((name, a), (_, b)) in hand.var_stores().into_iter().zip(autograd.var_stores()) {
+            for (var, t) in a.variables() {
+                let other = &b.variables()[&var];
+                let worst = (&t - other).abs().max().double_value(&[]);
+                assert!(
+                    worst <= 1e-5,
+                    "{name}.{var}: max |hand − autograd| = {worst:e}"
+                );
+            }
+        }
+    }
+
     /// The Q-learning settings of an `[algorithm]` TOML text (a DQN-family name).
     pub fn q_config(text: &str) -> QLearningConfig {
         let config: AlgorithmConfig = toml::from_str(text).expect("algorithm TOML");

@@ -256,7 +256,8 @@ impl Algorithm for Td3 {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{
-        assert_parallel_critics_change_nothing, batch, random_batch, set_layer, tiny_net,
+        assert_hand_written_backward_matches_autograd, assert_parallel_critics_change_nothing,
+        batch, random_batch, set_layer, tiny_net,
     };
     use crate::nets::{export_flat, Mlp};
     use shmrl_proto::config::CriticShape;
@@ -508,6 +509,22 @@ mod tests {
             ..config(vec![16, 16], vec![16, 16])
         };
         assert_parallel_critics_change_nothing(
+            Td3::new(&c, 5, 2, Device::Cpu),
+            Td3::new(&c, 5, 2, Device::Cpu),
+            5,
+            2,
+        );
+    }
+
+    #[test]
+    fn the_hand_written_backward_steps_as_autograd_does() {
+        let c = Config {
+            policy_delay: 2,
+            actor_preactivation_l2: 0.01,
+            actor_average_tau: 0.01,
+            ..config(vec![16, 16], vec![16, 16])
+        };
+        assert_hand_written_backward_matches_autograd(
             Td3::new(&c, 5, 2, Device::Cpu),
             Td3::new(&c, 5, 2, Device::Cpu),
             5,

@@ -11,6 +11,7 @@ use clap::Parser;
 use rand::{Rng, SeedableRng};
 use shmrl_learner::algorithms;
 use shmrl_learner::allocator::{self, MallocPolicy};
+use shmrl_learner::backprop;
 use shmrl_learner::batch::Batch;
 use shmrl_learner::checkpoint;
 use shmrl_learner::denormals::{self, DenormalMode};
@@ -65,6 +66,10 @@ struct Cli {
     /// Its shapes must be those of --algo, --obs, --act and --hidden.
     #[arg(long)]
     checkpoint: Option<std::path::PathBuf>,
+    /// "hand" (the learner's: the MLPs' backward written out where it applies) or
+    /// "autograd" (libtorch's autograd everywhere).
+    #[arg(long, default_value = "hand")]
+    backward: String,
     /// "cpu", "cuda" or "cuda:N" (`learner.device`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -142,10 +147,16 @@ fn main() -> Result<()> {
             )
         })?;
     let device = shmrl_learner::device::resolve(&cli.device)?;
+    let backward = match cli.backward.as_str() {
+        "hand" => backprop::Backward::HandWritten,
+        "autograd" => backprop::Backward::Autograd,
+        other => bail!("--backward {other:?}: expected \"hand\" or \"autograd\""),
+    };
 
     tch::set_num_threads(cli.threads);
     tch::set_num_interop_threads(1);
     nets::set_precision(precision);
+    backprop::set_backward(backward);
     let mut algo = algorithms::build(&config, cli.obs, cli.act, device, cli.seed);
     algo.set_parallel_critics(cli.parallel_critics);
     if let Some(stem) = &cli.checkpoint {
@@ -215,6 +226,7 @@ fn main() -> Result<()> {
         "denormal_moments_before": denormal_share.0,
         "denormal_moments_after": denormal_share.1,
         "precision": cli.precision,
+        "backward": cli.backward,
         "device": cli.device,
         "updates": updates,
         "seconds": wall,

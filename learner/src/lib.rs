@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod nets;
 pub mod priority_sink;
 pub mod run;
+pub mod side_thread;
 pub mod telemetry;
 pub mod tensorboard;
 pub mod variable_source;

@@ -6,6 +6,7 @@
 use crate::backprop;
 use crate::batch::Batch;
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
+use crate::side_thread::SideThread;
 use shmrl_proto::config::{ActorCriticShared, CriticShape};
 use shmrl_proto::layout::{ACTOR_AVERAGE_PREFIX, ACTOR_PREFIX};
 use tch::nn;
@@ -326,29 +327,21 @@ fn critic_gradients_by_hand(
     })
 }
 
-/// Runs two steps that share no tensor they write: `second` on a scoped thread while `first`
-/// runs here when `parallel` (`learner.parallel_critics`), else `first` then `second`. Each
-/// does the same arithmetic either way, so the results are the same bit for bit. The thread
-/// takes this thread's Linear precision and backward; the denormal mode it inherits.
+/// Runs two steps that share no tensor they write: `second` on the side thread while `first`
+/// runs here when there is one (`learner.parallel_critics`), else `first` then `second`. Each
+/// does the same arithmetic either way, so the results are the same bit for bit.
 pub(crate) fn side_by_side<A, B: Send>(
-    parallel: bool,
+    side: Option<&SideThread>,
     first: impl FnOnce() -> A,
     second: impl FnOnce() -> B + Send,
 ) -> (A, B) {
-    if !parallel {
-        let a = first();
-        return (a, second());
+    match side {
+        Some(side) => side.join(first, second),
+        None => {
+            let a = first();
+            (a, second())
+        }
     }
-    let (precision, backward) = (crate::nets::precision(), backprop::backward_in_use());
-    std::thread::scope(|scope| {
-        let other = scope.spawn(move || {
-            crate::nets::set_precision(precision);
-            backprop::set_backward(backward);
-            second()
-        });
-        let a = first();
-        (a, other.join().expect("the second step's thread"))
-    })
 }
 
 #[cfg(test)]

@@ -23,6 +23,7 @@ use super::actor_critic::{
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
+use crate::side_thread::SideThread;
 use tch::nn;
 use tch::{Device, Tensor};
 
@@ -44,8 +45,9 @@ pub struct DdpgDqnClipped {
 
     critic_opt: Adam,
     q_opt: Adam,
-    /// Step the Q network on a second thread beside the critic's and the actor's steps.
-    parallel_critics: bool,
+    /// When `learner.parallel_critics`: the kept thread the Q network steps on, beside the
+    /// critic's and the actor's steps.
+    side: Option<SideThread>,
 }
 
 impl DdpgDqnClipped {
@@ -78,7 +80,7 @@ impl DdpgDqnClipped {
             q_target,
             critic_opt,
             q_opt,
-            parallel_critics: false,
+            side: None,
         }
     }
 
@@ -146,7 +148,7 @@ impl Algorithm for DdpgDqnClipped {
         // `&mut`: what moves to the other thread must be `Send` (a tensor is not `Sync`)
         let (q_net, q_opt) = (&mut self.q, &mut self.q_opt);
         let ((q_ddpg, critic_loss, actor_loss), (q_dqn, q_loss)) = side_by_side(
-            self.parallel_critics,
+            self.side.as_ref(),
             || {
                 let (q, loss) = regress(&self.critic, &mut self.critic_opt, &inputs);
                 let actor_loss = self
@@ -184,7 +186,9 @@ impl Algorithm for DdpgDqnClipped {
     actor_policy_methods!();
 
     fn set_parallel_critics(&mut self, on: bool) {
-        self.parallel_critics = on;
+        if on != self.side.is_some() {
+            self.side = on.then(SideThread::start);
+        }
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {

@@ -23,6 +23,7 @@ use super::actor_critic::{
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
+use crate::side_thread::SideThread;
 use tch::nn;
 use tch::{Device, Tensor};
 
@@ -47,8 +48,9 @@ pub struct Td3 {
     // both critics' parameters.
     critic1_opt: Adam,
     critic2_opt: Adam,
-    /// Step critic 2 on a second thread while critic 1 steps on this one.
-    parallel_critics: bool,
+    /// When `learner.parallel_critics`: the kept thread critic 2 steps on while critic 1 and
+    /// the actor step on the learner's.
+    side: Option<SideThread>,
 }
 
 impl Td3 {
@@ -82,7 +84,7 @@ impl Td3 {
             critic2_target,
             critic1_opt,
             critic2_opt,
-            parallel_critics: false,
+            side: None,
         }
     }
 
@@ -159,7 +161,7 @@ impl Algorithm for Td3 {
         // `Sync`, which a libtorch tensor is not
         let (critic2, opt2) = (&mut self.critic2, &mut self.critic2_opt);
         let ((q1, qf1_loss, actor_loss), (q2, qf2_loss)) = side_by_side(
-            self.parallel_critics,
+            self.side.as_ref(),
             || {
                 let (q1, loss) = regress(&self.critic1, &mut self.critic1_opt, &inputs1);
                 let actor_loss = delayed_step.then(|| {
@@ -204,7 +206,9 @@ impl Algorithm for Td3 {
     actor_policy_methods!();
 
     fn set_parallel_critics(&mut self, on: bool) {
-        self.parallel_critics = on;
+        if on != self.side.is_some() {
+            self.side = on.then(SideThread::start);
+        }
     }
 
     fn var_stores(&self) -> Vec<(&'static str, &nn::VarStore)> {

@@ -178,6 +178,14 @@ pub(crate) mod test_util {
     use shmrl_proto::config::{AlgorithmConfig, QLearningConfig};
     use tch::{nn, Device, Tensor};
 
+    /// Gives `to` every net of `from` (two copies of one algorithm), so that they start equal.
+    fn copy_weights(from: &impl super::Algorithm, to: &mut impl super::Algorithm) {
+        let stores: Vec<_> = to.var_stores_mut().into_iter().collect();
+        for ((_, source), (_, target)) in from.var_stores().into_iter().zip(stores) {
+            crate::nets::hard_update(target, source);
+        }
+    }
+
     /// Two copies of one algorithm (same weights; build them without target noise, so no
     /// draws from libtorch's generator, which tests share), one stepping its critics on two
     /// threads, updated on the same batches: their metrics, |TD| and every net must agree bit
@@ -188,10 +196,7 @@ pub(crate) mod test_util {
         obs_dim: usize,
         action_dim: usize,
     ) {
-        let stores: Vec<_> = sequential.var_stores_mut().into_iter().collect();
-        for ((_, from), (_, to)) in parallel.var_stores().into_iter().zip(stores) {
-            crate::nets::hard_update(to, from);
-        }
+        copy_weights(&parallel, &mut sequential);
         parallel.set_parallel_critics(true);
         let batches: Vec<Batch> = (0..4)
             .map(|_| random_batch(32, obs_dim, action_dim))
@@ -224,10 +229,7 @@ pub(crate) mod test_util {
         action_dim: usize,
     ) {
         use crate::backprop::{set_backward, Backward};
-        let stores: Vec<_> = autograd.var_stores_mut().into_iter().collect();
-        for ((_, from), (_, to)) in hand.var_stores().into_iter().zip(stores) {
-            crate::nets::hard_update(to, from);
-        }
+        copy_weights(&hand, &mut autograd);
         let batches: Vec<Batch> = (0..4)
             .map(|_| {
                 let mut b = random_batch(32, obs_dim, action_dim);

@@ -327,6 +327,27 @@ fn critic_gradients_by_hand(
     })
 }
 
+/// min(Q_a'(s', a'), Q_b'(s', a')), `[B]`, without grad: the clipped double-Q target of TD3
+/// and of the clipped DDPG variant. With a side thread the second target critic's forward runs
+/// there while the first runs here (a third of a HalfCheetah-sized TD3 update's serial part);
+/// the values are the same either way.
+pub(crate) fn min_of_twin_targets(
+    side: Option<&SideThread>,
+    first: &Critic,
+    second: &mut Critic,
+    next_obs: &Tensor,
+    next_actions: &Tensor,
+) -> Tensor {
+    // handles of their own for the other thread: a tensor is `Send`, not `Sync`
+    let (obs, actions) = (next_obs.shallow_clone(), next_actions.shallow_clone());
+    let (q_first, q_second) = side_by_side(
+        side,
+        || tch::no_grad(|| first.forward(next_obs, next_actions)),
+        move || tch::no_grad(|| second.forward(&obs, &actions)),
+    );
+    q_first.minimum(&q_second)
+}
+
 /// Runs two steps that share no tensor they write: `second` on the side thread while `first`
 /// runs here when there is one (`learner.parallel_critics`), else `first` then `second`. Each
 /// does the same arithmetic either way, so the results are the same bit for bit.

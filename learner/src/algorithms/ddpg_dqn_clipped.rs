@@ -18,7 +18,8 @@
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
 use super::actor_critic::{
-    actor_policy_methods, critic_pair, regress, side_by_side, ActorPolicy, CriticInputs,
+    actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
+    CriticInputs,
 };
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
@@ -46,7 +47,8 @@ pub struct DdpgDqnClipped {
     critic_opt: Adam,
     q_opt: Adam,
     /// When `learner.parallel_critics`: the kept thread the Q network steps on, beside the
-    /// critic's and the actor's steps.
+    /// critic's and the actor's steps (and the target Q network's forward, beside the target
+    /// critic's).
     side: Option<SideThread>,
 }
 
@@ -86,17 +88,21 @@ impl DdpgDqnClipped {
 
     /// y = r + γ^m·(1 − terminated)·min(Q'(s', a'), Q_dqn'(s', a')), `[B]`, without grad.
     /// `truncated` is ignored on purpose: a time-limit cut still bootstraps.
-    pub fn td_target(&self, batch: &Batch) -> Tensor {
+    pub fn td_target(&mut self, batch: &Batch) -> Tensor {
+        let next_actions = smoothed_target_action(
+            &self.policy.target,
+            &batch.next_obs,
+            self.target_noise,
+            self.target_noise_clip,
+        );
+        let mut y = min_of_twin_targets(
+            self.side.as_ref(),
+            &self.critic_target,
+            &mut self.q_target,
+            &batch.next_obs,
+            &next_actions,
+        );
         tch::no_grad(|| {
-            let next_actions = smoothed_target_action(
-                &self.policy.target,
-                &batch.next_obs,
-                self.target_noise,
-                self.target_noise_clip,
-            );
-            let q_ddpg = self.critic_target.forward(&batch.next_obs, &next_actions);
-            let q_dqn = self.q_target.forward(&batch.next_obs, &next_actions);
-            let mut y = q_ddpg.minimum(&q_dqn);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
             y *= &batch.discount;
@@ -278,7 +284,7 @@ mod tests {
 
     #[test]
     fn target_is_min_of_both_target_critics_by_hand() {
-        let algo = DdpgDqnClipped::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
+        let mut algo = DdpgDqnClipped::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
         let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
         let ddpg_q = (
             [1.0, -0.5, 2.0, -1.5, 0.75, 0.5],

@@ -18,7 +18,8 @@
 pub use shmrl_proto::config::Td3Config as Config;
 
 use super::actor_critic::{
-    actor_policy_methods, critic_pair, regress, side_by_side, ActorPolicy, CriticInputs,
+    actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
+    CriticInputs,
 };
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
@@ -49,7 +50,7 @@ pub struct Td3 {
     critic1_opt: Adam,
     critic2_opt: Adam,
     /// When `learner.parallel_critics`: the kept thread critic 2 steps on while critic 1 and
-    /// the actor step on the learner's.
+    /// the actor step on the learner's (and target critic 2's forward, beside target critic 1's).
     side: Option<SideThread>,
 }
 
@@ -101,12 +102,16 @@ impl Td3 {
 
     /// y = r + γ^m·(1 − terminated)·min(Q1', Q2')(s', a'), `[B]`, without grad. `truncated` is
     /// ignored on purpose: a time-limit cut still bootstraps.
-    pub fn td_target(&self, batch: &Batch) -> Tensor {
+    pub fn td_target(&mut self, batch: &Batch) -> Tensor {
+        let next_actions = self.target_action(&batch.next_obs);
+        let mut y = min_of_twin_targets(
+            self.side.as_ref(),
+            &self.critic1_target,
+            &mut self.critic2_target,
+            &batch.next_obs,
+            &next_actions,
+        );
         tch::no_grad(|| {
-            let next_actions = self.target_action(&batch.next_obs);
-            let q1 = self.critic1_target.forward(&batch.next_obs, &next_actions);
-            let q2 = self.critic2_target.forward(&batch.next_obs, &next_actions);
-            let mut y = q1.minimum(&q2);
             let not_done = 1.0 - &batch.terminated;
             y *= &not_done;
             y *= &batch.discount;
@@ -146,7 +151,8 @@ impl Algorithm for Td3 {
         self.updates += 1;
         let n = self.updates;
 
-        // 1. Compute targets: smoothed target action, clipped double-Q (no grad).
+        // 1. Compute targets: smoothed target action, clipped double-Q (no grad; the two target
+        //    critics side by side with `learner.parallel_critics`).
         let y = self.td_target(batch);
 
         // 2. Update both critics towards the same y (weighted MSE each). Their graphs share
@@ -330,7 +336,7 @@ mod tests {
 
     #[test]
     fn td_target_by_hand_uses_min_of_twin_targets() {
-        let td3 = Td3::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
+        let mut td3 = Td3::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
         let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
         let c1 = (
             [1.0, -0.5, 2.0, -1.5, 0.75, 0.5],

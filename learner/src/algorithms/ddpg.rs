@@ -15,6 +15,7 @@
 pub use shmrl_proto::config::DdpgConfig as Config;
 
 use super::actor_critic::{actor_policy_methods, critic_pair, regress, ActorPolicy, CriticInputs};
+use super::q_learning::td_target;
 use super::{scalar, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -60,12 +61,8 @@ impl Ddpg {
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         tch::no_grad(|| {
             let next_actions = self.policy.target.forward(&batch.next_obs);
-            let mut y = self.critic_target.forward(&batch.next_obs, &next_actions);
-            let not_done = 1.0 - &batch.terminated;
-            y *= &not_done;
-            y *= &batch.discount;
-            y += &batch.rewards;
-            y
+            let next_value = self.critic_target.forward(&batch.next_obs, &next_actions);
+            td_target(batch, &next_value)
         })
     }
 }

@@ -21,6 +21,7 @@ use super::actor_critic::{
     actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
     CriticInputs,
 };
+use super::q_learning::td_target;
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -95,20 +96,14 @@ impl DdpgDqnClipped {
             self.target_noise,
             self.target_noise_clip,
         );
-        let mut y = min_of_twin_targets(
+        let next_value = min_of_twin_targets(
             self.side.as_ref(),
             &self.critic_target,
             &mut self.q_target,
             &batch.next_obs,
             &next_actions,
         );
-        tch::no_grad(|| {
-            let not_done = 1.0 - &batch.terminated;
-            y *= &not_done;
-            y *= &batch.discount;
-            y += &batch.rewards;
-            y
-        })
+        tch::no_grad(|| td_target(batch, &next_value))
     }
 
     fn update_targets(&mut self, n: u64) {

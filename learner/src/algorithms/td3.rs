@@ -21,6 +21,7 @@ use super::actor_critic::{
     actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
     CriticInputs,
 };
+use super::q_learning::td_target;
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -104,20 +105,14 @@ impl Td3 {
     /// ignored on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&mut self, batch: &Batch) -> Tensor {
         let next_actions = self.target_action(&batch.next_obs);
-        let mut y = min_of_twin_targets(
+        let next_value = min_of_twin_targets(
             self.side.as_ref(),
             &self.critic1_target,
             &mut self.critic2_target,
             &batch.next_obs,
             &next_actions,
         );
-        tch::no_grad(|| {
-            let not_done = 1.0 - &batch.terminated;
-            y *= &not_done;
-            y *= &batch.discount;
-            y += &batch.rewards;
-            y
-        })
+        tch::no_grad(|| td_target(batch, &next_value))
     }
 
     fn update_targets(&mut self, n: u64, delayed_step: bool) {

@@ -597,8 +597,9 @@ section! {
         /// libtorch intra-op threads (1 on a shared 2-core machine; see docs/design.md).
         pub threads: usize = 1,
         /// TD3: critic 2 steps on a second thread while critic 1 and the actor step on the
-        /// learner's; the clipped DDPG variant: its Q network beside the critic and the actor
-        /// (the same arithmetic, so the same results). Needs a second core to gain: leave `cpu`
+        /// learner's, and target critic 2's forward runs beside target critic 1's; the clipped
+        /// DDPG variant: its Q network (and target) beside the critic and the actor (the same
+        /// arithmetic, so the same results). Needs a second core to gain: leave `cpu`
         /// unset, or the thread shares the learner's core.
         pub parallel_critics: bool = false,
         /// "cpu", "cuda" or "cuda:N".

@@ -3,6 +3,7 @@
 //! a critic, the optional averaged actor μ̄ that evaluation judges, the online/target
 //! critic pair, a critic's regression step, and the running of two independent steps at once.
 
+use super::q_learning::td_target;
 use crate::backprop;
 use crate::batch::Batch;
 use crate::nets::{export_flat, hard_update, polyak_update, Adam, Critic, Mlp};
@@ -327,25 +328,24 @@ fn critic_gradients_by_hand(
     })
 }
 
-/// min(Q_a'(s', a'), Q_b'(s', a')), `[B]`, without grad: the clipped double-Q target of TD3
-/// and of the clipped DDPG variant. With a side thread the second target critic's forward runs
-/// there while the first runs here (a third of a HalfCheetah-sized TD3 update's serial part);
-/// the values are the same either way.
-pub(crate) fn min_of_twin_targets(
+/// The clipped double-Q target y = r + γ^m·(1 − terminated)·min(Q_a'(s', a'), Q_b'(s', a')),
+/// `[B]`, without grad, of TD3 and of the clipped DDPG variant. With a side thread the second
+/// target critic's forward runs there while the first runs here (a third of a HalfCheetah-sized
+/// TD3 update's serial part); the values are the same either way.
+pub(crate) fn clipped_double_q_target(
     side: Option<&SideThread>,
-    first: &Critic,
-    second: &mut Critic,
-    next_obs: &Tensor,
+    (first, second): (&Critic, &mut Critic),
+    batch: &Batch,
     next_actions: &Tensor,
 ) -> Tensor {
     // handles of their own for the other thread: a tensor is `Send`, not `Sync`
-    let (obs, actions) = (next_obs.shallow_clone(), next_actions.shallow_clone());
+    let (obs, actions) = (batch.next_obs.shallow_clone(), next_actions.shallow_clone());
     let (q_first, q_second) = side_by_side(
         side,
-        || tch::no_grad(|| first.forward(next_obs, next_actions)),
+        || tch::no_grad(|| first.forward(&batch.next_obs, next_actions)),
         move || tch::no_grad(|| second.forward(&obs, &actions)),
     );
-    q_first.minimum(&q_second)
+    tch::no_grad(|| td_target(batch, &q_first.minimum(&q_second)))
 }
 
 /// Runs two steps that share no tensor they write: `second` on the side thread while `first`

@@ -18,10 +18,9 @@
 pub use shmrl_proto::config::DdpgDqnClippedConfig as Config;
 
 use super::actor_critic::{
-    actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
+    actor_policy_methods, clipped_double_q_target, critic_pair, regress, side_by_side, ActorPolicy,
     CriticInputs,
 };
-use super::q_learning::td_target;
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -96,14 +95,12 @@ impl DdpgDqnClipped {
             self.target_noise,
             self.target_noise_clip,
         );
-        let next_value = min_of_twin_targets(
+        clipped_double_q_target(
             self.side.as_ref(),
-            &self.critic_target,
-            &mut self.q_target,
-            &batch.next_obs,
+            (&self.critic_target, &mut self.q_target),
+            batch,
             &next_actions,
-        );
-        tch::no_grad(|| td_target(batch, &next_value))
+        )
     }
 
     fn update_targets(&mut self, n: u64) {

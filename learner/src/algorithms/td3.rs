@@ -18,10 +18,9 @@
 pub use shmrl_proto::config::Td3Config as Config;
 
 use super::actor_critic::{
-    actor_policy_methods, critic_pair, min_of_twin_targets, regress, side_by_side, ActorPolicy,
+    actor_policy_methods, clipped_double_q_target, critic_pair, regress, side_by_side, ActorPolicy,
     CriticInputs,
 };
-use super::q_learning::td_target;
 use super::{scalar, smoothed_target_action, Algorithm, TargetUpdate, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::{hard_update, polyak_update, Adam, Critic};
@@ -105,14 +104,12 @@ impl Td3 {
     /// ignored on purpose: a time-limit cut still bootstraps.
     pub fn td_target(&mut self, batch: &Batch) -> Tensor {
         let next_actions = self.target_action(&batch.next_obs);
-        let next_value = min_of_twin_targets(
+        clipped_double_q_target(
             self.side.as_ref(),
-            &self.critic1_target,
-            &mut self.critic2_target,
-            &batch.next_obs,
+            (&self.critic1_target, &mut self.critic2_target),
+            batch,
             &next_actions,
-        );
-        tch::no_grad(|| td_target(batch, &next_value))
+        )
     }
 
     fn update_targets(&mut self, n: u64, delayed_step: bool) {
@@ -330,7 +327,7 @@ mod tests {
     }
 
     #[test]
-    fn td_target_by_hand_uses_min_of_twin_targets() {
+    fn td_target_by_hand_uses_clipped_double_q_target() {
         let mut td3 = Td3::new(&config(vec![2], vec![2]), 2, 1, Device::Cpu);
         let (aw0, ab0, aw1, ab1) = ([0.5, -1.0, 1.5, 0.25], [0.1, -0.2], [0.8, -0.6], 0.05);
         let c1 = (

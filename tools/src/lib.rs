@@ -5,9 +5,11 @@
 //!
 //! - [`bench`]: every benchmark stage, each against a baseline measured in the same run.
 //! - [`experiment`]: train on seeds, test on unseen seeds, compare with baselines, write tables.
+//! - [`compare`]: two experiments' runs against each other (Welch's test over runs).
 //! - [`envtools`]: traces against Gymnasium, rollouts, `shmrl eval`, baseline policies.
 
 pub mod bench;
+pub mod compare;
 pub mod envtools;
 pub mod experiment;
 pub mod oracle;

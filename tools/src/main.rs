@@ -124,6 +124,19 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         parallel: usize,
     },
+    /// Two experiments' runs against each other: each side's final-policy test means over its
+    /// runs (pooled over one or more folders of one experiment), A − B by Welch's test.
+    Compare {
+        /// Side A: experiment folders (experiments/<name>-<time>/) of one experiment.
+        #[arg(required = true)]
+        a: Vec<PathBuf>,
+        /// Side B: experiment folders of one experiment (repeat the flag or list them).
+        #[arg(long, required = true, num_args = 1..)]
+        against: Vec<PathBuf>,
+        /// The report as JSON instead of markdown.
+        #[arg(long)]
+        json: bool,
+    },
     /// The run shape (dims and action kind) a topology's env gives, as the JSON the processes
     /// read with --shape.
     Shape {
@@ -339,6 +352,10 @@ fn main() -> Result<()> {
             end_like_a_filter_on_a_closed_pipe();
             shmrl_tools::plot::plot(&runs, &out, title.as_deref())?;
             println!("{}", out.display());
+        }
+        Cmd::Compare { a, against, json } => {
+            end_like_a_filter_on_a_closed_pipe();
+            print!("{}", shmrl_tools::compare::run(&a, &against, json)?);
         }
         Cmd::Eval {
             target,

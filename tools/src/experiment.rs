@@ -124,18 +124,22 @@ fn mean_with_se(results: &[RunResult], key: &str) -> (f64, f64) {
     (mean, se)
 }
 
-/// Each rate of the runs' mean against the baseline's on the same seeds.
+/// Each rate of the runs' mean against the baseline's on the same seeds, twice: with the test
+/// episodes' error only (these K policies against the baseline), and, from 2 runs on, with
+/// the standard error over runs (the training procedure against it: runs of one
+/// configuration spread far more than one test's episodes do) — `over_runs`, null for 1 run.
 fn baseline_comparisons(results: &[RunResult], baseline: &Value) -> Value {
     let mut out = serde_json::Map::new();
     for key in RATES.iter().copied().chain(["mean_return"]) {
         let (mean, se) = mean_with_se(results, key);
-        let c = shmrl_policy::eval::compare(
-            mean,
-            se,
-            num(baseline, key),
-            num(baseline, &format!("{key}_se")),
-        );
-        out.insert(key.to_string(), json!(c));
+        let (b, b_se) = (num(baseline, key), num(baseline, &format!("{key}_se")));
+        let mut c = json!(shmrl_policy::eval::compare(mean, se, b, b_se));
+        let ends: Vec<f64> = results.iter().map(|r| num(&r.test, key)).collect();
+        c["over_runs"] = match crate::compare::over_runs(&ends).se {
+            Some(runs_se) => json!(shmrl_policy::eval::compare(mean, runs_se, b, b_se)),
+            None => Value::Null,
+        };
+        out.insert(key.to_string(), c);
     }
     Value::Object(out)
 }
@@ -626,19 +630,28 @@ impl Plan<'_> {
             );
             let _ = writeln!(
                 md,
-                "\nAgainst the baseline (runs' mean − baseline, ± se; beyond 2 se?):\n"
+                "\nAgainst the baseline (runs' mean − baseline, ± se of the test episodes: these \
+                 policies; and ± se over runs, from 2 runs: the training procedure):\n"
             );
+            let verdict = |c: &Value| match c["beyond_2se"] == true {
+                true => "beyond 2 se",
+                false => "within 2 se",
+            };
             for (key, c) in report["against_baseline"].as_object().into_iter().flatten() {
+                let over_runs = match &c["over_runs"] {
+                    Value::Null => "; over runs: one run, no spread".to_string(),
+                    r => format!(
+                        "; over runs ± {:.3} — {}",
+                        num(r, "difference_se"),
+                        verdict(r)
+                    ),
+                };
                 let _ = writeln!(
                     md,
-                    "- {key}: {:+.3} ± {:.3} — {}",
+                    "- {key}: {:+.3} ± {:.3} — {}{over_runs}",
                     num(c, "difference"),
                     num(c, "difference_se"),
-                    if c["beyond_2se"] == true {
-                        "beyond 2 se"
-                    } else {
-                        "within 2 se"
-                    }
+                    verdict(c)
                 );
             }
         }
@@ -796,5 +809,35 @@ mod tests {
         let once = serde_json::json!({"train_seconds": 270.0, "wall_seconds": 276.0});
         assert_eq!(run_seconds(&once, true, 280.0), (270.0, 280.0));
         assert_eq!(run_seconds(&once, false, 4.0), (270.0, 280.0));
+    }
+
+    #[test]
+    fn against_a_baseline_the_spread_over_runs_counts_from_two_runs() {
+        // clipped double Q σ0 0.8, seeds 1 and 2, against DDPG σ0 0.8 seed 1's final policy on
+        // the same test seeds (docs/results/halfcheetah-clipped-sigma0.8/report-scale/)
+        let run = |seed, ret: f64, se: f64| RunResult {
+            seed,
+            run_dir: format!("runs/x-run{seed}").into(),
+            train_seconds: 7453.0,
+            total_seconds: 7460.0,
+            episodes: vec![],
+            test: serde_json::json!({"mean_return": ret, "mean_return_se": se}),
+            best_eval: Value::Null,
+        };
+        let baseline = serde_json::json!({"mean_return": 8706.7, "mean_return_se": 27.1});
+        let two = [run(1, 7957.0, 124.0), run(2, 2179.0, 3.0)];
+        let c = &baseline_comparisons(&two, &baseline)["mean_return"];
+        let mean = (7957.0 + 2179.0) / 2.0;
+        assert!((num(c, "difference") - (mean - 8706.7)).abs() < 1e-9);
+        // the test episodes alone: √(124² + 3²)/2 with the baseline's 27.1 → ± 67.9, "beyond"
+        let episodes_se = (124f64.powi(2) + 9.0).sqrt() / 2.0;
+        assert!((num(c, "difference_se") - episodes_se.hypot(27.1)).abs() < 1e-9);
+        assert_eq!(c["beyond_2se"], true);
+        // over runs: s/√2 = |7957 − 2179|/2 = 2889 → within 2 se
+        let r = &c["over_runs"];
+        assert!((num(r, "difference_se") - 2889f64.hypot(27.1)).abs() < 1e-9);
+        assert_eq!(r["beyond_2se"], false);
+        let one = baseline_comparisons(&two[..1], &baseline);
+        assert_eq!(one["mean_return"]["over_runs"], Value::Null);
     }
 }

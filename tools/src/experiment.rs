@@ -264,6 +264,10 @@ fn placement_on(cpu: usize) -> Vec<String> {
         format!("replay.cpu={cpu}"),
         format!("learner.cpu={cpu}"),
         "learner.threads=1".into(),
+        // one CPU leaves a side thread no core of its own, and nothing to yield to
+        "learner.parallel_critics=false".into(),
+        "actors.nice=0".into(),
+        "replay.nice=0".into(),
     ]
 }
 
@@ -794,6 +798,15 @@ mod tests {
         assert_eq!(topology.replay.cpu, Some(1));
         assert_eq!(topology.learner.cpu, Some(1));
         assert_eq!(topology.learner.threads, 1);
+        let (td3, _) = launch::load_topology(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../deploy/experiments/halfcheetah-td3-cleanrl.toml"),
+            &placement_on(0),
+        )
+        .unwrap();
+        assert!(!td3.learner.parallel_critics);
+        assert_eq!((td3.actors.nice, td3.replay.nice), (0, 0));
+        assert_eq!(td3.learner.cpu, Some(0));
     }
 
     #[test]

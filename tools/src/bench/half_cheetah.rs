@@ -150,9 +150,10 @@ fn learning_phase_rate(metrics_csv: &Path) -> Result<(f64, u64, f64)> {
 const E2E_TOPOLOGY: &str = "deploy/experiments/halfcheetah-td3-cleanrl.toml";
 
 /// `e2e_half_cheetah_td3*`: env steps/s while learning at one update per env step — shmrl's
-/// 2-core topology (as shipped, and with the critics side by side) against one process running
-/// CleanRL's TD3 loop in PyTorch + Gymnasium on this machine, with PyTorch's default thread
-/// count (as CleanRL runs) and with one thread.
+/// 2-core topology (as shipped: the critics side by side, the learner unpinned; and with one
+/// learner thread pinned to core 1, as it shipped before) against one process running CleanRL's
+/// TD3 loop in PyTorch + Gymnasium on this machine, with PyTorch's default thread count (as
+/// CleanRL runs) and with one thread.
 pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     let dir = ctx.scratch.join("e2e");
     std::fs::create_dir_all(&dir)?;
@@ -172,13 +173,13 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         phases,
         report,
     )?;
-    let side_by_side = critics_side_by_side_topology(&dir)?;
-    let parallel = shmrl_learning_rate(
+    let one_learner_thread = one_learner_thread_topology(&dir)?;
+    let pinned = shmrl_learning_rate(
         ctx,
         &mut procs,
         &dir,
-        "e2e-parallel-critics",
-        &side_by_side,
+        "e2e-one-learner-thread",
+        &one_learner_thread,
         phases,
         report,
     )?;
@@ -188,8 +189,8 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         ("e2e_half_cheetah_td3", shipped, &default_threads),
         ("e2e_half_cheetah_td3_vs_1_thread", shipped, &one_thread),
         (
-            "e2e_half_cheetah_td3_parallel_critics",
-            parallel,
+            "e2e_half_cheetah_td3_one_learner_thread",
+            pinned,
             &default_threads,
         ),
     ] {
@@ -257,11 +258,10 @@ fn shmrl_learning_rate(
     Ok(rate)
 }
 
-/// The shipped TD3 topology with the learner's critics side by side
-/// (`learner.parallel_critics`), the learner unpinned so that the second thread can use the
-/// actor's core, and the actor and the replay server at nice 10 so that they yield it: the
-/// placement of `deploy/topologies/local-2core.toml`. Written into `dir`.
-fn critics_side_by_side_topology(dir: &Path) -> Result<std::path::PathBuf> {
+/// The shipped TD3 topology as it shipped until 2026-12-22: one learner thread pinned to core 1
+/// (no critics side by side), the actor and the replay server on core 0 at the default nice
+/// level. Written into `dir`.
+fn one_learner_thread_topology(dir: &Path) -> Result<std::path::PathBuf> {
     let text = std::fs::read_to_string(E2E_TOPOLOGY)?;
     let mut table: toml::Table = toml::from_str(&text)?;
     fn section<'t>(table: &'t mut toml::Table, name: &str) -> Result<&'t mut toml::Table> {
@@ -271,11 +271,12 @@ fn critics_side_by_side_topology(dir: &Path) -> Result<std::path::PathBuf> {
             .ok_or_else(|| anyhow!("{E2E_TOPOLOGY}: no [{name}] table"))
     }
     let learner = section(&mut table, "learner")?;
-    learner.remove("cpu");
-    learner.insert("parallel_critics".into(), toml::Value::Boolean(true));
-    section(&mut table, "actors")?.insert("nice".into(), toml::Value::Integer(10));
-    section(&mut table, "replay")?.insert("nice".into(), toml::Value::Integer(10));
-    let path = dir.join("halfcheetah-td3-cleanrl-parallel-critics.toml");
+    learner.insert("cpu".into(), toml::Value::Integer(1));
+    learner.insert("threads".into(), toml::Value::Integer(1));
+    learner.insert("parallel_critics".into(), toml::Value::Boolean(false));
+    section(&mut table, "actors")?.remove("nice");
+    section(&mut table, "replay")?.remove("nice");
+    let path = dir.join("halfcheetah-td3-cleanrl-one-learner-thread.toml");
     std::fs::write(&path, toml::to_string(&table)?)?;
     Ok(path)
 }

@@ -215,7 +215,9 @@ pub fn welch(a: &OverRuns, b: &OverRuns) -> Difference {
             beyond_2se: None,
         };
     };
-    let se = se_a.hypot(se_b);
+    // the difference, its se and the 2-se verdict as every other comparison in the project
+    let shared = shmrl_policy::eval::compare(a.mean, se_a, b.mean, se_b);
+    let se = shared.difference_se;
     let (va, vb) = (se_a.powi(2), se_b.powi(2));
     let df_denominator = va.powi(2) / (a.runs - 1) as f64 + vb.powi(2) / (b.runs - 1) as f64;
     if se == 0.0 || df_denominator == 0.0 {
@@ -226,7 +228,7 @@ pub fn welch(a: &OverRuns, b: &OverRuns) -> Difference {
             t: None,
             degrees_of_freedom: None,
             p_two_sided: Some(if difference == 0.0 { 1.0 } else { 0.0 }),
-            beyond_2se: Some(difference != 0.0),
+            beyond_2se: Some(shared.beyond_2se),
         };
     }
     let t = difference / se;
@@ -237,7 +239,7 @@ pub fn welch(a: &OverRuns, b: &OverRuns) -> Difference {
         t: Some(t),
         degrees_of_freedom: Some(df),
         p_two_sided: Some(student_t_two_sided_p(t, df)),
-        beyond_2se: Some(difference.abs() > 2.0 * se),
+        beyond_2se: Some(shared.beyond_2se),
     }
 }
 

@@ -22,7 +22,7 @@ use serde_json::Value;
 use shmrl_policy::eval::eval_seeds;
 use shmrl_policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
-use shmrl_proto::config::LrSchedule;
+use shmrl_proto::config::{LrSchedule, Precision};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::{EvalPoint, LearnerReport, LoopSeconds};
@@ -127,6 +127,16 @@ impl Learner {
         crate::nets::set_precision(cfg.precision);
         crate::backprop::set_backward(cfg.backward);
         let device = crate::device::resolve(&cfg.device)?;
+        if cfg.precision == Precision::Bf16 && device == tch::Device::Cpu {
+            if shmrl_proto::process::cpu_multiplies_bf16() {
+                tracing::info!("learner.precision bf16: this CPU multiplies bf16 in hardware");
+            } else {
+                tracing::warn!(
+                    "learner.precision bf16 on a CPU without AVX512-BF16 or AMX-BF16: libtorch \
+                     emulates the bf16 products, many times slower than fp32 here"
+                );
+            }
+        }
         let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();

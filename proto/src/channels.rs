@@ -9,7 +9,14 @@ use crate::wire::{
 use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+
+/// Set once any node of this process has heard SIGINT or SIGTERM. iceoryx2's handler hands a
+/// signal to the first wait that asks and then forgets it, so in a process with several nodes
+/// (`shmrl experiment --parallel` trains its runs as threads, each watching its own node) the
+/// others would never hear it: the request is the process's, not the node's.
+static TERMINATION_REQUESTED: AtomicBool = AtomicBool::new(false);
 
 pub type Ipc = ipc::Service;
 pub type SliceService<H> = PortFactory<Ipc, [f32], H>;
@@ -101,7 +108,10 @@ impl RunNode {
 
     /// Sleeps up to `cycle`; false once a termination signal arrived.
     pub fn wait(&self, cycle: Duration) -> bool {
-        match self.node.wait(cycle) {
+        if TERMINATION_REQUESTED.load(Ordering::Relaxed) {
+            return false;
+        }
+        let running = match self.node.wait(cycle) {
             Ok(()) => true,
             // iceoryx2 reports any signal that cuts the sleep short as an interrupt — also a
             // process stopped and continued (Ctrl-Z and `fg`, SIGSTOP/SIGCONT), which asked for
@@ -109,7 +119,11 @@ impl RunNode {
             // zero reports that as a termination request.
             Err(NodeWaitFailure::Interrupt) => self.node.wait(Duration::ZERO).is_ok(),
             Err(_) => false,
+        };
+        if !running {
+            TERMINATION_REQUESTED.store(true, Ordering::Relaxed);
         }
+        running
     }
 
     /// One service per actor: a subscriber's `receive` serves its publishers in connection

@@ -1,7 +1,9 @@
 //! Every experiment of deploy/experiments/ end to end at a tiny budget: real processes, real
 //! MuJoCo, real libtorch; the protocol's counts reconcile and its outputs exist.
 
-use shmrl_tests::{read_json, root, scratch, shmrl, u};
+use shmrl_tests::{binary, read_json, root, scratch, shmrl, u};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 /// Every topology in deploy/experiments/ (new ones are picked up without touching this test).
 fn experiments() -> Vec<String> {
@@ -189,4 +191,100 @@ fn an_unknown_experiment_lists_the_known_ones() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("\"halfcheetah-nope\""), "{err}");
     assert!(err.contains("halfcheetah-clipped-sigma0.1"), "{err}");
+}
+
+/// Ctrl-C stops every run of an experiment that trains its runs side by side (`--parallel`),
+/// not only the first run to look, and says how to go on.
+#[test]
+fn ctrl_c_stops_every_run_of_a_parallel_experiment() {
+    let dir = scratch("experiment-ctrl-c");
+    let runs = dir.join("runs");
+    let (runs_arg, out_arg) = (
+        runs.display().to_string(),
+        dir.join("out").display().to_string(),
+    );
+    let mut experiment = Command::new(binary("shmrl"))
+        .args([
+            "experiment",
+            "intersection-best",
+            "--runs",
+            "2",
+            "--parallel",
+            "2",
+            "--test-episodes",
+            "2",
+            "--runs-dir",
+            &runs_arg,
+            "--out-dir",
+            &out_arg,
+            "--quiet",
+            // a budget neither run reaches in this test: only Ctrl-C ends them
+            "--set",
+            "run.env_steps=50000000",
+            "--set",
+            "learner.learning_starts=600",
+            "--set",
+            "actors.random_steps=0",
+        ])
+        .current_dir(root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start shmrl experiment");
+    let run_dirs = || -> Vec<std::path::PathBuf> {
+        let mut dirs: Vec<_> = std::fs::read_dir(&runs)
+            .map(|d| d.filter_map(|e| Some(e.ok()?.path())).collect())
+            .unwrap_or_default();
+        dirs.sort();
+        dirs
+    };
+    let updating = |dir: &std::path::Path| {
+        std::fs::read_to_string(dir.join("metrics.csv")).is_ok_and(|rows| rows.contains("losses/"))
+    };
+    let deadline = Instant::now() + Duration::from_secs(180);
+    while !(run_dirs().len() == 2 && run_dirs().iter().all(|d| updating(d))) {
+        assert!(
+            Instant::now() < deadline,
+            "both runs' learners never started updating: {:?}",
+            run_dirs()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    unsafe { libc::kill(experiment.id() as i32, libc::SIGINT) };
+    // A guard against a hang, not a timing: before the fix the second run trained on to its
+    // 50 M-step budget.
+    let guard = Instant::now() + Duration::from_secs(300);
+    let status = loop {
+        if let Some(status) = experiment.try_wait().unwrap() {
+            break status;
+        }
+        if Instant::now() > guard {
+            let _ = experiment.kill();
+            panic!(
+                "shmrl experiment still running 300 s after Ctrl-C: {:?}",
+                run_dirs()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut experiment.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(
+        !status.success(),
+        "an interrupted experiment fails: {stderr}"
+    );
+    assert!(
+        stderr.contains("no table written") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    for run in run_dirs() {
+        let summary = read_json(&run.join("summary.json"));
+        assert_eq!(
+            summary["stop_reason"],
+            "interrupted (Ctrl-C)",
+            "{}",
+            run.display()
+        );
+        assert!(u(&summary, "env_steps") < 50_000_000);
+    }
 }

@@ -319,6 +319,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                 verdict(r.figure >= 5e6),
                 fmt_num(r.figure)
             )),
+            s if s.starts_with("learner_") && s.ends_with("_bf16") => None,
             s if s.starts_with("learner_") => r.ratio.map(|x| {
                 format!(
                     "{}: ≥ 1.5× PyTorch — {} ({})",
@@ -327,7 +328,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                     fmt_ratio(x)
                 )
             }),
-            "e2e_half_cheetah_td3" => r.ratio.map(|x| {
+            "e2e_half_cheetah_td3" | "e2e_half_cheetah_td3_bf16" => r.ratio.map(|x| {
                 format!(
                     "{}: ≥ 2.0× the CleanRL-structured loop at PyTorch's default threads — {} ({})",
                     r.stage,
@@ -1468,6 +1469,9 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         let mut rust_runs = Vec::new();
         let mut torch_runs = Vec::new();
         let mut glibc_malloc_runs = Vec::new();
+        let mut bf16_runs = Vec::new();
+        // bf16 only where the CPU multiplies it; emulated it is many times slower than fp32
+        let bf16 = shmrl_proto::process::cpu_multiplies_bf16();
         let mut torch_error = None;
         for rep in 0..ctx.repeats {
             let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
@@ -1477,6 +1481,12 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             glibc_cmd.args(&args).args(["--malloc", "default"]);
             let name = format!("tch-glibc-malloc-{stage}-{rep}");
             glibc_malloc_runs.push(procs.run_json(&name, glibc_cmd, timeout)?);
+            if bf16 {
+                let mut bf16_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
+                bf16_cmd.args(&args).args(["--precision", "bf16"]);
+                let name = format!("tch-bf16-{stage}-{rep}");
+                bf16_runs.push(procs.run_json(&name, bf16_cmd, timeout)?);
+            }
             if torch_error.is_none() {
                 let mut torch_cmd = python_cmd(&ctx.torch_python, &script);
                 torch_cmd.args(&args);
@@ -1557,6 +1567,19 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             &baseline,
             baseline_figure,
         ));
+        if let Some(median) = median_run(&bf16_runs)? {
+            report.note(format!(
+                "{stage}_bf16: tch with bf16 products (`--precision bf16`) [{}]",
+                all(&bf16_runs)?
+            ));
+            report.push(Row::new(
+                &format!("{stage}_bf16"),
+                num(&median, "updates_per_s")?,
+                "updates/s",
+                "the same update in fp32 (this stage's tch median)",
+                Some(figure),
+            ));
+        }
     }
     Ok(())
 }

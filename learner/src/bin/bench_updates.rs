@@ -226,6 +226,7 @@ fn main() -> Result<()> {
         "denormal_moments_before": denormal_share.0,
         "denormal_moments_after": denormal_share.1,
         "precision": cli.precision,
+        "cpu_multiplies_bf16": shmrl_proto::process::cpu_multiplies_bf16(),
         "backward": cli.backward,
         "device": cli.device,
         "updates": updates,

@@ -168,18 +168,45 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         ctx,
         &mut procs,
         &dir,
-        "e2e",
-        Path::new(E2E_TOPOLOGY),
+        &ShmrlSide {
+            run_id: "e2e",
+            topology: Path::new(E2E_TOPOLOGY),
+            sets: &[],
+        },
         phases,
         report,
     )?;
+    // bf16 products only where the CPU multiplies bf16: elsewhere libtorch emulates them, many
+    // times slower than fp32, and the row would measure the emulation
+    let bf16 = if shmrl_proto::process::cpu_multiplies_bf16() {
+        Some(shmrl_learning_rate(
+            ctx,
+            &mut procs,
+            &dir,
+            &ShmrlSide {
+                run_id: "e2e-bf16",
+                topology: Path::new(E2E_TOPOLOGY),
+                sets: &["learner.precision=bf16"],
+            },
+            phases,
+            report,
+        )?)
+    } else {
+        report.note(
+            "e2e_half_cheetah_td3_bf16 left out: this CPU has no AVX512-BF16 or AMX-BF16".into(),
+        );
+        None
+    };
     let one_learner_thread = one_learner_thread_topology(&dir)?;
     let pinned = shmrl_learning_rate(
         ctx,
         &mut procs,
         &dir,
-        "e2e-one-learner-thread",
-        &one_learner_thread,
+        &ShmrlSide {
+            run_id: "e2e-one-learner-thread",
+            topology: &one_learner_thread,
+            sets: &[],
+        },
         phases,
         report,
     )?;
@@ -196,6 +223,16 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     ] {
         report.push(Row::new(stage, shmrl_rate, "env steps/s", label, *figure));
     }
+    if let Some(rate) = bf16 {
+        let (label, figure) = &default_threads;
+        report.push(Row::new(
+            "e2e_half_cheetah_td3_bf16",
+            rate,
+            "env steps/s",
+            label,
+            *figure,
+        ));
+    }
     Ok(())
 }
 
@@ -206,19 +243,30 @@ struct LearningPhases {
     learn_steps: u64,
 }
 
+/// What one shmrl row runs: `topology` with `sets` on top, as run `run_id`.
+struct ShmrlSide<'a> {
+    run_id: &'a str,
+    topology: &'a Path,
+    sets: &'a [&'a str],
+}
+
 /// One `shmrl run` of `topology` over `phases` (no periodic evaluation); its learning-phase
 /// env steps/s.
 fn shmrl_learning_rate(
     ctx: &Ctx,
     procs: &mut Procs,
     dir: &Path,
-    run_id: &str,
-    topology: &Path,
+    side: &ShmrlSide,
     phases: LearningPhases,
     report: &mut Report,
 ) -> Result<f64> {
+    let ShmrlSide {
+        run_id,
+        topology,
+        sets: extra_sets,
+    } = *side;
     let runs_dir = dir.join("runs");
-    let sets = [
+    let mut sets = vec![
         format!("learner.learning_starts={}", phases.learning_starts),
         format!("actors.random_steps={}", phases.learning_starts),
         format!(
@@ -229,6 +277,7 @@ fn shmrl_learning_rate(
         "learner.eval_episodes=1".into(),
         "run.final_eval_episodes=1".into(),
     ];
+    sets.extend(extra_sets.iter().map(|set| set.to_string()));
     let mut cmd = Command::new(&ctx.shmrl_exe);
     cmd.arg("run")
         .arg(topology)

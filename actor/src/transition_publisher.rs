@@ -13,6 +13,10 @@ use shmrl_proto::wire::{ReplayStats, RowLayout, TransitionHeader};
 use shmrl_proto::RunSpec;
 use std::time::{Duration, Instant};
 
+/// How long [`TransitionPublisher::await_acknowledgement`] waits for the count before it sends
+/// the chunk without rows: a live server counts a chunk within a few milliseconds.
+const MARKER_AFTER: Duration = Duration::from_millis(250);
+
 pub struct TransitionPublisher {
     service: SliceService<TransitionHeader>,
     publisher: Publisher<Ipc, [f32], TransitionHeader>,
@@ -112,6 +116,11 @@ impl TransitionPublisher {
         if rows.is_empty() {
             return Ok(());
         }
+        self.publish(rows)
+    }
+
+    /// `rows` as the next chunk, also when there are none (see [`Self::await_acknowledgement`]).
+    fn publish(&mut self, rows: &[f32]) -> Result<()> {
         debug_assert_eq!(rows.len() % self.row_len, 0);
         let count = rows.len() / self.row_len;
         let header = TransitionHeader {
@@ -156,12 +165,20 @@ impl TransitionPublisher {
     /// A publisher that goes away discards what its subscriber has not taken yet: waits until
     /// the replay server has counted every chunk sent (received, refused, or known lost in a
     /// sequence gap), up to `patience`.
+    ///
+    /// A replay server restarted after its predecessor was killed learns of lost chunks from
+    /// the sequence gap before the next chunk it receives; chunks sent while no server
+    /// listened, the last ones included, leave it no next chunk. So when the count lags for
+    /// [`MARKER_AFTER`] while a server listens, one chunk without rows follows: it carries the
+    /// next sequence number and the rows sent before it, which is all the gap count needs.
     pub fn await_acknowledgement(
-        &self,
+        &mut self,
         replay_stats: &Subscriber<Ipc, ReplayStats, ()>,
         patience: Duration,
     ) -> bool {
-        let deadline = Instant::now() + patience;
+        let started = Instant::now();
+        let deadline = started + patience;
+        let mut marker_sent = false;
         while Instant::now() < deadline {
             if let Some(s) = latest(replay_stats) {
                 let c = &s.actors[self.actor];
@@ -169,6 +186,13 @@ impl TransitionPublisher {
                     && c.chunks + c.refused_chunks + c.gap_chunks >= self.published_chunks
                 {
                     return true;
+                }
+            }
+            let listened = self.service.dynamic_config().number_of_subscribers() > 0;
+            if !marker_sent && listened && started.elapsed() >= MARKER_AFTER {
+                marker_sent = true;
+                if let Err(e) = self.publish(&[]) {
+                    tracing::warn!("actor {}: the chunk without rows: {e:#}", self.actor);
                 }
             }
             std::thread::sleep(Duration::from_millis(2));

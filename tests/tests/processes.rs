@@ -714,10 +714,17 @@ fn a_killed_launcher_takes_its_processes_down_cleanly() {
     assert_eq!(actors.len(), 2, "{status}");
     let received: u64 = actors.iter().map(|a| u(a, "received")).sum();
     assert!(received <= u(&status, "total_inserted"), "{status}");
+    // An actor acts on weights the learner broadcast, so its version is at most the learner's
+    // — the learner's as published later: within one sample the actors' episodes can be newer
+    // than the learner's last status.
+    let later = shmrl(&["status", "kill-launcher", "--json", "--every", "0.5"]);
+    assert!(later.status.success());
+    let later: serde_json::Value = serde_json::from_slice(&later.stdout).unwrap();
     for a in actors {
         assert!(
-            u(a, "weight_version") <= u(&status, "weight_version"),
-            "{a}"
+            u(a, "weight_version") <= u(&later, "weight_version"),
+            "{a} against the learner's {}",
+            later["weight_version"]
         );
     }
     launcher.kill().unwrap();

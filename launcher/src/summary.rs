@@ -139,6 +139,7 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         "replay_lives_ended": input.replay_lives_ended,
         "learner_resumed_from_updates": learner.as_ref().and_then(|l| l.resumed_from_updates),
         "learner_updates_per_second": learner.as_ref().map(|l| l.updates_per_second),
+        "learner_precision": learner.as_ref().map(|l| l.precision),
         // Where the learner's loop spent its time, and the share outside the update's math.
         "learner_loop_seconds": learner.as_ref().map(|l| l.loop_seconds),
         "learner_outside_update_share": learner

@@ -18,8 +18,9 @@ thread_local! {
 }
 
 /// The precision of every Linear forward (and so its backward) on this thread from now on.
+/// `Auto` is resolved here, so a thread's precision is always `Fp32` or `Bf16`.
 pub fn set_precision(precision: Precision) {
-    LINEAR_PRECISION.with(|p| p.set(precision));
+    LINEAR_PRECISION.with(|p| p.set(precision.resolve()));
 }
 
 pub fn precision() -> Precision {
@@ -32,7 +33,8 @@ pub fn precision() -> Precision {
 /// product's, cast up (autograd passes it through both casts).
 pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
     match precision() {
-        Precision::Fp32 => layer.forward(x),
+        // never Auto: set_precision resolves it
+        Precision::Fp32 | Precision::Auto => layer.forward(x),
         Precision::Bf16 => {
             let bias = layer.bs.as_ref().map(|b| b.to_kind(Kind::BFloat16));
             x.to_kind(Kind::BFloat16)

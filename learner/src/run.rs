@@ -127,9 +127,12 @@ impl Learner {
         crate::nets::set_precision(cfg.precision);
         crate::backprop::set_backward(cfg.backward);
         let device = crate::device::resolve(&cfg.device)?;
-        if cfg.precision == Precision::Bf16 && device == tch::Device::Cpu {
+        if crate::nets::precision() == Precision::Bf16 && device == tch::Device::Cpu {
             if shmrl_proto::process::cpu_multiplies_bf16() {
-                tracing::info!("learner.precision bf16: this CPU multiplies bf16 in hardware");
+                tracing::info!(
+                    "learner.precision {:?}: bf16 products, which this CPU multiplies in hardware",
+                    cfg.precision
+                );
             } else {
                 tracing::warn!(
                     "learner.precision bf16 on a CPU without AVX512-BF16 or AMX-BF16: libtorch \
@@ -645,6 +648,7 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
         .as_ref()
         .map_or((0, 0), |p| (p.updates_sent, p.messages_sent));
     let report = LearnerReport {
+        precision: crate::nets::precision(),
         updates,
         env_steps: learner.total_inserted,
         train_seconds,

@@ -612,10 +612,12 @@ section! {
         /// (`run.learner_updates`, or the updates `run.env_steps` earn), so the last policy is the
         /// settled end of training rather than a snapshot of a still-moving one.
         pub lr_schedule: LrSchedule = LrSchedule::default(),
-        /// The arithmetic of every Linear layer's forward and backward: `fp32` (default) or
+        /// The arithmetic of every Linear layer's forward and backward: `fp32` (default),
         /// `bf16` (inputs, weights and biases cast to bfloat16 for the product, the result cast
         /// back; the weights, their gradients and Adam's moments stay fp32, as under torch's
-        /// CPU autocast). Convolutions, attention products and losses stay fp32.
+        /// CPU autocast; convolutions, attention products and losses stay fp32), or `auto`:
+        /// bf16 where the learner's CPU multiplies bf16 in hardware, fp32 elsewhere (where
+        /// bf16 would be emulated, many times slower). The learner's report names the one used.
         pub precision: Precision = Precision::default(),
         /// How the actor–critics' steps get their gradients: `hand` (default: the MLPs'
         /// backward written out, where it applies — fp32, MLPs without LayerNorm, the
@@ -642,6 +644,19 @@ pub enum Precision {
     #[default]
     Fp32,
     Bf16,
+    /// `Bf16` where [`crate::process::cpu_multiplies_bf16`], else `Fp32` ([`Precision::resolve`]).
+    Auto,
+}
+
+impl Precision {
+    /// The arithmetic this choice means on this machine: `Auto` becomes `Bf16` or `Fp32`.
+    pub fn resolve(self) -> Precision {
+        match self {
+            Precision::Auto if crate::process::cpu_multiplies_bf16() => Precision::Bf16,
+            Precision::Auto => Precision::Fp32,
+            chosen => chosen,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -1284,12 +1299,23 @@ mod tests {
     }
 
     #[test]
-    fn precision_is_fp32_unless_bf16_is_asked_for() {
+    fn precision_is_fp32_unless_bf16_or_auto_is_asked_for() {
         let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
         assert_eq!(topology.learner.precision, Precision::Fp32);
         let text = with_learner_line("precision = \"bf16\"");
         let topology = Topology::parse(&text, "test", &[]).unwrap();
         assert_eq!(topology.learner.precision, Precision::Bf16);
+        let text = with_learner_line("precision = \"auto\"");
+        let topology = Topology::parse(&text, "test", &[]).unwrap();
+        assert_eq!(topology.learner.precision, Precision::Auto);
+        let on_this_cpu = if crate::process::cpu_multiplies_bf16() {
+            Precision::Bf16
+        } else {
+            Precision::Fp32
+        };
+        assert_eq!(Precision::Auto.resolve(), on_this_cpu);
+        assert_eq!(Precision::Bf16.resolve(), Precision::Bf16);
+        assert_eq!(Precision::Fp32.resolve(), Precision::Fp32);
         let text = with_learner_line("precision = \"fp16\"");
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(

@@ -185,6 +185,10 @@ pub struct LearnerReport {
     pub life: u32,
     #[serde(default)]
     pub resumed_from_updates: Option<u64>,
+    /// The Linear arithmetic the updates used (`learner.precision`, `auto` resolved); reports
+    /// written before it existed were fp32.
+    #[serde(default)]
+    pub precision: crate::config::Precision,
 }
 
 /// The learner loop's wall time by part, in seconds; the parts add up to the loop's time.

@@ -86,6 +86,14 @@ fn every_experiment_runs_the_protocol_at_a_tiny_budget() {
         assert_eq!(published, received, "{name}: {summary}");
         assert!(actors.iter().all(|a| a["lost"] == 0), "{name}: {summary}");
         assert_eq!(u(&summary, "env_steps"), published, "{name}");
+        // Only the TD3 file asks for `auto` (bf16 where this CPU multiplies it; parity measured)
+        let bf16_here = shmrl_proto::process::cpu_multiplies_bf16();
+        let expected = if name == "halfcheetah-td3-cleanrl" && bf16_here {
+            "bf16"
+        } else {
+            "fp32"
+        };
+        assert_eq!(summary["learner_precision"], expected, "{name}");
         let curves = std::fs::read_to_string(folder.join("curves.csv")).unwrap();
         let episodes = curves.lines().count() - 1;
         if half_cheetah {

@@ -328,7 +328,7 @@ fn goal_lines(rows: &[Row]) -> Vec<String> {
                     fmt_ratio(x)
                 )
             }),
-            "e2e_half_cheetah_td3" | "e2e_half_cheetah_td3_bf16" => r.ratio.map(|x| {
+            "e2e_half_cheetah_td3" => r.ratio.map(|x| {
                 format!(
                     "{}: ≥ 2.0× the CleanRL-structured loop at PyTorch's default threads — {} ({})",
                     r.stage,

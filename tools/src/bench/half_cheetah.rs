@@ -176,24 +176,25 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         phases,
         report,
     )?;
-    // bf16 products only where the CPU multiplies bf16: elsewhere libtorch emulates them, many
-    // times slower than fp32, and the row would measure the emulation
-    let bf16 = if shmrl_proto::process::cpu_multiplies_bf16() {
+    // The shipped file asks for `auto` precision: bf16 products where the CPU multiplies bf16,
+    // so there the fp32 learner is measured beside it (elsewhere the shipped row is fp32, and
+    // bf16 would measure libtorch's emulation).
+    let fp32 = if shmrl_proto::process::cpu_multiplies_bf16() {
         Some(shmrl_learning_rate(
             ctx,
             &mut procs,
             &dir,
             &ShmrlSide {
-                run_id: "e2e-bf16",
+                run_id: "e2e-fp32",
                 topology: Path::new(E2E_TOPOLOGY),
-                sets: &["learner.precision=bf16"],
+                sets: &["learner.precision=fp32"],
             },
             phases,
             report,
         )?)
     } else {
         report.note(
-            "e2e_half_cheetah_td3_bf16 left out: this CPU has no AVX512-BF16 or AMX-BF16".into(),
+            "e2e_half_cheetah_td3 is fp32 here: this CPU has no AVX512-BF16 or AMX-BF16".into(),
         );
         None
     };
@@ -223,10 +224,10 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
     ] {
         report.push(Row::new(stage, shmrl_rate, "env steps/s", label, *figure));
     }
-    if let Some(rate) = bf16 {
+    if let Some(rate) = fp32 {
         let (label, figure) = &default_threads;
         report.push(Row::new(
-            "e2e_half_cheetah_td3_bf16",
+            "e2e_half_cheetah_td3_fp32",
             rate,
             "env steps/s",
             label,
@@ -308,8 +309,8 @@ fn shmrl_learning_rate(
 }
 
 /// The shipped TD3 topology as it shipped until 2026-12-22: one learner thread pinned to core 1
-/// (no critics side by side), the actor and the replay server on core 0 at the default nice
-/// level. Written into `dir`.
+/// (no critics side by side), fp32, the actor and the replay server on core 0 at the default
+/// nice level. Written into `dir`.
 fn one_learner_thread_topology(dir: &Path) -> Result<std::path::PathBuf> {
     let text = std::fs::read_to_string(E2E_TOPOLOGY)?;
     let mut table: toml::Table = toml::from_str(&text)?;
@@ -323,6 +324,7 @@ fn one_learner_thread_topology(dir: &Path) -> Result<std::path::PathBuf> {
     learner.insert("cpu".into(), toml::Value::Integer(1));
     learner.insert("threads".into(), toml::Value::Integer(1));
     learner.insert("parallel_critics".into(), toml::Value::Boolean(false));
+    learner.insert("precision".into(), toml::Value::String("fp32".into()));
     section(&mut table, "actors")?.remove("nice");
     section(&mut table, "replay")?.remove("nice");
     let path = dir.join("halfcheetah-td3-cleanrl-one-learner-thread.toml");

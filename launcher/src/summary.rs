@@ -2,7 +2,7 @@
 //! or refused, evaluate the best checkpoint on seeds never used in training, write
 //! `summary.json` and `trajectories.json`, and draw the plots.
 
-use crate::reconcile::reconcile_actor;
+use crate::reconcile::{reconcile_actor, ActorLine};
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use shmrl_policy::eval::{eval_seeds, evaluate};
@@ -47,70 +47,11 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
     let topo = input.topology;
     let learner: Option<LearnerReport> = reports::read(&dir.join("learner.json"))?;
     let replay: Option<ServerReport> = reports::read(&dir.join("replay.json"))?;
-    let mut actors = Vec::new();
-    let mut env_steps = 0u64;
-    let hosts = crate::hosts::host_names(topo);
-    for (i, host) in hosts.into_iter().enumerate() {
-        let ingest = replay
-            .as_ref()
-            .and_then(|r| r.actors.iter().find(|a| a.id == i));
-        // A remote actor's own counts come from its host's report, carried over the link.
-        let (report, ledgers, ended) = if crate::hosts::is_remote(topo, i) {
-            match crate::hosts::remote_actor(dir, topo, i)? {
-                Some(remote) => (remote.report, remote.ledgers, remote.ended),
-                None => (None, Vec::new(), Vec::new()),
-            }
-        } else {
-            let report: Option<ActorReport> = reports::read(&dir.join(format!("actor-{i}.json")))?;
-            let ended = input.lives_ended.get(i).cloned().unwrap_or_default();
-            (report, read_lives(dir, i)?, ended)
-        };
-        let mut line = reconcile_actor(i, &ledgers, &ended, report.as_ref(), ingest);
-        line.host = host;
-        // The ledgers cover every life; a run without them has only the last life's report.
-        env_steps += if ledgers.is_empty() {
-            report.as_ref().map_or(0, |r| r.env_steps)
-        } else {
-            line.env_steps
-        };
-        actors.push(line);
-    }
+    let (actors, env_steps) = reconcile_actors(input, replay.as_ref())?;
     let reconciled = actors.iter().all(|a| a.reconciled);
     let lost: i64 = actors.iter().filter_map(|a| a.lost).sum();
 
-    let best = dir.join("checkpoints").join("best");
-    let eval = match final_eval(topo, &best, 5)? {
-        Some((mut json, stats)) => {
-            let seeds = eval_seeds(
-                topo.run.seed,
-                SeedUse::FinalEval,
-                topo.run.final_eval_episodes as usize,
-            );
-            let trajectories = json!({
-                "env": topo.env.id,
-                "checkpoint": best.display().to_string(),
-                "seeds": &seeds[..seeds.len().min(5)],
-                "episodes": stats.trajectories,
-            });
-            std::fs::write(
-                dir.join("trajectories.json"),
-                serde_json::to_string(&trajectories)?,
-            )?;
-            json["checkpoint"] = json!("checkpoints/best");
-            json
-        }
-        None => Value::Null,
-    };
-    // The last policy on the same seeds: a run is only as good as what it ends with, not as
-    // the luckiest of its evaluations.
-    let last = dir.join("checkpoints").join("last");
-    let eval_last = match final_eval(topo, &last, 0)? {
-        Some((mut json, _)) => {
-            json["checkpoint"] = json!("checkpoints/last");
-            json
-        }
-        None => Value::Null,
-    };
+    let (eval, eval_last) = final_evaluations(topo, dir)?;
 
     let learner_stop = learner.as_ref().map(|l| l.stop_reason.as_str());
     // Only a budget in env steps or updates is a finished run; the wall-clock cap is a safety
@@ -192,6 +133,81 @@ pub fn write(input: &SummaryInput) -> Result<Value> {
         plot(dir);
     }
     Ok(summary)
+}
+
+/// Every actor's line — its lives reconciled between its own counts and the replay server's —
+/// and the env steps all of them took.
+fn reconcile_actors(
+    input: &SummaryInput,
+    replay: Option<&ServerReport>,
+) -> Result<(Vec<ActorLine>, u64)> {
+    let (dir, topo) = (input.run_dir, input.topology);
+    let mut actors = Vec::new();
+    let mut env_steps = 0u64;
+    let hosts = crate::hosts::host_names(topo);
+    for (i, host) in hosts.into_iter().enumerate() {
+        let ingest = replay.and_then(|r| r.actors.iter().find(|a| a.id == i));
+        // A remote actor's own counts come from its host's report, carried over the link.
+        let (report, ledgers, ended) = if crate::hosts::is_remote(topo, i) {
+            match crate::hosts::remote_actor(dir, topo, i)? {
+                Some(remote) => (remote.report, remote.ledgers, remote.ended),
+                None => (None, Vec::new(), Vec::new()),
+            }
+        } else {
+            let report: Option<ActorReport> = reports::read(&dir.join(format!("actor-{i}.json")))?;
+            let ended = input.lives_ended.get(i).cloned().unwrap_or_default();
+            (report, read_lives(dir, i)?, ended)
+        };
+        let mut line = reconcile_actor(i, &ledgers, &ended, report.as_ref(), ingest);
+        line.host = host;
+        // The ledgers cover every life; a run without them has only the last life's report.
+        env_steps += if ledgers.is_empty() {
+            report.as_ref().map_or(0, |r| r.env_steps)
+        } else {
+            line.env_steps
+        };
+        actors.push(line);
+    }
+    Ok((actors, env_steps))
+}
+
+/// The best checkpoint's and the last policy's final evaluations (JSON, `null` where none was
+/// saved); the best one's first episodes go to `trajectories.json`.
+fn final_evaluations(topo: &Topology, dir: &Path) -> Result<(Value, Value)> {
+    let best = dir.join("checkpoints").join("best");
+    let eval = match final_eval(topo, &best, 5)? {
+        Some((mut json, stats)) => {
+            let seeds = eval_seeds(
+                topo.run.seed,
+                SeedUse::FinalEval,
+                topo.run.final_eval_episodes as usize,
+            );
+            let trajectories = json!({
+                "env": topo.env.id,
+                "checkpoint": best.display().to_string(),
+                "seeds": &seeds[..seeds.len().min(5)],
+                "episodes": stats.trajectories,
+            });
+            std::fs::write(
+                dir.join("trajectories.json"),
+                serde_json::to_string(&trajectories)?,
+            )?;
+            json["checkpoint"] = json!("checkpoints/best");
+            json
+        }
+        None => Value::Null,
+    };
+    // The last policy on the same seeds: a run is only as good as what it ends with, not as
+    // the luckiest of its evaluations.
+    let last = dir.join("checkpoints").join("last");
+    let eval_last = match final_eval(topo, &last, 0)? {
+        Some((mut json, _)) => {
+            json["checkpoint"] = json!("checkpoints/last");
+            json
+        }
+        None => Value::Null,
+    };
+    Ok((eval, eval_last))
 }
 
 /// The checkpoint `stem` (if saved) on the run's final-evaluation seeds, which neither training

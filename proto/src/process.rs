@@ -52,13 +52,17 @@ pub fn init_logging() {
 /// Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX-BF16, as Linux names them
 /// in /proc/cpuinfo). Without either, oneDNN emulates the bf16 products: 11–20× slower than
 /// fp32 on an AVX2 EPYC (docs/benchmarks.md), so a bf16 learner there is a mistake to point out.
+/// Read once per process: every thread that sets a precision asks.
 pub fn cpu_multiplies_bf16() -> bool {
-    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-        info.lines()
-            .filter(|line| line.starts_with("flags"))
-            .any(|line| {
-                line.split_whitespace()
-                    .any(|flag| flag == "avx512_bf16" || flag == "amx_bf16")
-            })
+    static ANSWER: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ANSWER.get_or_init(|| {
+        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+            info.lines()
+                .filter(|line| line.starts_with("flags"))
+                .any(|line| {
+                    line.split_whitespace()
+                        .any(|flag| flag == "avx512_bf16" || flag == "amx_bf16")
+                })
+        })
     })
 }

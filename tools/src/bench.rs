@@ -1502,12 +1502,6 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             (None, Some(e)) => Err(e),
             (None, None) => Err(anyhow!("no PyTorch run")),
         };
-        let all = |runs: &[serde_json::Value]| {
-            runs.iter()
-                .map(|v| num(v, "updates_per_s").map(|x| format!("{x:.1}")))
-                .collect::<Result<Vec<_>>>()
-                .map(|v| v.join(", "))
-        };
         let mut ratios = rust_runs
             .iter()
             .zip(&torch_runs)
@@ -1520,15 +1514,15 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         };
         report.note(format!(
             "{stage}: updates/s of each run in order — tch [{}], PyTorch [{}]; the median of each is tabled{spread}",
-            all(&rust_runs)?,
-            all(&torch_runs)?
+            run_figures(&rust_runs)?,
+            run_figures(&torch_runs)?
         ));
         let figure = num(&rust, "updates_per_s")?;
         if let Some(glibc) = median_run(&glibc_malloc_runs)? {
             let glibc = num(&glibc, "updates_per_s")?;
             report.note(format!(
                 "{stage}: tch with glibc's malloc defaults (`bench_updates --malloc default`) [{}], median {glibc:.1} updates/s: the learner's `keep` setting buys {}",
-                all(&glibc_malloc_runs)?,
+                run_figures(&glibc_malloc_runs)?,
                 fmt_ratio(figure / glibc)
             ));
         }
@@ -1567,20 +1561,41 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             &baseline,
             baseline_figure,
         ));
-        if let Some(median) = median_run(&bf16_runs)? {
-            report.note(format!(
-                "{stage}_bf16: tch with bf16 products (`--precision bf16`) [{}]",
-                all(&bf16_runs)?
-            ));
-            report.push(Row::new(
-                &format!("{stage}_bf16"),
-                num(&median, "updates_per_s")?,
-                "updates/s",
-                "the same update in fp32 (this stage's tch median)",
-                Some(figure),
-            ));
-        }
+        push_bf16_row(report, &stage, &bf16_runs, figure)?;
     }
+    Ok(())
+}
+
+/// Each run's updates/s, in order, for a note.
+fn run_figures(runs: &[serde_json::Value]) -> Result<String> {
+    runs.iter()
+        .map(|v| num(v, "updates_per_s").map(|x| format!("{x:.1}")))
+        .collect::<Result<Vec<_>>>()
+        .map(|v| v.join(", "))
+}
+
+/// `{stage}_bf16`: the median bf16 run against the stage's fp32 tch median (nothing when the
+/// CPU has no bf16 instructions, so no bf16 runs were made).
+fn push_bf16_row(
+    report: &mut Report,
+    stage: &str,
+    bf16_runs: &[serde_json::Value],
+    fp32_figure: f64,
+) -> Result<()> {
+    let Some(median) = median_run(bf16_runs)? else {
+        return Ok(());
+    };
+    report.note(format!(
+        "{stage}_bf16: tch with bf16 products (`--precision bf16`) [{}]",
+        run_figures(bf16_runs)?
+    ));
+    report.push(Row::new(
+        &format!("{stage}_bf16"),
+        num(&median, "updates_per_s")?,
+        "updates/s",
+        "the same update in fp32 (this stage's tch median)",
+        Some(fp32_figure),
+    ));
     Ok(())
 }
 

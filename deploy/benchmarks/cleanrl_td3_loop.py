@@ -6,10 +6,14 @@ CleanRL runs): act (actor forward + N(0, 0.1) noise), env.step, store, then one 
 update per env step once learning has started (batch 256, lr 3e-4, gamma 0.99, tau 0.005, policy
 delay 2, target smoothing 0.2 clipped at 0.5, [256, 256] networks). Random actions fill the
 buffer for --learning-starts steps; env steps per second are timed over the --learn-steps steps
-after that. The replay buffer is a preallocated NumPy ring. One JSON object goes to stdout.
+after that. The replay buffer is a preallocated NumPy ring. With --autocast bf16 the updates'
+forwards run under PyTorch's CPU autocast to bfloat16 (backward and Adam outside it, fp32
+weights), as a PyTorch user would make the loop use a CPU's bf16 products. One JSON object goes
+to stdout.
 """
 
 import argparse
+import contextlib
 import json
 import time
 
@@ -37,7 +41,14 @@ def main():
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=1,
                    help="PyTorch intra-op threads; 0 leaves PyTorch's default")
+    p.add_argument("--autocast", choices=["off", "bf16"], default="off",
+                   help="bf16: the updates' forwards under torch.autocast('cpu', bfloat16)")
     args = p.parse_args()
+
+    def products():
+        if args.autocast == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -88,19 +99,22 @@ def main():
             o, a = torch.from_numpy(b_obs[idx]), torch.from_numpy(b_act[idx])
             r, o2 = torch.from_numpy(b_rew[idx]), torch.from_numpy(b_next[idx])
             d = torch.from_numpy(b_term[idx])
-            with torch.no_grad():
+            with torch.no_grad(), products():
                 noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
                 a2 = (actor_t(o2) + noise).clamp(-1.0, 1.0)
                 x2 = torch.cat([o2, a2], 1)
                 q_next = torch.minimum(qf1_t(x2), qf2_t(x2)).view(-1)
                 y = r + 0.99 * (1.0 - d) * q_next
             x = torch.cat([o, a], 1)
-            q_loss = ((qf1(x).view(-1) - y) ** 2).mean() + ((qf2(x).view(-1) - y) ** 2).mean()
+            with products():
+                q_loss = (((qf1(x).view(-1) - y) ** 2).mean()
+                          + ((qf2(x).view(-1) - y) ** 2).mean())
             q_opt.zero_grad()
             q_loss.backward()
             q_opt.step()
             if step % 2 == 0:
-                actor_loss = -qf1(torch.cat([o, actor(o)], 1)).mean()
+                with products():
+                    actor_loss = -qf1(torch.cat([o, actor(o)], 1)).mean()
                 actor_opt.zero_grad()
                 actor_loss.backward()
                 actor_opt.step()
@@ -114,6 +128,7 @@ def main():
         "learning_starts": args.learning_starts,
         "learn_steps": args.learn_steps,
         "threads": torch.get_num_threads(),
+        "autocast": args.autocast,
         "seconds": wall,
         "cpu_seconds": cpu,
         "steps_per_s": args.learn_steps / wall,

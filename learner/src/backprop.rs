@@ -14,17 +14,23 @@
 //! made `x`, `∂L/∂(pre-ReLU) = ∂L/∂x ⊙ [x > 0]` (ReLU's output is positive exactly where its
 //! input was).
 //!
-//! It covers what the shipped actor–critics use: fp32 products and MLPs without LayerNorm.
-//! Anything else (bf16 products, a LayerNorm critic, the two-tower critic) goes through autograd
-//! as before, and so does every step on a thread that asks for it ([`set_backward`]) — the
-//! reference the tests hold this against.
+//! Under bf16 products ([`crate::nets::set_precision`]) the same three products run on bf16
+//! copies of the weights and the taped inputs, as autograd's bf16 path runs them: the forward
+//! gives the same values bit for bit, the gradients flow in bf16 between layers, and only the
+//! weight and bias gradients are widened to fp32 for the optimiser. There it also saves the
+//! cast nodes autograd records around every product (six elementwise passes per layer).
+//!
+//! It covers what the shipped actor–critics use: MLPs without LayerNorm. Anything else (a
+//! LayerNorm critic, the two-tower critic) goes through autograd as before, and so does every
+//! step on a thread that asks for it ([`set_backward`]) — the reference the tests hold this
+//! against.
 
 use crate::nets::{precision, Adam, Critic, Mlp};
 pub use shmrl_proto::config::Backward;
 use shmrl_proto::config::Precision;
 use std::cell::Cell;
 use std::ops::Range;
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 thread_local! {
     // per thread, like the Linear precision: a test that asks for autograd changes no other
@@ -42,10 +48,19 @@ pub fn backward_in_use() -> Backward {
 }
 
 /// `mlp` when this thread's steps may differentiate it by hand: the hand-written backward is
-/// on, products are fp32 and the MLP has no LayerNorm.
+/// on and the MLP has no LayerNorm.
 pub fn hand_differentiable(mlp: &Mlp) -> Option<&Mlp> {
-    let on = backward_in_use() == Backward::HandWritten && precision() == Precision::Fp32;
+    let on = backward_in_use() == Backward::HandWritten;
     (on && !mlp.has_layer_norm()).then_some(mlp)
+}
+
+/// The dtype this thread's products run in.
+fn product_kind() -> Kind {
+    match precision() {
+        Precision::Bf16 => Kind::BFloat16,
+        // never Auto: set_precision resolves it
+        Precision::Fp32 | Precision::Auto => Kind::Float,
+    }
 }
 
 /// The concatenating critic's MLP when it may be differentiated by hand.
@@ -56,31 +71,45 @@ pub fn hand_differentiable_critic(critic: &Critic) -> Option<&Mlp> {
     }
 }
 
-/// One forward of an MLP with what its backward needs: every layer's input.
+/// One forward of an MLP with what its backward needs: every layer's input and the weights
+/// its product used, both in the product's dtype.
 pub struct Taped {
-    /// The last layer's output before any output activation, `[B, out]`.
+    /// The last layer's output before any output activation, `[B, out]`, fp32.
     pub output: Tensor,
     /// `inputs[i]` is layer `i`'s input: the MLP's input, then each hidden layer's ReLU output.
     inputs: Vec<Tensor>,
+    /// `weights[i]` is layer `i`'s weight as its product saw it: the variable itself under
+    /// fp32, its bf16 copy under bf16 (cast once, read by the forward and the backward).
+    weights: Vec<Tensor>,
 }
 
 /// `mlp`'s forward up to its pre-activation output (no tanh), keeping the layers' inputs. The
-/// same operators as [`Mlp::forward_pre_activation`], so the same values bit for bit; no
-/// autograd graph is recorded.
+/// same operators as [`Mlp::forward_pre_activation`] in this thread's precision, so the same
+/// values bit for bit (ReLU commutes with rounding to bf16, so applying it before or after the
+/// cast back to fp32 gives the same numbers); no autograd graph is recorded.
 pub fn forward(mlp: &Mlp, x: &Tensor) -> Taped {
+    let kind = product_kind();
     tch::no_grad(|| {
         let layers = mlp.layers();
         let mut inputs = Vec::with_capacity(layers.len());
-        let mut h = x.shallow_clone();
+        let mut weights = Vec::with_capacity(layers.len());
+        let mut h = x.to_kind(kind);
         for (i, layer) in layers.iter().enumerate() {
-            let mut out = h.linear(&layer.ws, layer.bs.as_ref());
+            let weight = layer.ws.to_kind(kind);
+            let bias = layer.bs.as_ref().map(|b| b.to_kind(kind));
+            let mut out = h.linear(&weight, bias.as_ref());
             inputs.push(h);
+            weights.push(weight);
             if i + 1 < layers.len() {
                 let _ = out.relu_();
             }
             h = out;
         }
-        Taped { output: h, inputs }
+        Taped {
+            output: h.to_kind(Kind::Float),
+            inputs,
+            weights,
+        }
     })
 }
 
@@ -95,25 +124,40 @@ pub fn backward(
     mut optimizer: Option<&mut Adam>,
     input_columns: Option<Range<usize>>,
 ) -> Option<Tensor> {
+    let kind = taped.inputs[0].kind();
     tch::no_grad(|| {
-        let mut g = d_output;
+        let mut g = d_output.to_kind(kind);
         for (i, layer) in mlp.layers().iter().enumerate().rev() {
-            let input = &taped.inputs[i];
+            let (input, weight) = (&taped.inputs[i], &taped.weights[i]);
             if let Some(optimizer) = optimizer.as_deref_mut() {
                 let (weight_grad, bias_grad) = optimizer.layer_grad_buffers(layer);
-                let _ = g.tr().mm_out(&weight_grad, input);
-                let _ = g.sum_intlist_out(&bias_grad, [0i64].as_slice(), false, None);
+                write_layer_gradients(&g, input, &weight_grad, &bias_grad);
             }
             if i > 0 {
-                g = input.threshold_backward(&g.mm(&layer.ws), 0.0);
+                g = input.threshold_backward(&g.mm(weight), 0.0);
             } else if let Some(columns) = &input_columns {
                 let width = (columns.end - columns.start) as i64;
-                let weights = layer.ws.narrow(1, columns.start as i64, width);
-                return Some(g.mm(&weights));
+                let weights = weight.narrow(1, columns.start as i64, width);
+                return Some(g.mm(&weights).to_kind(Kind::Float));
             }
         }
         None
     })
+}
+
+/// `∂L/∂W = gᵀ·x` and `∂L/∂b = Σ_rows g` into the optimiser's fp32 buffers. fp32 products write
+/// straight into them; bf16 products make the weight gradient in bf16 (as autograd's bf16 path
+/// does) and widen it, and sum the bias gradient in fp32.
+fn write_layer_gradients(g: &Tensor, input: &Tensor, weight_grad: &Tensor, bias_grad: &Tensor) {
+    let rows = [0i64];
+    if g.kind() == Kind::Float {
+        let _ = g.tr().mm_out(weight_grad, input);
+        let _ = g.sum_intlist_out(bias_grad, rows.as_slice(), false, None);
+    } else {
+        let mut weight_grad = weight_grad.shallow_clone();
+        weight_grad.copy_(&g.tr().mm(input));
+        let _ = g.sum_intlist_out(bias_grad, rows.as_slice(), false, Kind::Float);
+    }
 }
 
 #[cfg(test)]
@@ -157,6 +201,41 @@ mod tests {
             close(&b, &layer.bs.as_ref().unwrap().grad(), 1e-5);
         }
         close(&d_x, &x.grad().narrow(1, 2, 5), 1e-5);
+    }
+
+    /// Under bf16 products the taped forward is autograd's bf16 forward bit for bit, and the
+    /// written-out gradients are autograd's bf16 gradients: the weights' and the input's the
+    /// same products on the same bf16 operands, the biases' summed in fp32 instead of rounded
+    /// to bf16 (within one bf16 step, 2⁻⁸). Both differ from fp32's, so bf16 did run.
+    #[test]
+    fn bf16_hand_written_gradients_equal_autograds_bf16() {
+        use crate::nets::set_precision;
+        tch::manual_seed(13);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[23, 256, 256, 1], false, None);
+        let x = Tensor::randn([64, 23], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let fp32_out = tch::no_grad(|| mlp.forward_pre_activation(&x));
+
+        set_precision(Precision::Bf16);
+        let out = mlp.forward_pre_activation(&x);
+        out.tanh().square().sum(Kind::Float).backward();
+        let mut adam = Adam::new(&vs, 1e-3, "test");
+        let taped = forward(&mlp, &x.detach());
+        let a = taped.output.tanh();
+        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
+        let d_x = backward(&mlp, &taped, d_out, Some(&mut adam), Some(20..23)).unwrap();
+        set_precision(Precision::Fp32);
+
+        close(&taped.output, &out.detach(), 0.0);
+        let moved = (&taped.output - &fp32_out).abs().max().double_value(&[]);
+        assert!(moved > 0.0, "the taped forward did not compute in bf16");
+        assert_eq!(d_x.kind(), Kind::Float);
+        close(&d_x, &x.grad().narrow(1, 20, 3), 1e-6);
+        for layer in mlp.layers() {
+            let (w, b) = adam.layer_grad_buffers(layer);
+            close(&w, &layer.ws.grad(), 1e-6);
+            close(&b, &layer.bs.as_ref().unwrap().grad(), 2f64.powi(-8));
+        }
     }
 
     /// A frozen net gets no gradient written; only the input's is returned.

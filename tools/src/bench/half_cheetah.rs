@@ -211,8 +211,19 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         phases,
         report,
     )?;
-    let default_threads = cleanrl_loop_rate(ctx, &mut procs, &dir, None, phases, report);
-    let one_thread = cleanrl_loop_rate(ctx, &mut procs, &dir, Some(1), phases, report);
+    let loop_rate = |threads, autocast_bf16, procs: &mut Procs, report: &mut Report| {
+        let side = CleanRlSide {
+            threads,
+            autocast_bf16,
+        };
+        cleanrl_loop_rate(ctx, procs, &dir, side, phases, report)
+    };
+    let default_threads = loop_rate(None, false, &mut procs, report);
+    let one_thread = loop_rate(Some(1), false, &mut procs, report);
+    // Against bf16 products on our side, the fair PyTorch loop uses them too.
+    let bf16_autocast = fp32
+        .is_some()
+        .then(|| loop_rate(None, true, &mut procs, report));
     for (stage, shmrl_rate, (label, figure)) in [
         ("e2e_half_cheetah_td3", shipped, &default_threads),
         ("e2e_half_cheetah_td3_vs_1_thread", shipped, &one_thread),
@@ -234,7 +245,25 @@ pub(super) fn end_to_end_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             *figure,
         ));
     }
+    if let Some((label, figure)) = &bf16_autocast {
+        report.push(Row::new(
+            "e2e_half_cheetah_td3_vs_bf16_autocast",
+            shipped,
+            "env steps/s",
+            label,
+            *figure,
+        ));
+    }
     Ok(())
+}
+
+/// How the CleanRL-structured loop runs: `threads` PyTorch threads (`None`: PyTorch's
+/// default, as CleanRL runs) and, with `autocast_bf16`, its updates' forwards under
+/// PyTorch's CPU autocast to bf16.
+#[derive(Debug, Clone, Copy)]
+struct CleanRlSide {
+    threads: Option<u32>,
+    autocast_bf16: bool,
 }
 
 /// Random steps before learning, then the timed learning steps: the same on both sides.
@@ -332,17 +361,21 @@ fn one_learner_thread_topology(dir: &Path) -> Result<std::path::PathBuf> {
     Ok(path)
 }
 
-/// The CleanRL-structured loop's learning-phase env steps/s with `threads` PyTorch threads
-/// (`None`: PyTorch's default, as CleanRL runs), labelled for the table; `None` as the figure
-/// (and a note) when it failed.
+/// The CleanRL-structured loop's learning-phase env steps/s as `side` runs it, labelled for
+/// the table; `None` as the figure (and a note) when it failed.
 fn cleanrl_loop_rate(
     ctx: &Ctx,
     procs: &mut Procs,
     dir: &Path,
-    threads: Option<u32>,
+    side: CleanRlSide,
     phases: LearningPhases,
     report: &mut Report,
 ) -> (String, Option<f64>) {
+    let CleanRlSide {
+        threads,
+        autocast_bf16,
+    } = side;
+    let autocast = if autocast_bf16 { "bf16" } else { "off" };
     let mut run = || -> Result<(String, f64)> {
         let (python, script) = (
             std::path::absolute(&ctx.torch_python)?,
@@ -359,10 +392,13 @@ fn cleanrl_loop_rate(
             phases.learn_steps.to_string(),
             "--threads".into(),
             threads.unwrap_or(0).to_string(),
+            "--autocast".into(),
+            autocast.into(),
         ]);
         let name = format!(
-            "cleanrl-td3-threads-{}",
-            threads.map_or("default".into(), |t| t.to_string())
+            "cleanrl-td3-threads-{}{}",
+            threads.map_or("default".into(), |t| t.to_string()),
+            if autocast_bf16 { "-bf16-autocast" } else { "" }
         );
         let v = procs.run_json(&name, py, Duration::from_secs(1200))?;
         report.note(format!(
@@ -373,14 +409,15 @@ fn cleanrl_loop_rate(
             num(&v, "threads")?
         ));
         let label = format!(
-            "CleanRL-structured TD3 loop, {}, {} thread(s){}",
+            "CleanRL-structured TD3 loop, {}, {} thread(s){}{}",
             v["impl"].as_str().unwrap_or("pytorch"),
             num(&v, "threads")?,
             if threads.is_none() {
                 " (PyTorch's default)"
             } else {
                 ""
-            }
+            },
+            if autocast_bf16 { ", bf16 autocast" } else { "" }
         );
         Ok((label, num(&v, "steps_per_s")?))
     };
@@ -388,7 +425,7 @@ fn cleanrl_loop_rate(
         Ok((label, figure)) => (label, Some(figure)),
         Err(e) => {
             report.note(format!(
-                "e2e baseline with threads {threads:?} failed: {e:#}"
+                "e2e baseline with threads {threads:?}, autocast {autocast} failed: {e:#}"
             ));
             ("CleanRL-structured TD3 loop (failed)".into(), None)
         }

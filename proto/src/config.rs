@@ -620,8 +620,8 @@ section! {
         /// bf16 would be emulated, many times slower). The learner's report names the one used.
         pub precision: Precision = Precision::default(),
         /// How the actor–critics' steps get their gradients: `hand` (default: the MLPs'
-        /// backward written out, where it applies — fp32, MLPs without LayerNorm, the
-        /// concatenating critic) or `autograd` (libtorch's autograd everywhere; the same
+        /// backward written out, where it applies — MLPs without LayerNorm, the concatenating
+        /// critic, in either precision) or `autograd` (libtorch's autograd everywhere; the same
         /// gradients up to rounding, slower on small nets).
         pub backward: Backward = Backward::default(),
     }

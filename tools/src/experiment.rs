@@ -90,13 +90,19 @@ fn training_returns(metrics_csv: &Path) -> Result<Vec<f64>> {
         .collect())
 }
 
+/// The mean and the sample standard deviation (K − 1 in the denominator, as `shmrl compare`
+/// reports it: the runs are a sample of the training procedure's outcomes); one value has no
+/// spread to estimate, and reads 0.
 fn mean_std(xs: &[f64]) -> (f64, f64) {
     if xs.is_empty() {
         return (f64::NAN, f64::NAN);
     }
     let n = xs.len() as f64;
     let mean = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    if xs.len() == 1 {
+        return (mean, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
     (mean, var.sqrt())
 }
 
@@ -619,9 +625,14 @@ impl Plan<'_> {
             .collect();
         mean_test.insert("timeout_rate".into(), json!(mean_std(&timeouts).0));
         let mean_rates = rate_cells(&Value::Object(mean_test));
+        let spread = if results.len() > 1 {
+            format!("± {end_std:.2} std over runs")
+        } else {
+            "one run: no spread over runs".into()
+        };
         let _ = writeln!(
             md,
-            "| **mean** | | **{end_mean:.2}** (± {end_std:.2} std over runs) |{mean_rates} {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
+            "| **mean** | | **{end_mean:.2}** ({spread}) |{mean_rates} {best_mean:.2} | {train_mean:.0} | {total_mean:.0} |",
         );
         if !baseline.is_null() {
             let _ = writeln!(
@@ -666,6 +677,17 @@ impl Plan<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The spread over runs is the sample standard deviation, the one `shmrl compare` prints.
+    #[test]
+    fn std_over_runs_divides_by_runs_minus_one() {
+        let (mean, std) = mean_std(&[7206.5, 8750.1]);
+        assert!((mean - 7978.3).abs() < 1e-9, "mean {mean}");
+        // the population's would be 771.8
+        assert!((std - 1091.490027).abs() < 1e-5, "std {std}");
+        assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+        assert!(mean_std(&[]).0.is_nan());
+    }
 
     /// One run of 500 episodes and 100 test episodes, one after another: the report's run.
     fn one_run_of(experiment: &str) -> ExperimentOptions {

@@ -25,9 +25,8 @@
 //! step on a thread that asks for it ([`set_backward`]) — the reference the tests hold this
 //! against.
 
-use crate::nets::{precision, Adam, Critic, Mlp};
+use crate::nets::{product_kind, Adam, Critic, Mlp};
 pub use shmrl_proto::config::Backward;
-use shmrl_proto::config::Precision;
 use std::cell::Cell;
 use std::ops::Range;
 use tch::{Kind, Tensor};
@@ -52,15 +51,6 @@ pub fn backward_in_use() -> Backward {
 pub fn hand_differentiable(mlp: &Mlp) -> Option<&Mlp> {
     let on = backward_in_use() == Backward::HandWritten;
     (on && !mlp.has_layer_norm()).then_some(mlp)
-}
-
-/// The dtype this thread's products run in.
-fn product_kind() -> Kind {
-    match precision() {
-        Precision::Bf16 => Kind::BFloat16,
-        // never Auto: set_precision resolves it
-        Precision::Fp32 | Precision::Auto => Kind::Float,
-    }
 }
 
 /// The concatenating critic's MLP when it may be differentiated by hand.
@@ -210,6 +200,7 @@ mod tests {
     #[test]
     fn bf16_hand_written_gradients_equal_autograds_bf16() {
         use crate::nets::set_precision;
+        use shmrl_proto::config::Precision;
         tch::manual_seed(13);
         let vs = nn::VarStore::new(Device::Cpu);
         let mlp = Mlp::new(vs.root(), &[23, 256, 256, 1], false, None);

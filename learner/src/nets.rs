@@ -32,15 +32,23 @@ pub fn precision() -> Precision {
 /// and the optimiser see fp32 as before, and the gradient reaching the fp32 weight is the bf16
 /// product's, cast up (autograd passes it through both casts).
 pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
-    match precision() {
-        // never Auto: set_precision resolves it
-        Precision::Fp32 | Precision::Auto => layer.forward(x),
-        Precision::Bf16 => {
-            let bias = layer.bs.as_ref().map(|b| b.to_kind(Kind::BFloat16));
-            x.to_kind(Kind::BFloat16)
-                .linear(&layer.ws.to_kind(Kind::BFloat16), bias.as_ref())
+    match product_kind() {
+        Kind::Float => layer.forward(x),
+        kind => {
+            let bias = layer.bs.as_ref().map(|b| b.to_kind(kind));
+            x.to_kind(kind)
+                .linear(&layer.ws.to_kind(kind), bias.as_ref())
                 .to_kind(Kind::Float)
         }
+    }
+}
+
+/// The dtype this thread's Linear products run in: `Float`, or `BFloat16` under bf16.
+pub fn product_kind() -> Kind {
+    match precision() {
+        Precision::Bf16 => Kind::BFloat16,
+        // never Auto: set_precision resolves it
+        Precision::Fp32 | Precision::Auto => Kind::Float,
     }
 }
 

@@ -94,16 +94,8 @@ fn training_returns(metrics_csv: &Path) -> Result<Vec<f64>> {
 /// reports it: the runs are a sample of the training procedure's outcomes); one value has no
 /// spread to estimate, and reads 0.
 fn mean_std(xs: &[f64]) -> (f64, f64) {
-    if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    if xs.len() == 1 {
-        return (mean, 0.0);
-    }
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, var.sqrt())
+    let over_runs = crate::compare::over_runs(xs);
+    (over_runs.mean, over_runs.std.unwrap_or(0.0))
 }
 
 /// The experiment's test episodes: drawn from the experiment's base seed for every run, and

@@ -25,7 +25,7 @@
 //! step on a thread that asks for it ([`set_backward`]) — the reference the tests hold this
 //! against.
 
-use crate::nets::{product_kind, Adam, Critic, Mlp};
+use crate::nets::{onednn_multiplies, product_kind, Adam, Critic, Mlp};
 pub use shmrl_proto::config::Backward;
 use std::cell::Cell;
 use std::ops::Range;
@@ -71,6 +71,10 @@ pub struct Taped {
     /// `weights[i]` is layer `i`'s weight as its product saw it: the variable itself under
     /// fp32, its bf16 copy under bf16 (cast once, read by the forward and the backward).
     weights: Vec<Tensor>,
+    /// `onednn_inputs[i]`: layer `i`'s input in oneDNN's layout when oneDNN multiplies the
+    /// layer ([`onednn_multiplies`]): converted once, read by the forward's product and by
+    /// the weight gradient's.
+    onednn_inputs: Vec<Option<Tensor>>,
 }
 
 /// `mlp`'s forward up to its pre-activation output (no tanh), keeping the layers' inputs. The
@@ -83,13 +87,21 @@ pub fn forward(mlp: &Mlp, x: &Tensor) -> Taped {
         let layers = mlp.layers();
         let mut inputs = Vec::with_capacity(layers.len());
         let mut weights = Vec::with_capacity(layers.len());
+        let mut onednn_inputs = Vec::with_capacity(layers.len());
         let mut h = x.to_kind(kind);
         for (i, layer) in layers.iter().enumerate() {
             let weight = layer.ws.to_kind(kind);
             let bias = layer.bs.as_ref().map(|b| b.to_kind(kind));
-            let mut out = h.linear(&weight, bias.as_ref());
+            let onednn_input = onednn_multiplies(&weight).then(|| h.contiguous().to_mkldnn());
+            let mut out = match &onednn_input {
+                Some(input) => input
+                    .mkldnn_linear(&weight, bias.as_ref())
+                    .to_dense(None, false),
+                None => h.linear(&weight, bias.as_ref()),
+            };
             inputs.push(h);
             weights.push(weight);
+            onednn_inputs.push(onednn_input);
             if i + 1 < layers.len() {
                 let _ = out.relu_();
             }
@@ -99,6 +111,7 @@ pub fn forward(mlp: &Mlp, x: &Tensor) -> Taped {
             output: h.to_kind(Kind::Float),
             inputs,
             weights,
+            onednn_inputs,
         }
     })
 }
@@ -119,7 +132,27 @@ pub fn backward(
         let mut g = d_output.to_kind(kind);
         for (i, layer) in mlp.layers().iter().enumerate().rev() {
             let (input, weight) = (&taped.inputs[i], &taped.weights[i]);
-            if let Some(optimizer) = optimizer.as_deref_mut() {
+            if let Some(onednn_input) = &taped.onednn_inputs[i] {
+                // g in oneDNN's layout once, for both of the layer's products
+                let g_onednn = g.contiguous().to_mkldnn();
+                if let Some(optimizer) = optimizer.as_deref_mut() {
+                    let (weight_grad, bias_grad) = optimizer.layer_grad_buffers(layer);
+                    let _ = onednn_input.mkldnn_linear_backward_weights_out(
+                        &weight_grad,
+                        &bias_grad,
+                        &g_onednn,
+                        weight,
+                        true,
+                    );
+                }
+                if i > 0 {
+                    let d_input =
+                        Tensor::mkldnn_linear_backward_input(input.size(), &g_onednn, weight)
+                            .to_dense(None, false);
+                    g = input.threshold_backward(&d_input, 0.0);
+                    continue;
+                }
+            } else if let Some(optimizer) = optimizer.as_deref_mut() {
                 let (weight_grad, bias_grad) = optimizer.layer_grad_buffers(layer);
                 write_layer_gradients(&g, input, &weight_grad, &bias_grad);
             }
@@ -226,6 +259,48 @@ mod tests {
             let (w, b) = adam.layer_grad_buffers(layer);
             close(&w, &layer.ws.grad(), 1e-6);
             close(&b, &layer.bs.as_ref().unwrap().grad(), 2f64.powi(-8));
+        }
+    }
+
+    /// With oneDNN multiplying the 256-wide layer (`learner.fp32_matmul = "onednn"`, every
+    /// layer; `auto` picks that one on AMD CPUs) the taped forward and the written-out
+    /// gradients equal BLAS's autograd to fp32 rounding, and they are not BLAS's bits (the sums
+    /// run in another order), so oneDNN did run.
+    #[test]
+    fn onednn_hand_written_gradients_equal_blas_autograds() {
+        use crate::nets::set_fp32_matmul;
+        use shmrl_proto::config::Fp32Matmul;
+        tch::manual_seed(14);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[23, 256, 256, 1], false, None);
+        let x = Tensor::randn([256, 23], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let out = mlp.forward_pre_activation(&x);
+        out.tanh().square().sum(Kind::Float).backward();
+        let blas_taped = forward(&mlp, &x.detach());
+
+        set_fp32_matmul(Fp32Matmul::OneDnn);
+        let mut adam = Adam::new(&vs, 1e-3, "test");
+        let taped = forward(&mlp, &x.detach());
+        let a = taped.output.tanh();
+        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
+        let d_x = backward(&mlp, &taped, d_out, Some(&mut adam), Some(20..23)).unwrap();
+        set_fp32_matmul(Fp32Matmul::Blas);
+
+        close(&taped.output, &out.detach(), 1e-5);
+        let differs = taped
+            .output
+            .ne_tensor(&blas_taped.output)
+            .any()
+            .int64_value(&[]);
+        assert_eq!(
+            differs, 1,
+            "the taped forward gave BLAS's bits: oneDNN did not run"
+        );
+        close(&d_x, &x.grad().narrow(1, 20, 3), 1e-5);
+        for layer in mlp.layers() {
+            let (w, b) = adam.layer_grad_buffers(layer);
+            close(&w, &layer.ws.grad(), 1e-5);
+            close(&b, &layer.bs.as_ref().unwrap().grad(), 1e-5);
         }
     }
 

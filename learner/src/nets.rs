@@ -6,7 +6,7 @@
 //! built under a path `p` names its layers `p.l0`, `p.l1`, ... in order, each with a
 //! `weight` `[out, in]` and a `bias` `[out]`, exactly torch's `nn.Linear` layout.
 
-use shmrl_proto::config::{CriticShape, Precision};
+use shmrl_proto::config::{CriticShape, Fp32Matmul, Precision};
 use std::cell::Cell;
 use tch::nn::{self, Init, LinearConfig, Module};
 use tch::{Kind, Tensor};
@@ -15,6 +15,8 @@ thread_local! {
     /// Per thread, as torch's autocast state is: the learner sets it once on the thread that
     /// runs its updates, and a test that asks for bf16 changes no other test's arithmetic.
     static LINEAR_PRECISION: Cell<Precision> = const { Cell::new(Precision::Fp32) };
+    /// Per thread for the same reasons; BLAS until the learner sets it (`learner.fp32_matmul`).
+    static ONEDNN_MIN_WIDTH: Cell<Option<i64>> = const { Cell::new(None) };
 }
 
 /// The precision of every Linear forward (and so its backward) on this thread from now on.
@@ -27,12 +29,22 @@ pub fn precision() -> Precision {
     LINEAR_PRECISION.with(Cell::get)
 }
 
-/// `layer(x)` in this thread's [`precision`]. Under bf16 the input, weight and bias are cast
+/// `layer(x)` in this thread's [`precision`]. In fp32, a product that records no autograd graph
+/// (neither `x` nor the weight requires a gradient: a frozen target net's forward) runs on
+/// oneDNN where [`onednn_multiplies`] says so. Under bf16 the input, weight and bias are cast
 /// for the product and the result is cast back to fp32, so the layers around it, the losses
 /// and the optimiser see fp32 as before, and the gradient reaching the fp32 weight is the bf16
 /// product's, cast up (autograd passes it through both casts).
 pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
     match product_kind() {
+        Kind::Float
+            if x.dim() == 2
+                && !x.requires_grad()
+                && !layer.ws.requires_grad()
+                && onednn_multiplies(&layer.ws) =>
+        {
+            onednn_linear(x, &layer.ws, layer.bs.as_ref())
+        }
         Kind::Float => layer.forward(x),
         kind => {
             let bias = layer.bs.as_ref().map(|b| b.to_kind(kind));
@@ -41,6 +53,42 @@ pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
                 .to_kind(Kind::Float)
         }
     }
+}
+
+/// The fp32 library of every Linear product on this thread from now on (see
+/// [`onednn_multiplies`]); `Auto` is resolved here, for this machine.
+pub fn set_fp32_matmul(matmul: Fp32Matmul) {
+    ONEDNN_MIN_WIDTH.with(|w| w.set(matmul.onednn_min_width()));
+}
+
+/// Another thread's [`onednn_min_width`] on this one (the learner's side thread).
+pub fn set_onednn_min_width(width: Option<i64>) {
+    ONEDNN_MIN_WIDTH.with(|w| w.set(width));
+}
+
+/// The narrowest fp32 layer this thread multiplies with oneDNN, `None` when BLAS does all.
+pub fn onednn_min_width() -> Option<i64> {
+    ONEDNN_MIN_WIDTH.with(Cell::get)
+}
+
+/// Whether a product with this fp32 weight `[out, in]` runs on oneDNN's kernels: both widths
+/// at least this thread's [`onednn_min_width`]. Narrow layers stay on BLAS where oneDNN is
+/// asked for by `auto`: each oneDNN call costs tens of microseconds of fixed work (the layout
+/// conversions, the primitive's lookup), more than a 17-wide or 1-wide product takes.
+pub fn onednn_multiplies(weight: &Tensor) -> bool {
+    let Some(min) = onednn_min_width() else {
+        return false;
+    };
+    let size = weight.size();
+    size.len() == 2 && size[0].min(size[1]) >= min && weight.kind() == Kind::Float
+}
+
+/// `x·wᵀ + b` by oneDNN's fp32 kernels, `x` `[B, in]` dense in, dense out; no autograd.
+pub fn onednn_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    x.contiguous()
+        .to_mkldnn()
+        .mkldnn_linear(w, b)
+        .to_dense(None, false)
 }
 
 /// The dtype this thread's Linear products run in: `Float`, or `BFloat16` under bf16.
@@ -692,6 +740,37 @@ mod tests {
                 "{name}"
             );
         }
+    }
+
+    /// A frozen net's forward (a target net's) runs on oneDNN when asked, equal to BLAS's to
+    /// fp32 rounding; a net that records a graph stays on BLAS, bit for bit, so autograd's
+    /// backward is the one it always was. The setting is per thread.
+    #[test]
+    fn frozen_forwards_run_on_onednn_when_asked_and_training_forwards_on_blas() {
+        tch::manual_seed(6);
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(vs.root(), &[17, 256, 256, 6], true, None);
+        let x = Tensor::randn([256, 17], (Kind::Float, Device::Cpu));
+        let blas_graph = mlp.forward(&x);
+        vs.freeze();
+        let blas = mlp.forward(&x);
+        set_fp32_matmul(Fp32Matmul::OneDnn);
+        let other_thread = std::thread::spawn(onednn_min_width).join().unwrap();
+        let onednn = mlp.forward(&x);
+        vs.unfreeze();
+        let graph = mlp.forward(&x);
+        set_fp32_matmul(Fp32Matmul::Blas);
+
+        assert_eq!(other_thread, None, "the fp32 library is per thread");
+        assert_eq!(blas, blas_graph);
+        let worst = (&onednn - &blas).abs().max().double_value(&[]);
+        assert!(worst < 1e-5, "oneDNN's forward is {worst} from BLAS's");
+        assert!(
+            onednn.ne_tensor(&blas).any().int64_value(&[]) == 1,
+            "the frozen forward gave BLAS's bits: oneDNN did not run"
+        );
+        assert!(graph.requires_grad());
+        assert_eq!(graph, blas_graph, "a forward with a graph stays on BLAS");
     }
 
     #[test]

@@ -126,6 +126,18 @@ impl Learner {
         // backward are set.
         crate::nets::set_precision(cfg.precision);
         crate::backprop::set_backward(cfg.backward);
+        crate::nets::set_fp32_matmul(cfg.fp32_matmul);
+        match crate::nets::onednn_min_width() {
+            Some(width) => tracing::info!(
+                "learner.fp32_matmul {:?}: oneDNN multiplies the fp32 Linear layers at least \
+                 {width} wide, BLAS the others",
+                cfg.fp32_matmul
+            ),
+            None => tracing::info!(
+                "learner.fp32_matmul {:?}: BLAS multiplies every fp32 Linear layer",
+                cfg.fp32_matmul
+            ),
+        }
         let device = crate::device::resolve(&cfg.device)?;
         if crate::nets::precision() == Precision::Bf16 && device == tch::Device::Cpu {
             if shmrl_proto::process::cpu_multiplies_bf16() {
@@ -649,6 +661,7 @@ fn finish(mut learner: Learner, stop_reason: String, args: &LearnerArgs) -> Resu
         .map_or((0, 0), |p| (p.updates_sent, p.messages_sent));
     let report = LearnerReport {
         precision: crate::nets::precision(),
+        fp32_onednn_min_width: crate::nets::onednn_min_width(),
         updates,
         env_steps: learner.total_inserted,
         train_seconds,

@@ -7,7 +7,8 @@
 use shmrl_learner::algorithms::build;
 use shmrl_learner::allocator::{self, MallocPolicy};
 use shmrl_learner::batch::Batch;
-use shmrl_proto::config::AlgorithmConfig;
+use shmrl_learner::nets::set_precision;
+use shmrl_proto::config::{AlgorithmConfig, Precision};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -71,6 +72,14 @@ fn q_update_rate_at_batch_64() {
     eprintln!("libtorch intra-op threads: {threads}");
     let b = batch();
     eprintln!("batch size: {}", batch_size());
+    // `Q_UPDATE_PRECISION=bf16` (or auto) measures the products in bf16, as `learner.precision`.
+    let precision = match std::env::var("Q_UPDATE_PRECISION").as_deref() {
+        Ok("bf16") => Precision::Bf16,
+        Ok("auto") => Precision::Auto,
+        _ => Precision::Fp32,
+    };
+    set_precision(precision);
+    eprintln!("precision: {:?}", shmrl_learner::nets::precision());
     for (label, text) in [
         (
             "mlp 1024-512",

@@ -624,6 +624,37 @@ section! {
         /// critic, in either precision) or `autograd` (libtorch's autograd everywhere; the same
         /// gradients up to rounding, slower on small nets).
         pub backward: Backward = Backward::default(),
+        /// Which library multiplies the fp32 Linear layers' forwards and input gradients:
+        /// `blas` (libtorch's BLAS, MKL in the shipped wheels), `onednn` (oneDNN's fp32
+        /// kernels, for every 2-D Linear product that needs no autograd graph), or `auto`
+        /// (default): oneDNN for the layers at least 256 wide on both sides on AMD CPUs with
+        /// AVX-512, where MKL takes an AVX2 path and oneDNN's kernels were measured 1.6–1.9×
+        /// faster, BLAS everywhere else. Both are fp32 products with fp32 sums; they differ in
+        /// summation order only. bf16 products go through libtorch's own choice, oneDNN.
+        pub fp32_matmul: Fp32Matmul = Fp32Matmul::default(),
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Fp32Matmul {
+    #[default]
+    Auto,
+    Blas,
+    #[serde(rename = "onednn")]
+    OneDnn,
+}
+
+impl Fp32Matmul {
+    /// The narrowest Linear layer (the smaller of its input and output widths) that this
+    /// choice multiplies with oneDNN on this machine; `None`: none of them.
+    pub fn onednn_min_width(self) -> Option<i64> {
+        match self {
+            Fp32Matmul::Blas => None,
+            Fp32Matmul::OneDnn => Some(1),
+            Fp32Matmul::Auto if crate::process::mkl_takes_avx2_path_on_avx512() => Some(256),
+            Fp32Matmul::Auto => None,
+        }
     }
 }
 
@@ -1335,6 +1366,25 @@ mod tests {
         let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
         assert!(
             err.contains("learner.backward") && err.contains("manual") && err.contains("hand"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn the_fp32_matmul_is_auto_unless_a_library_is_named() {
+        let topology = Topology::parse(MINIMAL, "test", &[]).unwrap();
+        assert_eq!(topology.learner.fp32_matmul, Fp32Matmul::Auto);
+        for (name, expected) in [("blas", Fp32Matmul::Blas), ("onednn", Fp32Matmul::OneDnn)] {
+            let text = with_learner_line(&format!("fp32_matmul = \"{name}\""));
+            let topology = Topology::parse(&text, "test", &[]).unwrap();
+            assert_eq!(topology.learner.fp32_matmul, expected);
+        }
+        assert_eq!(Fp32Matmul::Blas.onednn_min_width(), None);
+        assert_eq!(Fp32Matmul::OneDnn.onednn_min_width(), Some(1));
+        let text = with_learner_line("fp32_matmul = \"mkl\"");
+        let err = Topology::parse(&text, "test", &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("learner.fp32_matmul") && err.contains("mkl") && err.contains("onednn"),
             "{err}"
         );
     }

@@ -49,6 +49,24 @@ pub fn init_logging() {
         .init();
 }
 
+/// An AMD CPU with AVX-512: MKL's fp32 GEMM takes its AVX2 path there (its AVX-512 kernels
+/// are for Intel's CPUs), while oneDNN's kernels use AVX-512 on any vendor's CPU.
+pub fn mkl_takes_avx2_path_on_avx512() -> bool {
+    static ANSWER: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ANSWER.get_or_init(|| {
+        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+            let amd = info
+                .lines()
+                .any(|line| line.starts_with("vendor_id") && line.contains("AuthenticAMD"));
+            let avx512 = info
+                .lines()
+                .filter(|line| line.starts_with("flags"))
+                .any(|line| line.split_whitespace().any(|flag| flag == "avx512f"));
+            amd && avx512
+        })
+    })
+}
+
 /// Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX-BF16, as Linux names them
 /// in /proc/cpuinfo). Without either, oneDNN emulates the bf16 products: 11–20× slower than
 /// fp32 on an AVX2 EPYC (docs/benchmarks.md), so a bf16 learner there is a mistake to point out.

@@ -189,6 +189,10 @@ pub struct LearnerReport {
     /// written before it existed were fp32.
     #[serde(default)]
     pub precision: crate::config::Precision,
+    /// The narrowest fp32 Linear layer oneDNN multiplied (`learner.fp32_matmul` resolved);
+    /// absent: BLAS multiplied every one (and reports from before the option).
+    #[serde(default)]
+    pub fp32_onednn_min_width: Option<i64>,
 }
 
 /// The learner loop's wall time by part, in seconds; the parts add up to the loop's time.

@@ -28,6 +28,7 @@ const KEYS: &[&str] = &[
     "learner.batch_size",
     "learner.threads",
     "learner.lr_schedule",
+    "learner.fp32_matmul",
     "learner.updates_per_insert",
 ];
 

@@ -1468,7 +1468,11 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         // run disturbed by a neighbour on the shared cores decides nothing.
         let mut rust_runs = Vec::new();
         let mut torch_runs = Vec::new();
-        let mut glibc_malloc_runs = Vec::new();
+        let mut blas_runs = Vec::new();
+        // `learner.fp32_matmul = "auto"` is BLAS itself elsewhere, nothing to set beside it
+        let onednn = shmrl_proto::config::Fp32Matmul::Auto
+            .onednn_min_width()
+            .is_some();
         let mut bf16_runs = Vec::new();
         // bf16 only where the CPU multiplies it; emulated it is many times slower than fp32
         let bf16 = shmrl_proto::process::cpu_multiplies_bf16();
@@ -1477,10 +1481,12 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             let mut rust_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
             rust_cmd.args(&args);
             rust_runs.push(procs.run_json(&format!("tch-{stage}-{rep}"), rust_cmd, timeout)?);
-            let mut glibc_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
-            glibc_cmd.args(&args).args(["--malloc", "default"]);
-            let name = format!("tch-glibc-malloc-{stage}-{rep}");
-            glibc_malloc_runs.push(procs.run_json(&name, glibc_cmd, timeout)?);
+            if onednn {
+                let mut blas_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
+                blas_cmd.args(&args).args(["--fp32-matmul", "blas"]);
+                let name = format!("tch-blas-{stage}-{rep}");
+                blas_runs.push(procs.run_json(&name, blas_cmd, timeout)?);
+            }
             if bf16 {
                 let mut bf16_cmd = Command::new(ctx.bin_dir.join("bench_updates"));
                 bf16_cmd.args(&args).args(["--precision", "bf16"]);
@@ -1518,12 +1524,13 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
             run_figures(&torch_runs)?
         ));
         let figure = num(&rust, "updates_per_s")?;
-        if let Some(glibc) = median_run(&glibc_malloc_runs)? {
-            let glibc = num(&glibc, "updates_per_s")?;
+        if let Some(blas) = median_run(&blas_runs)? {
+            let blas = num(&blas, "updates_per_s")?;
             report.note(format!(
-                "{stage}: tch with glibc's malloc defaults (`bench_updates --malloc default`) [{}], median {glibc:.1} updates/s: the learner's `keep` setting buys {}",
-                run_figures(&glibc_malloc_runs)?,
-                fmt_ratio(figure / glibc)
+                "{stage}: tch with every fp32 product on BLAS (`bench_updates --fp32-matmul blas`) [{}], median {blas:.1} updates/s: `learner.fp32_matmul = \"auto\"` (oneDNN for the layers ≥ {} wide) buys {}",
+                run_figures(&blas_runs)?,
+                num(&rust, "fp32_onednn_min_width")?,
+                fmt_ratio(figure / blas)
             ));
         }
         let label = format!("PyTorch (torch_updates.py, same update, 1 thread), obs {obs}, act {act}, [{hidden}], batch 256");

@@ -16,7 +16,7 @@ use shmrl_learner::batch::Batch;
 use shmrl_learner::checkpoint;
 use shmrl_learner::denormals::{self, DenormalMode};
 use shmrl_learner::nets;
-use shmrl_proto::config::{AlgorithmConfig, Precision};
+use shmrl_proto::config::{AlgorithmConfig, Fp32Matmul, Precision};
 use shmrl_proto::wire::{RowLayout, Transition};
 use std::time::Instant;
 
@@ -70,6 +70,9 @@ struct Cli {
     /// "autograd" (libtorch's autograd everywhere).
     #[arg(long, default_value = "hand")]
     backward: String,
+    /// "auto" (the learner's default), "blas" or "onednn" (`learner.fp32_matmul`).
+    #[arg(long, default_value = "auto")]
+    fp32_matmul: String,
     /// "cpu", "cuda" or "cuda:N" (`learner.device`).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -146,6 +149,13 @@ fn main() -> Result<()> {
                 cli.precision
             )
         })?;
+    let fp32_matmul: Fp32Matmul = serde_json::from_value(serde_json::json!(cli.fp32_matmul))
+        .map_err(|_| {
+            anyhow!(
+                "--fp32-matmul {:?}: expected \"auto\", \"blas\" or \"onednn\"",
+                cli.fp32_matmul
+            )
+        })?;
     let device = shmrl_learner::device::resolve(&cli.device)?;
     let backward = match cli.backward.as_str() {
         "hand" => backprop::Backward::HandWritten,
@@ -157,6 +167,7 @@ fn main() -> Result<()> {
     tch::set_num_interop_threads(1);
     nets::set_precision(precision);
     backprop::set_backward(backward);
+    nets::set_fp32_matmul(fp32_matmul);
     let mut algo = algorithms::build(&config, cli.obs, cli.act, device, cli.seed);
     algo.set_parallel_critics(cli.parallel_critics);
     if let Some(stem) = &cli.checkpoint {
@@ -228,6 +239,8 @@ fn main() -> Result<()> {
         "precision": cli.precision,
         "cpu_multiplies_bf16": shmrl_proto::process::cpu_multiplies_bf16(),
         "backward": cli.backward,
+        "fp32_matmul": cli.fp32_matmul,
+        "fp32_onednn_min_width": nets::onednn_min_width(),
         "device": cli.device,
         "updates": updates,
         "seconds": wall,

@@ -1469,10 +1469,12 @@ fn learner_stage(ctx: &Ctx, report: &mut Report) -> Result<()> {
         let mut rust_runs = Vec::new();
         let mut torch_runs = Vec::new();
         let mut blas_runs = Vec::new();
-        // `learner.fp32_matmul = "auto"` is BLAS itself elsewhere, nothing to set beside it
+        // BLAS runs only where `learner.fp32_matmul = "auto"` sends a layer to oneDNN: on other
+        // CPUs, and for nets without a hidden pair that wide, `auto` is BLAS itself
+        let widths: Vec<i64> = hidden.split(',').filter_map(|w| w.parse().ok()).collect();
         let onednn = shmrl_proto::config::Fp32Matmul::Auto
             .onednn_min_width()
-            .is_some();
+            .is_some_and(|min| widths.windows(2).any(|pair| pair[0].min(pair[1]) >= min));
         let mut bf16_runs = Vec::new();
         // bf16 only where the CPU multiplies it; emulated it is many times slower than fp32
         let bf16 = shmrl_proto::process::cpu_multiplies_bf16();

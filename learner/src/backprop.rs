@@ -199,6 +199,22 @@ mod tests {
         );
     }
 
+    /// The loss Σ tanh(out)² of the tests below differentiated by hand: the taped forward, the
+    /// gradients in a fresh Adam's buffers, and ∂L/∂ the input's `columns`.
+    fn tanh_square_by_hand(
+        mlp: &Mlp,
+        vs: &nn::VarStore,
+        x: &Tensor,
+        columns: Range<usize>,
+    ) -> (Taped, Adam, Tensor) {
+        let mut adam = Adam::new(vs, 1e-3, "test");
+        let taped = forward(mlp, &x.detach());
+        let a = taped.output.tanh();
+        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
+        let d_x = backward(mlp, &taped, d_out, Some(&mut adam), Some(columns)).unwrap();
+        (taped, adam, d_x)
+    }
+
     /// The written-out gradients of a Linear–ReLU stack equal autograd's, weights, biases and
     /// the input's columns, for a loss with a nonlinear dependence on the output.
     #[test]
@@ -211,12 +227,8 @@ mod tests {
         let out = mlp.forward_pre_activation(&x);
         out.tanh().square().sum(Kind::Float).backward();
 
-        let mut adam = Adam::new(&vs, 1e-3, "test");
-        let taped = forward(&mlp, &x.detach());
+        let (taped, mut adam, d_x) = tanh_square_by_hand(&mlp, &vs, &x, 2..7);
         close(&taped.output, &out.detach(), 0.0);
-        let a = taped.output.tanh();
-        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
-        let d_x = backward(&mlp, &taped, d_out, Some(&mut adam), Some(2..7)).unwrap();
 
         for layer in mlp.layers() {
             let (w, b) = adam.layer_grad_buffers(layer);
@@ -243,11 +255,7 @@ mod tests {
         set_precision(Precision::Bf16);
         let out = mlp.forward_pre_activation(&x);
         out.tanh().square().sum(Kind::Float).backward();
-        let mut adam = Adam::new(&vs, 1e-3, "test");
-        let taped = forward(&mlp, &x.detach());
-        let a = taped.output.tanh();
-        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
-        let d_x = backward(&mlp, &taped, d_out, Some(&mut adam), Some(20..23)).unwrap();
+        let (taped, mut adam, d_x) = tanh_square_by_hand(&mlp, &vs, &x, 20..23);
         set_precision(Precision::Fp32);
 
         close(&taped.output, &out.detach(), 0.0);
@@ -279,11 +287,7 @@ mod tests {
         let blas_taped = forward(&mlp, &x.detach());
 
         set_fp32_matmul(Fp32Matmul::OneDnn);
-        let mut adam = Adam::new(&vs, 1e-3, "test");
-        let taped = forward(&mlp, &x.detach());
-        let a = taped.output.tanh();
-        let d_out = Tensor::tanh_backward(&(&a * 2.0), &a);
-        let d_x = backward(&mlp, &taped, d_out, Some(&mut adam), Some(20..23)).unwrap();
+        let (taped, mut adam, d_x) = tanh_square_by_hand(&mlp, &vs, &x, 20..23);
         set_fp32_matmul(Fp32Matmul::Blas);
 
         close(&taped.output, &out.detach(), 1e-5);

@@ -628,7 +628,7 @@ section! {
         /// `blas` (libtorch's BLAS, MKL in the shipped wheels), `onednn` (oneDNN's fp32
         /// kernels, for every 2-D Linear product that needs no autograd graph), or `auto`
         /// (default): oneDNN for the layers at least 256 wide on both sides on AMD CPUs with
-        /// AVX-512, where MKL takes an AVX2 path and oneDNN's kernels were measured 1.6–1.9×
+        /// AVX-512, where MKL takes an AVX2 path and oneDNN's kernels were measured 1.6–2.6×
         /// faster, BLAS everywhere else. Both are fp32 products with fp32 sums; they differ in
         /// summation order only. bf16 products go through libtorch's own choice, oneDNN.
         pub fp32_matmul: Fp32Matmul = Fp32Matmul::default(),

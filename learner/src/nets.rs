@@ -71,7 +71,7 @@ pub fn onednn_min_width() -> Option<i64> {
     ONEDNN_MIN_WIDTH.with(Cell::get)
 }
 
-/// Whether a product with this fp32 weight `[out, in]` runs on oneDNN's kernels: both widths
+/// Whether a product with this fp32 CPU weight `[out, in]` runs on oneDNN's kernels: both widths
 /// at least this thread's [`onednn_min_width`]. Narrow layers stay on BLAS where oneDNN is
 /// asked for by `auto`: each oneDNN call costs tens of microseconds of fixed work (the layout
 /// conversions, the primitive's lookup), more than a 17-wide or 1-wide product takes.
@@ -80,7 +80,9 @@ pub fn onednn_multiplies(weight: &Tensor) -> bool {
         return false;
     };
     let size = weight.size();
-    size.len() == 2 && size[0].min(size[1]) >= min && weight.kind() == Kind::Float
+    // oneDNN here is libtorch's CPU library: a CUDA learner's products stay with cuBLAS
+    let on_cpu = weight.device() == tch::Device::Cpu;
+    on_cpu && size.len() == 2 && size[0].min(size[1]) >= min && weight.kind() == Kind::Float
 }
 
 /// `x·wᵀ + b` by oneDNN's fp32 kernels, `x` `[B, in]` dense in, dense out; no autograd.

@@ -25,7 +25,7 @@
 //! step on a thread that asks for it ([`set_backward`]) — the reference the tests hold this
 //! against.
 
-use crate::nets::{onednn_multiplies, product_kind, Adam, Critic, Mlp};
+use crate::nets::{onednn_linear, onednn_multiplies, product_kind, to_onednn, Adam, Critic, Mlp};
 pub use shmrl_proto::config::Backward;
 use std::cell::Cell;
 use std::ops::Range;
@@ -92,11 +92,9 @@ pub fn forward(mlp: &Mlp, x: &Tensor) -> Taped {
         for (i, layer) in layers.iter().enumerate() {
             let weight = layer.ws.to_kind(kind);
             let bias = layer.bs.as_ref().map(|b| b.to_kind(kind));
-            let onednn_input = onednn_multiplies(&weight).then(|| h.contiguous().to_mkldnn());
+            let onednn_input = onednn_multiplies(&weight).then(|| to_onednn(&h));
             let mut out = match &onednn_input {
-                Some(input) => input
-                    .mkldnn_linear(&weight, bias.as_ref())
-                    .to_dense(None, false),
+                Some(input) => onednn_linear(input, &weight, bias.as_ref()),
                 None => h.linear(&weight, bias.as_ref()),
             };
             inputs.push(h);
@@ -132,9 +130,13 @@ pub fn backward(
         let mut g = d_output.to_kind(kind);
         for (i, layer) in mlp.layers().iter().enumerate().rev() {
             let (input, weight) = (&taped.inputs[i], &taped.weights[i]);
-            if let Some(onednn_input) = &taped.onednn_inputs[i] {
+            let onednn_products_needed = optimizer.is_some() || i > 0;
+            if let Some(onednn_input) = taped.onednn_inputs[i]
+                .as_ref()
+                .filter(|_| onednn_products_needed)
+            {
                 // g in oneDNN's layout once, for both of the layer's products
-                let g_onednn = g.contiguous().to_mkldnn();
+                let g_onednn = to_onednn(&g);
                 if let Some(optimizer) = optimizer.as_deref_mut() {
                     let (weight_grad, bias_grad) = optimizer.layer_grad_buffers(layer);
                     let _ = onednn_input.mkldnn_linear_backward_weights_out(

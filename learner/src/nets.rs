@@ -43,7 +43,7 @@ pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
                 && !layer.ws.requires_grad()
                 && onednn_multiplies(&layer.ws) =>
         {
-            onednn_linear(x, &layer.ws, layer.bs.as_ref())
+            onednn_linear(&to_onednn(x), &layer.ws, layer.bs.as_ref())
         }
         Kind::Float => layer.forward(x),
         kind => {
@@ -59,11 +59,6 @@ pub fn linear_forward(layer: &nn::Linear, x: &Tensor) -> Tensor {
 /// [`onednn_multiplies`]); `Auto` is resolved here, for this machine.
 pub fn set_fp32_matmul(matmul: Fp32Matmul) {
     ONEDNN_MIN_WIDTH.with(|w| w.set(matmul.onednn_min_width()));
-}
-
-/// Another thread's [`onednn_min_width`] on this one (the learner's side thread).
-pub fn set_onednn_min_width(width: Option<i64>) {
-    ONEDNN_MIN_WIDTH.with(|w| w.set(width));
 }
 
 /// The narrowest fp32 layer this thread multiplies with oneDNN, `None` when BLAS does all.
@@ -85,12 +80,39 @@ pub fn onednn_multiplies(weight: &Tensor) -> bool {
     on_cpu && size.len() == 2 && size[0].min(size[1]) >= min && weight.kind() == Kind::Float
 }
 
-/// `x·wᵀ + b` by oneDNN's fp32 kernels, `x` `[B, in]` dense in, dense out; no autograd.
+/// `x` `[B, in]` in oneDNN's layout, for [`onednn_linear`] (the written-out backward keeps it
+/// for the layer's weight gradient too).
+pub fn to_onednn(x: &Tensor) -> Tensor {
+    x.contiguous().to_mkldnn()
+}
+
+/// `x·wᵀ + b` by oneDNN's fp32 kernels, `x` in oneDNN's layout ([`to_onednn`]), the result
+/// dense; no autograd.
 pub fn onednn_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
-    x.contiguous()
-        .to_mkldnn()
-        .mkldnn_linear(w, b)
-        .to_dense(None, false)
+    x.mkldnn_linear(w, b).to_dense(None, false)
+}
+
+/// Everything this module keeps per thread about the Linear layers' arithmetic (the precision,
+/// the fp32 library), taken on one thread and applied on another: the learner's side thread
+/// computes as the thread that hands it work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LinearArithmetic {
+    precision: Precision,
+    onednn_min_width: Option<i64>,
+}
+
+impl LinearArithmetic {
+    pub fn of_this_thread() -> LinearArithmetic {
+        LinearArithmetic {
+            precision: precision(),
+            onednn_min_width: onednn_min_width(),
+        }
+    }
+
+    pub fn apply_to_this_thread(self) {
+        LINEAR_PRECISION.with(|p| p.set(self.precision));
+        ONEDNN_MIN_WIDTH.with(|w| w.set(self.onednn_min_width));
+    }
 }
 
 /// The dtype this thread's Linear products run in: `Float`, or `BFloat16` under bf16.

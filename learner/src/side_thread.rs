@@ -52,14 +52,15 @@ impl SideThread {
         first: impl FnOnce() -> A,
         second: impl FnOnce() -> B + Send,
     ) -> (A, B) {
-        let (precision, backward) = (nets::precision(), backprop::backward_in_use());
-        let onednn_min_width = nets::onednn_min_width();
+        let (arithmetic, backward) = (
+            nets::LinearArithmetic::of_this_thread(),
+            backprop::backward_in_use(),
+        );
         let mut second_result: Option<B> = None;
         let slot = SendPtr(&mut second_result as *mut Option<B>);
         let job: Box<dyn FnOnce() + Send + '_> = Box::new(move || {
             let slot = slot;
-            nets::set_precision(precision);
-            nets::set_onednn_min_width(onednn_min_width);
+            arithmetic.apply_to_this_thread();
             backprop::set_backward(backward);
             let value = second();
             // SAFETY: `slot` points at `second_result`, which outlives the job: `join` does not

@@ -49,38 +49,47 @@ pub fn init_logging() {
         .init();
 }
 
+/// This CPU as /proc/cpuinfo describes it: its vendor and the flags of its first core. Read
+/// once per process (every thread that sets a precision or an fp32 library asks); empty where
+/// the file cannot be read, so every question below answers no.
+struct CpuInfo {
+    vendor: String,
+    flags: Vec<String>,
+}
+
+fn cpu_info() -> &'static CpuInfo {
+    static INFO: std::sync::OnceLock<CpuInfo> = std::sync::OnceLock::new();
+    INFO.get_or_init(|| {
+        let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let field = |name: &str| {
+            text.lines()
+                .find(|line| line.starts_with(name))
+                .and_then(|line| line.split_once(':'))
+                .map_or(String::new(), |(_, value)| value.trim().to_string())
+        };
+        CpuInfo {
+            vendor: field("vendor_id"),
+            flags: field("flags")
+                .split_whitespace()
+                .map(str::to_string)
+                .collect(),
+        }
+    })
+}
+
+fn cpu_has_flag(flag: &str) -> bool {
+    cpu_info().flags.iter().any(|f| f == flag)
+}
+
 /// An AMD CPU with AVX-512: MKL's fp32 GEMM takes its AVX2 path there (its AVX-512 kernels
 /// are for Intel's CPUs), while oneDNN's kernels use AVX-512 on any vendor's CPU.
 pub fn mkl_takes_avx2_path_on_avx512() -> bool {
-    static ANSWER: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ANSWER.get_or_init(|| {
-        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-            let amd = info
-                .lines()
-                .any(|line| line.starts_with("vendor_id") && line.contains("AuthenticAMD"));
-            let avx512 = info
-                .lines()
-                .filter(|line| line.starts_with("flags"))
-                .any(|line| line.split_whitespace().any(|flag| flag == "avx512f"));
-            amd && avx512
-        })
-    })
+    cpu_info().vendor == "AuthenticAMD" && cpu_has_flag("avx512f")
 }
 
 /// Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX-BF16, as Linux names them
 /// in /proc/cpuinfo). Without either, oneDNN emulates the bf16 products: 11–20× slower than
 /// fp32 on an AVX2 EPYC (docs/benchmarks.md), so a bf16 learner there is a mistake to point out.
-/// Read once per process: every thread that sets a precision asks.
 pub fn cpu_multiplies_bf16() -> bool {
-    static ANSWER: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ANSWER.get_or_init(|| {
-        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-            info.lines()
-                .filter(|line| line.starts_with("flags"))
-                .any(|line| {
-                    line.split_whitespace()
-                        .any(|flag| flag == "avx512_bf16" || flag == "amx_bf16")
-                })
-        })
-    })
+    cpu_has_flag("avx512_bf16") || cpu_has_flag("amx_bf16")
 }

@@ -144,6 +144,7 @@ pub enum AlgorithmConfig {
     Dqn(QLearningConfig),
     DoubleDqn(QLearningConfig),
     DuelingDqn(QLearningConfig),
+    MunchausenDqn(QLearningConfig),
 }
 
 impl AlgorithmConfig {
@@ -155,6 +156,7 @@ impl AlgorithmConfig {
             AlgorithmConfig::Dqn(_) => "dqn",
             AlgorithmConfig::DoubleDqn(_) => "double-dqn",
             AlgorithmConfig::DuelingDqn(_) => "dueling-dqn",
+            AlgorithmConfig::MunchausenDqn(_) => "munchausen-dqn",
         }
     }
     /// The algorithm's family with the settings its members share.
@@ -165,7 +167,8 @@ impl AlgorithmConfig {
             AlgorithmConfig::DdpgDqnClipped(c) => AlgorithmFamily::ActorCritic(c.shared()),
             AlgorithmConfig::Dqn(c)
             | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => AlgorithmFamily::QLearning(c),
+            | AlgorithmConfig::DuelingDqn(c)
+            | AlgorithmConfig::MunchausenDqn(c) => AlgorithmFamily::QLearning(c),
         }
     }
     /// Hidden sizes of the policy the actors run (a Q-learner's dense `hidden` layers).
@@ -195,7 +198,8 @@ impl AlgorithmConfig {
         match self {
             AlgorithmConfig::Dqn(c)
             | AlgorithmConfig::DoubleDqn(c)
-            | AlgorithmConfig::DuelingDqn(c) => Some(c),
+            | AlgorithmConfig::DuelingDqn(c)
+            | AlgorithmConfig::MunchausenDqn(c) => Some(c),
             _ => None,
         }
     }
@@ -370,7 +374,9 @@ section! {
     /// The DQN family over discrete actions: `dqn` (Mnih et al. 2015), `double-dqn` (van Hasselt,
     /// Guez & Silver 2016: the online net picks the next action, the target net values it) and
     /// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
-    /// DQN target as in that paper). Defaults are the intersection tutorial's (docs/design.md, third
+    /// DQN target as in that paper) and `munchausen-dqn` (Vieillard, Pietquin & Geist 2020: a
+    /// softmax policy's entropy-regularised target plus the scaled log-policy of the taken action
+    /// added to the reward). Defaults are the intersection tutorial's (docs/design.md, third
     /// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -419,6 +425,15 @@ section! {
         /// online Q-network, Q̄ ← (1 − τ̄)·Q̄ + τ̄·Q after every update (weight averaging,
         /// Nikishin et al. 2018), while the actors explore with the online net. 0 = off.
         pub q_average_tau: f64 = 0.0,
+        /// `munchausen-dqn`: the temperature τ of the softmax policy π = softmax(Q'/τ) its target
+        /// is built from (the paper's 0.03; not the Polyak `tau`). Other names ignore it.
+        pub entropy_temperature: f64 = 0.03,
+        /// `munchausen-dqn`: the scale α of the bonus α·τ·log π(a|s) added to the reward (the
+        /// paper's 0.9; 0 leaves soft DQN).
+        pub munchausen_alpha: f64 = 0.9,
+        /// `munchausen-dqn`: the lower clip l₀ of τ·log π(a|s) in that bonus (the paper's −1), so a
+        /// near-zero probability cannot send the target to −∞.
+        pub munchausen_log_clip: f64 = -1.0,
     }
 }
 
@@ -738,7 +753,9 @@ fn algorithm_field_error(algorithm: &toml::Value) -> Option<String> {
         "ddpg" => as_struct::<DdpgConfig>(fields),
         "td3" => as_struct::<Td3Config>(fields),
         "ddpg-dqn-clipped" => as_struct::<DdpgDqnClippedConfig>(fields),
-        "dqn" | "double-dqn" | "dueling-dqn" => as_struct::<QLearningConfig>(fields),
+        "dqn" | "double-dqn" | "dueling-dqn" | "munchausen-dqn" => {
+            as_struct::<QLearningConfig>(fields)
+        }
         _ => None,
     }
 }
@@ -1117,6 +1134,27 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
             "algorithm.q_average_tau",
             c.q_average_tau,
             "a rate in [0, 1] (0 = no averaged Q-network)",
+        ));
+    }
+    if !(c.entropy_temperature > 0.0 && c.entropy_temperature.is_finite()) {
+        return Err(invalid(
+            "algorithm.entropy_temperature",
+            c.entropy_temperature,
+            "a finite temperature > 0",
+        ));
+    }
+    if !(0.0..=1.0).contains(&c.munchausen_alpha) {
+        return Err(invalid(
+            "algorithm.munchausen_alpha",
+            c.munchausen_alpha,
+            "a scale in [0, 1]",
+        ));
+    }
+    if !(c.munchausen_log_clip <= 0.0 && c.munchausen_log_clip.is_finite()) {
+        return Err(invalid(
+            "algorithm.munchausen_log_clip",
+            c.munchausen_log_clip,
+            "a finite lower bound ≤ 0 for τ·log π",
         ));
     }
     if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
@@ -1525,6 +1563,7 @@ mod tests {
             (DQN, "dqn"),
             (DQN, "double-dqn"),
             (DQN, "dueling-dqn"),
+            (DQN, "munchausen-dqn"),
         ] {
             let set_name = format!("algorithm.name=\"{name}\"");
             let t = Topology::parse(text, "test", std::slice::from_ref(&set_name)).unwrap();
@@ -1655,6 +1694,19 @@ mod tests {
             (
                 "algorithm.huber_delta=0.0",
                 "field `algorithm.huber_delta`: value 0, expected a finite threshold > 0",
+            ),
+            (
+                "algorithm.entropy_temperature=0.0",
+                "field `algorithm.entropy_temperature`: value 0, expected a finite temperature > 0",
+            ),
+            (
+                "algorithm.munchausen_alpha=1.5",
+                "field `algorithm.munchausen_alpha`: value 1.5, expected a scale in [0, 1]",
+            ),
+            (
+                "algorithm.munchausen_log_clip=0.5",
+                "field `algorithm.munchausen_log_clip`: value 0.5, expected a finite lower bound ≤ 0 \
+                 for τ·log π",
             ),
             (
                 "algorithm.cnn_channels=[]",

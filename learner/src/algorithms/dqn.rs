@@ -8,9 +8,15 @@
 //! - Dueling DQN (Wang et al. 2016, ICML): the network changes, not the update — after the
 //!   torso a value head V(s) and an advantage head A(s, a) give Q = V + A − mean_a A (see
 //!   [`super::q_learning::dueling_aggregate`]); as in the paper its target is Double DQN's.
+//! - Munchausen DQN (Vieillard, Pietquin & Geist 2020, NeurIPS): the target net's softmax
+//!   policy π = softmax(Q'/τ) values s' softly, `V(s') = Σ_a' π(a'|s')·(Q'(s', a') − τ·log
+//!   π(a'|s'))`, and the reward gains `α·clip(τ·log π(a|s), l₀, 0)` for the action taken
+//!   ([`Target::Munchausen`]). The bonus penalises actions the current policy already finds
+//!   unlikely, which widens the gap between the best action and the rest — the gap that noise in
+//!   Q must cross before the greedy choice flips. With n-step rows the bonus is the first step's.
 //!
 //! One update:
-//! 1. target  y = r + γ^m·(1 − terminated)·V(s')  — truncated transitions bootstrap
+//! 1. target  y = r (+ the Munchausen bonus) + γ^m·(1 − terminated)·V(s')  — truncated transitions bootstrap
 //!    (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's m-step
 //!    return and `discount` (the reward and γ when `algorithm.n_step` = 1);
 //! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
@@ -18,26 +24,72 @@
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
 //!
 //! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy. The config
-//! names stay what users write: `dqn` (max, plain head), `double-dqn` (double, plain) and
-//! `dueling-dqn` (double, dueling head).
+//! names stay what users write: `dqn` (max, plain head), `double-dqn` (double, plain),
+//! `dueling-dqn` (double, dueling head) and `munchausen-dqn` (Munchausen, plain head).
 
 pub use shmrl_proto::config::QLearningConfig as Config;
 
-use super::q_learning::{double_next_value, max_next_value, td_target, QNets};
+use super::q_learning::{double_next_value, max_next_value, td_target, QNets, QNetwork};
 use super::{Algorithm, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::Adam;
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::nn;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// How the next state's value in the target is formed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Target {
     /// max_a Q'(s', a)
     Max,
     /// Q'(s', argmax_a Q(s', a))
     Double,
+    /// Σ_a' π(a'|s')·(Q'(s', a') − τ·log π(a'|s')) with π = softmax(Q'/τ), plus the bonus
+    /// α·clip(τ·log π(a|s), l₀, 0) on the reward.
+    Munchausen(Munchausen),
+}
+
+/// The settings of [`Target::Munchausen`]: `algorithm.entropy_temperature`,
+/// `algorithm.munchausen_alpha` and `algorithm.munchausen_log_clip`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Munchausen {
+    pub temperature: f64,
+    pub alpha: f64,
+    pub log_clip: f64,
+}
+
+impl Munchausen {
+    pub fn of(config: &Config) -> Munchausen {
+        Munchausen {
+            temperature: config.entropy_temperature,
+            alpha: config.munchausen_alpha,
+            log_clip: config.munchausen_log_clip,
+        }
+    }
+
+    /// y = r + α·clip(τ·log π(a|s), l₀, 0) + γ^m·(1 − terminated)·V_soft(s'), `[B]`, no grad.
+    fn td_target(&self, target: &QNetwork, batch: &Batch) -> Tensor {
+        tch::no_grad(|| {
+            let tau = self.temperature;
+            // τ·log softmax(q/τ) = q − τ·logsumexp(q/τ), stable for any τ.
+            let tau_log_policy = |q: &Tensor| (q / tau).log_softmax(-1, Kind::Float) * tau;
+            let taken = batch.actions.to_kind(Kind::Int64);
+            let bonus = tau_log_policy(&target.forward_t(&batch.obs, false))
+                .gather(-1, &taken, false)
+                .squeeze_dim(-1)
+                .clamp(self.log_clip, 0.0)
+                * self.alpha;
+            let next_q = target.forward_t(&batch.next_obs, false);
+            let next_tau_log_policy = tau_log_policy(&next_q);
+            let next_policy = (&next_tau_log_policy / tau).exp();
+            let soft_next_value = (next_policy * (next_q - next_tau_log_policy)).sum_dim_intlist(
+                -1,
+                false,
+                Kind::Float,
+            );
+            td_target(batch, &soft_next_value) + bonus
+        })
+    }
 }
 
 pub struct Dqn {
@@ -64,6 +116,7 @@ impl Dqn {
             Target::Double => {
                 double_next_value(&self.nets.online, &self.nets.target, &batch.next_obs)
             }
+            Target::Munchausen(m) => return m.td_target(&self.nets.target, batch),
         };
         tch::no_grad(|| td_target(batch, &next_value))
     }
@@ -81,6 +134,8 @@ impl Algorithm for Dqn {
             (Target::Double, false) => "double-dqn",
             (Target::Double, true) => "dueling-dqn",
             (Target::Max, true) => "dqn (dueling head)",
+            (Target::Munchausen(_), false) => "munchausen-dqn",
+            (Target::Munchausen(_), true) => "munchausen-dqn (dueling head)",
         }
     }
 
@@ -298,31 +353,35 @@ mod tests {
     #[test]
     fn learns_a_contextual_bandit() {
         // obs x ~ U(−1, 1); action 1 pays 1 when x > 0, action 0 pays 1 when x ≤ 0; every
-        // transition terminates, so Q(s, a) regresses to the expected reward.
-        tch::manual_seed(0);
+        // transition terminates, so Q(s, a) regresses to the expected reward (plus Munchausen's
+        // bonus, which is ≈ 0 for the greedy action and negative for the other).
         let mut c = q_config("name = \"dqn\"\nhidden = [32]\ntarget_update_every = 10");
         c.lr = 1e-2;
-        let mut dqn = Dqn::new(&c, &linear(1, 2), Target::Max, Device::Cpu);
-        let opts = (Kind::Float, Device::Cpu);
-        for _ in 0..400 {
-            let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
-            let actions = Tensor::randint(2, [64, 1], opts);
-            let right = obs.gt(0.0).to_kind(Kind::Float);
-            let rewards = (&actions - right).abs().neg().squeeze_dim(-1) + 1.0;
-            dqn.update(&Batch {
-                next_obs: obs.shallow_clone(),
-                obs,
-                actions,
-                rewards,
-                terminated: Tensor::ones([64], opts),
-                truncated: Tensor::zeros([64], opts),
-                discount: Tensor::full([64], 0.99, opts),
-                weights: Tensor::ones([64], opts),
-            });
+        let munchausen = Target::Munchausen(Munchausen::of(&c));
+        for target in [Target::Max, munchausen] {
+            tch::manual_seed(0);
+            let mut dqn = Dqn::new(&c, &linear(1, 2), target, Device::Cpu);
+            let opts = (Kind::Float, Device::Cpu);
+            for _ in 0..400 {
+                let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
+                let actions = Tensor::randint(2, [64, 1], opts);
+                let right = obs.gt(0.0).to_kind(Kind::Float);
+                let rewards = (&actions - right).abs().neg().squeeze_dim(-1) + 1.0;
+                dqn.update(&Batch {
+                    next_obs: obs.shallow_clone(),
+                    obs,
+                    actions,
+                    rewards,
+                    terminated: Tensor::ones([64], opts),
+                    truncated: Tensor::zeros([64], opts),
+                    discount: Tensor::full([64], 0.99, opts),
+                    weights: Tensor::ones([64], opts),
+                });
+            }
+            let probe = Tensor::from_slice(&[-0.8f32, -0.3, 0.3, 0.8]).view([4, 1]);
+            let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
+            assert_eq!(greedy, [0.0, 0.0, 1.0, 1.0], "{target:?}");
         }
-        let probe = Tensor::from_slice(&[-0.8f32, -0.3, 0.3, 0.8]).view([4, 1]);
-        let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
-        assert_eq!(greedy, [0.0, 0.0, 1.0, 1.0]);
     }
 
     #[test]
@@ -408,6 +467,72 @@ mod tests {
         // Q'(s') = [2, 3, 4]; the online argmax is 0 → y = 1 + 0.5·2 (DQN's max would give 3).
         let y = Vec::<f32>::try_from(&d.td_target(&b)).unwrap();
         assert!((y[0] - 2.0).abs() < 1e-6, "{y:?}");
+    }
+
+    /// τ·logsumexp(q/τ): the soft value Σ π·(q − τ·log π) of π = softmax(q/τ) in closed form.
+    fn soft_max(q: &[f64], tau: f64) -> f64 {
+        tau * q.iter().map(|v| (v / tau).exp()).sum::<f64>().ln()
+    }
+
+    #[test]
+    fn munchausen_target_by_hand_adds_the_clipped_log_policy_bonus_to_the_soft_value() {
+        let c = q_config(
+            "name = \"munchausen-dqn\"\ngamma = 0.9\nentropy_temperature = 0.5\n\
+             munchausen_alpha = 0.8\nmunchausen_log_clip = -1.0",
+        );
+        let m = Munchausen::of(&c);
+        let mdqn = Dqn::new(&c, &linear(2, 3), Target::Munchausen(m), Device::Cpu);
+        assert_eq!(mdqn.name(), "munchausen-dqn");
+        // Q'(s) = W·s + b with W = [[1, 0], [0, 1], [1, 1]], b = [0, 0.5, −1]; the online net
+        // must not matter.
+        set_var(
+            &mdqn.nets.target_vs,
+            "out.weight",
+            &[1.0, 0.0, 0.0, 1.0, 1.0, 1.0],
+        );
+        set_var(&mdqn.nets.target_vs, "out.bias", &[0.0, 0.5, -1.0]);
+        set_var(&mdqn.nets.online_vs, "out.bias", &[9.0, 0.0, 0.0]);
+        let target_q = |s: [f64; 2]| [s[0], s[1] + 0.5, s[0] + s[1] - 1.0];
+        // Rows: terminated (no soft value); truncated (bootstraps); an action of probability
+        // so low that τ·log π is clipped at −1.
+        let rows: [([f64; 2], usize, f64, [f64; 2], f32, f32); 3] = [
+            ([0.0, 0.0], 1, 1.5, [1.0, 2.0], 1.0, 0.0),
+            ([1.0, 0.0], 0, -0.5, [3.0, -1.0], 0.0, 1.0),
+            ([0.0, 0.0], 2, 2.0, [-2.0, 1.5], 0.0, 0.0),
+        ];
+        let floats = |v: [f64; 2]| [v[0] as f32, v[1] as f32];
+        let data: Vec<_> = rows
+            .iter()
+            .map(|&(s, a, r, s2, term, trunc)| {
+                (floats(s), [a as f32], r as f32, floats(s2), term, trunc)
+            })
+            .collect();
+        let refs: Vec<_> = data
+            .iter()
+            .map(|(s, a, r, s2, term, trunc)| (&s[..], &a[..], *r, &s2[..], *term, *trunc))
+            .collect();
+        let b = batch(&refs, 0.9);
+        let y = Vec::<f32>::try_from(&mdqn.td_target(&b)).unwrap();
+        let (tau, alpha) = (0.5, 0.8);
+        let mut clipped = 0;
+        for (i, &(s, a, r, s2, term, _)) in rows.iter().enumerate() {
+            let q = target_q(s);
+            let tau_log_pi = q[a] - soft_max(&q, tau);
+            clipped += usize::from(tau_log_pi < -1.0);
+            let bonus = alpha * tau_log_pi.max(-1.0);
+            let next = if term == 1.0 {
+                0.0
+            } else {
+                0.9 * soft_max(&target_q(s2), tau)
+            };
+            let want = r + bonus + next;
+            assert!(
+                (y[i] as f64 - want).abs() < 1e-5,
+                "row {i}: {} vs {want}",
+                y[i]
+            );
+        }
+        assert_eq!(clipped, 1, "the third row's bonus is the clipped one");
     }
 
     #[test]

@@ -113,10 +113,14 @@ pub fn build(
         // The layout carries the head (dueling for `dueling-dqn`); the name picks the target.
         AlgorithmConfig::Dqn(c)
         | AlgorithmConfig::DoubleDqn(c)
-        | AlgorithmConfig::DuelingDqn(c) => {
+        | AlgorithmConfig::DuelingDqn(c)
+        | AlgorithmConfig::MunchausenDqn(c) => {
             let layout = q_learning::layout_for(config, obs_dim, action_dim);
             let target = match config {
                 AlgorithmConfig::Dqn(_) => dqn::Target::Max,
+                AlgorithmConfig::MunchausenDqn(_) => {
+                    dqn::Target::Munchausen(dqn::Munchausen::of(c))
+                }
                 _ => dqn::Target::Double,
             };
             Box::new(dqn::Dqn::new(c, &layout, target, device))

@@ -19,4 +19,4 @@ pub use mlp::{
     checkpoint_layout, layout_for_env, ConstantPolicy, DiscreteRandomPolicy, MlpPolicy, Policy,
     PolicyError, RandomPolicy,
 };
-pub use q_network::{argmax, QPolicy};
+pub use q_network::{argmax, QEnsemble, QPolicy};

@@ -393,6 +393,63 @@ impl Policy for QPolicy {
     }
 }
 
+/// Greedy policy over the mean Q-values of several Q-networks of the same observation and
+/// action sizes (an ensemble of independently trained policies): argmax_a (1/K)·Σ_k Q_k(s, a).
+#[derive(Debug, Clone)]
+pub struct QEnsemble {
+    members: Vec<QPolicy>,
+    mean: Vec<f32>,
+    member_q: Vec<f32>,
+}
+
+impl QEnsemble {
+    /// Refuses an empty list, and members whose observation or action counts differ from the
+    /// first's (naming the member).
+    pub fn new(members: Vec<QPolicy>) -> Result<QEnsemble, String> {
+        let Some(first) = members.first() else {
+            return Err("an ensemble needs at least one Q-network".into());
+        };
+        let (obs_dim, actions) = (first.layout.obs_dim, first.layout.actions);
+        for (k, m) in members.iter().enumerate() {
+            if (m.layout.obs_dim, m.layout.actions) != (obs_dim, actions) {
+                return Err(format!(
+                    "ensemble member {k}: {} observations and {} actions, expected member 0's {obs_dim} and {actions}",
+                    m.layout.obs_dim, m.layout.actions
+                ));
+            }
+        }
+        Ok(QEnsemble {
+            members,
+            mean: Vec::new(),
+            member_q: Vec::new(),
+        })
+    }
+
+    pub fn members(&self) -> &[QPolicy] {
+        &self.members
+    }
+}
+
+impl Policy for QEnsemble {
+    fn act(&mut self, obs: &[f32], batch: usize, actions: &mut [f32]) {
+        assert_eq!(actions.len(), batch, "one action index per observation");
+        let n = self.members[0].layout.actions;
+        self.mean.clear();
+        self.mean.resize(batch * n, 0.0);
+        self.member_q.resize(batch * n, 0.0);
+        for member in &self.members {
+            member.q_values(obs, batch, &mut self.member_q);
+            for (sum, q) in self.mean.iter_mut().zip(&self.member_q) {
+                *sum += q;
+            }
+        }
+        // Dividing by K would not change the argmax.
+        for (row, action) in self.mean.chunks_exact(n).zip(actions.iter_mut()) {
+            *action = argmax(row) as f32;
+        }
+    }
+}
+
 /// Index of the first maximum.
 pub fn argmax(values: &[f32]) -> usize {
     let mut best = 0;
@@ -438,6 +495,49 @@ mod tests {
         let mut actions = [0.0; 2];
         p.act(&obs, 2, &mut actions);
         assert_eq!(actions, [1.0, 0.0]);
+    }
+
+    #[test]
+    fn an_ensemble_acts_on_the_mean_q_values_even_where_no_member_would() {
+        // No hidden layers, bias only: member A's Q = [1, 0.9, 0] picks 0, member B's
+        // Q = [0, 0.9, 1] picks 2; their mean [0.5, 0.9, 0.5] picks 1.
+        let bias_only = |bias: [f32; 3]| {
+            let mut flat = vec![0.0; 6];
+            flat.extend(bias);
+            QPolicy::from_flat(&layout(None, vec![], false), &flat).unwrap()
+        };
+        let (a, b) = (bias_only([1.0, 0.9, 0.0]), bias_only([0.0, 0.9, 1.0]));
+        let obs = [0.3, -0.7, 2.0, 1.0];
+        let mut actions = [0.0; 2];
+        for (member, want) in [(&a, 0.0), (&b, 2.0)] {
+            member.clone().act(&obs, 2, &mut actions);
+            assert_eq!(actions, [want; 2]);
+        }
+        let mut ensemble = QEnsemble::new(vec![a.clone(), b]).unwrap();
+        ensemble.act(&obs, 2, &mut actions);
+        assert_eq!(actions, [1.0; 2]);
+        // One member: the member's own actions.
+        let mut single = QEnsemble::new(vec![a]).unwrap();
+        single.act(&obs, 2, &mut actions);
+        assert_eq!(actions, [0.0; 2]);
+    }
+
+    #[test]
+    fn an_ensemble_refuses_no_members_and_members_of_other_sizes() {
+        assert_eq!(
+            QEnsemble::new(vec![]).unwrap_err(),
+            "an ensemble needs at least one Q-network"
+        );
+        let three = QPolicy::from_flat(&layout(None, vec![], false), &[0.0; 9]).unwrap();
+        let four_actions = QNetworkLayout {
+            actions: 4,
+            ..layout(None, vec![], false)
+        };
+        let four = QPolicy::from_flat(&four_actions, &[0.0; 12]).unwrap();
+        assert_eq!(
+            QEnsemble::new(vec![three, four]).unwrap_err(),
+            "ensemble member 1: 2 observations and 4 actions, expected member 0's 2 and 3"
+        );
     }
 
     #[test]

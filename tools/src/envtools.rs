@@ -9,7 +9,7 @@ use shmrl_policy::eval::{eval_seeds, evaluate};
 use shmrl_policy::{
     checkpoint_layout, load_checkpoint, ConstantPolicy, DiscreteRandomPolicy, Policy, RandomPolicy,
 };
-use shmrl_policy::{MlpPolicy, QPolicy};
+use shmrl_policy::{MlpPolicy, QEnsemble, QPolicy};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::spec::SeedUse;
 use shmrl_proto::Topology;
@@ -136,7 +136,8 @@ pub fn trace(
 
 /// A baseline or trained policy for an env: `random`, `zero`, `constant:a,b,…`, the name of a
 /// discrete action (`idle`, `slower`, `faster`, `lane_left`, … as the env names them: always that
-/// action), or a checkpoint.
+/// action), a checkpoint, or `ensemble:A,B,…` (Q-network checkpoints whose mean Q-values the
+/// greedy action maximises).
 pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Policy>> {
     let space = env.action_space();
     let (low, high) = match &space {
@@ -179,23 +180,28 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
             }
             Ok(Box::new(ConstantPolicy(values)))
         }
+        s if s.starts_with(ENSEMBLE_PREFIX) => {
+            let mut members = Vec::new();
+            for path in s[ENSEMBLE_PREFIX.len()..].split(',') {
+                let not_q = || {
+                    anyhow!(
+                        "--policy {s:?}: member {path:?} is not a Q-network checkpoint or run folder; an ensemble averages Q-values"
+                    )
+                };
+                let stem = checkpoint_stem(Path::new(path)).map_err(|_| not_q())?;
+                if !matches!(checkpoint_layout(&stem)?, Some(PolicyLayout::QNetwork(_))) {
+                    return Err(not_q());
+                }
+                members.push(q_checkpoint_for(&stem, env)?);
+            }
+            let ensemble = QEnsemble::new(members).map_err(|e| anyhow!("--policy {s:?}: {e}"))?;
+            Ok(Box::new(ensemble))
+        }
         path => {
             let stem = checkpoint_stem_for(Path::new(path), env.action_names())?;
             let obs_dim = env.observation_space().dim();
             if let Some(PolicyLayout::QNetwork(_)) = checkpoint_layout(&stem)? {
-                let policy = QPolicy::from_checkpoint(&stem)?;
-                let q = policy.layout();
-                if q.obs_dim != obs_dim || space != Space::Discrete(q.actions) {
-                    bail!(
-                        "checkpoint {}: Q-network over {} observations and {} actions, env {} has {} observations and {space:?}",
-                        stem.display(),
-                        q.obs_dim,
-                        q.actions,
-                        env.id(),
-                        obs_dim
-                    );
-                }
-                return Ok(Box::new(policy));
+                return Ok(Box::new(q_checkpoint_for(&stem, env)?));
             }
             let policy = MlpPolicy::from_checkpoint(&stem)?;
             if policy.input_dim() != obs_dim || policy.output_dim() != space.dim() {
@@ -210,6 +216,29 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
             Ok(Box::new(policy))
         }
     }
+}
+
+/// `--policy ensemble:A,B,…`: the greedy policy of the members' mean Q-values.
+pub const ENSEMBLE_PREFIX: &str = "ensemble:";
+
+/// The Q-network of checkpoint `stem`, refused when its observation or action count is not
+/// `env`'s.
+fn q_checkpoint_for(stem: &Path, env: &dyn Env) -> Result<QPolicy> {
+    let policy = QPolicy::from_checkpoint(stem)?;
+    let q = policy.layout();
+    let obs_dim = env.observation_space().dim();
+    let space = env.action_space();
+    if q.obs_dim != obs_dim || space != Space::Discrete(q.actions) {
+        bail!(
+            "checkpoint {}: Q-network over {} observations and {} actions, env {} has {} observations and {space:?}",
+            stem.display(),
+            q.obs_dim,
+            q.actions,
+            env.id(),
+            obs_dim
+        );
+    }
+    Ok(policy)
 }
 
 /// A run folder (its best checkpoint), a checkpoint stem, or a `.safetensors`/`.json` file.
@@ -540,6 +569,35 @@ mod tests {
         assert_eq!(rate("timeout_rate"), 0.0);
         assert!(rate("crash_rate") + rate("arrived_rate") >= 1.0);
         assert!((rate("ego_start_s_mean") - 65.0).abs() < 3.0);
+    }
+
+    #[test]
+    fn an_ensemble_of_one_checkpoint_twice_plays_as_the_checkpoint() {
+        let stem = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/results/intersection/policy/intersection-best-tf-avg-seed1-last"
+        );
+        let env = params(&[
+            "preset=tutorial",
+            "time_limit_terminal=true",
+            "observation.observe_intentions=true",
+            "observation.time_feature=true",
+            "observation.features=[\"presence\", \"x\", \"y\", \"vx\", \"vy\", \"cos_h\", \"sin_h\", \"cos_d\", \"sin_d\"]",
+        ]);
+        let single = rollout("intersection", &env, stem, 30, 5).unwrap();
+        let twice = format!("{ENSEMBLE_PREFIX}{stem},{stem}");
+        let doubled = rollout("intersection", &env, &twice, 30, 5).unwrap();
+        for key in ["mean_return", "arrived_rate", "crash_rate", "timeout_rate"] {
+            assert_eq!(single[key], doubled[key], "{key}");
+        }
+        // IDLE is not a Q-network checkpoint, so it cannot be averaged.
+        let with_idle = format!("{ENSEMBLE_PREFIX}{stem},idle");
+        let err = rollout("intersection", &env, &with_idle, 30, 5).unwrap_err();
+        assert!(
+            err.to_string()
+                .ends_with("member \"idle\" is not a Q-network checkpoint or run folder; an ensemble averages Q-values"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -223,7 +223,8 @@ enum EnvCmd {
         params: Vec<String>,
     },
     /// Baseline policies (random, zero, constant:a,b, an action name such as idle, a
-    /// checkpoint): JSON statistics.
+    /// checkpoint, or ensemble:A,B,… — Q-network checkpoints acting on their mean Q-values):
+    /// JSON statistics.
     Rollout {
         #[arg(long)]
         env: String,

@@ -182,6 +182,7 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
         }
         s if s.starts_with(ENSEMBLE_PREFIX) => {
             let mut members = Vec::new();
+            let mut first_member: Option<(String, Value)> = None;
             for path in s[ENSEMBLE_PREFIX.len()..].split(',') {
                 let not_q = || {
                     anyhow!(
@@ -191,6 +192,18 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
                 let stem = checkpoint_stem(Path::new(path)).map_err(|_| not_q())?;
                 if !matches!(checkpoint_layout(&stem)?, Some(PolicyLayout::QNetwork(_))) {
                     return Err(not_q());
+                }
+                let trained_on = trained_env(&stem)?;
+                if let Some((first, first_env)) = &first_member {
+                    if trained_on != *first_env {
+                        bail!(
+                            "--policy {s:?}: member {path:?} was trained on env {}, member {first:?} on {}; an ensemble's members must read the same observation",
+                            trained_on,
+                            first_env
+                        );
+                    }
+                } else {
+                    first_member = Some((path.to_string(), trained_on));
                 }
                 members.push(q_checkpoint_for(&stem, env)?);
             }
@@ -220,6 +233,13 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
 
 /// `--policy ensemble:A,B,…`: the greedy policy of the members' mean Q-values.
 pub const ENSEMBLE_PREFIX: &str = "ensemble:";
+
+/// The `[env]` section of the topology checkpoint `stem` was trained with (`null` when its JSON
+/// does not record one).
+fn trained_env(stem: &Path) -> Result<Value> {
+    let meta = read_json_file(&stem.with_extension("json"), "checkpoint")?;
+    Ok(meta["topology"]["env"].clone())
+}
 
 /// The Q-network of checkpoint `stem`, refused when its observation or action count is not
 /// `env`'s.
@@ -590,6 +610,18 @@ mod tests {
         for key in ["mean_return", "arrived_rate", "crash_rate", "timeout_rate"] {
             assert_eq!(single[key], doubled[key], "{key}");
         }
+        // A member trained on other observation settings (here with the accelerations) is refused.
+        let accel = stem.replace("tf-avg", "accel");
+        let mixed = format!("{ENSEMBLE_PREFIX}{stem},{accel}");
+        let err = rollout("intersection", &env, &mixed, 30, 5)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("was trained on env")
+                && err.contains("\"acceleration\"")
+                && err.ends_with("an ensemble's members must read the same observation"),
+            "{err}"
+        );
         // IDLE is not a Q-network checkpoint, so it cannot be averaged.
         let with_idle = format!("{ENSEMBLE_PREFIX}{stem},idle");
         let err = rollout("intersection", &env, &with_idle, 30, 5).unwrap_err();

@@ -171,6 +171,7 @@ fn q_network_forward_in_rust_equals_tch_for_mlp_dueling_and_cnn() {
         ("name = \"dqn\"", 105, 3),
         ("name = \"dueling-dqn\"\nhidden = [64, 32]", 17, 5),
         ("name = \"dueling-dqn\"\nhidden = []", 4, 2),
+        ("name = \"qr-dqn\"\nhidden = [32]\nquantiles = 8", 9, 3),
         // The tutorial's CNN at full size: 3 blocks of 32-64-64 over 15×7, then 1024-512.
         ("name = \"double-dqn\"\nnetwork = \"cnn\"", 105, 5),
         ("name = \"dueling-dqn\"\nnetwork = \"cnn\"\ncnn_channels = [8, 16]\nhidden = [32]\nobs_shape = [6, 5]", 30, 4),
@@ -244,6 +245,14 @@ fn ego_attention_forward_in_rust_equals_tch() {
             7,
             0,
             5,
+        ),
+        // QR-DQN's 32 quantiles per action over intersection-best's 15 × 10 observation.
+        (
+            "name = \"qr-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]\nobs_shape = [15, 10]",
+            15,
+            10,
+            0,
+            3,
         ),
     ] {
         let config = config(text);

@@ -240,7 +240,15 @@ impl QPolicy {
                 a
             }
         };
-        q.copy_from_slice(out.as_slice());
+        match self.layout.quantiles {
+            1 => q.copy_from_slice(out.as_slice()),
+            // Each sample's column holds its actions' quantiles action-major; Q is their mean.
+            n => {
+                for (value, quantiles) in q.iter_mut().zip(out.as_slice().chunks_exact(n)) {
+                    *value = quantiles.iter().sum::<f32>() / n as f32;
+                }
+            }
+        }
     }
 }
 
@@ -474,6 +482,7 @@ mod tests {
             hidden,
             dueling,
             actions: 3,
+            quantiles: 1,
         }
     }
 
@@ -538,6 +547,34 @@ mod tests {
             QEnsemble::new(vec![three, four]).unwrap_err(),
             "ensemble member 1: 2 observations and 4 actions, expected member 0's 2 and 3"
         );
+    }
+
+    #[test]
+    fn quantile_heads_give_q_as_the_mean_of_each_actions_quantiles() {
+        // No hidden layers, 2 actions × 3 quantiles: outputs x0·[1, 2, 3] and x1·[0, 0, 6]
+        // plus biases [0, 0, 0.3] and [1, 1, 1] → Q = [2·x0 + 0.1, 2·x1 + 1].
+        let two_actions = QNetworkLayout {
+            actions: 2,
+            quantiles: 3,
+            ..layout(None, vec![], false)
+        };
+        assert_eq!(two_actions.tensors()[0], ("out.weight".into(), vec![6, 2]));
+        let flat = [
+            1.0, 0.0, 2.0, 0.0, 3.0, 0.0, // action 0's quantiles read x0
+            0.0, 0.0, 0.0, 0.0, 0.0, 6.0, // action 1's read x1
+            0.0, 0.0, 0.3, 1.0, 1.0, 1.0, // biases
+        ];
+        let mut p = QPolicy::from_flat(&two_actions, &flat).unwrap();
+        let obs = [1.0, 0.0, 0.0, 1.0];
+        let mut q = [0.0; 4];
+        p.q_values(&obs, 2, &mut q);
+        let want = [2.1, 1.0, 0.1, 3.0];
+        for (got, want) in q.iter().zip(want) {
+            assert!((got - want).abs() < 1e-6, "{q:?} vs {want:?}");
+        }
+        let mut actions = [0.0; 2];
+        p.act(&obs, 2, &mut actions);
+        assert_eq!(actions, [0.0, 1.0]);
     }
 
     #[test]
@@ -607,6 +644,7 @@ mod tests {
             hidden,
             dueling: false,
             actions,
+            quantiles: 1,
         }
     }
 

@@ -145,6 +145,7 @@ pub enum AlgorithmConfig {
     DoubleDqn(QLearningConfig),
     DuelingDqn(QLearningConfig),
     MunchausenDqn(QLearningConfig),
+    QrDqn(QLearningConfig),
 }
 
 impl AlgorithmConfig {
@@ -157,6 +158,7 @@ impl AlgorithmConfig {
             AlgorithmConfig::DoubleDqn(_) => "double-dqn",
             AlgorithmConfig::DuelingDqn(_) => "dueling-dqn",
             AlgorithmConfig::MunchausenDqn(_) => "munchausen-dqn",
+            AlgorithmConfig::QrDqn(_) => "qr-dqn",
         }
     }
     /// The algorithm's family with the settings its members share.
@@ -168,7 +170,8 @@ impl AlgorithmConfig {
             AlgorithmConfig::Dqn(c)
             | AlgorithmConfig::DoubleDqn(c)
             | AlgorithmConfig::DuelingDqn(c)
-            | AlgorithmConfig::MunchausenDqn(c) => AlgorithmFamily::QLearning(c),
+            | AlgorithmConfig::MunchausenDqn(c)
+            | AlgorithmConfig::QrDqn(c) => AlgorithmFamily::QLearning(c),
         }
     }
     /// Hidden sizes of the policy the actors run (a Q-learner's dense `hidden` layers).
@@ -199,7 +202,8 @@ impl AlgorithmConfig {
             AlgorithmConfig::Dqn(c)
             | AlgorithmConfig::DoubleDqn(c)
             | AlgorithmConfig::DuelingDqn(c)
-            | AlgorithmConfig::MunchausenDqn(c) => Some(c),
+            | AlgorithmConfig::MunchausenDqn(c)
+            | AlgorithmConfig::QrDqn(c) => Some(c),
             _ => None,
         }
     }
@@ -376,7 +380,8 @@ section! {
     /// `dueling-dqn` (Wang et al. 2016: value and mean-subtracted advantage heads, with the Double
     /// DQN target as in that paper) and `munchausen-dqn` (Vieillard, Pietquin & Geist 2020: a
     /// softmax policy's entropy-regularised target plus the scaled log-policy of the taken action
-    /// added to the reward). Defaults are the intersection tutorial's (docs/design.md, third
+    /// added to the reward) and `qr-dqn` (Dabney et al. 2018: `quantiles` return quantiles per
+    /// action regressed with the quantile Huber loss; Q is their mean). Defaults are the intersection tutorial's (docs/design.md, third
     /// origin) where it gives them: MLP 1024-512, lr 1e-3, γ 0.99, target sync every 10 updates.
     #[derive(Debug, Clone, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -434,6 +439,9 @@ section! {
         /// `munchausen-dqn`: the lower clip l₀ of τ·log π(a|s) in that bonus (the paper's −1), so a
         /// near-zero probability cannot send the target to −∞.
         pub munchausen_log_clip: f64 = -1.0,
+        /// `qr-dqn`: return quantiles per action, at the midpoints τ_i = (2i + 1) / 2N; the
+        /// quantile Huber loss uses `huber_delta` as its κ. Other names ignore it.
+        pub quantiles: usize = 32,
     }
 }
 
@@ -753,7 +761,7 @@ fn algorithm_field_error(algorithm: &toml::Value) -> Option<String> {
         "ddpg" => as_struct::<DdpgConfig>(fields),
         "td3" => as_struct::<Td3Config>(fields),
         "ddpg-dqn-clipped" => as_struct::<DdpgDqnClippedConfig>(fields),
-        "dqn" | "double-dqn" | "dueling-dqn" | "munchausen-dqn" => {
+        "dqn" | "double-dqn" | "dueling-dqn" | "munchausen-dqn" | "qr-dqn" => {
             as_struct::<QLearningConfig>(fields)
         }
         _ => None,
@@ -1155,6 +1163,13 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
             "algorithm.munchausen_log_clip",
             c.munchausen_log_clip,
             "a finite lower bound ≤ 0 for τ·log π",
+        ));
+    }
+    if !(1..=1024).contains(&c.quantiles) {
+        return Err(invalid(
+            "algorithm.quantiles",
+            c.quantiles,
+            "1..=1024 return quantiles per action",
         ));
     }
     if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
@@ -1564,6 +1579,7 @@ mod tests {
             (DQN, "double-dqn"),
             (DQN, "dueling-dqn"),
             (DQN, "munchausen-dqn"),
+            (DQN, "qr-dqn"),
         ] {
             let set_name = format!("algorithm.name=\"{name}\"");
             let t = Topology::parse(text, "test", std::slice::from_ref(&set_name)).unwrap();
@@ -1698,6 +1714,10 @@ mod tests {
             (
                 "algorithm.entropy_temperature=0.0",
                 "field `algorithm.entropy_temperature`: value 0, expected a finite temperature > 0",
+            ),
+            (
+                "algorithm.quantiles=0",
+                "field `algorithm.quantiles`: value 0, expected 1..=1024 return quantiles per action",
             ),
             (
                 "algorithm.munchausen_alpha=1.5",

@@ -51,6 +51,20 @@ pub struct QNetworkLayout {
     pub hidden: Vec<usize>,
     pub dueling: bool,
     pub actions: usize,
+    /// Return quantiles per action (QR-DQN): the plain head has `actions × quantiles` outputs,
+    /// action-major (output `a·quantiles + j` is quantile j of action a), and Q(s, a) is their
+    /// mean. 1 = one value per action; absent from the JSON then, so such layouts keep their
+    /// JSON and hash.
+    #[serde(default = "one_quantile", skip_serializing_if = "is_one_quantile")]
+    pub quantiles: usize,
+}
+
+fn one_quantile() -> usize {
+    1
+}
+
+fn is_one_quantile(n: &usize) -> bool {
+    *n == 1
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -136,6 +150,13 @@ impl QNetworkLayout {
             value,
             expected,
         };
+        if self.quantiles == 0 || (self.quantiles > 1 && self.dueling) {
+            return Err(invalid(
+                "quantiles",
+                format!("{} (dueling: {})", self.quantiles, self.dueling),
+                "≥ 1, and 1 with a dueling head".into(),
+            ));
+        }
         let Some(a) = &self.attention else {
             return Ok(());
         };
@@ -214,7 +235,7 @@ impl QNetworkLayout {
         let heads: &[(&str, usize)] = if self.dueling {
             &[("value", 1), ("advantage", self.actions)]
         } else {
-            &[("out", self.actions)]
+            &[("out", self.actions * self.quantiles)]
         };
         for &(name, n) in heads {
             out.push((format!("{name}.weight"), vec![n, inputs]));
@@ -283,6 +304,10 @@ impl PolicyLayout {
             hidden: q.hidden.clone(),
             dueling: matches!(config, AlgorithmConfig::DuelingDqn(_)),
             actions: outputs,
+            quantiles: match config {
+                AlgorithmConfig::QrDqn(_) => q.quantiles,
+                _ => 1,
+            },
         };
         layout.check()?;
         Ok(PolicyLayout::QNetwork(layout))
@@ -586,6 +611,39 @@ mod tests {
         assert_eq!(json["attention"]["heads"], 2);
         let back: PolicyLayout = serde_json::from_value(json).unwrap();
         assert_eq!(back, layout);
+    }
+
+    #[test]
+    fn qr_dqn_layouts_carry_their_quantiles_and_others_do_not() {
+        let qr = PolicyLayout::for_algorithm(&config("name = \"qr-dqn\"\nquantiles = 8"), 105, 3)
+            .unwrap();
+        let PolicyLayout::QNetwork(q) = &qr else {
+            panic!("{qr:?}")
+        };
+        assert_eq!(q.quantiles, 8);
+        assert_eq!(
+            q.tensors().last().unwrap(),
+            &("out.bias".to_string(), vec![24])
+        );
+        let json = serde_json::to_value(&qr).unwrap();
+        assert_eq!(json["quantiles"], 8);
+        let back: PolicyLayout = serde_json::from_value(json).unwrap();
+        assert_eq!(back, qr);
+        let plain =
+            PolicyLayout::for_algorithm(&config("name = \"dqn\"\nquantiles = 8"), 105, 3).unwrap();
+        assert!(serde_json::to_value(&plain)
+            .unwrap()
+            .get("quantiles")
+            .is_none());
+        assert_ne!(plain.hash(), qr.hash());
+        // A checkpoint's JSON asking for quantiles under a dueling head is refused by name.
+        let PolicyLayout::QNetwork(mut bad) = plain else {
+            unreachable!()
+        };
+        bad.dueling = true;
+        bad.quantiles = 4;
+        let err = bad.check().unwrap_err().to_string();
+        assert!(err.contains("policy_layout.quantiles"), "{err}");
     }
 
     #[test]

@@ -14,6 +14,13 @@
 //!   ([`Target::Munchausen`]). The bonus penalises actions the current policy already finds
 //!   unlikely, which widens the gap between the best action and the rest — the gap that noise in
 //!   Q must cross before the greedy choice flips. With n-step rows the bonus is the first step's.
+//! - QR-DQN (Dabney, Rowland, Bellemare & Munos 2018, AAAI): the network gives N return
+//!   quantiles θ_i(s, a) per action at the midpoints τ_i = (2i + 1)/2N, and Q is their mean. The
+//!   target net's greedy action a* = argmax_a Q'(s', a) gives N target samples
+//!   T_j = r + γ^m·(1 − terminated)·θ'_j(s', a*), and the loss is the quantile Huber loss
+//!   Σ_i mean_j |τ_i − 1{u_ij < 0}|·L_κ(u_ij)/κ with u_ij = T_j − θ_i(s, a) ([`Target::Quantiles`],
+//!   κ = `huber_delta`). Learning the whole return distribution, not its mean alone, is what
+//!   Rainbow's ablation found among its most useful parts.
 //!
 //! One update:
 //! 1. target  y = r (+ the Munchausen bonus) + γ^m·(1 − terminated)·V(s')  — truncated transitions bootstrap
@@ -25,14 +32,18 @@
 //!
 //! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy. The config
 //! names stay what users write: `dqn` (max, plain head), `double-dqn` (double, plain),
-//! `dueling-dqn` (double, dueling head) and `munchausen-dqn` (Munchausen, plain head).
+//! `dueling-dqn` (double, dueling head), `munchausen-dqn` (Munchausen, plain head) and `qr-dqn`
+//! (quantiles, plain head).
 
 pub use shmrl_proto::config::QLearningConfig as Config;
 
-use super::q_learning::{double_next_value, max_next_value, td_target, QNets, QNetwork};
+use super::q_learning::{
+    double_next_value, elementwise_loss, max_next_value, td_target, QNets, QNetwork,
+};
 use super::{Algorithm, UpdateOut};
 use crate::batch::Batch;
 use crate::nets::Adam;
+use shmrl_proto::config::QLoss;
 use shmrl_proto::layout::{PolicyLayout, QNetworkLayout};
 use tch::nn;
 use tch::{Device, Kind, Tensor};
@@ -47,6 +58,9 @@ pub enum Target {
     /// Σ_a' π(a'|s')·(Q'(s', a') − τ·log π(a'|s')) with π = softmax(Q'/τ), plus the bonus
     /// α·clip(τ·log π(a|s), l₀, 0) on the reward.
     Munchausen(Munchausen),
+    /// The target net's quantiles θ'_j(s', a*) of a* = argmax_a Q'(s', a), regressed with the
+    /// quantile Huber loss of threshold κ.
+    Quantiles { kappa: f64 },
 }
 
 /// The settings of [`Target::Munchausen`]: `algorithm.entropy_temperature`,
@@ -117,8 +131,44 @@ impl Dqn {
                 double_next_value(&self.nets.online, &self.nets.target, &batch.next_obs)
             }
             Target::Munchausen(m) => return m.td_target(&self.nets.target, batch),
+            Target::Quantiles { .. } => max_next_value(&self.nets.target, &batch.next_obs),
         };
         tch::no_grad(|| td_target(batch, &next_value))
+    }
+
+    /// QR-DQN's IS-weighted quantile Huber loss, the taken actions' Q (the mean quantile, with
+    /// grad) and the TD errors Q(s, a) − mean_j T_j.
+    pub fn quantile_loss(&self, batch: &Batch, kappa: f64) -> (Tensor, Tensor, Tensor) {
+        let n = self.nets.online.layout().quantiles as i64;
+        let of_taken =
+            |actions: &Tensor| -> Tensor { actions.unsqueeze(-1).expand([-1, 1, n], false) };
+        // T_j = r + γ^m·(1 − terminated)·θ'_j(s', a*), `[B, N]`.
+        let samples = tch::no_grad(|| {
+            let next = self.nets.target.forward_quantiles(&batch.next_obs, false);
+            let best = next.mean_dim(-1, false, Kind::Float).argmax(-1, true);
+            let next_theta = next.gather(1, &of_taken(&best), false).squeeze_dim(1);
+            let not_done: Tensor = 1.0 - &batch.terminated;
+            let bootstrap = (not_done * &batch.discount).unsqueeze(-1);
+            next_theta * bootstrap + batch.rewards.unsqueeze(-1)
+        });
+        let taken = batch.actions.to_kind(Kind::Int64);
+        let theta = self
+            .nets
+            .online
+            .forward_quantiles(&batch.obs, true)
+            .gather(1, &of_taken(&taken), false)
+            .squeeze_dim(1); // [B, N]
+        let u = samples.unsqueeze(1) - theta.unsqueeze(2); // u_ij, [B, N_i, N_j]
+        let midpoints =
+            (Tensor::arange(n, (Kind::Float, batch.obs.device())) * 2.0 + 1.0) / (2 * n) as f64;
+        let asymmetry = (midpoints.view([1, n, 1]) - u.lt(0.0).to_kind(Kind::Float)).abs();
+        let per_row = (asymmetry * elementwise_loss(&u, QLoss::Huber, kappa) / kappa)
+            .mean_dim(-1, false, Kind::Float)
+            .sum_dim_intlist(-1, false, Kind::Float);
+        let loss = (per_row * &batch.weights).mean(None);
+        let q = theta.mean_dim(-1, false, Kind::Float);
+        let td = tch::no_grad(|| &q - samples.mean_dim(-1, false, Kind::Float));
+        (loss, q, td)
     }
 
     /// Q(s, ·) of the online net (batch norm with running statistics), without grad.
@@ -136,18 +186,24 @@ impl Algorithm for Dqn {
             (Target::Max, true) => "dqn (dueling head)",
             (Target::Munchausen(_), false) => "munchausen-dqn",
             (Target::Munchausen(_), true) => "munchausen-dqn (dueling head)",
+            (Target::Quantiles { .. }, _) => "qr-dqn",
         }
     }
 
     fn update(&mut self, batch: &Batch) -> UpdateOut {
         self.updates += 1;
 
-        // 1. Compute targets (no grad).
-        let y = self.td_target(batch);
-
-        // 2. Regress Q(s, a) of the stored actions towards y; one clipped Adam step.
-        let q = self.nets.taken_q(batch);
-        let (loss, td) = self.nets.td_loss(&q, &y, &batch.weights);
+        // 1. Compute targets (no grad); 2. regress Q(s, a) of the stored actions towards them
+        //    (QR-DQN: its quantiles towards the target samples); one clipped Adam step.
+        let (loss, q, td) = match self.target {
+            Target::Quantiles { kappa } => self.quantile_loss(batch, kappa),
+            _ => {
+                let y = self.td_target(batch);
+                let q = self.nets.taken_q(batch);
+                let (loss, td) = self.nets.td_loss(&q, &y, &batch.weights);
+                (loss, q, td)
+            }
+        };
         let grad_norm = self.nets.step(&loss);
 
         // 3. Update the target net (hard sync every N updates, or Polyak), and the averaged
@@ -226,6 +282,7 @@ mod tests {
             hidden: vec![],
             dueling: false,
             actions,
+            quantiles: 1,
         }
     }
 
@@ -358,9 +415,14 @@ mod tests {
         let mut c = q_config("name = \"dqn\"\nhidden = [32]\ntarget_update_every = 10");
         c.lr = 1e-2;
         let munchausen = Target::Munchausen(Munchausen::of(&c));
-        for target in [Target::Max, munchausen] {
+        let quantiles = Target::Quantiles { kappa: 1.0 };
+        for target in [Target::Max, munchausen, quantiles] {
             tch::manual_seed(0);
-            let mut dqn = Dqn::new(&c, &linear(1, 2), target, Device::Cpu);
+            let layout = QNetworkLayout {
+                quantiles: if target == quantiles { 8 } else { 1 },
+                ..linear(1, 2)
+            };
+            let mut dqn = Dqn::new(&c, &layout, target, Device::Cpu);
             let opts = (Kind::Float, Device::Cpu);
             for _ in 0..400 {
                 let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
@@ -426,6 +488,7 @@ mod tests {
             hidden: vec![],
             dueling: true,
             actions,
+            quantiles: 1,
         }
     }
 
@@ -533,6 +596,62 @@ mod tests {
             );
         }
         assert_eq!(clipped, 1, "the third row's bonus is the clipped one");
+    }
+
+    #[test]
+    fn quantile_loss_by_hand() {
+        let c = q_config("name = \"qr-dqn\"\nquantiles = 2");
+        let layout = QNetworkLayout {
+            quantiles: 2,
+            ..linear(2, 2)
+        };
+        let qr = Dqn::new(&c, &layout, Target::Quantiles { kappa: 1.0 }, Device::Cpu);
+        assert_eq!(qr.name(), "qr-dqn");
+        // Bias only. Target quantiles: action 0 [1, 3] (mean 2), action 1 [0, 5] (mean 2.5),
+        // so a* = 1. Online: action 0 [0.5, 1.5], action 1 [−1, 2].
+        set_var(&qr.nets.target_vs, "out.weight", &[0.0; 8]);
+        set_var(&qr.nets.target_vs, "out.bias", &[1.0, 3.0, 0.0, 5.0]);
+        set_var(&qr.nets.online_vs, "out.weight", &[0.0; 8]);
+        set_var(&qr.nets.online_vs, "out.bias", &[0.5, 1.5, -1.0, 2.0]);
+        let b = batch(
+            &[
+                (&[0.3, 0.1], &[0.0], 1.0, &[0.0, 0.0], 0.0, 0.0),
+                (&[0.0, 0.2], &[1.0], -2.0, &[1.0, 1.0], 1.0, 0.0),
+            ],
+            0.9,
+        );
+        // Row 0: T = 1 + 0.9·[0, 5] = [1, 5.5], θ = [0.5, 1.5]; row 1 (terminated): T = [−2, −2],
+        // θ = [−1, 2].
+        let rows: [([f64; 2], [f64; 2]); 2] =
+            [([1.0, 5.5], [0.5, 1.5]), ([-2.0, -2.0], [-1.0, 2.0])];
+        let huber = |u: f64| {
+            if u.abs() <= 1.0 {
+                0.5 * u * u
+            } else {
+                u.abs() - 0.5
+            }
+        };
+        let mut want = 0.0;
+        for (samples, theta) in rows {
+            for (i, tau) in [0.25f64, 0.75].into_iter().enumerate() {
+                for t in samples {
+                    let u: f64 = t - theta[i];
+                    let below = if u < 0.0 { 1.0 } else { 0.0 };
+                    want += (tau - below).abs() * huber(u) / 2.0; // mean over the 2 samples
+                }
+            }
+        }
+        want /= 2.0; // mean over the 2 rows
+        let (loss, q, td) = qr.quantile_loss(&b, 1.0);
+        assert!(
+            (loss.double_value(&[]) - want).abs() < 1e-6,
+            "{loss} vs {want}"
+        );
+        assert_eq!(Vec::<f32>::try_from(&q).unwrap(), [1.0, 0.5]);
+        assert_eq!(Vec::<f32>::try_from(&td).unwrap(), [-2.25, 2.5]);
+        // Q is the mean quantile everywhere the greedy action is read.
+        let q_values = Vec::<f32>::try_from(qr.q_values(&b.obs).view([-1])).unwrap();
+        assert_eq!(q_values, [1.0, 0.5, 1.0, 0.5]);
     }
 
     #[test]

@@ -114,13 +114,17 @@ pub fn build(
         AlgorithmConfig::Dqn(c)
         | AlgorithmConfig::DoubleDqn(c)
         | AlgorithmConfig::DuelingDqn(c)
-        | AlgorithmConfig::MunchausenDqn(c) => {
+        | AlgorithmConfig::MunchausenDqn(c)
+        | AlgorithmConfig::QrDqn(c) => {
             let layout = q_learning::layout_for(config, obs_dim, action_dim);
             let target = match config {
                 AlgorithmConfig::Dqn(_) => dqn::Target::Max,
                 AlgorithmConfig::MunchausenDqn(_) => {
                     dqn::Target::Munchausen(dqn::Munchausen::of(c))
                 }
+                AlgorithmConfig::QrDqn(_) => dqn::Target::Quantiles {
+                    kappa: c.huber_delta,
+                },
                 _ => dqn::Target::Double,
             };
             Box::new(dqn::Dqn::new(c, &layout, target, device))

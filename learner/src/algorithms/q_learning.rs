@@ -177,7 +177,11 @@ impl QNetwork {
                 advantage: linear(&path / "advantage", inputs, layout.actions),
             }
         } else {
-            Head::Plain(linear(&path / "out", inputs, layout.actions))
+            Head::Plain(linear(
+                &path / "out",
+                inputs,
+                layout.actions * layout.quantiles,
+            ))
         };
         QNetwork {
             layout: layout.clone(),
@@ -188,9 +192,27 @@ impl QNetwork {
         }
     }
 
-    /// `obs` `[B, obs_dim]` → `[B, actions]`. `train` selects batch statistics (and updates the
-    /// running ones) in batch norm; MLPs and ego-attention ignore it.
+    /// `obs` `[B, obs_dim]` → Q `[B, actions]`: with quantiles, their mean per action. `train`
+    /// selects batch statistics (and updates the running ones) in batch norm; MLPs and
+    /// ego-attention ignore it.
     pub fn forward_t(&self, obs: &Tensor, train: bool) -> Tensor {
+        let out = self.head_output(obs, train);
+        match self.layout.quantiles {
+            1 => out,
+            n => out
+                .view([-1, self.layout.actions as i64, n as i64])
+                .mean_dim(-1, false, Kind::Float),
+        }
+    }
+
+    /// `obs` `[B, obs_dim]` → the return quantiles `[B, actions, quantiles]` (QR-DQN).
+    pub fn forward_quantiles(&self, obs: &Tensor, train: bool) -> Tensor {
+        let (actions, n) = (self.layout.actions as i64, self.layout.quantiles as i64);
+        self.head_output(obs, train).view([-1, actions, n])
+    }
+
+    /// The head's outputs, `[B, actions · quantiles]`.
+    fn head_output(&self, obs: &Tensor, train: bool) -> Tensor {
         let mut h = match &self.layout.conv {
             None => match &self.attention {
                 None => obs.shallow_clone(),
@@ -559,6 +581,7 @@ mod tests {
             hidden: vec![],
             dueling: false,
             actions,
+            quantiles: 1,
         }
     }
 
@@ -746,6 +769,7 @@ mod tests {
             hidden: vec![6],
             dueling: true,
             actions: 5,
+            quantiles: 1,
         };
         let c = q_config("name = \"dueling-dqn\"");
         let nets = QNets::new(&c, &layout, Device::Cpu);

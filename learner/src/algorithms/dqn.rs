@@ -558,7 +558,9 @@ mod tests {
         let target_q = |s: [f64; 2]| [s[0], s[1] + 0.5, s[0] + s[1] - 1.0];
         // Rows: terminated (no soft value); truncated (bootstraps); an action of probability
         // so low that τ·log π is clipped at −1.
-        let rows: [([f64; 2], usize, f64, [f64; 2], f32, f32); 3] = [
+        // (s, a, r, s', terminated, truncated)
+        type HandRow = ([f64; 2], usize, f64, [f64; 2], f32, f32);
+        let rows: [HandRow; 3] = [
             ([0.0, 0.0], 1, 1.5, [1.0, 2.0], 1.0, 0.0),
             ([1.0, 0.0], 0, -0.5, [3.0, -1.0], 0.0, 1.0),
             ([0.0, 0.0], 2, 2.0, [-2.0, 1.5], 0.0, 0.0),

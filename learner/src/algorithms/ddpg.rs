@@ -165,7 +165,8 @@ impl Algorithm for Ddpg {
 mod tests {
     use super::*;
     use crate::algorithms::test_util::{
-        assert_hand_written_backward_matches_autograd, batch, random_batch, set_layer, tiny_net,
+        assert_hand_written_backward_matches_autograd, bandit_batch, batch, random_batch,
+        set_layer, tiny_net,
     };
     use crate::nets::export_flat;
     use shmrl_proto::config::CriticShape;
@@ -302,17 +303,7 @@ mod tests {
             let obs = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
             let actions = Tensor::rand([64, 1], opts) * 2.0 - 1.0;
             let rewards = -(&actions - 0.5).square().squeeze_dim(-1);
-            let b = Batch {
-                next_obs: obs.shallow_clone(),
-                obs,
-                actions,
-                rewards,
-                terminated: Tensor::ones([64], opts),
-                truncated: Tensor::zeros([64], opts),
-                discount: Tensor::full([64], 0.99, opts),
-                weights: Tensor::ones([64], opts),
-            };
-            ddpg.update(&b);
+            ddpg.update(&bandit_batch(obs, actions, rewards));
         }
         let probe = Tensor::from_slice(&[-0.9f32, -0.3, 0.0, 0.4, 0.9]).view([5, 1]);
         let a = Vec::<f32>::try_from(ddpg.act(&probe).view([-1])).unwrap();

@@ -271,7 +271,7 @@ impl Algorithm for Dqn {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::algorithms::test_util::{batch, q_config, set_var};
+    use crate::algorithms::test_util::{bandit_batch, batch, q_config, set_var};
     use tch::Kind;
 
     fn linear(obs_dim: usize, actions: usize) -> QNetworkLayout {
@@ -429,16 +429,7 @@ mod tests {
                 let actions = Tensor::randint(2, [64, 1], opts);
                 let right = obs.gt(0.0).to_kind(Kind::Float);
                 let rewards = (&actions - right).abs().neg().squeeze_dim(-1) + 1.0;
-                dqn.update(&Batch {
-                    next_obs: obs.shallow_clone(),
-                    obs,
-                    actions,
-                    rewards,
-                    terminated: Tensor::ones([64], opts),
-                    truncated: Tensor::zeros([64], opts),
-                    discount: Tensor::full([64], 0.99, opts),
-                    weights: Tensor::ones([64], opts),
-                });
+                dqn.update(&bandit_batch(obs, actions, rewards));
             }
             let probe = Tensor::from_slice(&[-0.8f32, -0.3, 0.3, 0.8]).view([4, 1]);
             let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();

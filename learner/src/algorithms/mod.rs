@@ -327,6 +327,23 @@ pub(crate) mod test_util {
         Batch::from_flat(&flat, rows.len(), obs_dim, action_dim, Device::Cpu)
     }
 
+    /// A contextual bandit's batch: every row terminates (so s' = s is never read), discount
+    /// 0.99, weight 1.
+    pub fn bandit_batch(obs: Tensor, actions: Tensor, rewards: Tensor) -> Batch {
+        let rows = obs.size()[0];
+        let opts = (tch::Kind::Float, obs.device());
+        Batch {
+            next_obs: obs.shallow_clone(),
+            obs,
+            actions,
+            rewards,
+            terminated: Tensor::ones([rows], opts),
+            truncated: Tensor::zeros([rows], opts),
+            discount: Tensor::full([rows], 0.99, opts),
+            weights: Tensor::ones([rows], opts),
+        }
+    }
+
     /// Random-transition batch for a shape check: obs/next_obs ~ N(0,1), actions ~ U(−1,1),
     /// discount 0.99.
     pub fn random_batch(b: usize, obs_dim: usize, action_dim: usize) -> Batch {

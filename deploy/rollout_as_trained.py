@@ -3,8 +3,9 @@
 
 usage: deploy/rollout_as_trained.py LABEL STEM[,STEM...] [EPISODES] [SEED]
 
-Reads the `[env]` section recorded in the first checkpoint's JSON, passes it to
-`shmrl env rollout` as --set overrides, and prints one tab-separated row: label, arrived
+Reads the `[env]` section recorded in the first checkpoint's JSON and passes it to
+`shmrl env rollout` as --set overrides. The binary starts from those settings on its own; spelling
+them out keeps each row's command complete. Prints one tab-separated row: label, arrived
 without a crash, crash, ended at the deadline, mean return, episodes. Several stems are played
 as one ensemble (`--policy ensemble:…`, the greedy action of their mean Q-values; the binary
 refuses members trained on other env settings). Seeds are `SeedUse::Rollout` of SEED (default

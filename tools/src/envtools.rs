@@ -234,6 +234,51 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
 /// `--policy ensemble:A,B,…`: the greedy policy of the members' mean Q-values.
 pub const ENSEMBLE_PREFIX: &str = "ensemble:";
 
+/// The env parameters of `shmrl env rollout`: for a checkpoint policy (an ensemble's first
+/// member), the `[env]` it was trained with, which its JSON records, with `assignments` over
+/// it, so the policy reads the observation it learned on; otherwise the assignments alone.
+/// Returns the checkpoint whose settings were used, if one was.
+pub fn rollout_params(
+    env_id: &str,
+    policy_spec: &str,
+    assignments: &[String],
+) -> Result<(toml::Table, Option<PathBuf>)> {
+    let first = policy_spec
+        .strip_prefix(ENSEMBLE_PREFIX)
+        .map_or(policy_spec, |members| {
+            members.split(',').next().unwrap_or("")
+        });
+    let recorded = match checkpoint_stem(Path::new(first)) {
+        Ok(stem) => match trained_env(&stem)? {
+            Value::Null => None,
+            env => Some((stem, env)),
+        },
+        // A named policy (random, idle, …): no settings to start from.
+        Err(_) => None,
+    };
+    let Some((stem, env)) = recorded else {
+        return Ok((env_params(assignments)?, None));
+    };
+    let mut table: toml::Table = toml::Table::try_from(&env).with_context(|| {
+        format!(
+            "{}: the recorded topology.env is not a table",
+            stem.display()
+        )
+    })?;
+    match table.remove("id") {
+        Some(toml::Value::String(id)) if id == env_id => {}
+        Some(other) => bail!(
+            "--env {env_id:?}: checkpoint {} was trained on env {other}",
+            stem.display()
+        ),
+        None => {}
+    }
+    for a in assignments {
+        shmrl_proto::config::apply_override(&mut table, a)?;
+    }
+    Ok((table, Some(stem)))
+}
+
 /// The `[env]` section of the topology checkpoint `stem` was trained with (`null` when its JSON
 /// does not record one).
 fn trained_env(stem: &Path) -> Result<Value> {
@@ -589,6 +634,47 @@ mod tests {
         assert_eq!(rate("timeout_rate"), 0.0);
         assert!(rate("crash_rate") + rate("arrived_rate") >= 1.0);
         assert!((rate("ego_start_s_mean") - 65.0).abs() < 3.0);
+    }
+
+    #[test]
+    fn a_checkpoints_rollout_starts_from_the_env_it_was_trained_with() {
+        let stem = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/results/intersection/policy/intersection-best-tf-avg-seed1-last"
+        );
+        // Nothing set: the recorded tutorial preset, terminal time-out and nine features.
+        let (table, from) = rollout_params("intersection", stem, &[]).unwrap();
+        assert_eq!(from.unwrap(), Path::new(stem));
+        assert_eq!(table["preset"].as_str(), Some("tutorial"));
+        assert_eq!(table["time_limit_terminal"].as_bool(), Some(true));
+        assert_eq!(
+            table["observation"]["features"].as_array().unwrap().len(),
+            9
+        );
+        assert!(table.get("id").is_none());
+        // What is set goes over it, and the rollout equals one with every setting spelt out.
+        let set = ["preset=\"default\"".to_string()];
+        let (over, _) = rollout_params("intersection", stem, &set).unwrap();
+        assert_eq!(over["preset"].as_str(), Some("default"));
+        assert_eq!(over["observation"], table["observation"]);
+        let spelt_out = params(&[
+            "preset=tutorial",
+            "time_limit_terminal=true",
+            "observation.observe_intentions=true",
+            "observation.time_feature=true",
+            "observation.features=[\"presence\", \"x\", \"y\", \"vx\", \"vy\", \"cos_h\", \"sin_h\", \"cos_d\", \"sin_d\"]",
+        ]);
+        let a = rollout("intersection", &table, stem, 20, 3).unwrap();
+        let b = rollout("intersection", &spelt_out, stem, 20, 3).unwrap();
+        assert_eq!(a["mean_return"], b["mean_return"]);
+        // Another env's id, and named policies (no checkpoint: the assignments alone).
+        let err = rollout_params("quadrotor", stem, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("was trained on env \"intersection\""), "{err}");
+        let (idle, from) = rollout_params("intersection", "idle", &set).unwrap();
+        assert!(from.is_none());
+        assert_eq!(idle, params(&["preset=\"default\""]));
     }
 
     #[test]

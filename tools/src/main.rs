@@ -224,7 +224,8 @@ enum EnvCmd {
     },
     /// Baseline policies (random, zero, constant:a,b, an action name such as idle, a
     /// checkpoint, or ensemble:A,B,… — Q-network checkpoints acting on their mean Q-values):
-    /// JSON statistics.
+    /// JSON statistics. A checkpoint plays on the env settings it was trained with (its JSON's
+    /// topology.env), the --set assignments over them.
     Rollout {
         #[arg(long)]
         env: String,
@@ -446,13 +447,11 @@ fn env_command(command: EnvCmd) -> Result<()> {
             seed,
             params,
         } => {
-            let out = envtools::rollout(
-                &env,
-                &envtools::env_params(&params)?,
-                &policy,
-                episodes,
-                seed,
-            )?;
+            let (params, trained_with) = envtools::rollout_params(&env, &policy, &params)?;
+            let mut out = envtools::rollout(&env, &params, &policy, episodes, seed)?;
+            if let Some(stem) = trained_with {
+                out["env_settings_from"] = serde_json::json!(stem.display().to_string());
+            }
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
         EnvCmd::Oracle {

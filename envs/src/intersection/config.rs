@@ -42,10 +42,18 @@ pub enum Feature {
     /// simulation step — whether a driver is braking to yield, which one frame's speeds do
     /// not show.
     Acceleration,
+    /// Not in highway-env: how far ahead along its heading the intersection's centre lies (m;
+    /// negative once past it), −(position · heading direction) in world coordinates whatever
+    /// `absolute` says. It is a product of position and heading, which a ReLU network can only
+    /// approximate.
+    CentreAhead,
+    /// Not in highway-env: `centre_ahead` / max(speed, 1 m/s), the seconds to the centre at
+    /// the current speed (negative once past it).
+    TimeToCentre,
 }
 
 impl Feature {
-    pub const ALL: [(Feature, &'static str); 14] = [
+    pub const ALL: [(Feature, &'static str); 16] = [
         (Feature::Presence, "presence"),
         (Feature::X, "x"),
         (Feature::Y, "y"),
@@ -60,6 +68,8 @@ impl Feature {
         (Feature::LatOff, "lat_off"),
         (Feature::AngOff, "ang_off"),
         (Feature::Acceleration, "acceleration"),
+        (Feature::CentreAhead, "centre_ahead"),
+        (Feature::TimeToCentre, "time_to_centre"),
     ];
 
     pub fn from_name(name: &str) -> Option<Feature> {
@@ -88,9 +98,9 @@ pub struct ObservationConfig {
     /// lat_off, ang_off, and (not in highway-env) acceleration.
     pub features: Vec<String>,
     /// Per feature `[lo, hi]` mapped onto [−1, 1] (then clipped when `clip`); features not listed
-    /// stay raw. Empty: highway-env's fallback (x ±200, y ±4, vx and vy ±80). `acceleration`
-    /// (not in highway-env) is always normalised: by its entry here, else by ±6 m/s² (the IDM's
-    /// bound).
+    /// stay raw. Empty: highway-env's fallback (x ±200, y ±4, vx and vy ±80). The features not in
+    /// highway-env are always normalised, by their entry here or else `acceleration` by ±6 m/s²
+    /// (the IDM's bound), `centre_ahead` by ±100 m and `time_to_centre` by ±13 s.
     pub features_range: BTreeMap<String, [f64; 2]>,
     /// World coordinates for every row; false: x, y, vx, vy of the others relative to the ego.
     pub absolute: bool,

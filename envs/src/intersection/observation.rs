@@ -18,6 +18,10 @@ use super::vehicle::{Vehicle, IDM_ACC_MAX, LENGTH_M, MAX_SPEED_M_S};
 
 const PERCEPTION_DISTANCE_M: f64 = 5.0 * MAX_SPEED_M_S;
 const FEATURES: usize = Feature::ALL.len();
+/// The default normalisation of `centre_ahead`: the access roads are about 100 m long.
+const CENTRE_AHEAD_RANGE_M: f64 = 100.0;
+/// The default normalisation of `time_to_centre`: the tutorial's episode lasts 13 s.
+const TIME_TO_CENTRE_RANGE_S: f64 = 13.0;
 
 /// What the observation needs from the config, resolved once.
 #[derive(Debug, Clone)]
@@ -52,14 +56,17 @@ impl Observer {
             .iter()
             .zip(&o.features)
             .map(|(&f, name)| {
-                if f == Feature::Acceleration {
-                    // not in highway-env, so no fallback of its to keep: always normalised
-                    Some(
-                        o.features_range
-                            .get(name)
-                            .copied()
-                            .unwrap_or([-IDM_ACC_MAX, IDM_ACC_MAX]),
-                    )
+                // not in highway-env, so no fallback of its to keep: always normalised
+                let own_range = match f {
+                    Feature::Acceleration => Some([-IDM_ACC_MAX, IDM_ACC_MAX]),
+                    Feature::CentreAhead => Some([-CENTRE_AHEAD_RANGE_M, CENTRE_AHEAD_RANGE_M]),
+                    Feature::TimeToCentre => {
+                        Some([-TIME_TO_CENTRE_RANGE_S, TIME_TO_CENTRE_RANGE_S])
+                    }
+                    _ => None,
+                };
+                if let Some(range) = own_range {
+                    Some(o.features_range.get(name).copied().unwrap_or(range))
                 } else if o.features_range.is_empty() {
                     fallback(f)
                 } else {
@@ -217,6 +224,14 @@ impl Observer {
                     }
                 }
                 Feature::Acceleration => v.acceleration,
+                Feature::CentreAhead | Feature::TimeToCentre => {
+                    let ahead = -(v.position[0] * direction[0] + v.position[1] * direction[1]);
+                    if *f == Feature::CentreAhead {
+                        ahead
+                    } else {
+                        ahead / v.speed.max(1.0)
+                    }
+                }
             };
         }
         out

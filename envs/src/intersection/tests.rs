@@ -1174,6 +1174,41 @@ fn acceleration_feature_reads_each_vehicles_last_acceleration_normalised_by_its_
     assert_eq!(wide_obs[4], vx as f32, "vx raw without its range");
 }
 
+#[test]
+fn centre_features_read_the_distance_and_time_to_the_centre_along_the_heading() {
+    let base = "spawn_probability = 0\ninitial_vehicle_count = 0\n\
+                observation.features = [\"presence\", \"centre_ahead\", \"time_to_centre\"]";
+    let mut env = env_with(base);
+    let mut obs = obs_for(&env);
+    env.reset(Some(4), &mut obs);
+    let expect = |env: &Intersection| {
+        let ego = env.ego();
+        let d = ego.direction();
+        let ahead = -(ego.position[0] * d[0] + ego.position[1] * d[1]);
+        let time = ahead / ego.speed.max(1.0);
+        (
+            (ahead / 100.0).clamp(-1.0, 1.0) as f32,
+            (time / 13.0).clamp(-1.0, 1.0) as f32,
+            ahead,
+        )
+    };
+    let (ahead, time, metres) = expect(&env);
+    assert_eq!((obs[1], obs[2]), (ahead, time), "at the reset");
+    assert!(metres > 20.0, "the ego starts short of the centre: {metres} m");
+    // FASTER until the ego is past the centre: both turn negative.
+    let mut passed = false;
+    for step in 0..13 {
+        let out = env.step(&[2.0], &mut obs).unwrap();
+        let (ahead, time, metres) = expect(&env);
+        assert_eq!((obs[1], obs[2]), (ahead, time), "step {step}");
+        passed |= metres < 0.0 && obs[1] < 0.0 && obs[2] < 0.0;
+        if out.terminated || out.truncated {
+            break;
+        }
+    }
+    assert!(passed, "the ego drove past the centre");
+}
+
 fn other_car(env: &Intersection) -> &Vehicle {
     let ego = env.ego() as *const Vehicle;
     env.vehicles

@@ -1194,7 +1194,10 @@ fn centre_features_read_the_distance_and_time_to_the_centre_along_the_heading() 
     };
     let (ahead, time, metres) = expect(&env);
     assert_eq!((obs[1], obs[2]), (ahead, time), "at the reset");
-    assert!(metres > 20.0, "the ego starts short of the centre: {metres} m");
+    assert!(
+        metres > 20.0,
+        "the ego starts short of the centre: {metres} m"
+    );
     // FASTER until the ego is past the centre: both turn negative.
     let mut passed = false;
     for step in 0..13 {

@@ -417,3 +417,69 @@ fn assert_ends_like_a_filter_on_a_closed_pipe(args: &[&str]) {
         out.status
     );
 }
+
+#[test]
+fn env_oracle_and_render_play_a_checkpoint_on_the_env_it_was_trained_with() {
+    let stem = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../docs/results/intersection/policy/intersection-best-tf-avg-seed1-last"
+    );
+    let json = |args: &[&str]| -> serde_json::Value {
+        let out = shmrl(args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let oracle = [
+        "env",
+        "oracle",
+        "--episodes",
+        "6",
+        "--totals",
+        "--policy",
+        stem,
+    ];
+    let recorded = json(&oracle);
+    assert_eq!(recorded["env_settings_from"], stem);
+    // The same as with every recorded setting spelt out.
+    let features = "observation.features=[\"presence\", \"x\", \"y\", \"vx\", \"vy\", \"cos_h\", \
+                    \"sin_h\", \"cos_d\", \"sin_d\"]";
+    let spelt: Vec<&str> = oracle
+        .iter()
+        .copied()
+        .chain([
+            "--set",
+            "preset=tutorial",
+            "--set",
+            "time_limit_terminal=true",
+            "--set",
+            "observation.observe_intentions=true",
+            "--set",
+            "observation.time_feature=true",
+            "--set",
+            features,
+        ])
+        .collect();
+    let explicit = json(&spelt);
+    assert_eq!(recorded["policy"], explicit["policy"]);
+    assert_eq!(recorded["reachable"], explicit["reachable"]);
+    let dir = scratch("render-from-checkpoint");
+    let out_dir = dir.to_str().unwrap();
+    let render = json(&[
+        "env",
+        "render",
+        "--env",
+        "intersection",
+        "--seed",
+        "3",
+        "--out",
+        out_dir,
+        "--policy",
+        stem,
+    ]);
+    assert_eq!(render["env_settings_from"], stem);
+    assert!(render["steps"].as_u64().unwrap() >= 1, "{render}");
+}

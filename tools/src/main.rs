@@ -462,15 +462,19 @@ fn env_command(command: EnvCmd) -> Result<()> {
             policy,
             params,
         } => {
-            let mut out = shmrl_tools::oracle::oracle(
-                &envtools::env_params(&params)?,
-                seed,
-                episodes,
-                budget,
-                policy.as_deref(),
-            )?;
+            let (params, trained_with) = match &policy {
+                Some(p) => {
+                    envtools::rollout_params(shmrl_envs::intersection::INTERSECTION_ID, p, &params)?
+                }
+                None => (envtools::env_params(&params)?, None),
+            };
+            let mut out =
+                shmrl_tools::oracle::oracle(&params, seed, episodes, budget, policy.as_deref())?;
             if totals {
                 out.as_object_mut().map(|o| o.remove("per_seed"));
+            }
+            if let Some(stem) = trained_with {
+                out["env_settings_from"] = serde_json::json!(stem.display().to_string());
             }
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
@@ -481,8 +485,11 @@ fn env_command(command: EnvCmd) -> Result<()> {
             policy,
             params,
         } => {
-            let summary =
-                envtools::render(&env, &envtools::env_params(&params)?, &policy, seed, &out)?;
+            let (params, trained_with) = envtools::rollout_params(&env, &policy, &params)?;
+            let mut summary = envtools::render(&env, &params, &policy, seed, &out)?;
+            if let Some(stem) = trained_with {
+                summary["env_settings_from"] = serde_json::json!(stem.display().to_string());
+            }
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
     }

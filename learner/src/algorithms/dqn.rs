@@ -23,11 +23,12 @@
 //!   Rainbow's ablation found among its most useful parts.
 //!
 //! One update:
-//! 1. target  y = r (+ the Munchausen bonus) + γ^m·(1 − terminated)·V(s')  — truncated transitions bootstrap
-//!    (Gymnasium: a time limit is not the end of the MDP); r and γ^m are the row's m-step
-//!    return and `discount` (the reward and γ when `algorithm.n_step` = 1);
-//! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber, w = IS weights (1 for
-//!    uniform replay); one Adam step with the gradient's global norm clipped;
+//! 1. target  y = r (+ Munchausen's bonus) + γ^m·(1 − terminated)·V(s') — truncated
+//!    transitions bootstrap (Gymnasium: a time limit is not the end of the MDP); r and γ^m are
+//!    the row's m-step return and `discount` (the reward and γ when `algorithm.n_step` = 1);
+//! 2. loss    mean(w·ℓ(Q(s, a) − y)), ℓ = squared error or Huber (QR-DQN: its quantile Huber
+//!    loss against the N samples), w = IS weights (1 for uniform replay); one Adam step with
+//!    the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
 //!
 //! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy. The config
@@ -123,7 +124,8 @@ impl Dqn {
         }
     }
 
-    /// y = r + γ^m·(1 − terminated)·V(s'), `[B]`, without grad.
+    /// y = r + γ^m·(1 − terminated)·V(s'), `[B]`, without grad (QR-DQN: the mean of its target
+    /// samples, which its update does not read).
     pub fn td_target(&self, batch: &Batch) -> Tensor {
         let next_value = match self.target {
             Target::Max => max_next_value(&self.nets.target, &batch.next_obs),

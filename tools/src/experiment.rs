@@ -638,7 +638,8 @@ impl Plan<'_> {
             let _ = writeln!(
                 md,
                 "\nAgainst the baseline (runs' mean − baseline, ± se of the test episodes: these \
-                 policies; and ± se over runs, from 2 runs: the training procedure):\n"
+                 policies; and ± se over runs, given when there are 2 runs or more: the training \
+                 procedure):\n"
             );
             let verdict = |c: &Value| match c["beyond_2se"] == true {
                 true => "beyond 2 se",

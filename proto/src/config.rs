@@ -54,6 +54,19 @@ pub enum ConfigError {
 /// per env.
 pub const MAX_N_STEP: usize = 100;
 
+/// Ok when `ok`, else [`invalid`]'s error for `field`.
+fn require(
+    ok: bool,
+    field: &str,
+    value: impl std::fmt::Display,
+    expected: &str,
+) -> Result<(), ConfigError> {
+    match ok {
+        true => Ok(()),
+        false => Err(invalid(field, value, expected)),
+    }
+}
+
 fn invalid(field: &str, value: impl std::fmt::Display, expected: &str) -> ConfigError {
     ConfigError::Invalid {
         field: field.to_string(),
@@ -1137,55 +1150,50 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
     }
     check_learning_rate("algorithm.lr", c.lr)?;
     check_discount_and_tau(c.gamma, c.tau)?;
-    if !(0.0..=1.0).contains(&c.q_average_tau) {
-        return Err(invalid(
-            "algorithm.q_average_tau",
-            c.q_average_tau,
-            "a rate in [0, 1] (0 = no averaged Q-network)",
-        ));
-    }
-    if !(c.entropy_temperature > 0.0 && c.entropy_temperature.is_finite()) {
-        return Err(invalid(
-            "algorithm.entropy_temperature",
-            c.entropy_temperature,
-            "a finite temperature > 0",
-        ));
-    }
-    if !(0.0..=1.0).contains(&c.munchausen_alpha) {
-        return Err(invalid(
-            "algorithm.munchausen_alpha",
-            c.munchausen_alpha,
-            "a scale in [0, 1]",
-        ));
-    }
-    if !(c.munchausen_log_clip <= 0.0 && c.munchausen_log_clip.is_finite()) {
-        return Err(invalid(
-            "algorithm.munchausen_log_clip",
-            c.munchausen_log_clip,
-            "a finite lower bound ≤ 0 for τ·log π",
-        ));
-    }
-    if !(1..=1024).contains(&c.quantiles) {
-        return Err(invalid(
-            "algorithm.quantiles",
-            c.quantiles,
-            "1..=1024 return quantiles per action",
-        ));
-    }
-    if !(c.huber_delta > 0.0 && c.huber_delta.is_finite()) {
-        return Err(invalid(
-            "algorithm.huber_delta",
-            c.huber_delta,
-            "a finite threshold > 0",
-        ));
-    }
-    if !(c.max_grad_norm >= 0.0 && c.max_grad_norm.is_finite()) {
-        return Err(invalid(
-            "algorithm.max_grad_norm",
-            c.max_grad_norm,
-            "a finite norm ≥ 0 (0 = no clipping)",
-        ));
-    }
+    let rate = |p: f64| (0.0..=1.0).contains(&p);
+    let finite_above = |x: f64, floor: f64| x > floor && x.is_finite();
+    require(
+        rate(c.q_average_tau),
+        "algorithm.q_average_tau",
+        c.q_average_tau,
+        "a rate in [0, 1] (0 = no averaged Q-network)",
+    )?;
+    require(
+        finite_above(c.entropy_temperature, 0.0),
+        "algorithm.entropy_temperature",
+        c.entropy_temperature,
+        "a finite temperature > 0",
+    )?;
+    require(
+        rate(c.munchausen_alpha),
+        "algorithm.munchausen_alpha",
+        c.munchausen_alpha,
+        "a scale in [0, 1]",
+    )?;
+    require(
+        c.munchausen_log_clip <= 0.0 && c.munchausen_log_clip.is_finite(),
+        "algorithm.munchausen_log_clip",
+        c.munchausen_log_clip,
+        "a finite lower bound ≤ 0 for τ·log π",
+    )?;
+    require(
+        (1..=1024).contains(&c.quantiles),
+        "algorithm.quantiles",
+        c.quantiles,
+        "1..=1024 return quantiles per action",
+    )?;
+    require(
+        finite_above(c.huber_delta, 0.0),
+        "algorithm.huber_delta",
+        c.huber_delta,
+        "a finite threshold > 0",
+    )?;
+    require(
+        c.max_grad_norm >= 0.0 && c.max_grad_norm.is_finite(),
+        "algorithm.max_grad_norm",
+        c.max_grad_norm,
+        "a finite norm ≥ 0 (0 = no clipping)",
+    )?;
     let probability = |field: &str, p: f64| {
         if (0.0..=1.0).contains(&p) {
             Ok(())

@@ -234,11 +234,11 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
 /// `--policy ensemble:A,B,…`: the greedy policy of the members' mean Q-values.
 pub const ENSEMBLE_PREFIX: &str = "ensemble:";
 
-/// The env parameters of `shmrl env rollout`: for a checkpoint policy (an ensemble's first
+/// The env parameters of `shmrl env rollout`, `render` and `oracle`: for a checkpoint policy (an ensemble's first
 /// member), the `[env]` it was trained with, which its JSON records, with `assignments` over
 /// it, so the policy reads the observation it learned on; otherwise the assignments alone.
 /// Returns the checkpoint whose settings were used, if one was.
-pub fn rollout_params(
+pub fn policy_env_params(
     env_id: &str,
     policy_spec: &str,
     assignments: &[String],
@@ -643,7 +643,7 @@ mod tests {
             "/../docs/results/intersection/policy/intersection-best-tf-avg-seed1-last"
         );
         // Nothing set: the recorded tutorial preset, terminal time-out and nine features.
-        let (table, from) = rollout_params("intersection", stem, &[]).unwrap();
+        let (table, from) = policy_env_params("intersection", stem, &[]).unwrap();
         assert_eq!(from.unwrap(), Path::new(stem));
         assert_eq!(table["preset"].as_str(), Some("tutorial"));
         assert_eq!(table["time_limit_terminal"].as_bool(), Some(true));
@@ -654,7 +654,7 @@ mod tests {
         assert!(table.get("id").is_none());
         // What is set goes over it, and the rollout equals one with every setting spelt out.
         let set = ["preset=\"default\"".to_string()];
-        let (over, _) = rollout_params("intersection", stem, &set).unwrap();
+        let (over, _) = policy_env_params("intersection", stem, &set).unwrap();
         assert_eq!(over["preset"].as_str(), Some("default"));
         assert_eq!(over["observation"], table["observation"]);
         let spelt_out = params(&[
@@ -668,11 +668,11 @@ mod tests {
         let b = rollout("intersection", &spelt_out, stem, 20, 3).unwrap();
         assert_eq!(a["mean_return"], b["mean_return"]);
         // Another env's id, and named policies (no checkpoint: the assignments alone).
-        let err = rollout_params("quadrotor", stem, &[])
+        let err = policy_env_params("quadrotor", stem, &[])
             .unwrap_err()
             .to_string();
         assert!(err.contains("was trained on env \"intersection\""), "{err}");
-        let (idle, from) = rollout_params("intersection", "idle", &set).unwrap();
+        let (idle, from) = policy_env_params("intersection", "idle", &set).unwrap();
         assert!(from.is_none());
         assert_eq!(idle, params(&["preset=\"default\""]));
     }

@@ -426,6 +426,13 @@ fn end_like_a_filter_on_a_closed_pipe() {
 }
 
 /// `shmrl env …`: the env tools.
+/// Names, in a command's JSON output, the checkpoint whose recorded env settings it ran on.
+fn note_env_settings(out: &mut serde_json::Value, trained_with: Option<PathBuf>) {
+    if let Some(stem) = trained_with {
+        out["env_settings_from"] = serde_json::json!(stem.display().to_string());
+    }
+}
+
 fn env_command(command: EnvCmd) -> Result<()> {
     end_like_a_filter_on_a_closed_pipe();
     match command {
@@ -447,11 +454,9 @@ fn env_command(command: EnvCmd) -> Result<()> {
             seed,
             params,
         } => {
-            let (params, trained_with) = envtools::rollout_params(&env, &policy, &params)?;
+            let (params, trained_with) = envtools::policy_env_params(&env, &policy, &params)?;
             let mut out = envtools::rollout(&env, &params, &policy, episodes, seed)?;
-            if let Some(stem) = trained_with {
-                out["env_settings_from"] = serde_json::json!(stem.display().to_string());
-            }
+            note_env_settings(&mut out, trained_with);
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
         EnvCmd::Oracle {
@@ -463,9 +468,11 @@ fn env_command(command: EnvCmd) -> Result<()> {
             params,
         } => {
             let (params, trained_with) = match &policy {
-                Some(p) => {
-                    envtools::rollout_params(shmrl_envs::intersection::INTERSECTION_ID, p, &params)?
-                }
+                Some(p) => envtools::policy_env_params(
+                    shmrl_envs::intersection::INTERSECTION_ID,
+                    p,
+                    &params,
+                )?,
                 None => (envtools::env_params(&params)?, None),
             };
             let mut out =
@@ -473,9 +480,7 @@ fn env_command(command: EnvCmd) -> Result<()> {
             if totals {
                 out.as_object_mut().map(|o| o.remove("per_seed"));
             }
-            if let Some(stem) = trained_with {
-                out["env_settings_from"] = serde_json::json!(stem.display().to_string());
-            }
+            note_env_settings(&mut out, trained_with);
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
         EnvCmd::Render {
@@ -485,11 +490,9 @@ fn env_command(command: EnvCmd) -> Result<()> {
             policy,
             params,
         } => {
-            let (params, trained_with) = envtools::rollout_params(&env, &policy, &params)?;
+            let (params, trained_with) = envtools::policy_env_params(&env, &policy, &params)?;
             let mut summary = envtools::render(&env, &params, &policy, seed, &out)?;
-            if let Some(stem) = trained_with {
-                summary["env_settings_from"] = serde_json::json!(stem.display().to_string());
-            }
+            note_env_settings(&mut summary, trained_with);
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
     }

@@ -7,10 +7,12 @@
 //! - [`experiment`]: train on seeds, test on unseen seeds, compare with baselines, write tables.
 //! - [`compare`]: two experiments' runs against each other (Welch's test over runs).
 //! - [`envtools`]: traces against Gymnasium, rollouts, `shmrl eval`, baseline policies.
+//! - [`oracle`], [`planner`]: intersection with perfect foresight, and planned on the present alone.
 
 pub mod bench;
 pub mod compare;
 pub mod envtools;
 pub mod experiment;
 pub mod oracle;
+pub mod planner;
 pub mod plot;

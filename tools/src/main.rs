@@ -259,6 +259,28 @@ enum EnvCmd {
         #[arg(long = "set")]
         params: Vec<String>,
     },
+    /// Intersection planned at every step on the present state, without foresight: each open-loop
+    /// plan scored on SAMPLES futures with fresh spawns, the best plan's first action played.
+    Plan {
+        #[arg(long, default_value_t = 200)]
+        episodes: usize,
+        /// The run seed whose experiment test seeds are played (the oracle's and `shmrl experiment`'s).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Futures simulated per decision.
+        #[arg(long, default_value_t = 8)]
+        samples: usize,
+        /// Actions chosen freely in a plan before its last one, which is held to the end.
+        #[arg(long, default_value_t = 2)]
+        depth: usize,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Print only the totals, not every seed.
+        #[arg(long)]
+        totals: bool,
+        #[arg(long = "set")]
+        params: Vec<String>,
+    },
     /// Draw one intersection episode: DIR/frame_NNNN.png per simulation frame and DIR/episode.gif.
     Render {
         #[arg(long, default_value = "intersection")]
@@ -481,6 +503,27 @@ fn env_command(command: EnvCmd) -> Result<()> {
                 out.as_object_mut().map(|o| o.remove("per_seed"));
             }
             note_env_settings(&mut out, trained_with);
+            println!("{}", serde_json::to_string_pretty(&out)?);
+        }
+        EnvCmd::Plan {
+            episodes,
+            seed,
+            samples,
+            depth,
+            threads,
+            totals,
+            params,
+        } => {
+            let settings = shmrl_tools::planner::PlanSettings {
+                samples,
+                depth,
+                threads,
+            };
+            let params = envtools::env_params(&params)?;
+            let mut out = shmrl_tools::planner::plan(&params, seed, episodes, settings)?;
+            if totals {
+                out.as_object_mut().map(|o| o.remove("per_seed"));
+            }
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
         EnvCmd::Render {

@@ -98,9 +98,9 @@ impl Search {
     }
 }
 
-/// The verdict for the episode of `seed`, and how many env steps the search took.
-pub fn solve(env: &mut Intersection, seed: u64, budget: u64) -> Result<(Verdict, u64)> {
-    let names = env.action_names();
+/// The action indices ordered FASTER, IDLE, SLOWER, then the lateral ones: the order searches
+/// try them in, as a win is usually found by going.
+pub fn fastest_first(names: &[&str]) -> Vec<u8> {
     let rank = |n: &str| match n {
         "FASTER" => 0,
         "IDLE" => 1,
@@ -109,6 +109,12 @@ pub fn solve(env: &mut Intersection, seed: u64, budget: u64) -> Result<(Verdict,
     };
     let mut order: Vec<u8> = (0..names.len() as u8).collect();
     order.sort_by_key(|&a| rank(names[a as usize]));
+    order
+}
+
+/// The verdict for the episode of `seed`, and how many env steps the search took.
+pub fn solve(env: &mut Intersection, seed: u64, budget: u64) -> Result<(Verdict, u64)> {
+    let order = fastest_first(env.action_names());
     let mut obs = vec![0.0; env.observation_space().dim()];
     env.reset(Some(seed), &mut obs);
     let mut search = Search {

@@ -200,6 +200,13 @@ impl Intersection {
         self.rng.get_word_pos()
     }
 
+    /// Replaces the random stream with one seeded by `seed`: a clone then faces spawns drawn
+    /// from the same distribution as the real episode's but not the real ones, which is what a
+    /// planner that knows the present and not the future may simulate.
+    pub fn redraw_future(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
     /// The fraction of `duration` left, in [0, 1]: the time column of the observation
     /// (`observation.time_feature`).
     pub fn time_left(&self) -> f64 {

@@ -1,0 +1,350 @@
+//! `shmrl env plan`: intersection episodes played by planning at every decision with the env's
+//! own model of the present and no knowledge of the future.
+//!
+//! The oracle ([`crate::oracle`]) sees each episode's own future spawns. This planner sees the
+//! whole present instead — every vehicle, those outside the observation too, with the IDM's
+//! hidden parameters and yielding flags — and simulates `samples` futures whose spawns are drawn
+//! afresh ([`Intersection::redraw_future`]). At each step it scores every open-loop plan
+//! (`depth` actions chosen, then one more action held to the end) by the futures it wins
+//! without a crash, fewer crashes breaking ties and faster plans breaking the rest, plays the
+//! best plan's first action, and plans again at the next step. Every plan is scored on the same
+//! futures, so plans are compared on equal traffic.
+//!
+//! What it measures: how often acting on the present alone wins, with a perfect model of the
+//! cars and an honest ignorance of the spawns to come. A learned policy sees less (its
+//! observation) and must learn its model; the oracle sees more (the spawns). The planner is not
+//! a bound either way — a closed-loop policy can beat re-planned open-loop plans — but it
+//! splits the oracle's lead into what foresight buys and what knowing the present buys.
+
+use crate::oracle::fastest_first;
+use anyhow::{bail, Result};
+use serde_json::{json, Value};
+use shmrl_envs::intersection::Intersection;
+use shmrl_envs::Env;
+use shmrl_policy::eval::eval_seeds;
+use shmrl_proto::spec::SeedUse;
+
+/// How hard the planner looks at each decision.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanSettings {
+    /// Futures simulated per decision.
+    pub samples: usize,
+    /// Actions chosen freely before the held one.
+    pub depth: usize,
+    /// Threads sharing the episodes.
+    pub threads: usize,
+}
+
+/// How one simulated or real episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    Arrived,
+    Crashed,
+    Deadline,
+}
+
+impl Ending {
+    pub fn name(self) -> &'static str {
+        match self {
+            Ending::Arrived => "arrived",
+            Ending::Crashed => "crashed",
+            Ending::Deadline => "deadline",
+        }
+    }
+}
+
+/// Every plan of `depth + 1` actions, in the order ties go: the fastest first. The last action
+/// is held until the episode ends.
+pub fn candidate_plans(order: &[u8], depth: usize) -> Vec<Vec<u8>> {
+    let mut plans = vec![Vec::new()];
+    for _ in 0..=depth {
+        plans = plans
+            .iter()
+            .flat_map(|p| {
+                order.iter().map(move |&a| {
+                    let mut next = p.clone();
+                    next.push(a);
+                    next
+                })
+            })
+            .collect();
+    }
+    plans
+}
+
+/// SplitMix64: well-mixed seeds for the simulated futures from (episode seed, step, sample).
+fn mix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// A future's seed: distinct for every episode, step and sample, and never the episode's own
+/// stream (which is seeded with the episode seed itself and drawn from since the reset).
+fn future_seed(episode_seed: u64, step: u32, sample: usize) -> u64 {
+    mix(mix(mix(episode_seed ^ 0x504C_414E) ^ u64::from(step)) ^ sample as u64)
+}
+
+/// Plays `plan` (its last action held) on a copy of `env` in the future of `seed`.
+fn simulate(env: &Intersection, plan: &[u8], seed: u64, obs: &mut [f32]) -> Result<(Ending, u64)> {
+    let mut sim = env.clone();
+    sim.redraw_future(seed);
+    let mut steps = 0;
+    loop {
+        let action = plan[steps.min(plan.len() - 1)];
+        let step = sim.step(&[f32::from(action)], obs)?;
+        steps += 1;
+        if step.info.crashed {
+            return Ok((Ending::Crashed, steps as u64));
+        }
+        if step.info.success {
+            return Ok((Ending::Arrived, steps as u64));
+        }
+        if step.terminated || step.truncated {
+            return Ok((Ending::Deadline, steps as u64));
+        }
+    }
+}
+
+/// The first action of the best plan from `env` now, and the env steps simulated to find it.
+pub fn choose(
+    env: &Intersection,
+    plans: &[Vec<u8>],
+    settings: &PlanSettings,
+    episode_seed: u64,
+    obs: &mut [f32],
+) -> Result<(u8, u64)> {
+    let seeds: Vec<u64> = (0..settings.samples)
+        .map(|k| future_seed(episode_seed, env.steps(), k))
+        .collect();
+    let mut best = (plans[0][0], 0usize, usize::MAX);
+    let mut simulated = 0;
+    for plan in plans {
+        let (mut wins, mut crashes) = (0, 0);
+        for &seed in &seeds {
+            let (ending, steps) = simulate(env, plan, seed, obs)?;
+            simulated += steps;
+            match ending {
+                Ending::Arrived => wins += 1,
+                Ending::Crashed => crashes += 1,
+                Ending::Deadline => {}
+            }
+        }
+        if wins > best.1 || (wins == best.1 && crashes < best.2) {
+            best = (plan[0], wins, crashes);
+        }
+    }
+    Ok((best.0, simulated))
+}
+
+/// One real episode of `seed` played by the planner: how it ended and the env steps simulated.
+pub fn play(
+    env: &mut Intersection,
+    plans: &[Vec<u8>],
+    settings: &PlanSettings,
+    seed: u64,
+) -> Result<(Ending, u64)> {
+    let mut obs = vec![0.0; env.observation_space().dim()];
+    let mut scratch = obs.clone();
+    env.reset(Some(seed), &mut obs);
+    let mut simulated = 0;
+    loop {
+        let (action, steps) = choose(env, plans, settings, seed, &mut scratch)?;
+        simulated += steps;
+        let step = env.step(&[f32::from(action)], &mut obs)?;
+        if step.info.crashed {
+            return Ok((Ending::Crashed, simulated));
+        }
+        if step.info.success {
+            return Ok((Ending::Arrived, simulated));
+        }
+        if step.terminated || step.truncated {
+            return Ok((Ending::Deadline, simulated));
+        }
+    }
+}
+
+fn rate_with_se(count: usize, n: usize) -> (f64, f64) {
+    let p = count as f64 / n as f64;
+    (p, (p * (1.0 - p) / n as f64).sqrt())
+}
+
+/// The planner over the `episodes` experiment test seeds of run seed `run_seed` (the seeds the
+/// oracle and `shmrl experiment` use), as JSON.
+pub fn plan(
+    params: &toml::Table,
+    run_seed: u64,
+    episodes: usize,
+    settings: PlanSettings,
+) -> Result<Value> {
+    if episodes == 0 {
+        bail!("--episodes 0: expected at least 1 episode");
+    }
+    if settings.samples == 0 {
+        bail!("--samples 0: expected at least 1 simulated future per decision");
+    }
+    if settings.threads == 0 {
+        bail!("--threads 0: expected at least 1 thread");
+    }
+    let env = Intersection::from_table(params)?;
+    let plans = candidate_plans(&fastest_first(env.action_names()), settings.depth);
+    let seeds = eval_seeds(run_seed, SeedUse::ExperimentTest, episodes);
+    let chunk = seeds.len().div_ceil(settings.threads);
+    let results: Vec<Result<Vec<(u64, Ending, u64)>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = seeds
+            .chunks(chunk)
+            .map(|part| {
+                let (mut env, plans) = (env.clone(), &plans);
+                scope.spawn(move || {
+                    part.iter()
+                        .map(|&seed| {
+                            let (ending, steps) = play(&mut env, plans, &settings, seed)?;
+                            Ok((seed, ending, steps))
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a planner thread panicked"))
+            .collect()
+    });
+    let mut per_seed = Vec::with_capacity(seeds.len());
+    let (mut arrived, mut crashed, mut deadline, mut simulated) = (0, 0, 0, 0);
+    for part in results {
+        for (seed, ending, steps) in part? {
+            match ending {
+                Ending::Arrived => arrived += 1,
+                Ending::Crashed => crashed += 1,
+                Ending::Deadline => deadline += 1,
+            }
+            simulated += steps;
+            per_seed.push(json!({ "seed": seed, "outcome": ending.name(), "env_steps": steps }));
+        }
+    }
+    let n = seeds.len();
+    let (rate, rate_se) = rate_with_se(arrived, n);
+    let (crash, crash_se) = rate_with_se(crashed, n);
+    Ok(json!({
+        "episodes": n,
+        "run_seed": run_seed,
+        "seeds": "experiment test seeds",
+        "samples": settings.samples,
+        "depth": settings.depth,
+        "plans_per_decision": plans.len(),
+        "arrived_without_crash_rate": rate,
+        "arrived_without_crash_se": rate_se,
+        "crash_rate": crash,
+        "crash_se": crash_se,
+        "timeout_rate": deadline as f64 / n as f64,
+        "env_steps_simulated": simulated,
+        "per_seed": per_seed,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tutorial() -> Intersection {
+        let params = toml::from_str("preset = \"tutorial\"\ntime_limit_terminal = true").unwrap();
+        Intersection::from_table(&params).unwrap()
+    }
+
+    #[test]
+    fn plans_enumerate_every_sequence_fastest_first() {
+        let plans = candidate_plans(&[2, 1, 0], 1);
+        assert_eq!(plans.len(), 9);
+        assert_eq!(plans[0], vec![2, 2]);
+        assert_eq!(plans[1], vec![2, 1]);
+        assert_eq!(plans[8], vec![0, 0]);
+        let mut unique = plans.clone();
+        unique.dedup();
+        assert_eq!(unique.len(), 9);
+    }
+
+    #[test]
+    fn a_redrawn_future_keeps_the_present_and_changes_the_spawns() {
+        let mut env = tutorial();
+        let mut obs = vec![0.0; env.observation_space().dim()];
+        env.reset(Some(3), &mut obs);
+        let present = env.state();
+        let mut a = env.clone();
+        a.redraw_future(11);
+        assert_eq!(
+            a.state(),
+            present,
+            "redrawing the future must not move the present"
+        );
+        let mut b = env.clone();
+        b.redraw_future(11);
+        let mut c = env.clone();
+        c.redraw_future(12);
+        let (mut same, mut differ) = (true, false);
+        for _ in 0..12 {
+            let (sa, sb, sc) = (
+                a.step(&[1.0], &mut obs).unwrap(),
+                b.step(&[1.0], &mut obs).unwrap(),
+                c.step(&[1.0], &mut obs).unwrap(),
+            );
+            same &= a.state() == b.state();
+            differ |= a.state() != c.state();
+            if sa.terminated || sb.terminated || sc.terminated || sa.truncated {
+                break;
+            }
+        }
+        assert!(same, "one future seed must give one future");
+        assert!(differ, "another future seed must spawn other cars");
+    }
+
+    #[test]
+    fn the_planner_beats_always_idle_and_never_sees_the_real_future() {
+        let mut env = tutorial();
+        let settings = PlanSettings {
+            samples: 4,
+            depth: 1,
+            threads: 1,
+        };
+        let plans = candidate_plans(&fastest_first(env.action_names()), settings.depth);
+        let idle = env
+            .action_names()
+            .iter()
+            .position(|&n| n == "IDLE")
+            .unwrap() as u8;
+        let (mut planner_wins, mut idle_wins) = (0, 0);
+        let mut obs = vec![0.0; env.observation_space().dim()];
+        for seed in 0..30 {
+            let (ending, simulated) = play(&mut env, &plans, &settings, seed).unwrap();
+            assert!(simulated > 0);
+            planner_wins += usize::from(ending == Ending::Arrived);
+            env.reset(Some(seed), &mut obs);
+            loop {
+                let step = env.step(&[f32::from(idle)], &mut obs).unwrap();
+                if step.info.crashed {
+                    break;
+                }
+                if step.info.success {
+                    idle_wins += 1;
+                    break;
+                }
+                if step.terminated || step.truncated {
+                    break;
+                }
+            }
+        }
+        assert!(
+            planner_wins >= idle_wins + 5,
+            "planner {planner_wins} / 30 against IDLE {idle_wins} / 30"
+        );
+        // The futures it simulates are seeded apart from the episode's own stream.
+        for seed in 0..100u64 {
+            for step in 0..13 {
+                for k in 0..8 {
+                    assert_ne!(future_seed(seed, step, k), seed);
+                }
+            }
+        }
+    }
+}

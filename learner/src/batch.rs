@@ -23,6 +23,9 @@ pub struct Batch {
     pub discount: Tensor,
     /// `[B]` importance-sampling weights (all 1 for uniform replay).
     pub weights: Tensor,
+    /// The last this many rows are demonstrations (`algorithm.demonstrations`), not replay rows:
+    /// they take the large-margin loss as well, and send no priorities back.
+    pub demonstrations: usize,
 }
 
 impl Batch {
@@ -85,7 +88,29 @@ impl Batch {
             truncated: tensor(&truncated, None),
             discount: tensor(&discount, None),
             weights: tensor(weights, None),
+            demonstrations: 0,
         }
+    }
+
+    /// `self`'s rows followed by `demonstrations`' rows, these counted as demonstrations.
+    pub fn with_demonstrations(self, demonstrations: Batch) -> Batch {
+        let cat = |a: &Tensor, b: &Tensor| Tensor::cat(&[a, b], 0);
+        Batch {
+            obs: cat(&self.obs, &demonstrations.obs),
+            actions: cat(&self.actions, &demonstrations.actions),
+            rewards: cat(&self.rewards, &demonstrations.rewards),
+            next_obs: cat(&self.next_obs, &demonstrations.next_obs),
+            terminated: cat(&self.terminated, &demonstrations.terminated),
+            truncated: cat(&self.truncated, &demonstrations.truncated),
+            discount: cat(&self.discount, &demonstrations.discount),
+            weights: cat(&self.weights, &demonstrations.weights),
+            demonstrations: self.demonstrations + demonstrations.len(),
+        }
+    }
+
+    /// Rows that came from the replay (and get priorities back).
+    pub fn replay_rows(&self) -> usize {
+        self.len() - self.demonstrations
     }
 
     /// Rows in the batch.

@@ -8,6 +8,7 @@ pub mod batch;
 pub mod batch_stream;
 pub mod checkpoint;
 pub mod checkpointer;
+pub mod demonstrations;
 pub mod denormals;
 pub mod device;
 pub mod evaluator;

@@ -12,6 +12,7 @@ use crate::algorithms::{build, Algorithm};
 use crate::batch_stream::{BatchStream, BatchStreamConfig, ReceivedBatch};
 use crate::checkpoint;
 use crate::checkpointer::Checkpointer;
+use crate::demonstrations::Demonstrations;
 use crate::evaluator::{EvalJob, EvalResult, Evaluator};
 use crate::metrics::Metrics;
 use crate::priority_sink::PrioritySink;
@@ -89,6 +90,8 @@ fn resolve_shape(topo: &Topology, run_shape: Option<&RunShape>) -> Result<Shape>
 }
 
 pub struct Learner {
+    /// A teacher's rows added to every batch (`algorithm.demonstrations`).
+    demonstrations: Option<Demonstrations>,
     algorithm: Box<dyn Algorithm>,
     stream: BatchStream,
     priorities: Option<PrioritySink>,
@@ -207,6 +210,17 @@ impl Learner {
         };
         let resumed_env_steps = resumed.as_ref().and_then(|m| m["env_steps"].as_u64());
         let resumed_updates = algorithm.updates();
+        // A resumed life draws other demonstration rows than the first did from its start.
+        let demonstrations = Demonstrations::load(
+            topo,
+            shape.rows.obs_dim,
+            shape.rows.action_dim,
+            device,
+            shmrl_proto::spec::derive_seed(topo.run.seed, "demonstrations", resumed_updates),
+        )?;
+        if let Some(d) = &demonstrations {
+            tracing::info!("{} demonstration rows held beside the replay", d.len());
+        }
         if let Some(rows) = args.resume_cut {
             // As the uninterrupted run reseeded when it took this cut.
             tch::manual_seed(cut_noise_seed(topo.run.seed, rows));
@@ -234,6 +248,7 @@ impl Learner {
         // any number after its checkpoint: each life counts in its own range.
         variables.version = u64::from(args.life) << 32;
         let learner = Learner {
+            demonstrations,
             variables,
             telemetry: Telemetry::connect(node)?,
             priorities,
@@ -352,7 +367,11 @@ impl Learner {
             self.algorithm.scale_learning_rates(lr_factor);
         }
         let math = Instant::now();
-        let out = self.algorithm.update(&received.batch);
+        let batch = match self.demonstrations.as_mut() {
+            Some(demonstrations) => demonstrations.extend(received.batch),
+            None => received.batch,
+        };
+        let out = self.algorithm.update(&batch);
         self.clock.update += math.elapsed().as_secs_f64();
         let bookkeeping = Instant::now();
         let updates = self.algorithm.updates();

@@ -111,6 +111,7 @@ fn a_checkpoint_with_an_averaged_actor_serves_the_average_to_shmrl_eval() {
         truncated: Tensor::zeros([32], (Kind::Float, Device::Cpu)),
         discount: Tensor::full([32], 0.99, (Kind::Float, Device::Cpu)),
         weights: Tensor::ones([32], (Kind::Float, Device::Cpu)),
+        demonstrations: 0,
     };
     for _ in 0..3 {
         algorithm.update(&batch);

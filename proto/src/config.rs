@@ -455,6 +455,19 @@ section! {
         /// `qr-dqn`: return quantiles per action, at the midpoints τ_i = (2i + 1) / 2N; the
         /// quantile Huber loss uses `huber_delta` as its κ. Other names ignore it.
         pub quantiles: usize = 32,
+        /// A demonstration file's stem (`shmrl env plan --record STEM`: STEM.json and STEM.rows),
+        /// kept apart from the replay for the whole run, as DQfD does (Hester et al. 2018): each
+        /// update adds `demo_rows` of its transitions, drawn uniformly, to the replay's batch;
+        /// they take the TD loss like the others, plus a large-margin loss that pushes the
+        /// demonstrated action's Q above every other action's Q + `demo_margin`. The file must be
+        /// recorded on this run's `[env]` settings. Unset = no demonstrations.
+        pub demonstrations: Option<String> = None,
+        /// Demonstration rows added to every update's batch.
+        pub demo_rows: usize = 16,
+        /// The large-margin loss's margin l(a_E, a) for a ≠ a_E (DQfD's 0.8).
+        pub demo_margin: f64 = 0.8,
+        /// The weight λ of the large-margin loss beside the TD loss (DQfD's 1).
+        pub demo_loss_weight: f64 = 1.0,
     }
 }
 
@@ -1176,6 +1189,34 @@ fn validate_q_learning(c: &QLearningConfig) -> Result<(), ConfigError> {
         c.munchausen_log_clip,
         "a finite lower bound ≤ 0 for τ·log π",
     )?;
+    if let Some(path) = &c.demonstrations {
+        require(
+            c.n_step == 1,
+            "algorithm.n_step",
+            c.n_step,
+            &format!(
+                "1 with algorithm.demonstrations = {path:?}: its rows are one-step transitions"
+            ),
+        )?;
+        require(
+            (1..=65536).contains(&c.demo_rows),
+            "algorithm.demo_rows",
+            c.demo_rows,
+            "1..=65536 demonstration rows per update",
+        )?;
+        require(
+            finite_above(c.demo_margin, 0.0),
+            "algorithm.demo_margin",
+            c.demo_margin,
+            "a finite margin > 0",
+        )?;
+        require(
+            c.demo_loss_weight >= 0.0 && c.demo_loss_weight.is_finite(),
+            "algorithm.demo_loss_weight",
+            c.demo_loss_weight,
+            "a finite weight ≥ 0",
+        )?;
+    }
     require(
         (1..=1024).contains(&c.quantiles),
         "algorithm.quantiles",
@@ -1742,6 +1783,19 @@ mod tests {
             ),
             ("algorithm.actor_hidden=[64]", "actor_hidden"),
             (
+                "algorithm.demo_rows=0",
+                "field `algorithm.demo_rows`: value 0, expected 1..=65536 demonstration rows per update",
+            ),
+            (
+                "algorithm.demo_margin=0.0",
+                "field `algorithm.demo_margin`: value 0, expected a finite margin > 0",
+            ),
+            (
+                "algorithm.n_step=3",
+                "field `algorithm.n_step`: value 3, expected 1 with algorithm.demonstrations = \
+                 \"d\": its rows are one-step transitions",
+            ),
+            (
                 "algorithm.attention_heads=3",
                 "field `algorithm.attention_heads`: value 3, expected a divisor ≥ 1 of the \
                  attention feature size 64 (the last attention_embedding width), which the heads \
@@ -1765,6 +1819,11 @@ mod tests {
             let mut sets = vec![assignment.to_string()];
             if assignment.contains("cnn_channels") {
                 sets.push("algorithm.network=\"cnn\"".into());
+            }
+            if assignment.contains("demo_") || assignment.contains("n_step") {
+                // Checked only when there are demonstrations.
+                assert!(Topology::parse(DQN, "test", &[assignment.to_string()]).is_ok());
+                sets.push("algorithm.demonstrations=\"d\"".into());
             }
             if assignment.contains("attention_") {
                 sets.push("algorithm.network=\"ego-attention\"".into());

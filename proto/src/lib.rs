@@ -5,6 +5,7 @@ pub mod channels;
 pub mod config;
 pub mod crc32c;
 pub mod cuts;
+pub mod demonstrations;
 pub mod hosts;
 pub mod layout;
 pub mod ledger;

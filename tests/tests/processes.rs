@@ -1155,3 +1155,85 @@ fn short_training_beats_random_and_zero_action_by_a_wide_margin() {
     assert_eq!(again["success_rate"].as_f64(), Some(learned));
     assert_eq!(again["mean_return"], eval["mean_return"]);
 }
+
+#[test]
+fn a_double_dqn_run_learns_beside_a_planners_demonstrations_recorded_on_its_env() {
+    let _shm = shared_memory_shared();
+    const DEMOS: &str = "tests/topologies/demos.toml";
+    let dir = scratch("demos-teacher");
+    let stem = dir.join("teacher").display().to_string();
+    let record = [
+        "env",
+        "plan",
+        "--record",
+        &stem,
+        "--episodes",
+        "3",
+        "--samples",
+        "2",
+        "--depth",
+        "0",
+        "--env-from",
+        DEMOS,
+    ];
+    let out = shmrl(&record);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let header = read_json(&dir.join("teacher.json"));
+    let made_by = &header["made_by"];
+    let endings = ["arrived_without_crash", "crashed", "deadline"]
+        .iter()
+        .map(|k| u(made_by, k))
+        .sum::<u64>();
+    assert_eq!(endings, 3, "{header}");
+    // Each episode lasts 1..=13 steps of 1 s, one row per step.
+    let rows = u(&header, "rows");
+    assert!((3..=39).contains(&rows), "{header}");
+    let bytes = std::fs::metadata(dir.join("teacher.rows")).unwrap().len();
+    let row_floats = 2 * u(&header, "obs_dim") + 1 + 4;
+    assert_eq!(bytes, rows * row_floats * 4);
+
+    let (summary, run_dir) = run_topology("demos-run", DEMOS, &[]);
+    assert_eq!(u(&summary, "learner_updates"), 300, "{summary}");
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    let margins: Vec<f64> = metrics
+        .lines()
+        .filter(|l| l.contains("losses/demo_margin_loss"))
+        .map(|l| l.rsplit(',').next().unwrap().parse().unwrap())
+        .collect();
+    // Logged every 100 updates.
+    assert_eq!(margins.len(), 3, "{metrics}");
+    assert!(
+        margins.iter().all(|m| m.is_finite() && *m >= 0.0),
+        "{margins:?}"
+    );
+
+    // A recording of other env settings is refused by name, and the file is left as it was.
+    let runs = scratch("demos-refused").join("runs").display().to_string();
+    let out = shmrl(&[
+        "run",
+        DEMOS,
+        "--runs-dir",
+        &runs,
+        "--quiet",
+        "--no-plots",
+        "--set",
+        "env.preset=default",
+    ]);
+    assert!(!out.status.success());
+    let mut said = String::from_utf8_lossy(&out.stderr).to_string();
+    for log in std::fs::read_dir(&runs).unwrap().flatten() {
+        if let Ok(text) = std::fs::read_to_string(log.path().join("logs").join("learner.log")) {
+            said.push_str(&text);
+        }
+    }
+    assert!(
+        said.contains("field `algorithm.demonstrations`")
+            && said.contains("differ at preset (file: \"tutorial\", run: \"default\")"),
+        "{said}"
+    );
+    assert_eq!(read_json(&dir.join("teacher.json")), header);
+}

@@ -24,6 +24,31 @@ pub fn env_params(assignments: &[String]) -> Result<toml::Table> {
     Ok(table)
 }
 
+/// An `[env]` section with its `id`: the one of the topology or experiment file `from` (when
+/// given, else intersection's defaults), with `assignments` over it.
+pub fn env_section(from: Option<&Path>, assignments: &[String]) -> Result<toml::Table> {
+    let mut table = match from {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let file: toml::Table = toml::from_str(&text)
+                .with_context(|| format!("{}: not valid TOML", path.display()))?;
+            match file.get("env") {
+                Some(toml::Value::Table(env)) => env.clone(),
+                _ => bail!("{}: expected an [env] section", path.display()),
+            }
+        }
+        None => toml::Table::from_iter([(
+            "id".to_string(),
+            toml::Value::String(shmrl_envs::intersection::INTERSECTION_ID.into()),
+        )]),
+    };
+    for a in assignments {
+        shmrl_proto::config::apply_override(&mut table, a)?;
+    }
+    Ok(table)
+}
+
 fn read_json_file(path: &Path, what: &str) -> Result<Value> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("reading {what} {}", path.display()))?;

@@ -278,6 +278,15 @@ enum EnvCmd {
         /// Print only the totals, not every seed.
         #[arg(long)]
         totals: bool,
+        /// Record EPISODES planned episodes on training seeds of SEED as a demonstration file
+        /// (STEM.json, STEM.rows) for `algorithm.demonstrations`, instead of testing on the
+        /// experiment test seeds.
+        #[arg(long, value_name = "STEM")]
+        record: Option<PathBuf>,
+        /// The `[env]` section of this topology or experiment file, with the --set assignments
+        /// over it (a recording must match the run's `[env]` exactly).
+        #[arg(long, value_name = "TOML")]
+        env_from: Option<PathBuf>,
         #[arg(long = "set")]
         params: Vec<String>,
     },
@@ -512,6 +521,8 @@ fn env_command(command: EnvCmd) -> Result<()> {
             depth,
             threads,
             totals,
+            record,
+            env_from,
             params,
         } => {
             let settings = shmrl_tools::planner::PlanSettings {
@@ -519,8 +530,17 @@ fn env_command(command: EnvCmd) -> Result<()> {
                 depth,
                 threads,
             };
-            let params = envtools::env_params(&params)?;
-            let mut out = shmrl_tools::planner::plan(&params, seed, episodes, settings)?;
+            let section = envtools::env_section(env_from.as_deref(), &params)?;
+            let mut out = match record {
+                Some(stem) => {
+                    shmrl_tools::planner::record(&section, seed, episodes, settings, &stem)?
+                }
+                None => {
+                    let mut params = section;
+                    params.remove("id");
+                    shmrl_tools::planner::plan(&params, seed, episodes, settings)?
+                }
+            };
             if totals {
                 out.as_object_mut().map(|o| o.remove("per_seed"));
             }

@@ -22,7 +22,14 @@ use serde_json::{json, Value};
 use shmrl_envs::intersection::Intersection;
 use shmrl_envs::Env;
 use shmrl_policy::eval::eval_seeds;
-use shmrl_proto::spec::SeedUse;
+use shmrl_proto::demonstrations::DemoHeader;
+use shmrl_proto::spec::{episode_seed, SeedUse};
+use shmrl_proto::wire::{RowLayout, Transition};
+use std::path::Path;
+
+/// Where the recorded episodes' seeds start among a run seed's training seeds: far past any
+/// actor's first resets (`stream · 4096 + env`), and never an evaluation seed, whose use differs.
+const RECORD_SEED_INDEX: u64 = 1 << 40;
 
 /// How hard the planner looks at each decision.
 #[derive(Debug, Clone, Copy)]
@@ -33,6 +40,18 @@ pub struct PlanSettings {
     pub depth: usize,
     /// Threads sharing the episodes.
     pub threads: usize,
+}
+
+impl PlanSettings {
+    fn check(&self) -> Result<()> {
+        if self.samples == 0 {
+            bail!("--samples 0: expected at least 1 simulated future per decision");
+        }
+        if self.threads == 0 {
+            bail!("--threads 0: expected at least 1 thread");
+        }
+        Ok(())
+    }
 }
 
 /// How one simulated or real episode ended.
@@ -139,20 +158,40 @@ pub fn choose(
 }
 
 /// One real episode of `seed` played by the planner: how it ended and the env steps simulated.
+/// With `rows`, each step is appended to it as a transition row (the discount column holding
+/// the steps, 1; see `shmrl_proto::demonstrations`).
 pub fn play(
     env: &mut Intersection,
     plans: &[Vec<u8>],
     settings: &PlanSettings,
     seed: u64,
+    mut rows: Option<&mut Vec<f32>>,
 ) -> Result<(Ending, u64)> {
-    let mut obs = vec![0.0; env.observation_space().dim()];
+    let dim = env.observation_space().dim();
+    let layout = RowLayout::new(dim, 1);
+    let mut obs = vec![0.0; dim];
+    let mut next_obs = obs.clone();
     let mut scratch = obs.clone();
     env.reset(Some(seed), &mut obs);
     let mut simulated = 0;
     loop {
         let (action, steps) = choose(env, plans, settings, seed, &mut scratch)?;
         simulated += steps;
-        let step = env.step(&[f32::from(action)], &mut obs)?;
+        let action = [f32::from(action)];
+        let step = env.step(&action, &mut next_obs)?;
+        if let Some(rows) = rows.as_deref_mut() {
+            let transition = Transition {
+                obs: &obs,
+                action: &action,
+                reward: step.reward as f32,
+                next_obs: &next_obs,
+                terminated: step.terminated,
+                truncated: step.truncated,
+                discount: 1.0,
+            };
+            layout.push(&transition, rows);
+        }
+        std::mem::swap(&mut obs, &mut next_obs);
         if step.info.crashed {
             return Ok((Ending::Crashed, simulated));
         }
@@ -163,6 +202,47 @@ pub fn play(
             return Ok((Ending::Deadline, simulated));
         }
     }
+}
+
+/// One episode's seed, ending, env steps simulated, and its rows when recorded.
+type Played = (u64, Ending, u64, Vec<f32>);
+
+/// The planner's episodes of `seeds`, split over `settings.threads` threads, in seed order.
+fn play_all(
+    env: &Intersection,
+    plans: &[Vec<u8>],
+    settings: &PlanSettings,
+    seeds: &[u64],
+    record: bool,
+) -> Result<Vec<Played>> {
+    let chunk = seeds.len().div_ceil(settings.threads);
+    let parts: Vec<Result<Vec<Played>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = seeds
+            .chunks(chunk)
+            .map(|part| {
+                let mut env = env.clone();
+                scope.spawn(move || {
+                    part.iter()
+                        .map(|&seed| {
+                            let mut rows = Vec::new();
+                            let recorder = record.then_some(&mut rows);
+                            let (ending, steps) = play(&mut env, plans, settings, seed, recorder)?;
+                            Ok((seed, ending, steps, rows))
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a planner thread panicked"))
+            .collect()
+    });
+    let mut played = Vec::with_capacity(seeds.len());
+    for part in parts {
+        played.extend(part?);
+    }
+    Ok(played)
 }
 
 fn rate_with_se(count: usize, n: usize) -> (f64, f64) {
@@ -181,48 +261,21 @@ pub fn plan(
     if episodes == 0 {
         bail!("--episodes 0: expected at least 1 episode");
     }
-    if settings.samples == 0 {
-        bail!("--samples 0: expected at least 1 simulated future per decision");
-    }
-    if settings.threads == 0 {
-        bail!("--threads 0: expected at least 1 thread");
-    }
+    settings.check()?;
     let env = Intersection::from_table(params)?;
     let plans = candidate_plans(&fastest_first(env.action_names()), settings.depth);
     let seeds = eval_seeds(run_seed, SeedUse::ExperimentTest, episodes);
-    let chunk = seeds.len().div_ceil(settings.threads);
-    let results: Vec<Result<Vec<(u64, Ending, u64)>>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = seeds
-            .chunks(chunk)
-            .map(|part| {
-                let (mut env, plans) = (env.clone(), &plans);
-                scope.spawn(move || {
-                    part.iter()
-                        .map(|&seed| {
-                            let (ending, steps) = play(&mut env, plans, &settings, seed)?;
-                            Ok((seed, ending, steps))
-                        })
-                        .collect()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a planner thread panicked"))
-            .collect()
-    });
+    let results = play_all(&env, &plans, &settings, &seeds, false)?;
     let mut per_seed = Vec::with_capacity(seeds.len());
     let (mut arrived, mut crashed, mut deadline, mut simulated) = (0, 0, 0, 0);
-    for part in results {
-        for (seed, ending, steps) in part? {
-            match ending {
-                Ending::Arrived => arrived += 1,
-                Ending::Crashed => crashed += 1,
-                Ending::Deadline => deadline += 1,
-            }
-            simulated += steps;
-            per_seed.push(json!({ "seed": seed, "outcome": ending.name(), "env_steps": steps }));
+    for (seed, ending, steps, _) in results {
+        match ending {
+            Ending::Arrived => arrived += 1,
+            Ending::Crashed => crashed += 1,
+            Ending::Deadline => deadline += 1,
         }
+        simulated += steps;
+        per_seed.push(json!({ "seed": seed, "outcome": ending.name(), "env_steps": steps }));
     }
     let n = seeds.len();
     let (rate, rate_se) = rate_with_se(arrived, n);
@@ -242,6 +295,61 @@ pub fn plan(
         "env_steps_simulated": simulated,
         "per_seed": per_seed,
     }))
+}
+
+/// Records the planner's episodes on `episodes` training seeds of `run_seed` as a
+/// demonstration file (`STEM.json`, `STEM.rows`) for `algorithm.demonstrations`, with the
+/// `[env]` section `env` (`id` and every setting, as the run's topology will hold it).
+pub fn record(
+    env_section: &toml::Table,
+    run_seed: u64,
+    episodes: usize,
+    settings: PlanSettings,
+    stem: &Path,
+) -> Result<Value> {
+    if episodes == 0 {
+        bail!("--episodes 0: expected at least 1 episode");
+    }
+    let mut params = env_section.clone();
+    match params.remove("id") {
+        Some(toml::Value::String(id)) if id == shmrl_envs::intersection::INTERSECTION_ID => {}
+        other => bail!(
+            "field `env.id`: value {}, expected \"{}\" (the planner plays intersection only)",
+            other.map_or("missing".to_string(), |v| v.to_string()),
+            shmrl_envs::intersection::INTERSECTION_ID
+        ),
+    }
+    settings.check()?;
+    let env = Intersection::from_table(&params)?;
+    let plans = candidate_plans(&fastest_first(env.action_names()), settings.depth);
+    let seeds: Vec<u64> = (0..episodes as u64)
+        .map(|i| episode_seed(run_seed, SeedUse::Training, RECORD_SEED_INDEX + i))
+        .collect();
+    let (mut rows, mut endings) = (Vec::new(), [0usize; 3]);
+    for (_, ending, _, episode_rows) in play_all(&env, &plans, &settings, &seeds, true)? {
+        endings[ending as usize] += 1;
+        rows.extend(episode_rows);
+    }
+    let header = DemoHeader {
+        format: String::new(),
+        env: serde_json::to_value(env_section)?,
+        obs_dim: env.observation_space().dim(),
+        action_dim: 1,
+        rows: 0,
+        crc32c: 0,
+        made_by: json!({
+            "teacher": "shmrl env plan (the present state, futures with redrawn spawns)",
+            "samples": settings.samples,
+            "depth": settings.depth,
+            "episodes": episodes,
+            "seeds": format!("training seeds {RECORD_SEED_INDEX}.. of run seed {run_seed}"),
+            "arrived_without_crash": endings[Ending::Arrived as usize],
+            "crashed": endings[Ending::Crashed as usize],
+            "deadline": endings[Ending::Deadline as usize],
+        }),
+    };
+    let header = shmrl_proto::demonstrations::write(stem, header, &rows)?;
+    Ok(serde_json::to_value(header)?)
 }
 
 #[cfg(test)]
@@ -316,7 +424,7 @@ mod tests {
         let (mut planner_wins, mut idle_wins) = (0, 0);
         let mut obs = vec![0.0; env.observation_space().dim()];
         for seed in 0..30 {
-            let (ending, simulated) = play(&mut env, &plans, &settings, seed).unwrap();
+            let (ending, simulated) = play(&mut env, &plans, &settings, seed, None).unwrap();
             assert!(simulated > 0);
             planner_wins += usize::from(ending == Ending::Arrived);
             env.reset(Some(seed), &mut obs);

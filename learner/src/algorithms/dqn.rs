@@ -31,6 +31,12 @@
 //!    the gradient's global norm clipped;
 //! 3. target  an exact copy every `target_update_every` updates, or Polyak τ after each.
 //!
+//! With demonstrations (`algorithm.demonstrations`; DQfD, Hester et al. 2018, AAAI) the batch
+//! ends with a teacher's rows, which take the same TD loss, and step 2's loss gains
+//! λ·mean over them of max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), with l = `demo_margin` for
+//! a ≠ a_E and 0 for the demonstrated a_E ([`DemoLoss`]): the demonstrated action must beat the
+//! others by the margin, which TD alone cannot ask of actions the teacher never took.
+//!
 //! The actors act ε-greedily on the broadcast Q-network; evaluation is greedy. The config
 //! names stay what users write: `dqn` (max, plain head), `double-dqn` (double, plain),
 //! `dueling-dqn` (double, dueling head), `munchausen-dqn` (Munchausen, plain head) and `qr-dqn`
@@ -107,9 +113,27 @@ impl Munchausen {
     }
 }
 
+/// DQfD's large-margin loss on the batch's demonstration rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DemoLoss {
+    pub margin: f64,
+    pub weight: f64,
+}
+
+impl DemoLoss {
+    /// mean over the demonstration rows of max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), with grad.
+    pub fn loss(&self, q: &Tensor, demonstrated: &Tensor) -> Tensor {
+        let a_e = demonstrated.to_kind(Kind::Int64);
+        let others = q.ones_like().scatter_value(-1, &a_e, 0.0);
+        let best = (q + others * self.margin).amax(-1, false);
+        (best - q.gather(-1, &a_e, false).squeeze_dim(-1)).mean(None)
+    }
+}
+
 pub struct Dqn {
     nets: QNets,
     target: Target,
+    demo: DemoLoss,
     updates: u64,
 }
 
@@ -120,6 +144,10 @@ impl Dqn {
         Dqn {
             nets: QNets::new(config, layout, device),
             target,
+            demo: DemoLoss {
+                margin: config.demo_margin,
+                weight: config.demo_loss_weight,
+            },
             updates: 0,
         }
     }
@@ -206,15 +234,35 @@ impl Algorithm for Dqn {
                 (loss, q, td)
             }
         };
-        let grad_norm = self.nets.step(&loss);
+        let demo_loss = (batch.demonstrations > 0).then(|| {
+            let (k, from) = (batch.demonstrations as i64, batch.replay_rows() as i64);
+            let q_demo = self
+                .nets
+                .online
+                .forward_t(&batch.obs.narrow(0, from, k), true);
+            self.demo.loss(&q_demo, &batch.actions.narrow(0, from, k))
+        });
+        let total = match &demo_loss {
+            Some(margin) => &loss + margin * self.demo.weight,
+            None => loss.shallow_clone(),
+        };
+        let grad_norm = self.nets.step(&total);
 
         // 3. Update the target net (hard sync every N updates, or Polyak), and the averaged
         //    net evaluation judges when there is one.
         self.nets.update_target(self.updates);
         self.nets.update_average();
 
-        // 4. Metrics and |TD| per row for prioritized replay.
-        self.nets.report(&loss, &q, &td, grad_norm)
+        // 4. Metrics and |TD| per replay row for prioritized replay.
+        let mut out = self.nets.report(&loss, &q, &td, grad_norm);
+        if let Some(margin) = demo_loss {
+            out.metrics
+                .push(("losses/demo_margin_loss", margin.double_value(&[])));
+            if let Some(td) = out.td_errors.as_mut() {
+                td.truncate(batch.replay_rows());
+            }
+        }
+        out
     }
 
     fn updates(&self) -> u64 {
@@ -437,6 +485,59 @@ mod tests {
             let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
             assert_eq!(greedy, [0.0, 0.0, 1.0, 1.0], "{target:?}");
         }
+    }
+
+    #[test]
+    fn demo_margin_loss_by_hand() {
+        let demo = DemoLoss {
+            margin: 0.8,
+            weight: 1.0,
+        };
+        let q = Tensor::from_slice(&[1.0f32, 2.0, 0.5, 0.0, -1.0, 3.0]).view([2, 3]);
+        let demonstrated = Tensor::from_slice(&[0.0f32, 2.0]).view([2, 1]);
+        // Row 0: max(1.0, 2.0 + 0.8, 0.5 + 0.8) − 1.0 = 1.8; row 1: max(0.8, −0.2, 3.0) − 3.0 = 0.
+        let loss = demo.loss(&q, &demonstrated).double_value(&[]);
+        assert!((loss - 0.9).abs() < 1e-6, "{loss}");
+    }
+
+    #[test]
+    fn demonstrations_make_the_demonstrated_action_greedy_and_send_no_priorities() {
+        // Every action pays 0 and terminates, so TD alone leaves the two actions tied; the
+        // demonstrations always take action 1, and the margin must make it the greedy one.
+        let mut c = q_config("name = \"double-dqn\"\nhidden = [16]");
+        c.lr = 1e-2;
+        tch::manual_seed(0);
+        let mut dqn = Dqn::new(&c, &linear(1, 2), Target::Double, Device::Cpu);
+        let opts = (Kind::Float, Device::Cpu);
+        let mut out = None;
+        for _ in 0..200 {
+            let obs = Tensor::rand([32, 1], opts) * 2.0 - 1.0;
+            let actions = Tensor::randint(2, [32, 1], opts);
+            let replay = bandit_batch(obs, actions, Tensor::zeros([32], opts));
+            let demo_obs = Tensor::rand([8, 1], opts) * 2.0 - 1.0;
+            let demos = bandit_batch(
+                demo_obs,
+                Tensor::ones([8, 1], opts),
+                Tensor::zeros([8], opts),
+            );
+            out = Some(dqn.update(&replay.with_demonstrations(demos)));
+        }
+        let out = out.unwrap();
+        assert_eq!(
+            out.td_errors.unwrap().len(),
+            32,
+            "priorities for the replay's rows only"
+        );
+        let margin = out
+            .metrics
+            .iter()
+            .find(|(n, _)| *n == "losses/demo_margin_loss")
+            .unwrap()
+            .1;
+        assert!(margin < 0.1, "margin loss {margin}");
+        let probe = Tensor::from_slice(&[-0.9f32, -0.2, 0.2, 0.9]).view([4, 1]);
+        let greedy = Vec::<f32>::try_from(dqn.act(&probe).view([-1])).unwrap();
+        assert_eq!(greedy, [1.0; 4]);
     }
 
     #[test]

@@ -341,6 +341,7 @@ pub(crate) mod test_util {
             truncated: Tensor::zeros([rows], opts),
             discount: Tensor::full([rows], 0.99, opts),
             weights: Tensor::ones([rows], opts),
+            demonstrations: 0,
         }
     }
 
@@ -358,6 +359,7 @@ pub(crate) mod test_util {
             truncated: Tensor::zeros([b64], opts),
             discount: Tensor::full([b64], 0.99, opts),
             weights: Tensor::ones([b64], opts),
+            demonstrations: 0,
         }
     }
 

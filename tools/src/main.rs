@@ -275,6 +275,10 @@ enum EnvCmd {
         depth: usize,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Simulate only the vehicles the observation lists, their hidden IDM exponents at the
+        /// middle of the range: planning on about what a policy sees.
+        #[arg(long)]
+        observed_only: bool,
         /// Print only the totals, not every seed.
         #[arg(long)]
         totals: bool,
@@ -520,6 +524,7 @@ fn env_command(command: EnvCmd) -> Result<()> {
             samples,
             depth,
             threads,
+            observed_only,
             totals,
             record,
             env_from,
@@ -529,6 +534,7 @@ fn env_command(command: EnvCmd) -> Result<()> {
                 samples,
                 depth,
                 threads,
+                observed_only,
             };
             let section = envtools::env_section(env_from.as_deref(), &params)?;
             let mut out = match record {

@@ -10,6 +10,10 @@
 //! best plan's first action, and plans again at the next step. Every plan is scored on the same
 //! futures, so plans are compared on equal traffic.
 //!
+//! With `observed_only` the simulated copy first forgets what the policy's observation does not
+//! show ([`Intersection::forget_unobserved`]): the cars out of its sight and those spawned
+//! since, and every driver's hidden IDM exponent.
+//!
 //! What it measures: how often acting on the present alone wins, with a perfect model of the
 //! cars and an honest ignorance of the spawns to come. A learned policy sees less (its
 //! observation) and must learn its model; the oracle sees more (the spawns). The planner is not
@@ -40,6 +44,8 @@ pub struct PlanSettings {
     pub depth: usize,
     /// Threads sharing the episodes.
     pub threads: usize,
+    /// Simulate only what the observation shows ([`Intersection::forget_unobserved`]).
+    pub observed_only: bool,
 }
 
 impl PlanSettings {
@@ -137,12 +143,18 @@ pub fn choose(
     let seeds: Vec<u64> = (0..settings.samples)
         .map(|k| future_seed(episode_seed, env.steps(), k))
         .collect();
+    let known = settings.observed_only.then(|| {
+        let mut known = env.clone();
+        known.forget_unobserved();
+        known
+    });
+    let start = known.as_ref().unwrap_or(env);
     let mut best = (plans[0][0], 0usize, usize::MAX);
     let mut simulated = 0;
     for plan in plans {
         let (mut wins, mut crashes) = (0, 0);
         for &seed in &seeds {
-            let (ending, steps) = simulate(env, plan, seed, obs)?;
+            let (ending, steps) = simulate(start, plan, seed, obs)?;
             simulated += steps;
             match ending {
                 Ending::Arrived => wins += 1,
@@ -287,6 +299,7 @@ pub fn plan(
         "samples": settings.samples,
         "depth": settings.depth,
         "plans_per_decision": plans.len(),
+        "observed_only": settings.observed_only,
         "arrived_without_crash_rate": rate,
         "arrived_without_crash_se": rate_se,
         "crash_rate": crash,
@@ -341,6 +354,7 @@ pub fn record(
             "teacher": "shmrl env plan (the present state, futures with redrawn spawns)",
             "samples": settings.samples,
             "depth": settings.depth,
+            "observed_only": settings.observed_only,
             "episodes": episodes,
             "seeds": format!("training seeds {RECORD_SEED_INDEX}.. of run seed {run_seed}"),
             "arrived_without_crash": endings[Ending::Arrived as usize],
@@ -414,6 +428,7 @@ mod tests {
             samples: 4,
             depth: 1,
             threads: 1,
+            observed_only: false,
         };
         let plans = candidate_plans(&fastest_first(env.action_names()), settings.depth);
         let idle = env

@@ -122,6 +122,8 @@ pub struct Intersection {
     frames: u32,
     regulation_period: u64,
     predictions: Vec<Prediction>,
+    /// Cars spawned after the last observation (the list's last ones): not yet seen.
+    spawned_unseen: usize,
     others_after_reset: usize,
     ego_start_s: f64,
 }
@@ -155,6 +157,7 @@ impl Intersection {
             frames: config.frames_per_step(),
             regulation_period: config.regulation_period(),
             predictions: Vec::with_capacity(64),
+            spawned_unseen: 0,
             others_after_reset: 0,
             ego_start_s: 0.0,
             config,
@@ -205,6 +208,34 @@ impl Intersection {
     /// planner that knows the present and not the future may simulate.
     pub fn redraw_future(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// Keeps only the vehicles the ego's last observation could list (the others leave the road:
+    /// those out of its sight and those spawned since), each IDM driver's hidden velocity
+    /// exponent set to the middle of its range. A planner simulating
+    /// this copy knows about what the observation shows, with the env's model of the cars. Its
+    /// drivers keep their target speeds and yielding flags, which are not observed but show in
+    /// how a car brakes; clearing a flag would leave a yielding car stopped for good.
+    pub fn forget_unobserved(&mut self) {
+        let seen = &self.vehicles[..self.vehicles.len() - self.spawned_unseen];
+        let mut keep = self.observer.observed(&self.net, seen, self.ego);
+        keep.push(self.ego);
+        keep.sort_unstable();
+        let ego = self.ego;
+        let (lo, hi) = vehicle::IDM_DELTA_RANGE;
+        let mut kept = Vec::with_capacity(keep.len());
+        for &j in &keep {
+            let mut v = self.vehicles[j].clone();
+            if let Driver::Idm { delta, .. } = &mut v.driver {
+                *delta = (lo + hi) / 2.0;
+            }
+            if j == ego {
+                self.ego = kept.len();
+            }
+            kept.push(v);
+        }
+        self.vehicles = kept;
+        self.spawned_unseen = 0;
     }
 
     /// The fraction of `duration` left, in [0, 1]: the time column of the observation
@@ -469,7 +500,9 @@ impl Intersection {
             ..self.info(&terms)
         };
         self.clear_vehicles();
+        let seen = self.vehicles.len();
         self.spawn(0.0, 1.0, 1.0, self.config.spawn_probability, false);
+        self.spawned_unseen = self.vehicles.len() - seen;
         Ok(Step {
             reward,
             terminated,
@@ -678,6 +711,7 @@ impl Env for Intersection {
         self.time_s = 0.0;
         self.populate();
         self.observe(obs);
+        self.spawned_unseen = 0;
         self.reset_info()
     }
 

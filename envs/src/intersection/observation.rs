@@ -102,24 +102,15 @@ impl Observer {
         self.features.len() + usize::from(self.time_feature)
     }
 
-    /// Writes the observation of the ego `vehicles[ego]` into `obs` (length [`Self::dim`]);
-    /// `time_left` (the fraction of the duration left) fills the time column, if any.
-    pub fn observe<R: Rng>(
-        &mut self,
-        net: &Network,
-        vehicles: &[Vehicle],
-        ego: usize,
-        time_left: f64,
-        rng: &mut R,
-        obs: &mut [f32],
-    ) {
-        assert_eq!(
-            obs.len(),
-            self.dim(),
-            "intersection obs buffer has length {}, expected {}",
-            obs.len(),
-            self.dim()
-        );
+    /// The vehicles the observation of `vehicles[ego]` lists after the ego's row, nearest first.
+    pub fn observed(&mut self, net: &Network, vehicles: &[Vehicle], ego: usize) -> Vec<usize> {
+        self.select(net, vehicles, ego);
+        self.candidates.iter().map(|&(_, j)| j).collect()
+    }
+
+    /// Fills `candidates` with the vehicles within perception (and not behind, unless
+    /// `see_behind`), nearest along the ego's lane first, as many as the rows hold.
+    fn select(&mut self, net: &Network, vehicles: &[Vehicle], ego: usize) {
         let me = &vehicles[ego];
         let lane = net.lane(me.lane);
         let s_ego = lane.local_coordinates(me.position).0;
@@ -144,6 +135,28 @@ impl Observer {
         // stable, as Python's sorted
         self.candidates.sort_by(|a, b| a.0.total_cmp(&b.0));
         self.candidates.truncate(self.rows - 1);
+    }
+
+    /// Writes the observation of the ego `vehicles[ego]` into `obs` (length [`Self::dim`]);
+    /// `time_left` (the fraction of the duration left) fills the time column, if any.
+    pub fn observe<R: Rng>(
+        &mut self,
+        net: &Network,
+        vehicles: &[Vehicle],
+        ego: usize,
+        time_left: f64,
+        rng: &mut R,
+        obs: &mut [f32],
+    ) {
+        assert_eq!(
+            obs.len(),
+            self.dim(),
+            "intersection obs buffer has length {}, expected {}",
+            obs.len(),
+            self.dim()
+        );
+        self.select(net, vehicles, ego);
+        let me = &vehicles[ego];
 
         let columns = self.columns();
         obs.fill(0.0);

@@ -1219,3 +1219,50 @@ fn other_car(env: &Intersection) -> &Vehicle {
         .find(|v| !std::ptr::eq(*v, ego))
         .unwrap()
 }
+
+#[test]
+fn forgetting_the_unobserved_keeps_the_observation_and_drops_the_rest() {
+    let mut env = env_with("preset = \"tutorial\"");
+    let mut obs = vec![0.0; env.observation_space().dim()];
+    let columns = env.observation_shape()[1];
+    let (mut dropped_somewhere, mut equal, mut checked) = (false, 0, 0);
+    for seed in 0..20 {
+        env.reset(Some(seed), &mut obs);
+        for _ in 0..6 {
+            let step = env.step(&[2.0], &mut obs).unwrap();
+            if step.terminated || step.truncated {
+                break;
+            }
+            let mut known = env.clone();
+            known.forget_unobserved();
+            let mut known_obs = vec![0.0; obs.len()];
+            known.observe(&mut known_obs);
+            assert_eq!(known.ego().position, env.ego().position);
+            // Every car the copy knows was in the step's observation (cars that left the road
+            // at the exits after it are gone from both the env and the copy).
+            let rows = |o: &[f32]| -> Vec<Vec<f32>> {
+                o.chunks(columns)
+                    .filter(|r| r[0] > 0.5)
+                    .map(<[f32]>::to_vec)
+                    .collect()
+            };
+            let (seen, known_rows) = (rows(&obs), rows(&known_obs));
+            assert!(known_rows.iter().all(|r| seen.contains(r)), "seed {seed}");
+            assert_eq!(known.vehicles().len(), known_rows.len(), "seed {seed}");
+            checked += 1;
+            equal += usize::from(known_obs == obs);
+            dropped_somewhere |= known.vehicles().len() < env.vehicles().len();
+            let (lo, hi) = IDM_DELTA_RANGE;
+            for v in known.vehicles() {
+                if let Driver::Idm { delta, .. } = v.driver {
+                    assert_eq!(delta, (lo + hi) / 2.0);
+                }
+            }
+        }
+    }
+    assert!(dropped_somewhere, "some car is out of sight in 20 episodes");
+    assert!(
+        equal * 10 >= checked * 9,
+        "{equal} of {checked} observations equal"
+    );
+}

@@ -225,7 +225,7 @@ impl Intersection {
         let (lo, hi) = vehicle::IDM_DELTA_RANGE;
         let mut kept = Vec::with_capacity(keep.len());
         for &j in &keep {
-            let mut v = self.vehicles[j].clone();
+            let mut v = self.vehicles[j];
             if let Driver::Idm { delta, .. } = &mut v.driver {
                 *delta = (lo + hi) / 2.0;
             }

@@ -156,7 +156,8 @@ fn play(env: &mut Intersection, policy: &mut dyn Policy, seed: u64) -> Result<&'
     }
 }
 
-fn rate_with_se(count: usize, n: usize) -> (f64, f64) {
+/// A rate of `count` in `n` and its binomial standard error.
+pub(crate) fn rate_with_se(count: usize, n: usize) -> (f64, f64) {
     let p = count as f64 / n as f64;
     (p, (p * (1.0 - p) / n as f64).sqrt())
 }

@@ -20,7 +20,7 @@
 //! a bound either way — a closed-loop policy can beat re-planned open-loop plans — but it
 //! splits the oracle's lead into what foresight buys and what knowing the present buys.
 
-use crate::oracle::fastest_first;
+use crate::oracle::{fastest_first, rate_with_se};
 use anyhow::{bail, Result};
 use serde_json::{json, Value};
 use shmrl_envs::intersection::Intersection;
@@ -257,11 +257,6 @@ fn play_all(
     Ok(played)
 }
 
-fn rate_with_se(count: usize, n: usize) -> (f64, f64) {
-    let p = count as f64 / n as f64;
-    (p, (p * (1.0 - p) / n as f64).sqrt())
-}
-
 /// The planner over the `episodes` experiment test seeds of run seed `run_seed` (the seeds the
 /// oracle and `shmrl experiment` use), as JSON.
 pub fn plan(
@@ -373,6 +368,40 @@ mod tests {
     fn tutorial() -> Intersection {
         let params = toml::from_str("preset = \"tutorial\"\ntime_limit_terminal = true").unwrap();
         Intersection::from_table(&params).unwrap()
+    }
+
+    #[test]
+    fn a_recording_is_the_same_on_one_thread_or_two_and_refuses_another_env() {
+        let section: toml::Table =
+            toml::from_str("id = \"intersection\"\npreset = \"tutorial\"").unwrap();
+        let dir = std::env::temp_dir().join(format!("shmrl-record-{}", std::process::id()));
+        let mut crcs = Vec::new();
+        for threads in [1, 2] {
+            let settings = PlanSettings {
+                samples: 2,
+                depth: 0,
+                threads,
+                observed_only: false,
+            };
+            let stem = dir.join(format!("t{threads}"));
+            let header = record(&section, 4, 3, settings, &stem).unwrap();
+            crcs.push((header["crc32c"].clone(), header["rows"].clone()));
+        }
+        assert_eq!(crcs[0], crcs[1]);
+        let settings = PlanSettings {
+            samples: 2,
+            depth: 0,
+            threads: 1,
+            observed_only: false,
+        };
+        let quadrotor: toml::Table = toml::from_str("id = \"quadrotor\"").unwrap();
+        let e = record(&quadrotor, 4, 1, settings, &dir.join("q")).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("field `env.id`: value \"quadrotor\", expected \"intersection\""),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

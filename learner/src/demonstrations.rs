@@ -197,12 +197,15 @@ learning_starts = 10
         let weights = Vec::<f32>::try_from(&batch.weights).unwrap();
         assert_eq!(&weights[4..], &[1.0, 1.0, 1.0]);
 
+        let refusal = |obs_dim| {
+            Demonstrations::load(&topo, obs_dim, 1, Device::Cpu, 7)
+                .err()
+                .unwrap()
+                .to_string()
+        };
         let other = serde_json::json!({"id": "intersection", "preset": "default"});
         write(&stem, header(other), &rows).unwrap();
-        let e = Demonstrations::load(&topo, 2, 1, Device::Cpu, 7)
-            .err()
-            .unwrap()
-            .to_string();
+        let e = refusal(2);
         assert!(
             e.contains("field `algorithm.demonstrations`")
                 && e.contains("differ at preset (file: \"default\", run: \"tutorial\")"),
@@ -210,10 +213,7 @@ learning_starts = 10
         );
         let env = serde_json::json!({"id": "intersection", "preset": "tutorial"});
         write(&stem, header(env), &rows).unwrap();
-        let e = Demonstrations::load(&topo, 3, 1, Device::Cpu, 7)
-            .err()
-            .unwrap()
-            .to_string();
+        let e = refusal(3);
         assert!(e.contains("observation size 3 and action size 1"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -23,7 +23,7 @@ use serde_json::Value;
 use shmrl_policy::eval::eval_seeds;
 use shmrl_policy::layout_for_env;
 use shmrl_proto::channels::RunNode;
-use shmrl_proto::config::{LrSchedule, Precision};
+use shmrl_proto::config::{LearnerConfig, LrSchedule, Precision};
 use shmrl_proto::layout::PolicyLayout;
 use shmrl_proto::rate::RateLimit;
 pub use shmrl_proto::reports::{EvalPoint, LearnerReport, LoopSeconds};
@@ -89,6 +89,44 @@ fn resolve_shape(topo: &Topology, run_shape: Option<&RunShape>) -> Result<Shape>
     })
 }
 
+/// The math of the updates, on the calling thread (where `step` runs them): threads, precision,
+/// backward and fp32 products, logged as chosen; the device they run on.
+fn set_up_math(cfg: &LearnerConfig) -> Result<tch::Device> {
+    tch::set_num_threads(cfg.threads as i32);
+    tch::set_num_interop_threads(1);
+    // The updates run on this thread (`step`), so this is where the precision and the
+    // backward are set.
+    crate::nets::set_precision(cfg.precision);
+    crate::backprop::set_backward(cfg.backward);
+    crate::nets::set_fp32_matmul(cfg.fp32_matmul);
+    match crate::nets::onednn_min_width() {
+        Some(width) => tracing::info!(
+            "learner.fp32_matmul {:?}: oneDNN multiplies the fp32 Linear layers at least \
+             {width} wide, BLAS the others",
+            cfg.fp32_matmul
+        ),
+        None => tracing::info!(
+            "learner.fp32_matmul {:?}: BLAS multiplies every fp32 Linear layer",
+            cfg.fp32_matmul
+        ),
+    }
+    let device = crate::device::resolve(&cfg.device)?;
+    if crate::nets::precision() == Precision::Bf16 && device == tch::Device::Cpu {
+        if shmrl_proto::process::cpu_multiplies_bf16() {
+            tracing::info!(
+                "learner.precision {:?}: bf16 products, which this CPU multiplies in hardware",
+                cfg.precision
+            );
+        } else {
+            tracing::warn!(
+                "learner.precision bf16 on a CPU without AVX512-BF16 or AMX-BF16: libtorch \
+                 emulates the bf16 products, many times slower than fp32 here"
+            );
+        }
+    }
+    Ok(device)
+}
+
 pub struct Learner {
     /// A teacher's rows added to every batch (`algorithm.demonstrations`).
     demonstrations: Option<Demonstrations>,
@@ -123,38 +161,7 @@ impl Learner {
     pub fn connect(args: &LearnerArgs, node: &RunNode) -> Result<Learner> {
         let topo = &args.topology;
         let cfg = &topo.learner;
-        tch::set_num_threads(cfg.threads as i32);
-        tch::set_num_interop_threads(1);
-        // The updates run on this thread (`step`), so this is where the precision and the
-        // backward are set.
-        crate::nets::set_precision(cfg.precision);
-        crate::backprop::set_backward(cfg.backward);
-        crate::nets::set_fp32_matmul(cfg.fp32_matmul);
-        match crate::nets::onednn_min_width() {
-            Some(width) => tracing::info!(
-                "learner.fp32_matmul {:?}: oneDNN multiplies the fp32 Linear layers at least \
-                 {width} wide, BLAS the others",
-                cfg.fp32_matmul
-            ),
-            None => tracing::info!(
-                "learner.fp32_matmul {:?}: BLAS multiplies every fp32 Linear layer",
-                cfg.fp32_matmul
-            ),
-        }
-        let device = crate::device::resolve(&cfg.device)?;
-        if crate::nets::precision() == Precision::Bf16 && device == tch::Device::Cpu {
-            if shmrl_proto::process::cpu_multiplies_bf16() {
-                tracing::info!(
-                    "learner.precision {:?}: bf16 products, which this CPU multiplies in hardware",
-                    cfg.precision
-                );
-            } else {
-                tracing::warn!(
-                    "learner.precision bf16 on a CPU without AVX512-BF16 or AMX-BF16: libtorch \
-                     emulates the bf16 products, many times slower than fp32 here"
-                );
-            }
-        }
+        let device = set_up_math(cfg)?;
         let shape = resolve_shape(topo, args.shape.as_ref())?;
         let spec = topo.run_spec(shape.rows.obs_dim, shape.rows.action_dim);
         let spec_hash = spec.hash();

@@ -17,7 +17,11 @@ use std::path::{Path, PathBuf};
 
 /// `key=value` assignments into an env parameter table.
 pub fn env_params(assignments: &[String]) -> Result<toml::Table> {
-    let mut table = toml::Table::new();
+    with_assignments(toml::Table::new(), assignments)
+}
+
+/// `table` with each `--set` assignment applied over it, in order.
+fn with_assignments(mut table: toml::Table, assignments: &[String]) -> Result<toml::Table> {
     for a in assignments {
         shmrl_proto::config::apply_override(&mut table, a)?;
     }
@@ -27,7 +31,7 @@ pub fn env_params(assignments: &[String]) -> Result<toml::Table> {
 /// An `[env]` section with its `id`: the one of the topology or experiment file `from` (when
 /// given, else intersection's defaults), with `assignments` over it.
 pub fn env_section(from: Option<&Path>, assignments: &[String]) -> Result<toml::Table> {
-    let mut table = match from {
+    let table = match from {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -43,10 +47,7 @@ pub fn env_section(from: Option<&Path>, assignments: &[String]) -> Result<toml::
             toml::Value::String(shmrl_envs::intersection::INTERSECTION_ID.into()),
         )]),
     };
-    for a in assignments {
-        shmrl_proto::config::apply_override(&mut table, a)?;
-    }
-    Ok(table)
+    with_assignments(table, assignments)
 }
 
 fn read_json_file(path: &Path, what: &str) -> Result<Value> {

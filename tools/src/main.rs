@@ -460,6 +460,13 @@ fn end_like_a_filter_on_a_closed_pipe() {
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
 }
 
+/// With `--totals`, the per-seed records leave the output.
+fn keep_totals_only(out: &mut serde_json::Value, totals: bool) {
+    if totals {
+        out.as_object_mut().map(|o| o.remove("per_seed"));
+    }
+}
+
 /// `shmrl env …`: the env tools.
 /// Names, in a command's JSON output, the checkpoint whose recorded env settings it ran on.
 fn note_env_settings(out: &mut serde_json::Value, trained_with: Option<PathBuf>) {
@@ -512,9 +519,7 @@ fn env_command(command: EnvCmd) -> Result<()> {
             };
             let mut out =
                 shmrl_tools::oracle::oracle(&params, seed, episodes, budget, policy.as_deref())?;
-            if totals {
-                out.as_object_mut().map(|o| o.remove("per_seed"));
-            }
+            keep_totals_only(&mut out, totals);
             note_env_settings(&mut out, trained_with);
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
@@ -547,9 +552,7 @@ fn env_command(command: EnvCmd) -> Result<()> {
                     shmrl_tools::planner::plan(&params, seed, episodes, settings)?
                 }
             };
-            if totals {
-                out.as_object_mut().map(|o| o.remove("per_seed"));
-            }
+            keep_totals_only(&mut out, totals);
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
         EnvCmd::Render {

@@ -467,7 +467,6 @@ fn keep_totals_only(out: &mut serde_json::Value, totals: bool) {
     }
 }
 
-/// `shmrl env …`: the env tools.
 /// Names, in a command's JSON output, the checkpoint whose recorded env settings it ran on.
 fn note_env_settings(out: &mut serde_json::Value, trained_with: Option<PathBuf>) {
     if let Some(stem) = trained_with {
@@ -475,6 +474,7 @@ fn note_env_settings(out: &mut serde_json::Value, trained_with: Option<PathBuf>)
     }
 }
 
+/// `shmrl env …`: the env tools.
 fn env_command(command: EnvCmd) -> Result<()> {
     end_like_a_filter_on_a_closed_pipe();
     match command {

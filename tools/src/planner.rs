@@ -375,27 +375,21 @@ mod tests {
         let section: toml::Table =
             toml::from_str("id = \"intersection\"\npreset = \"tutorial\"").unwrap();
         let dir = std::env::temp_dir().join(format!("shmrl-record-{}", std::process::id()));
+        let on_threads = |threads| PlanSettings {
+            samples: 2,
+            depth: 0,
+            threads,
+            observed_only: false,
+        };
         let mut crcs = Vec::new();
         for threads in [1, 2] {
-            let settings = PlanSettings {
-                samples: 2,
-                depth: 0,
-                threads,
-                observed_only: false,
-            };
             let stem = dir.join(format!("t{threads}"));
-            let header = record(&section, 4, 3, settings, &stem).unwrap();
+            let header = record(&section, 4, 3, on_threads(threads), &stem).unwrap();
             crcs.push((header["crc32c"].clone(), header["rows"].clone()));
         }
         assert_eq!(crcs[0], crcs[1]);
-        let settings = PlanSettings {
-            samples: 2,
-            depth: 0,
-            threads: 1,
-            observed_only: false,
-        };
         let quadrotor: toml::Table = toml::from_str("id = \"quadrotor\"").unwrap();
-        let e = record(&quadrotor, 4, 1, settings, &dir.join("q")).unwrap_err();
+        let e = record(&quadrotor, 4, 1, on_threads(1), &dir.join("q")).unwrap_err();
         assert!(
             e.to_string()
                 .contains("field `env.id`: value \"quadrotor\", expected \"intersection\""),

@@ -255,6 +255,15 @@ fn ego_attention_forward_in_rust_equals_tch() {
             0,
             3,
         ),
+        // Every row embedded with the ego's row after it.
+        (
+            "name = \"double-dqn\"\nnetwork = \"ego-attention\"\nhidden = [64, 64]\n\
+             obs_shape = [15, 10]\nattention_ego_in_rows = true",
+            15,
+            10,
+            0,
+            3,
+        ),
     ] {
         let config = config(text);
         let obs_dim = rows * cols;

@@ -280,6 +280,16 @@ impl AttentionBlock {
         let (rows, cols, f, d) = (t.rows, t.cols, t.feature(), t.head_dim());
         // One column per (sample, row): exactly the observation's memory order.
         let mut e = DMatrix::from_column_slice(cols, batch * rows, obs);
+        if t.ego_in_rows {
+            // Each column continues with its sample's ego row, as the learner's concatenation.
+            e = DMatrix::from_fn(2 * cols, batch * rows, |i, column| {
+                if i < cols {
+                    e[(i, column)]
+                } else {
+                    e[(i - cols, column - column % rows)]
+                }
+            });
+        }
         for (w, b) in &self.embedding {
             e = affine(w, b, &e);
             e.apply(|v| *v = v.max(0.0));
@@ -640,6 +650,7 @@ mod tests {
                 presence_column: 0,
                 embedding,
                 heads,
+                ego_in_rows: false,
             }),
             hidden,
             dueling: false,
@@ -683,6 +694,38 @@ mod tests {
         let mut q_present = [0.0; 2];
         p.q_values(&present, 1, &mut q_present);
         assert!((q_present[0] - q[0]).abs() > 0.1, "{q_present:?} vs {q:?}");
+    }
+
+    #[test]
+    fn rows_embedded_with_the_ego_by_hand() {
+        // 2 rows × [presence, x], one head, F = d = 2. With the ego's row after each row, the
+        // embedding picks (x of the row, x of the ego); query = key = value = output = identity.
+        let mut l = attention_layout(2, 2, vec![2], 1, vec![], 2);
+        l.attention.as_mut().unwrap().ego_in_rows = true;
+        let identity = [1.0, 0.0, 0.0, 1.0];
+        let mut flat = vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; // embedding.l0.weight [2, 4]
+        flat.extend([0.0, 0.0]); // embedding.l0.bias
+        for _ in 0..5 {
+            flat.extend(identity); // query, key, value, output, out.weight
+        }
+        flat.extend([0.0, 0.0]); // out.bias
+        let p = QPolicy::from_flat(&l, &flat).unwrap();
+        let obs = [1.0, 2.0, 1.0, 3.0]; // ego x = 2, vehicle x = 3
+        let mut q = [0.0; 2];
+        p.q_values(&obs, 1, &mut q);
+        // e₀ = (2, 2), e₁ = (3, 2); scores 8/√2 and 10/√2 → p₁ = σ(√2); mixed = (2 + p₁, 2);
+        // averaged with e₀: ((4 + p₁)/2, 2).
+        let p1 = 1.0 / (1.0 + (-(2.0f64.sqrt())).exp());
+        let expected = [(4.0 + p1) / 2.0, 2.0];
+        for (got, want) in q.iter().zip(expected) {
+            assert!((*got as f64 - want).abs() < 1e-6, "{q:?} vs {expected:?}");
+        }
+        // A second sample reads its own ego, not the first one's.
+        let two = [1.0, 2.0, 1.0, 3.0, 1.0, 0.0, 1.0, 3.0];
+        let mut q2 = [0.0; 4];
+        p.q_values(&two, 2, &mut q2);
+        assert_eq!(q2[..2], q[..]);
+        assert!((q2[3] - 0.0).abs() < 1e-6, "{q2:?}");
     }
 
     /// Deterministic weights in about ±0.5, different per index.

@@ -423,6 +423,9 @@ section! {
         /// "ego-attention": the column of `obs_shape` holding presence (1 = a vehicle, 0 = an empty
         /// row); rows with presence < 0.5 are left out of the attention (the ego never is).
         pub attention_presence_column: usize = 0,
+        /// "ego-attention": embed every row together with the ego's row (`2·cols` inputs), so each
+        /// vehicle's features can say how it stands to the ego; false = rl-agents' network.
+        pub attention_ego_in_rows: bool = false,
         pub lr: f64 = 1e-3,
         pub gamma: f64 = 0.99,
         /// Rewards summed per transition row (n-step returns, computed by the actors; the target

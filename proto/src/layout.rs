@@ -80,7 +80,8 @@ pub struct ConvTorso {
 /// `EgoAttentionNetwork` without self-attention.
 ///
 /// The observation is `rows` vehicles × `cols` features, row-major, row 0 the ego. Every row
-/// goes through the same embedding MLP (`embedding.l{i}`, ReLU after every layer, the last
+/// (with `ego_in_rows`: the row followed by the ego's row, `2·cols` inputs) goes through the
+/// same embedding MLP (`embedding.l{i}`, ReLU after every layer, the last
 /// included) to `F` = the last embedding width. The ego's embedding `e₀` is projected to the
 /// query, every row's embedding to keys and values (`attention.query`, `.key`, `.value`:
 /// `[F, F]` Linear weights without bias). Head `h` takes features `h·d .. (h+1)·d`
@@ -98,9 +99,24 @@ pub struct EgoAttentionTorso {
     /// Widths of the embedding layers; the last is the feature size `F`.
     pub embedding: Vec<usize>,
     pub heads: usize,
+    /// Every row's embedding also sees the ego's row, so a vehicle's features can say how it
+    /// stands to the ego (a conflict ahead, a gap closing), which attention over separately
+    /// embedded rows can only weigh, not compute. Absent from the JSON when false, so layouts
+    /// without it keep their JSON and hash.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub ego_in_rows: bool,
 }
 
 impl EgoAttentionTorso {
+    /// Inputs of the first embedding layer: a row, and with `ego_in_rows` the ego's row after it.
+    pub fn embedding_inputs(&self) -> usize {
+        if self.ego_in_rows {
+            2 * self.cols
+        } else {
+            self.cols
+        }
+    }
+
     /// The feature size `F` (queries, keys, values and the torso's output).
     pub fn feature(&self) -> usize {
         *self
@@ -216,7 +232,7 @@ impl QNetworkLayout {
             }
         }
         if let Some(a) = &self.attention {
-            let mut inputs = a.cols;
+            let mut inputs = a.embedding_inputs();
             for (i, &e) in a.embedding.iter().enumerate() {
                 out.push((format!("embedding.l{i}.weight"), vec![e, inputs]));
                 out.push((format!("embedding.l{i}.bias"), vec![e]));
@@ -273,6 +289,7 @@ impl PolicyLayout {
             presence_column: q.attention_presence_column,
             embedding: q.attention_embedding.clone(),
             heads: q.attention_heads,
+            ego_in_rows: q.attention_ego_in_rows,
         });
         let conv = match q.network {
             QNetworkKind::Mlp | QNetworkKind::EgoAttention => None,
@@ -457,6 +474,7 @@ mod tests {
                 presence_column: 0,
                 embedding: vec![64, 64],
                 heads: 2,
+                ego_in_rows: false,
             })
         );
         assert_eq!(q.features(), 64);
@@ -557,6 +575,7 @@ mod tests {
             "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_heads = 4",
             "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_embedding = [32]",
             "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_presence_column = 1",
+            "name = \"dqn\"\nnetwork = \"ego-attention\"\nattention_ego_in_rows = true",
         ]
         .iter()
         .map(|t| {

@@ -50,7 +50,7 @@ struct EgoAttention {
 
 impl EgoAttention {
     fn new(path: &nn::Path, torso: &EgoAttentionTorso) -> EgoAttention {
-        let mut inputs = torso.cols;
+        let mut inputs = torso.embedding_inputs();
         let mut embedding = Vec::new();
         for (i, &e) in torso.embedding.iter().enumerate() {
             embedding.push(linear(path / "embedding" / format!("l{i}"), inputs, e));
@@ -86,7 +86,12 @@ impl EgoAttention {
         let (rows, heads, d) = (t.rows as i64, t.heads as i64, t.head_dim() as i64);
         let x = obs.view([-1, rows, t.cols as i64]);
         // Linear acts on the last dimension: the same embedding for every row.
-        let mut e = x.shallow_clone();
+        let mut e = if t.ego_in_rows {
+            let ego_row = x.narrow(1, 0, 1).expand_as(&x);
+            Tensor::cat(&[&x, &ego_row], 2)
+        } else {
+            x.shallow_clone()
+        };
         for layer in &self.embedding {
             e = linear_forward(layer, &e).relu();
         }

@@ -925,13 +925,7 @@ fn a_learner_killed_mid_run_resumes_from_its_last_checkpoint_and_the_run_reaches
     // one learning curve across both lives: one header, updates past the resume point
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
     assert_eq!(csv.matches("wall_s,updates,env_steps").count(), 1);
-    let max_updates = csv
-        .lines()
-        .skip(1)
-        .filter_map(|l| l.split(',').nth(1)?.parse::<u64>().ok())
-        .max()
-        .unwrap();
-    assert_eq!(max_updates, 3000);
+    assert_eq!(last_logged_updates(&run_dir), 3000);
 }
 
 /// The pid of the launcher's child whose program is `name`.
@@ -975,7 +969,7 @@ fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_o
     let runs = scratch("kill-replay").join("runs");
     let sets = [
         "run.learner_updates=0",
-        "run.env_steps=6000",
+        "run.env_steps=16000",
         "replay.snapshot_every_seconds=1",
     ];
     let launcher = spawn_quick_run("kill-replay", &runs, &sets, Stdio::piped());
@@ -990,18 +984,25 @@ fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_o
         std::thread::sleep(Duration::from_millis(50));
     }
     std::thread::sleep(Duration::from_millis(700));
+    // The kill must land mid-run: a learner already at its budget's 15 000 updates would end
+    // the run inside the restart's backoff, and the test would not test a restart.
+    let updates_before_kill = last_logged_updates(&run_dir);
+    assert!(
+        updates_before_kill < 7500,
+        "the learner was at {updates_before_kill} of 15000 updates before the kill"
+    );
     let summary = kill_and_finish(launcher, "replay-server", &run_dir);
     assert_eq!(
-        summary["stop_reason"], "env_steps 6000 reached",
+        summary["stop_reason"], "env_steps 16000 reached",
         "{summary}"
     );
     assert_eq!(
         summary["replay_lives_ended"],
         serde_json::json!(["signal: 9 (SIGKILL)", "exit status: 0"])
     );
-    assert_eq!(u(&summary, "env_steps"), 6000);
+    assert_eq!(u(&summary, "env_steps"), 16000);
     // The learner went on sampling from the restarted server up to the budget's updates.
-    assert_eq!(u(&summary, "learner_updates"), 5000, "{summary}");
+    assert_eq!(u(&summary, "learner_updates"), 15000, "{summary}");
     let restored = &summary["replay"]["restored"];
     assert!(u(restored, "rows") > 0, "{restored}");
     // What the dead server got after its last snapshot, and what was sent while none listened,
@@ -1018,14 +1019,25 @@ fn a_killed_replay_server_restarts_from_its_snapshot_and_every_row_is_received_o
         lost += u(actor, "lost");
     }
     assert_eq!(u(&summary, "lost"), lost);
-    assert_eq!(u(&summary["replay"], "total_inserted") + lost, 6000);
+    assert_eq!(u(&summary["replay"], "total_inserted") + lost, 16000);
+}
+
+/// The largest update count in the run's metrics.csv so far.
+fn last_logged_updates(run_dir: &std::path::Path) -> u64 {
+    std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(1)?.parse::<u64>().ok())
+        .max()
+        .unwrap_or(0)
 }
 
 #[test]
 fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_its_budget() {
     let _shm = shared_memory_shared();
     let runs = scratch("resume").join("runs");
-    let budget = ["run.learner_updates=0", "run.env_steps=5000"];
+    let budget = ["run.learner_updates=0", "run.env_steps=8000"];
     let mut launcher = spawn_quick_run("resume", &runs, &budget, Stdio::null());
     let run_dir = runs.join("resume");
     let deadline = Instant::now() + Duration::from_secs(90);
@@ -1043,7 +1055,7 @@ fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_i
     assert_eq!(first["stop_reason"], "interrupted (Ctrl-C)", "{first}");
     assert_eq!(first["budget_reached"], false);
     let held = u(&first["replay"], "buffer_len");
-    assert!(held > 0 && held < 5000, "{first}");
+    assert!(held > 0 && held < 8000, "{first}");
     // The snapshot at exit holds every row the server held, and reads back as a snapshot.
     let snapshots = &first["replay"]["snapshots"];
     assert_eq!(u(snapshots, "written"), 1, "{snapshots}");
@@ -1090,12 +1102,12 @@ fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_i
     );
     let summary = read_json(&run_dir.join("summary.json"));
     assert_eq!(
-        summary["stop_reason"], "env_steps 5000 reached",
+        summary["stop_reason"], "env_steps 8000 reached",
         "{summary}"
     );
     assert_eq!(summary["budget_reached"], true);
-    assert_eq!(u(&summary, "env_steps"), 5000);
-    assert_eq!(u(&summary["replay"], "total_inserted"), 5000);
+    assert_eq!(u(&summary, "env_steps"), 8000);
+    assert_eq!(u(&summary["replay"], "total_inserted"), 8000);
     // It went on from the first session's rows and checkpoint, not from scratch.
     let resumed = &summary["resumed"];
     assert_eq!(u(resumed, "session"), 2, "{resumed}");
@@ -1123,7 +1135,7 @@ fn a_stopped_run_resumes_with_its_replay_buffer_counters_and_lives_and_reaches_i
         assert_eq!(u(&lives[0], "published"), u(before, "published"));
         assert_eq!(u(&lives[0], "received"), u(before, "received"));
         assert_eq!(lives[0]["ended"], "exit status: 0");
-        assert_eq!(u(actor, "env_steps"), 2500);
+        assert_eq!(u(actor, "env_steps"), 4000);
     }
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
     assert_eq!(csv.matches("wall_s,updates,env_steps").count(), 1);

@@ -221,7 +221,7 @@ pub fn make_policy(spec: &str, env: &dyn Env, seed: u64) -> Result<Box<dyn Polic
                 }
                 let trained_on = trained_env(&stem)?;
                 if let Some((first, first_env)) = &first_member {
-                    if trained_on != *first_env {
+                    if !same_settings(&trained_on, first_env) {
                         bail!(
                             "--policy {s:?}: member {path:?} was trained on env {}, member {first:?} on {}; an ensemble's members must read the same observation",
                             trained_on,
@@ -310,6 +310,23 @@ pub fn policy_env_params(
 fn trained_env(stem: &Path) -> Result<Value> {
     let meta = read_json_file(&stem.with_extension("json"), "checkpoint")?;
     Ok(meta["topology"]["env"].clone())
+}
+
+/// Whether two recorded settings are the same values: a number is compared by its value, as
+/// a run given `arrived_reward = 1` by `--set` records `1` where a file's `1.0` records `1.0`.
+fn same_settings(a: &Value, b: &Value) -> bool {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => x.as_f64() == y.as_f64(),
+        (Value::Array(x), Value::Array(y)) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(x, y)| same_settings(x, y))
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            x.len() == y.len()
+                && x.iter()
+                    .all(|(key, x)| y.get(key).is_some_and(|y| same_settings(x, y)))
+        }
+        _ => a == b,
+    }
 }
 
 /// The Q-network of checkpoint `stem`, refused when its observation or action count is not
@@ -701,6 +718,30 @@ mod tests {
         let (idle, from) = policy_env_params("intersection", "idle", &set).unwrap();
         assert!(from.is_none());
         assert_eq!(idle, params(&["preset=\"default\""]));
+    }
+
+    #[test]
+    fn settings_that_differ_only_in_how_a_number_is_written_are_the_same() {
+        let file: Value = serde_json::from_str(
+            r#"{"arrived_reward": 1.0, "collision_reward": -1.0, "observation": {"features": ["x"], "time_feature": true}}"#,
+        )
+        .unwrap();
+        let set: Value = serde_json::from_str(
+            r#"{"collision_reward": -1, "arrived_reward": 1, "observation": {"time_feature": true, "features": ["x"]}}"#,
+        )
+        .unwrap();
+        assert!(same_settings(&file, &set));
+        for other in [
+            r#"{"arrived_reward": 1.5, "collision_reward": -1, "observation": {"features": ["x"], "time_feature": true}}"#,
+            r#"{"arrived_reward": 1, "collision_reward": -1, "observation": {"features": ["x", "y"], "time_feature": true}}"#,
+            r#"{"arrived_reward": 1, "collision_reward": -1, "observation": {"features": ["x"], "time_feature": false}}"#,
+            r#"{"arrived_reward": 1, "observation": {"features": ["x"], "time_feature": true}}"#,
+            r#"{"arrived_reward": "1", "collision_reward": -1, "observation": {"features": ["x"], "time_feature": true}}"#,
+        ] {
+            let other: Value = serde_json::from_str(other).unwrap();
+            assert!(!same_settings(&file, &other), "{other}");
+            assert!(!same_settings(&other, &file), "{other}");
+        }
     }
 
     #[test]

@@ -282,9 +282,10 @@ impl Fleet {
         if failure.is_none() && !replay_status.success() {
             // Killed inside its restart's backoff, as the learner reached the budget: what it
             // got after its last snapshot was never counted, so the run cannot reconcile.
-            let when = match self.replay.restart_due {
-                Some(_) => " and the run ended before its restart was due",
-                None => "",
+            let when = if self.replay.restart_due.is_some() {
+                " and the run ended before its restart was due"
+            } else {
+                ""
             };
             failure = Some(format!(
                 "replay-server failed ({replay_status}){when}:\n{}",
